@@ -1,0 +1,163 @@
+"""Local GMM L2 registration (Jian & Vemuri 2011), batched over patches (candidate x frame).
+
+Patches are stored concatenated: source points ``src`` (S,) with ``src_patch`` (S,) naming each point's patch,
+target points ``tgt`` (U,) with per-patch ranges ``tgt_start`` (P + 1,). Transforms are x -> R x + t per patch.
+Gauss transforms are evaluated on the fly: no m x n matrix is ever stored.
+
+For rigid motion the self terms of the L2 distance are constant, so the cost is the cross term
+C = -1/(m n) sum_ij exp(-|R x_i + t - y_j|^2 / (4 sigma^2)) (both mixtures isotropic with variance sigma^2).
+"""
+import warp as wp
+
+
+@wp.kernel
+def rigid_stats(
+    src: wp.array(dtype=wp.vec3),
+    src_patch: wp.array(dtype=wp.int32),
+    tgt: wp.array(dtype=wp.vec3),
+    tgt_start: wp.array(dtype=wp.int32),
+    rot: wp.array(dtype=wp.mat33),
+    trans: wp.array(dtype=wp.vec3),
+    sigma: wp.array(dtype=float),
+    out_w: wp.array(dtype=float),
+    out_sx: wp.array(dtype=wp.vec3),
+    out_sy: wp.array(dtype=wp.vec3),
+    out_sxy: wp.array(dtype=wp.mat33),
+    out_inliers: wp.array(dtype=float),
+):
+    """Launch dim (S,): per patch, the Gauss-weighted moments of the current correspondence field.
+
+    W = sum w_ij, sx = sum w_ij x_i, sy = sum w_ij y_j, sxy = sum w_ij x_i y_j^T with
+    w_ij = exp(-|R x_i + t - y_j|^2 / (4 sigma^2)); inliers counts source points with a target within 2 sigma.
+    Outputs must be zeroed before the launch (atomic accumulation)."""
+    s = wp.tid()
+    p = src_patch[s]
+    x = src[s]
+    z = rot[p] * x + trans[p]
+    inv = 1.0 / (4.0 * sigma[p] * sigma[p])
+    w_sum = float(0.0)
+    sy = wp.vec3(0.0)
+    best = float(1.0e30)
+    for j in range(tgt_start[p], tgt_start[p + 1]):
+        y = tgt[j]
+        d2 = wp.length_sq(z - y)
+        w = wp.exp(-d2 * inv)
+        w_sum += w
+        sy += w * y
+        best = wp.min(best, d2)
+    wp.atomic_add(out_w, p, w_sum)
+    wp.atomic_add(out_sx, p, w_sum * x)
+    wp.atomic_add(out_sy, p, sy)
+    wp.atomic_add(out_sxy, p, wp.outer(x, sy))
+    if best <= 4.0 * sigma[p] * sigma[p]:
+        wp.atomic_add(out_inliers, p, 1.0)
+
+
+@wp.kernel
+def rigid_cost(
+    src: wp.array(dtype=wp.vec3),
+    src_patch: wp.array(dtype=wp.int32),
+    tgt: wp.array(dtype=wp.vec3),
+    tgt_start: wp.array(dtype=wp.int32),
+    rot: wp.array(dtype=wp.mat33),
+    trans: wp.array(dtype=wp.vec3),
+    sigma: wp.array(dtype=float),
+    norm: wp.array(dtype=float),
+    out_cost: wp.array(dtype=float),
+):
+    """Launch dim (S,): out_cost[p] += -norm[p] * sum_j exp(-|R x_s + t - y_j|^2 / (4 sigma^2)); differentiable
+    (used with wp.Tape to check the analytic gradient). norm[p] = 1 / (m n)."""
+    s = wp.tid()
+    p = src_patch[s]
+    z = rot[p] * src[s] + trans[p]
+    inv = 1.0 / (4.0 * sigma[p] * sigma[p])
+    acc = float(0.0)
+    for j in range(tgt_start[p], tgt_start[p + 1]):
+        acc += wp.exp(-wp.length_sq(z - tgt[j]) * inv)
+    wp.atomic_add(out_cost, p, -norm[p] * acc)
+
+
+@wp.kernel
+def count_within(
+    grid: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    centres: wp.array(dtype=wp.vec3),
+    groups: wp.array(dtype=wp.int32),
+    radius: float,
+    out_count: wp.array(dtype=wp.int32),
+):
+    """Launch dim (P,): how many points lie within radius of each centre (in the centre's group if >= 0)."""
+    p = wp.tid()
+    c = centres[p]
+    g = groups[p]
+    q = wp.hash_grid_query(grid, c, radius)
+    if g >= 0:
+        q = wp.hash_grid_query(grid, c, radius, g)
+    j = int(0)
+    n = int(0)
+    while wp.hash_grid_query_next(q, j):
+        if wp.length(points[j] - c) <= radius:
+            n += 1
+    out_count[p] = n
+
+
+@wp.kernel
+def gather_within(
+    grid: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    centres: wp.array(dtype=wp.vec3),
+    groups: wp.array(dtype=wp.int32),
+    radius: float,
+    stride: wp.array(dtype=wp.int32),
+    out_start: wp.array(dtype=wp.int32),
+    out_index: wp.array(dtype=wp.int32),
+):
+    """Launch dim (P,): write every stride[p]-th point within radius of centre p to out_index[out_start[p]:
+    out_start[p + 1]], in grid order: an even subsample of the ball, the same on every run."""
+    p = wp.tid()
+    c = centres[p]
+    g = groups[p]
+    q = wp.hash_grid_query(grid, c, radius)
+    if g >= 0:
+        q = wp.hash_grid_query(grid, c, radius, g)
+    j = int(0)
+    k = int(0)
+    w = out_start[p]
+    end = out_start[p + 1]
+    st = stride[p]
+    while wp.hash_grid_query_next(q, j):
+        if wp.length(points[j] - c) <= radius:
+            if k % st == 0 and w < end:
+                out_index[w] = j
+                w += 1
+            k += 1
+
+
+@wp.kernel
+def gather_patch_points(
+    points: wp.array2d(dtype=wp.vec3),
+    frame: wp.array(dtype=wp.int32),
+    index: wp.array(dtype=wp.int32),
+    patch: wp.array(dtype=wp.int32),
+    centre: wp.array(dtype=wp.vec3),
+    inv_scale: float,
+    out: wp.array(dtype=wp.vec3),
+):
+    """Launch dim (S,): out[s] = (points[frame[s], index[s]] - centre[patch[s]]) * inv_scale, the common
+    normalisation of a patch pair."""
+    s = wp.tid()
+    out[s] = (points[frame[s], index[s]] - centre[patch[s]]) * inv_scale
+
+
+@wp.kernel
+def normalise_points(
+    points: wp.array(dtype=wp.vec3),
+    index: wp.array(dtype=wp.int32),
+    patch: wp.array(dtype=wp.int32),
+    centre: wp.array(dtype=wp.vec3),
+    inv_scale: float,
+    out: wp.array(dtype=wp.vec3),
+):
+    """Launch dim (U,): out[u] = (points[index[u]] - centre[patch[u]]) * inv_scale."""
+    u = wp.tid()
+    out[u] = (points[index[u]] - centre[patch[u]]) * inv_scale

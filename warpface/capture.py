@@ -1,0 +1,89 @@
+"""In-memory capture and tracking result, independent of USD."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Capture", "Topology", "TrackResult"]
+
+
+@dataclass
+class Topology:
+    """Mesh topology in USD order: counts (F,) int32, indices (sum counts,) int32."""
+
+    counts: np.ndarray
+    indices: np.ndarray
+
+    def triangles(self) -> np.ndarray:
+        """Fan triangulation (F', 3) int64 of every polygon."""
+        counts = self.counts.astype(np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        tris = []
+        for k in range(3, int(counts.max(initial=3)) + 1):
+            sel = starts[counts == k]
+            for j in range(1, k - 1):
+                tris.append(np.stack([self.indices[sel], self.indices[sel + j], self.indices[sel + j + 1]], 1))
+        return np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), np.int64)
+
+
+@dataclass
+class Capture:
+    """A time-sampled face capture.
+
+    times:      (T,) float64 authored time codes, ascending.
+    scans:      T arrays (n_t, 3) float32, stage units; the point count may differ per frame.
+    keypoints:  (T, K, 3) float32; NaN where a key point is missing in a frame.
+    keypoint_ids: (K,) int64. keypoint_names: K strings or None.
+    reference:  index into ``times`` of the frame whose points are tracked.
+    topology:   the reference frame's mesh topology, or None for a point cloud.
+    """
+
+    path: str
+    scan_prim: str
+    keypoints_prim: str
+    times: np.ndarray
+    scans: list
+    keypoints: np.ndarray
+    keypoint_ids: np.ndarray
+    keypoint_names: list | None = None
+    topology: Topology | None = None
+    reference: int = 0
+    meters_per_unit: float = 0.01
+    up_axis: str = "Y"
+    time_codes_per_second: float = 24.0
+    frames_per_second: float = 24.0
+    warnings: list = field(default_factory=list)
+
+    @property
+    def mm_per_unit(self) -> float:
+        return self.meters_per_unit * 1000.0
+
+    @property
+    def frames(self) -> int:
+        return len(self.times)
+
+
+@dataclass
+class TrackResult:
+    """The reference frame's points followed through every frame.
+
+    points:   (T, N, 3) float32 stage units; N is the reference frame's point count, in its order.
+    error:    (T, N) float32 distance to the nearest scan point of each frame, stage units.
+    keypoints: (T, M, 3) float32 positions of the key points used; keypoint_ids (M,) int64;
+    keypoint_origin: M strings, 'landmark' or 'added'. keypoint_valid (T, M) bool.
+    iterations: one dict per iteration: mean_mm, rmse_mm, keypoints, seconds.
+    """
+
+    times: np.ndarray
+    points: np.ndarray
+    error: np.ndarray
+    keypoints: np.ndarray
+    keypoint_ids: np.ndarray
+    keypoint_origin: list
+    keypoint_valid: np.ndarray
+    iterations: list
+    topology: Topology | None
+    settings_json: str
+    device: str
+    seconds: float = 0.0

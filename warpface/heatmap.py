@@ -1,0 +1,18 @@
+"""Error heat-map colours."""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["heat_colors"]
+
+# blue -> cyan -> green -> yellow -> red: readable in every DCC viewport, and monotone in lightness to the middle
+_STOPS = np.array([[0.05, 0.15, 0.75], [0.0, 0.75, 0.9], [0.1, 0.8, 0.2], [0.95, 0.85, 0.1], [0.85, 0.05, 0.05]],
+                  np.float32)
+
+
+def heat_colors(values: np.ndarray, vmax: float) -> np.ndarray:
+    """Colours (..., 3) float32 in [0, 1] for values (...) mapped linearly from 0 to vmax (clamped)."""
+    x = np.clip(np.asarray(values, np.float32) / np.float32(max(vmax, 1e-12)), 0.0, 1.0) * (len(_STOPS) - 1)
+    i = np.minimum(x.astype(np.int64), len(_STOPS) - 2)
+    f = (x - i)[..., None]
+    return ((1 - f) * _STOPS[i] + f * _STOPS[i + 1]).astype(np.float32)

@@ -1,0 +1,129 @@
+"""Exact nearest-point queries on Warp hash grids, over one frame or many frames at once (grouped grids).
+
+Shapes: targets (P, 3) stage units; queries (Q, 3); results (Q,) distances float32 and global target indices int32.
+"""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .kernels import nearest as _k
+
+__all__ = ["PointIndex", "nearest", "surface_spacing"]
+
+
+def surface_spacing(points: np.ndarray) -> float:
+    """Typical spacing of a surface sample (P, 3): sqrt(area / P), with the area from the two largest bbox extents."""
+    if len(points) < 2:
+        return 1.0
+    ext = np.sort(np.ptp(points, axis=0))[::-1]
+    area = max(ext[0] * max(ext[1], 1e-9), 1e-12)
+    return float(np.sqrt(area / len(points)))
+
+
+class PointIndex:
+    """A hash grid over target points, optionally split into groups (frames).
+
+    targets: (P, 3) float32 points, or a list of per-frame arrays (n_t, 3) that become groups 0..T-1.
+    ``offsets`` (T + 1,) gives each group's slice of the concatenated targets."""
+
+    def __init__(self, targets, *, device: str, cell: float | None = None, dims: int = 128):
+        if isinstance(targets, (list, tuple)):
+            counts = np.array([len(t) for t in targets], np.int64)
+            pts = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets]) if len(targets) else np.zeros((0, 3), np.float32)
+            groups = np.repeat(np.arange(len(targets), dtype=np.int32), counts)
+            self.offsets = np.concatenate([[0], np.cumsum(counts)])
+            spacing = float(np.median([surface_spacing(np.asarray(t)) for t in targets if len(t)])) if len(pts) else 1.0
+        else:
+            pts = np.asarray(targets, np.float32).reshape(-1, 3)
+            groups = None
+            self.offsets = np.array([0, len(pts)])
+            spacing = surface_spacing(pts)
+        if len(pts) == 0:
+            raise ValueError("PointIndex needs at least one target point")
+        self.device = device
+        self.grouped = groups is not None
+        self.points_np = pts
+        self.points = wp.array(pts, dtype=wp.vec3, device=device)
+        self.cell = float(cell) if cell else 3.0 * spacing
+        lo, hi = pts.min(0), pts.max(0)
+        self.diagonal = float(np.linalg.norm(hi - lo))
+        self._dims = dims
+        self._groups = None if groups is None else wp.array(groups, dtype=wp.int32, device=device)
+        self._levels: list[tuple[float, wp.HashGrid]] = []
+        self.grid = self._level(0)[1]
+
+    def _level(self, k: int):
+        """Grid k has cells 8^k times the base cell, so a far query never sweeps more than a few cells."""
+        while len(self._levels) <= k:
+            cell = self.cell * 8.0 ** len(self._levels)
+            grid = wp.HashGrid(self._dims, self._dims, self._dims, device=self.device)
+            if self._groups is not None:
+                grid.build(self.points, cell, groups=self._groups)
+            else:
+                grid.build(self.points, cell)
+            self._levels.append((cell, grid))
+        return self._levels[k]
+
+    def nearest(self, queries, groups=None, *, radius: float | None = None):
+        """Distance to, and global index of, the nearest target of each query.
+
+        queries: (Q, 3) numpy or a Warp vec3 array. groups: (Q,) int32 frame of each query (grouped index only).
+        Returns (dist (Q,) float32, index (Q,) int32) as Warp arrays. Exact: queries with nothing inside the
+        search radius are retried with a doubled radius until the radius covers every target."""
+        dev = self.device
+        q = queries if isinstance(queries, wp.array) else wp.array(np.ascontiguousarray(queries, np.float32), dtype=wp.vec3, device=dev)
+        n = q.shape[0]
+        if groups is None:
+            g = wp.full(n, -1, dtype=wp.int32, device=dev)
+        else:
+            g = groups if isinstance(groups, wp.array) else wp.array(np.ascontiguousarray(groups, np.int32), dtype=wp.int32, device=dev)
+        dist = wp.empty(n, dtype=float, device=dev)
+        index = wp.empty(n, dtype=wp.int32, device=dev)
+        active = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=dev)
+        r = float(radius) if radius else self.cell
+        qnp = None
+        level = 0
+        while active.shape[0] > 0:
+            while r > 4.0 * self._level(level)[0]:
+                level += 1
+            wp.launch(_k.nearest_within, dim=active.shape[0], inputs=[self._level(level)[1].id, q, g, active, self.points, r],
+                      outputs=[dist, index], device=dev)
+            idx = index.numpy()
+            left = np.flatnonzero(idx < 0).astype(np.int32)
+            if len(left) == 0:
+                break
+            if qnp is None:
+                qnp = q.numpy()
+            far = np.linalg.norm(qnp[left] - self.points_np.mean(0), axis=1).max()
+            if r > 2.0 * (self.diagonal + far) + 1.0:
+                break   # nothing to find at all: an empty group
+            r *= 2.0
+            active = wp.array(left, dtype=wp.int32, device=dev)
+        return dist, index
+
+    def normals(self, radius: float | None = None) -> wp.array:
+        """Unit normals (P,) of the targets by neighbourhood PCA within radius (default 2 cells)."""
+        r = float(radius) if radius else 2.0 * self.cell
+        groups = np.repeat(np.arange(len(self.offsets) - 1, dtype=np.int32), np.diff(self.offsets)) if self.grouped \
+            else np.full(len(self.points_np), -1, np.int32)
+        out = wp.empty(self.points.shape[0], dtype=wp.vec3, device=self.device)
+        wp.launch(_k.estimate_normals, dim=out.shape[0],
+                  inputs=[self.grid.id, self.points, wp.array(groups, dtype=wp.int32, device=self.device), r],
+                  outputs=[out], device=self.device)
+        return out
+
+    def point_to_plane(self, queries, index, target_normals) -> wp.array:
+        """|(q - t) . n_t| for each query and its nearest target t (from ``nearest``)."""
+        q = queries if isinstance(queries, wp.array) else wp.array(np.ascontiguousarray(queries, np.float32), dtype=wp.vec3, device=self.device)
+        out = wp.zeros(q.shape[0], dtype=float, device=self.device)
+        wp.launch(_k.point_to_plane, dim=q.shape[0], inputs=[q, index, self.points, target_normals], outputs=[out],
+                  device=self.device)
+        return out
+
+
+def nearest(queries: np.ndarray, targets: np.ndarray, *, device: str = "cpu"):
+    """Nearest target of each query: (dist (Q,) float32, index (Q,) int64) as numpy arrays."""
+    idx = PointIndex(targets, device=device)
+    d, i = idx.nearest(queries)
+    return d.numpy(), i.numpy().astype(np.int64)

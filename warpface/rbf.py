@@ -1,0 +1,173 @@
+"""Key-point RBF deformation (paper section 4): host float64 fits, Warp dense evaluation.
+
+Shapes: T frames, M key points, N points. Positions are float32 on the device, in stage units.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+from threadpoolctl import threadpool_limits
+
+from .errors import WarpfaceError
+from .kernels import rbf as _k
+from .settings import RBFSettings
+
+__all__ = ["RBFModel", "fit_rbf", "deform", "deform_framed", "phi_numpy", "default_width"]
+
+_KIND = {"gaussian": 0, "paper": 1, "thin_plate": 2, "linear": 3, "cubic": 4}
+
+
+@dataclass
+class RBFModel:
+    """T per-frame RBF maps x -> [x +] affine_t(x) + sum_j phi(|x - c_tj|) w_tj.
+
+    centres (T, M, 3), coeffs (T, M, 3), affine (T, 4, 3) rows (b, a_x, a_y, a_z), all float64.
+    Missing key points have zero coefficients. ``add_input`` is True in displacement mode."""
+
+    centres: np.ndarray
+    coeffs: np.ndarray
+    affine: np.ndarray
+    kernel: str
+    eps: float
+    add_input: bool
+
+    @property
+    def frames(self) -> int:
+        return self.centres.shape[0]
+
+
+def phi_numpy(r: np.ndarray, kernel: str, eps: float) -> np.ndarray:
+    """The kernel of ``kernel`` on distances r (any shape), float64."""
+    if kernel == "gaussian":
+        return np.exp(-((eps * r) ** 2))
+    if kernel == "paper":
+        return np.exp(-eps * r) * eps / np.sqrt(2 * np.pi)
+    if kernel == "thin_plate":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(r > 1e-20, r * r * np.log(np.maximum(r, 1e-300)), 0.0)
+    if kernel == "linear":
+        return -r
+    if kernel == "cubic":
+        return r**3
+    raise ValueError(kernel)
+
+
+def default_width(keypoints: np.ndarray, factor: float) -> float:
+    """``factor`` times the median nearest-neighbour spacing of keypoints (M, 3), in their units."""
+    k = keypoints[np.isfinite(keypoints).all(1)]
+    if len(k) < 2:
+        return 1.0
+    d = np.linalg.norm(k[:, None] - k[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return float(factor * np.median(d.min(1)))
+
+
+def _cdist(a, b):
+    return np.sqrt(np.maximum(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1), 0.0))
+
+
+def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSettings, *, mm_per_unit: float,
+            frame_labels=None) -> RBFModel:
+    """Fit one map per frame taking src[t] onto dst[t].
+
+    src: (M, 3) shared centres (the forward direction) or (T, M, 3) per-frame centres.
+    dst: (T, M, 3). valid: (T, M) bool, key points used in each frame's fit (others get zero weight).
+    Frames with equal masks and shared centres share one factorisation."""
+    dst = np.asarray(dst, np.float64)
+    T, M, _ = dst.shape
+    shared = src.ndim == 2
+    srcT = np.broadcast_to(np.asarray(src, np.float64), (T, M, 3)) if shared else np.asarray(src, np.float64)
+    valid = np.asarray(valid, bool) & np.isfinite(dst).all(-1) & np.isfinite(srcT).all(-1)
+    kernel, displacement = settings.kernel, settings.mode == "displacement"
+    if kernel in ("gaussian", "paper"):
+        w = settings.width_mm / mm_per_unit if settings.width_mm else default_width(srcT[0][valid[0]], settings.width_factor)
+        eps = 1.0 / max(w, 1e-12)
+    else:
+        eps = 1.0
+    need = 4 if displacement else 1
+    centres = np.where(valid[..., None], srcT, 0.0)
+    coeffs = np.zeros((T, M, 3))
+    affine = np.zeros((T, 4, 3))
+    cache: dict[bytes, tuple] = {}
+    with threadpool_limits(1):
+        for t in range(T):
+            idx = np.flatnonzero(valid[t])
+            if len(idx) < need:
+                label = frame_labels[t] if frame_labels is not None else t
+                raise WarpfaceError(f"frame {label}: {len(idx)} usable key points, the RBF fit needs at least {need}")
+            X = srcT[t, idx]
+            Y = dst[t, idx] - X if displacement else dst[t, idx]
+            key = valid[t].tobytes() if shared else None
+            if key is not None and key in cache:
+                lu = cache[key]
+            else:
+                lu = _system(X, kernel, eps, settings.smoothing, displacement)
+                if key is not None:
+                    cache[key] = lu
+            A, shift, scale = lu
+            rhs = np.zeros((A.shape[0], 3))
+            rhs[: len(idx)] = Y
+            try:
+                sol = np.linalg.solve(A, rhs)
+            except np.linalg.LinAlgError:
+                sol = np.linalg.lstsq(A, rhs, rcond=None)[0]
+            coeffs[t, idx] = sol[: len(idx)]
+            if displacement:
+                p = sol[len(idx):]   # (4, 3) on the shifted/scaled monomials [1, (x - shift)/scale]
+                lin = p[1:] / scale[:, None]
+                affine[t, 0] = p[0] - (shift / scale) @ p[1:]
+                affine[t, 1:] = lin
+    return RBFModel(centres, coeffs, affine, kernel, eps, displacement)
+
+
+def _system(X, kernel, eps, smoothing, displacement):
+    m = len(X)
+    Phi = phi_numpy(_cdist(X, X), kernel, eps) + smoothing * np.eye(m)
+    if not displacement:
+        return Phi, None, None
+    lo, hi = X.min(0), X.max(0)
+    shift = (hi + lo) / 2
+    scale = np.where(hi - lo > 0, (hi - lo) / 2, 1.0)
+    P = np.concatenate([np.ones((m, 1)), (X - shift) / scale], axis=1)
+    A = np.zeros((m + 4, m + 4))
+    A[:m, :m] = Phi
+    A[:m, m:] = P
+    A[m:, :m] = P.T
+    return A, shift, scale
+
+
+def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int) -> np.ndarray:
+    """Host float64 reference of frame t's map on points (N, 3) -> (N, 3)."""
+    x = np.asarray(points, np.float64)
+    y = model.affine[t, 0] + x @ model.affine[t, 1:] + phi_numpy(_cdist(x, model.centres[t]), model.kernel, model.eps) @ model.coeffs[t]
+    return y + x if model.add_input else y
+
+
+def _device_model(model: RBFModel, device):
+    f32 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=wp.vec3, device=device)  # noqa: E731
+    return f32(model.centres), f32(model.coeffs), f32(model.affine)
+
+
+def deform(points, model: RBFModel, *, device: str, out=None) -> wp.array:
+    """Deform one point set (N, 3) by every frame's map. Returns a Warp array (T, N) of vec3 on ``device``."""
+    pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
+    c, w, a = _device_model(model, device)
+    T, N = model.frames, pts.shape[0]
+    if out is None:
+        out = wp.empty((T, N), dtype=wp.vec3, device=device)
+    wp.launch(_k.deform_shared_points, dim=(T, N), inputs=[pts, c, w, a, _KIND[model.kernel], float(model.eps),
+                                                         int(model.add_input)], outputs=[out], device=device)
+    return out
+
+
+def deform_framed(points, point_frame, model: RBFModel, *, device: str) -> wp.array:
+    """Deform P points, each by the map of its frame. points (P, 3), point_frame (P,) int32. Returns (P,) vec3."""
+    pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
+    pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
+    c, w, a = _device_model(model, device)
+    out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
+    wp.launch(_k.deform_framed_points, dim=pts.shape[0], inputs=[pts, pf, c, w, a, _KIND[model.kernel], float(model.eps),
+                                                               int(model.add_input)], outputs=[out], device=device)
+    return out

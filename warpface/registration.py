@@ -1,0 +1,157 @@
+"""Batched local rigid GMM L2 registration (Jian & Vemuri 2011) of small patch pairs, on Warp.
+
+Each patch pair (source x_i, i < m; target y_j, j < n) is registered by maximising the Gauss-transform
+cross term of the L2 distance between the two mixtures, over a coarse-to-fine schedule of sigma. Every step
+is a majorise-minimise update: the kernel gathers the Gauss-weighted moments of all pairs on the fly, and the
+host solves the weighted Procrustes problem (3x3 SVDs, batched in numpy) that increases the objective.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .kernels import gmm as _k
+
+__all__ = ["PatchPairs", "make_patch_pairs", "register_rigid", "rigid_cost_and_gradient"]
+
+
+@dataclass
+class PatchPairs:
+    """P patch pairs on one device. src (S,) vec3 with src_patch (S,) int32; tgt (U,) vec3 with tgt_start (P + 1,)."""
+
+    src: wp.array
+    src_patch: wp.array
+    tgt: wp.array
+    tgt_start: wp.array
+    m: np.ndarray
+    n: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.m)
+
+
+def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs:
+    """PatchPairs from lists of (m_p, 3) and (n_p, 3) arrays (already normalised to a common frame)."""
+    m = np.array([len(s) for s in sources], np.int64)
+    n = np.array([len(t) for t in targets], np.int64)
+    src = np.concatenate([np.asarray(s, np.float32).reshape(-1, 3) for s in sources])
+    tgt = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets])
+    sp = np.repeat(np.arange(len(m), dtype=np.int32), m)
+    ts = np.concatenate([[0], np.cumsum(n)]).astype(np.int32)
+    return PatchPairs(wp.array(src, dtype=wp.vec3, device=device), wp.array(sp, dtype=wp.int32, device=device),
+                      wp.array(tgt, dtype=wp.vec3, device=device), wp.array(ts, dtype=wp.int32, device=device), m, n)
+
+
+def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray):
+    dev = pp.src.device
+    P = pp.count
+    outs = [wp.zeros(P, dtype=float, device=dev), wp.zeros(P, dtype=wp.vec3, device=dev),
+            wp.zeros(P, dtype=wp.vec3, device=dev), wp.zeros(P, dtype=wp.mat33, device=dev),
+            wp.zeros(P, dtype=float, device=dev)]
+    wp.launch(_k.rigid_stats, dim=pp.src.shape[0],
+              inputs=[pp.src, pp.src_patch, pp.tgt, pp.tgt_start, wp.array(R.astype(np.float32), dtype=wp.mat33, device=dev),
+                      wp.array(t.astype(np.float32), dtype=wp.vec3, device=dev),
+                      wp.array(np.asarray(sigma, np.float32), dtype=float, device=dev)],
+              outputs=outs, device=dev)
+    W, sx, sy, sxy, inl = (o.numpy().astype(np.float64) for o in outs)
+    return W, sx, sy, sxy, inl
+
+
+def _procrustes(W, sx, sy, sxy):
+    """Weighted Kabsch: the R, t minimising sum w_ij |R x_i + t - y_j|^2 from the moments. Shapes (P, ...)."""
+    Wc = np.maximum(W, 1e-30)[:, None]
+    xb, yb = sx / Wc, sy / Wc
+    H = sxy - W[:, None, None] * xb[:, :, None] * yb[:, None, :]
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("pji,pkj->pik", Vt, U)))
+    D = np.tile(np.eye(3), (len(W), 1, 1))
+    D[:, 2, 2] = np.where(d == 0, 1.0, d)
+    R = np.einsum("pji,pjk,plk->pil", Vt, D, U)
+    t = yb - np.einsum("pij,pj->pi", R, xb)
+    return R, t
+
+
+def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2.0, 4.0), R0=None, t0=None):
+    """Register every source patch onto its target over the sigma schedule ``sigmas`` (coarse to fine, in the
+    patches' normalised units).
+
+    Returns R (P, 3, 3), t (P, 3) float64 (x -> R x + t), and the inlier fraction (P,): the share of source points
+    with a target within 2 sigma of the finest scale after registration."""
+    P = pp.count
+    R = np.tile(np.eye(3), (P, 1, 1)) if R0 is None else np.array(R0, np.float64)
+    t = np.zeros((P, 3)) if t0 is None else np.array(t0, np.float64)
+    for s in sigmas:
+        sig = np.full(P, s)
+        W, sx, sy, sxy, _ = _stats(pp, R, t, sig)
+        for _ in range(iterations):
+            ok = W > 1e-12
+            R1, t1 = _procrustes(W, sx, sy, sxy)
+            # The MM step is monotone but slow along weakly constrained (sliding) directions; try it
+            # over-relaxed too and keep, per patch, whichever raises the Gauss-transform overlap most.
+            dw = _log_so3(np.einsum("pij,pkj->pik", R1, R))
+            dt = t1 - t
+            bestW, bestR, bestt = np.where(ok, -np.inf, W), R.copy(), t.copy()
+            for k in accel:
+                Rk = np.einsum("pij,pjk->pik", _exp_so3(k * dw), R)
+                tk = t + k * dt
+                Wk, sxk, syk, sxyk, _ = _stats(pp, Rk, tk, sig)
+                better = ok & (Wk > bestW)
+                bestW = np.where(better, Wk, bestW)
+                bestR[better], bestt[better] = Rk[better], tk[better]
+                if k == accel[0]:
+                    cache = (Wk, sxk, syk, sxyk)
+                    stats_best = [a.copy() for a in cache]
+                else:
+                    for a, b in zip(stats_best, (Wk, sxk, syk, sxyk)):
+                        a[better] = b[better]
+            R, t = bestR, bestt
+            W, sx, sy, sxy = stats_best
+    _, _, _, _, inl = _stats(pp, R, t, np.full(P, sigmas[-1]))
+    return R, t, inl / np.maximum(pp.m, 1)
+
+
+def _hat(w):
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return K
+
+
+def _exp_so3(w):
+    """Rodrigues: rotation matrices (P, 3, 3) of rotation vectors (P, 3)."""
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = _hat(w)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = np.where(th > 1e-12, np.sin(th) / th, 1.0)
+        b = np.where(th > 1e-12, (1 - np.cos(th)) / (th * th), 0.5)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def _log_so3(R):
+    """Rotation vectors (P, 3) of rotation matrices (P, 3, 3) (angles below pi)."""
+    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    th = np.arccos(c)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    s = np.where(th > 1e-9, th / (2 * np.sin(np.maximum(th, 1e-9))), 0.5)
+    return v * s[:, None]
+
+
+def rigid_cost_and_gradient(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: float):
+    """The rigid GMM L2 cost C (P,) and its analytic gradients with respect to the translation (P, 3) and to a
+    left rotation increment omega (R <- exp([omega]x) R), (P, 3).
+
+    C = -1/(m n) sum_ij exp(-|R x_i + t - y_j|^2 / (4 sigma^2))."""
+    P = pp.count
+    W, sx, sy, sxy, _ = _stats(pp, R, t, np.full(P, sigma))
+    norm = 1.0 / (pp.m * pp.n)
+    c = 1.0 / (2.0 * sigma * sigma)
+    Rsx = np.einsum("pij,pj->pi", R, sx)
+    g_t = norm[:, None] * c * (Rsx + W[:, None] * t - sy)
+    # sum_ij w (R x_i) x (z_i - y_j) = (R sx) x t - sum_ij w (R x_i) x y_j ; the last from A = R sxy
+    A = np.einsum("pij,pjk->pik", R, sxy)
+    cross_xy = np.stack([A[:, 1, 2] - A[:, 2, 1], A[:, 2, 0] - A[:, 0, 2], A[:, 0, 1] - A[:, 1, 0]], 1)
+    g_w = norm[:, None] * c * (np.cross(Rsx, t) - cross_xy)
+    return -norm * W, g_t, g_w

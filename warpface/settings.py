@@ -1,0 +1,104 @@
+"""Every tunable of warpface, in keyword-only dataclasses. Lengths are in millimetres unless a name says otherwise,
+and are converted to stage units with the capture's metersPerUnit."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+__all__ = ["RBFSettings", "InsertionSettings", "TrackSettings"]
+
+RBF_KERNELS = ("linear", "thin_plate", "cubic", "gaussian", "paper")
+RBF_MODES = ("displacement", "paper")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RBFSettings:
+    """The key-point deformation D(K^0 -> K^t) of paper section 4.
+
+    kernel:    'linear' (phi = -r, the 3-D biharmonic spline), 'thin_plate' (r^2 log r), 'cubic' (r^3),
+               'gaussian' (exp(-(r/w)^2)) or 'paper' (eq. 5, exp(-r/w) / (sqrt(2 pi) w)).
+    mode:      'displacement' interpolates K^t - K^0 with an affine term (points far from key points follow the
+               affine motion); 'paper' interpolates absolute positions with no polynomial, as in the paper.
+    smoothing: lambda added to the kernel matrix diagonal (scipy RBFInterpolator's convention, in the kernel's
+               units); 0 interpolates the key points exactly.
+    width_mm:  width w of the gaussian/paper kernels; None takes ``width_factor`` times the median
+               nearest-neighbour spacing of the reference key points.
+    """
+
+    kernel: str = "linear"
+    mode: str = "displacement"
+    smoothing: float = 0.0
+    width_mm: float | None = None
+    width_factor: float = 3.0
+
+    def __post_init__(self):
+        if self.kernel not in RBF_KERNELS:
+            raise ValueError(f"rbf kernel must be one of {RBF_KERNELS}, got {self.kernel!r}")
+        if self.mode not in RBF_MODES:
+            raise ValueError(f"rbf mode must be one of {RBF_MODES}, got {self.mode!r}")
+        if self.smoothing < 0:
+            raise ValueError(f"rbf smoothing must be >= 0, got {self.smoothing}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class InsertionSettings:
+    """Automatic key-point insertion (paper section 5). Defaults are the paper's values where it gives them.
+
+    iterations:      maximum insertion iterations; 0 gives the landmark-only result.
+    tolerance:       stop when the mean error improves by less than this fraction (paper: 1 %).
+    candidates:      reference points sampled as candidates per iteration (paper: 4000).
+    radius_mm:       neighbourhood radius R for candidate tests, the temporal filter and refinement patches.
+    max_new:         key points added per iteration at most (paper: 40).
+    selection:       'error' (paper 5.2) or 'random' (the paper's Table 2 ablation).
+    temporal_filter: reject candidates whose error series correlates with their neighbours' below the mean (5.3).
+    refine:          'gmm' (GMM L2 registration, 5.4) or 'nearest' (nearest scan point, an ablation).
+    prune:           drop existing key points whose error exceeds that of the new ones (5.5).
+    keep_landmarks:  never prune the input landmarks.
+    error_metric:    'point' (paper: distance to the nearest point) or 'plane' (point-to-plane).
+    seed:            random seed; output is deterministic for a given seed.
+    """
+
+    iterations: int = 8
+    tolerance: float = 0.01
+    candidates: int = 4000
+    radius_mm: float = 10.0
+    max_new: int = 40
+    selection: str = "error"
+    temporal_filter: bool = True
+    refine: str = "gmm"
+    prune: bool = True
+    keep_landmarks: bool = True
+    error_metric: str = "point"
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+        if self.selection not in ("error", "random"):
+            raise ValueError(f"selection must be 'error' or 'random', got {self.selection!r}")
+        if self.refine not in ("gmm", "nearest"):
+            raise ValueError(f"refine must be 'gmm' or 'nearest', got {self.refine!r}")
+        if self.error_metric not in ("point", "plane"):
+            raise ValueError(f"error_metric must be 'point' or 'plane', got {self.error_metric!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackSettings:
+    """Everything ``warpface.track`` needs besides the capture.
+
+    device:          'cpu', 'cuda', 'cuda:N' or None (CUDA when available).
+    frames:          FrameSpec string ('0:40x2') selecting authored time codes, or None for all.
+    reference_frame: time code whose points are tracked; None takes the first selected frame.
+    heatmap_max_mm:  error mapped to the hot end of primvars:displayColor.
+    """
+
+    device: str | None = None
+    frames: str | None = None
+    reference_frame: float | None = None
+    rbf: RBFSettings = field(default_factory=RBFSettings)
+    insertion: InsertionSettings = field(default_factory=InsertionSettings)
+    heatmap_max_mm: float = 2.0
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)

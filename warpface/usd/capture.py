@@ -1,0 +1,210 @@
+"""Reading a capture: the input contract of docs/usd-contract.md."""
+from __future__ import annotations
+
+import numpy as np
+from pxr import Tf, Usd, UsdGeom
+
+from ..capture import Capture, Topology
+from ..errors import WarpfaceError
+from ..frames import select_times
+from .stage import open_stage
+
+DEFAULT_SCAN = "/Capture/scan"
+DEFAULT_KEYPOINTS = "/Capture/landmarks"
+
+
+def _time_samples(prim) -> list[float]:
+    ts = set(UsdGeom.PointBased(prim).GetPointsAttr().GetTimeSamples())
+    if prim.IsA(UsdGeom.Mesh):
+        m = UsdGeom.Mesh(prim)
+        ts |= set(m.GetFaceVertexCountsAttr().GetTimeSamples()) | set(m.GetFaceVertexIndicesAttr().GetTimeSamples())
+    return sorted(ts)
+
+
+def find_scan_prim(stage, path: str, requested: str | None):
+    if requested:
+        prim = stage.GetPrimAtPath(requested)
+        if not prim or not prim.IsValid():
+            raise WarpfaceError(f"{path}: no prim at {requested} (--scan-prim)")
+        if not prim.IsA(UsdGeom.PointBased):
+            raise WarpfaceError(f"{path}: {requested} is a {prim.GetTypeName() or 'typeless prim'}, expected a PointBased prim (Points or Mesh)")
+        return prim
+    prim = stage.GetPrimAtPath(DEFAULT_SCAN)
+    if prim and prim.IsValid() and prim.IsA(UsdGeom.PointBased):
+        return prim
+    based = [p for p in stage.Traverse() if p.IsA(UsdGeom.PointBased)]
+    if not based:
+        raise WarpfaceError(f"{path}: no PointBased prim (Points or Mesh) found, expected a scan at {DEFAULT_SCAN}")
+    animated = [p for p in based if len(_time_samples(p)) > 1 and p.GetPath() != DEFAULT_KEYPOINTS]
+    if len(animated) == 1:
+        return animated[0]
+    if not animated:
+        raise WarpfaceError(f"{path}: no PointBased prim with more than one time sample; a capture needs at least 2 frames")
+    names = ", ".join(str(p.GetPath()) for p in animated[:4])
+    raise WarpfaceError(f"{path}: several animated PointBased prims ({names}); choose one with --scan-prim")
+
+
+def read_capture(path: str, *, scan_prim: str | None = None, keypoints_prim: str | None = None,
+                 frames: str | None = None, reference_frame: float | None = None) -> Capture:
+    """Read a capture file into a :class:`Capture`. Raises WarpfaceError with a one-line message on bad input."""
+    stage = open_stage(path)
+    try:
+        return _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame)
+    except Tf.ErrorException as e:
+        msg = str(e).strip().splitlines()[-1][:200] if str(e).strip() else "unreadable data"
+        raise WarpfaceError(f"{path}: could not read the capture ({msg})") from None
+
+
+def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame) -> Capture:
+    warnings: list[str] = []
+    prim = find_scan_prim(stage, path, scan_prim)
+    sp = str(prim.GetPath())
+    times = np.array(_time_samples(prim), np.float64)
+    if len(times) < 2:
+        raise WarpfaceError(f"{path}: {sp} has {len(times)} time sample(s), expected at least 2 frames")
+    try:
+        sel = select_times(times, frames)
+    except ValueError as e:
+        raise WarpfaceError(f"--frames: {e}") from None
+    if frames is not None and len(sel) == 0:
+        raise WarpfaceError(f"{path}: --frames {frames} selects none of the {len(times)} authored time codes "
+                            f"({times[0]:g} to {times[-1]:g})")
+    if reference_frame is not None:
+        hit = np.flatnonzero(np.abs(times - reference_frame) < 1e-6)
+        if len(hit) == 0:
+            raise WarpfaceError(f"{path}: --reference-frame {reference_frame:g} is not an authored time code of {sp}")
+        if hit[0] not in sel:
+            sel = np.sort(np.append(sel, hit[0]))
+    times = times[sel]
+    if len(times) < 2:
+        raise WarpfaceError(f"{path}: the selection holds {len(times)} frame, expected at least 2")
+
+    pattr = UsdGeom.PointBased(prim).GetPointsAttr()
+    scans = []
+    for t in times:
+        v = pattr.Get(Usd.TimeCode(t))
+        a = np.zeros((0, 3), np.float32) if v is None else np.asarray(v, dtype=np.float32).reshape(-1, 3)
+        scans.append(a)
+
+    # key points
+    kpath = keypoints_prim or DEFAULT_KEYPOINTS
+    kprim = stage.GetPrimAtPath(kpath)
+    if not kprim or not kprim.IsValid():
+        raise WarpfaceError(f"{path}: no key-points prim at {kpath}; expected UsdGeomPoints with time-sampled points"
+                            f" (--keypoints-prim chooses another)")
+    if not kprim.IsA(UsdGeom.Points):
+        raise WarpfaceError(f"{path}: {kpath} is a {kprim.GetTypeName() or 'typeless prim'}, expected UsdGeomPoints")
+    kg = UsdGeom.Points(kprim)
+    kattr = kg.GetPointsAttr()
+    if not kattr.HasAuthoredValue():
+        raise WarpfaceError(f"{path}: {kpath}.points has no authored values")
+    conf_attr = UsdGeom.PrimvarsAPI(kprim).GetPrimvar("confidence")
+    kps, K = [], None
+    for t in times:
+        v = kattr.Get(Usd.TimeCode(t))
+        a = np.zeros((0, 3), np.float32) if v is None else np.asarray(v, dtype=np.float32).reshape(-1, 3).copy()
+        if K is None:
+            K = len(a)
+        elif len(a) != K:
+            raise WarpfaceError(f"{path}: {kpath} has {len(a)} key points at time {t:g}, expected {K} as in the first frame")
+        if conf_attr and conf_attr.HasAuthoredValue():
+            c = conf_attr.Get(Usd.TimeCode(t))
+            if c is not None and len(c) == K:
+                a[np.asarray(c, np.float32) <= 0] = np.nan
+        kps.append(a)
+    if not K:
+        raise WarpfaceError(f"{path}: {kpath} holds no key points")
+    keypoints = np.stack(kps)
+    ids_attr = kg.GetIdsAttr()
+    ids = np.asarray(ids_attr.Get(), np.int64) if ids_attr.HasAuthoredValue() else np.arange(K, dtype=np.int64)
+    if len(ids) != K:
+        raise WarpfaceError(f"{path}: {kpath}.ids has {len(ids)} entries, expected {K}")
+    names_attr = kprim.GetAttribute("warpface:landmarkNames")
+    names = list(names_attr.Get()) if names_attr and names_attr.HasAuthoredValue() else None
+
+    # frames that cannot be used
+    ref_index = 0 if reference_frame is None else int(np.flatnonzero(np.abs(times - reference_frame) < 1e-6)[0])
+    keep = np.ones(len(times), bool)
+    for i, (t, s) in enumerate(zip(times, scans)):
+        bad = ~np.isfinite(s).all(1)
+        if i == ref_index:
+            if len(s) == 0:
+                raise WarpfaceError(f"{path}: {sp} is empty at the reference frame {t:g}")
+            if bad.any():
+                raise WarpfaceError(f"{path}: {sp} has {int(bad.sum())} NaN/inf points at the reference frame {t:g}; "
+                                    f"the tracked points must all be finite")
+            continue
+        if bad.any():
+            warnings.append(f"{sp} at time {t:g}: dropped {int(bad.sum())} NaN/inf scan points")
+            scans[i] = s[~bad]
+        if len(scans[i]) == 0:
+            warnings.append(f"{sp} at time {t:g}: empty frame skipped")
+            keep[i] = False
+    if not keep.all():
+        ref_t = times[ref_index]
+        times = times[keep]
+        scans = [s for s, k in zip(scans, keep) if k]
+        keypoints = keypoints[keep]
+        ref_index = int(np.flatnonzero(times == ref_t)[0])
+    if len(times) < 2:
+        raise WarpfaceError(f"{path}: fewer than 2 usable frames remain in {sp}")
+    missing_ref = ~np.isfinite(keypoints[ref_index]).all(1)
+    if missing_ref.all():
+        raise WarpfaceError(f"{path}: {kpath} has no valid key point at the reference frame {times[ref_index]:g}")
+    if missing_ref.any():
+        warnings.append(f"{kpath}: {int(missing_ref.sum())} key point(s) missing at the reference frame are not used")
+
+    topology = None
+    if prim.IsA(UsdGeom.Mesh):
+        m = UsdGeom.Mesh(prim)
+        tr = Usd.TimeCode(times[ref_index])
+        counts = m.GetFaceVertexCountsAttr().Get(tr)
+        idx = m.GetFaceVertexIndicesAttr().Get(tr)
+        if counts is not None and idx is not None and len(counts):
+            counts = np.asarray(counts, np.int32)
+            idx = np.asarray(idx, np.int32)
+            n = len(scans[ref_index])
+            if counts.sum() != len(idx) or (len(idx) and (idx.min() < 0 or idx.max() >= n)):
+                raise WarpfaceError(f"{path}: {sp} topology at time {times[ref_index]:g} does not match its {n} points")
+            topology = Topology(counts, idx)
+
+    mpu_authored = stage.HasAuthoredMetadata(UsdGeom.Tokens.metersPerUnit)
+    mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) if mpu_authored else 0.01
+    if not mpu_authored:
+        warnings.append(f"{path}: metersPerUnit not authored; assuming 0.01 (centimetres)")
+    tcps = float(stage.GetTimeCodesPerSecond())
+    fps = float(stage.GetFramesPerSecond())
+    return Capture(path=path, scan_prim=sp, keypoints_prim=kpath, times=times, scans=scans, keypoints=keypoints,
+                   keypoint_ids=ids, keypoint_names=names, topology=topology, reference=ref_index,
+                   meters_per_unit=mpu, up_axis=str(UsdGeom.GetStageUpAxis(stage)), time_codes_per_second=tcps,
+                   frames_per_second=fps, warnings=warnings)
+
+
+def describe_capture(path: str) -> str:
+    """A human-readable summary of what a USD file holds (for ``warpface info``)."""
+    stage = open_stage(path)
+    lines = [f"{path}"]
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    authored = stage.HasAuthoredMetadata(UsdGeom.Tokens.metersPerUnit)
+    lines.append(f"  metersPerUnit {mpu:g}{'' if authored else ' (not authored)'}, upAxis {UsdGeom.GetStageUpAxis(stage)}, "
+                 f"timeCodesPerSecond {stage.GetTimeCodesPerSecond():g}, time codes {stage.GetStartTimeCode():g} to "
+                 f"{stage.GetEndTimeCode():g}")
+    dp = stage.GetDefaultPrim()
+    lines.append(f"  defaultPrim {dp.GetPath() if dp else '(none)'}")
+    for prim in stage.Traverse():
+        if prim.IsA(UsdGeom.PointBased):
+            attr = UsdGeom.PointBased(prim).GetPointsAttr()
+            ts = _time_samples(prim)
+            counts = [len(attr.Get(Usd.TimeCode(t)) or []) for t in ts] if ts else [len(attr.Get() or [])]
+            extra = ""
+            if prim.IsA(UsdGeom.Points) and UsdGeom.Points(prim).GetIdsAttr().HasAuthoredValue():
+                extra = ", ids"
+            lines.append(f"  {prim.GetPath()} ({prim.GetTypeName()}): {len(ts)} time samples, points "
+                         f"{min(counts)}-{max(counts)} per frame{extra}")
+        elif prim.IsA(UsdGeom.Camera):
+            lines.append(f"  {prim.GetPath()} (Camera)")
+    cld = stage.GetRootLayer().customLayerData
+    if "warpface" in cld:
+        w = cld["warpface"]
+        lines.append(f"  warpface {w.get('version', '?')}: {w.get('command', '')}")
+    return "\n".join(lines)
