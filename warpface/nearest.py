@@ -65,6 +65,13 @@ class PointIndex:
             self._levels.append((cell, grid))
         return self._levels[k]
 
+    def grid_for(self, radius: float) -> wp.HashGrid:
+        """The grid whose cell best suits a query of ``radius``."""
+        k = 0
+        while radius > 4.0 * self.cell * 8.0 ** k:
+            k += 1
+        return self._level(k)[1]
+
     def nearest(self, queries, groups=None, *, radius: float | None = None):
         """Distance to, and global index of, the nearest target of each query.
 

@@ -14,7 +14,7 @@ from .errors import WarpfaceError
 from .kernels import rbf as _k
 from .settings import RBFSettings
 
-__all__ = ["RBFModel", "fit_rbf", "deform", "deform_framed", "phi_numpy", "default_width"]
+__all__ = ["RBFModel", "fit_rbf", "compose_rigid", "deform", "deform_framed", "evaluate_numpy", "phi_numpy", "default_width"]
 
 _KIND = {"gaussian": 0, "paper": 1, "thin_plate": 2, "linear": 3, "cubic": 4}
 
@@ -81,12 +81,13 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
     srcT = np.broadcast_to(np.asarray(src, np.float64), (T, M, 3)) if shared else np.asarray(src, np.float64)
     valid = np.asarray(valid, bool) & np.isfinite(dst).all(-1) & np.isfinite(srcT).all(-1)
     kernel, displacement = settings.kernel, settings.mode == "displacement"
+    poly = displacement and settings.affine
     if kernel in ("gaussian", "paper"):
         w = settings.width_mm / mm_per_unit if settings.width_mm else default_width(srcT[0][valid[0]], settings.width_factor)
         eps = 1.0 / max(w, 1e-12)
     else:
         eps = 1.0
-    need = 4 if displacement else 1
+    need = 4 if poly else 1
     centres = np.where(valid[..., None], srcT, 0.0)
     coeffs = np.zeros((T, M, 3))
     affine = np.zeros((T, 4, 3))
@@ -103,7 +104,7 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
             if key is not None and key in cache:
                 lu = cache[key]
             else:
-                lu = _system(X, kernel, eps, settings.smoothing, displacement)
+                lu = _system(X, kernel, eps, settings.smoothing, poly)
                 if key is not None:
                     cache[key] = lu
             A, shift, scale = lu
@@ -114,7 +115,7 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
             except np.linalg.LinAlgError:
                 sol = np.linalg.lstsq(A, rhs, rcond=None)[0]
             coeffs[t, idx] = sol[: len(idx)]
-            if displacement:
+            if poly:
                 p = sol[len(idx):]   # (4, 3) on the shifted/scaled monomials [1, (x - shift)/scale]
                 lin = p[1:] / scale[:, None]
                 affine[t, 0] = p[0] - (shift / scale) @ p[1:]
@@ -136,6 +137,21 @@ def _system(X, kernel, eps, smoothing, displacement):
     A[:m, m:] = P
     A[m:, :m] = P.T
     return A, shift, scale
+
+
+def compose_rigid(model: RBFModel, R: np.ndarray, t: np.ndarray) -> RBFModel:
+    """The maps x -> R_t f_t(x) + t_t for rigid motions R (T, 3, 3), t (T, 3) applied after ``model`` (displacement
+    mode: f_t(x) = x + d_t(x)). Exact: the rotation distributes over the RBF weights and the affine part."""
+    if not model.add_input:
+        raise ValueError("compose_rigid needs a displacement-mode model")
+    coeffs = np.einsum("tij,tmj->tmi", R, model.coeffs)
+    aff = np.empty_like(model.affine)
+    aff[:, 0] = np.einsum("tij,tj->ti", R, model.affine[:, 0]) + t
+    # rows a_k of the linear part: L x = sum_k x_k a_k; new L' = R L + R - I
+    L = np.transpose(model.affine[:, 1:], (0, 2, 1))              # (T, 3, 3) columns a_k
+    L2 = np.einsum("tij,tjk->tik", R, L) + R - np.eye(3)
+    aff[:, 1:] = np.transpose(L2, (0, 2, 1))
+    return RBFModel(model.centres, coeffs, aff, model.kernel, model.eps, True)
 
 
 def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int) -> np.ndarray:

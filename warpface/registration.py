@@ -27,6 +27,8 @@ class PatchPairs:
     tgt_start: wp.array
     m: np.ndarray
     n: np.ndarray
+    src_sum: np.ndarray | None = None
+    src_outer: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -41,8 +43,14 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
     tgt = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets])
     sp = np.repeat(np.arange(len(m), dtype=np.int32), m)
     ts = np.concatenate([[0], np.cumsum(n)]).astype(np.int32)
+    s64 = src.astype(np.float64)
+    src_sum = np.zeros((len(m), 3))
+    np.add.at(src_sum, sp, s64)
+    src_outer = np.zeros((len(m), 3, 3))
+    np.add.at(src_outer, sp, s64[:, :, None] * s64[:, None, :])
     return PatchPairs(wp.array(src, dtype=wp.vec3, device=device), wp.array(sp, dtype=wp.int32, device=device),
-                      wp.array(tgt, dtype=wp.vec3, device=device), wp.array(ts, dtype=wp.int32, device=device), m, n)
+                      wp.array(tgt, dtype=wp.vec3, device=device), wp.array(ts, dtype=wp.int32, device=device), m, n,
+                      src_sum, src_outer)
 
 
 def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray):
@@ -74,41 +82,60 @@ def _procrustes(W, sx, sy, sxy):
     return R, t
 
 
-def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2.0, 4.0), R0=None, t0=None):
+def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2.0, 4.0), stiffness: float = 0.0,
+                   R0=None, t0=None):
     """Register every source patch onto its target over the sigma schedule ``sigmas`` (coarse to fine, in the
     patches' normalised units).
 
+    stiffness mu >= 0 adds the prior mu * (W/m) * sum_i |R x_i + t - x_i|^2 / (4 sigma^2): motion that the
+    geometry does not constrain (sliding along smooth skin) stays at the initial estimate, while motion it does
+    constrain (along the normal, across features) follows the data.
     Returns R (P, 3, 3), t (P, 3) float64 (x -> R x + t), and the inlier fraction (P,): the share of source points
     with a target within 2 sigma of the finest scale after registration."""
     P = pp.count
     R = np.tile(np.eye(3), (P, 1, 1)) if R0 is None else np.array(R0, np.float64)
     t = np.zeros((P, 3)) if t0 is None else np.array(t0, np.float64)
+    m = np.maximum(pp.m, 1).astype(np.float64)
+    use_prior = stiffness > 0 and pp.src_sum is not None
+
+    def objective(W, R_, t_, a, sig):
+        if not use_prior:
+            return W
+        S = pp.src_outer
+        rss = (2 * np.trace(S, axis1=1, axis2=2) - 2 * np.einsum("pij,pji->p", R_, S)
+               + 2 * np.einsum("pi,pi->p", t_, np.einsum("pij,pj->pi", R_, pp.src_sum) - pp.src_sum) + m * (t_ * t_).sum(1))
+        return W - a * rss / (4 * sig * sig)
+
     for s in sigmas:
         sig = np.full(P, s)
         W, sx, sy, sxy, _ = _stats(pp, R, t, sig)
+        a = stiffness * W / m if use_prior else np.zeros(P)
+        J = objective(W, R, t, a, s)
         for _ in range(iterations):
             ok = W > 1e-12
-            R1, t1 = _procrustes(W, sx, sy, sxy)
+            if use_prior:
+                R1, t1 = _procrustes(W + a * m, sx + a[:, None] * pp.src_sum, sy + a[:, None] * pp.src_sum,
+                                     sxy + a[:, None, None] * pp.src_outer)
+            else:
+                R1, t1 = _procrustes(W, sx, sy, sxy)
             # The MM step is monotone but slow along weakly constrained (sliding) directions; try it
-            # over-relaxed too and keep, per patch, whichever raises the Gauss-transform overlap most.
+            # over-relaxed too and keep, per patch, whichever raises the objective most.
             dw = _log_so3(np.einsum("pij,pkj->pik", R1, R))
             dt = t1 - t
-            bestW, bestR, bestt = np.where(ok, -np.inf, W), R.copy(), t.copy()
+            bestJ, bestR, bestt = np.where(ok, -np.inf, J), R.copy(), t.copy()
+            best_stats = [W.copy(), sx.copy(), sy.copy(), sxy.copy()]
             for k in accel:
                 Rk = np.einsum("pij,pjk->pik", _exp_so3(k * dw), R)
                 tk = t + k * dt
-                Wk, sxk, syk, sxyk, _ = _stats(pp, Rk, tk, sig)
-                better = ok & (Wk > bestW)
-                bestW = np.where(better, Wk, bestW)
+                st = _stats(pp, Rk, tk, sig)[:4]
+                Jk = objective(st[0], Rk, tk, a, s)
+                better = ok & (Jk > bestJ)
+                bestJ = np.where(better, Jk, bestJ)
                 bestR[better], bestt[better] = Rk[better], tk[better]
-                if k == accel[0]:
-                    cache = (Wk, sxk, syk, sxyk)
-                    stats_best = [a.copy() for a in cache]
-                else:
-                    for a, b in zip(stats_best, (Wk, sxk, syk, sxyk)):
-                        a[better] = b[better]
-            R, t = bestR, bestt
-            W, sx, sy, sxy = stats_best
+                for dst, src in zip(best_stats, st):
+                    dst[better] = src[better]
+            R, t, J = bestR, bestt, bestJ
+            W, sx, sy, sxy = best_stats
     _, _, _, _, inl = _stats(pp, R, t, np.full(P, sigmas[-1]))
     return R, t, inl / np.maximum(pp.m, 1)
 

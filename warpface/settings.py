@@ -20,15 +20,18 @@ class RBFSettings:
                'gaussian' (exp(-(r/w)^2)) or 'paper' (eq. 5, exp(-r/w) / (sqrt(2 pi) w)).
     mode:      'displacement' interpolates K^t - K^0 with an affine term (points far from key points follow the
                affine motion); 'paper' interpolates absolute positions with no polynomial, as in the paper.
+    affine:    include the affine term in displacement mode. Without it (and with head_motion) displacements
+               decay to the rigid head motion away from key points; use a decaying kernel (gaussian) then.
     smoothing: lambda added to the kernel matrix diagonal (scipy RBFInterpolator's convention, in the kernel's
                units); 0 interpolates the key points exactly.
     width_mm:  width w of the gaussian/paper kernels; None takes ``width_factor`` times the median
                nearest-neighbour spacing of the reference key points.
     """
 
-    kernel: str = "linear"
+    kernel: str = "gaussian"
     mode: str = "displacement"
-    smoothing: float = 0.0
+    affine: bool = False
+    smoothing: float = 0.1
     width_mm: float | None = None
     width_factor: float = 3.0
 
@@ -91,6 +94,10 @@ class TrackSettings:
     frames:          FrameSpec string ('0:40x2') selecting authored time codes, or None for all.
     reference_frame: time code whose points are tracked; None takes the first selected frame.
     heatmap_max_mm:  error mapped to the hot end of primvars:displayColor.
+    keypoint_smoothing_frames: sigma (in frames) of the Gaussian low-pass over key-point trajectories; 0 keeps
+                     the per-frame values, as the paper does.
+    head_motion:     estimate each frame's rigid head motion (robust point-to-plane ICP of the whole reference
+                     scan) and fit the RBFs to the expression in the head's frame (displacement mode only).
     """
 
     device: str | None = None
@@ -99,6 +106,8 @@ class TrackSettings:
     rbf: RBFSettings = field(default_factory=RBFSettings)
     insertion: InsertionSettings = field(default_factory=InsertionSettings)
     heatmap_max_mm: float = 2.0
+    keypoint_smoothing_frames: float = 1.5
+    head_motion: bool = True
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)

@@ -1,0 +1,65 @@
+import importlib.util
+import os
+import sys
+
+import numpy as np
+import pytest
+import warp as wp
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHARED = os.path.abspath(os.path.join(ROOT, "..", "shared"))
+
+wp.config.quiet = True
+wp.init()
+
+
+def _devices():
+    devs = ["cpu"]
+    if wp.is_cuda_available():
+        devs.append("cuda:0")
+    return devs
+
+
+@pytest.fixture(params=_devices())
+def device(request):
+    """Every device-aware test runs on the CPU, and on CUDA when a GPU is present."""
+    return request.param
+
+
+def load_sample_module():
+    spec = importlib.util.spec_from_file_location("make_sample", os.path.join(ROOT, "usd_samples", "make_sample.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="session")
+def sample():
+    return load_sample_module()
+
+
+@pytest.fixture(scope="session")
+def small_capture(tmp_path_factory, sample):
+    """A 6-frame, ~3000-point procedural capture on disk, with its ground truth."""
+    path = str(tmp_path_factory.mktemp("cap") / "capture.usdc")
+    cap = sample.write_capture(path, frames=6, points=4000, seed=3)
+    return path, cap
+
+
+@pytest.fixture(scope="session")
+def shared_dir():
+    """../shared, or a skip (a failure when WARPFACE_REQUIRE_SHARED=1)."""
+    if not os.path.isdir(os.path.join(SHARED, "data", "ict-face")):
+        if os.environ.get("WARPFACE_REQUIRE_SHARED") == "1":
+            pytest.fail(f"WARPFACE_REQUIRE_SHARED=1 but {SHARED}/data/ict-face is missing")
+        pytest.skip("../shared is not present")
+    return SHARED
+
+
+def usd_validation_errors(path):
+    from warpface.usd.validate import usd_validation_errors as v
+    from pxr import Usd
+    return v(Usd.Stage.Open(path))
+
+
+sys.path.insert(0, os.path.dirname(__file__))

@@ -1,0 +1,50 @@
+import numpy as np
+from scipy.spatial import cKDTree
+
+from warpface.nearest import PointIndex, nearest
+
+
+def _check(q, t, device):
+    d, i = nearest(q, t, device=device)
+    d2, i2 = cKDTree(t).query(q)
+    assert np.allclose(d, d2, atol=1e-5, rtol=1e-5)
+    # indices agree wherever the nearest is unambiguous
+    second = cKDTree(t).query(q, k=2)[0][:, 1]
+    clear = (second - d2) > 1e-4
+    assert (i[clear] == i2[clear]).all()
+
+
+def test_random_points(device):
+    rng = np.random.default_rng(0)
+    _check(rng.random((3000, 3)).astype(np.float32), rng.random((5000, 3)).astype(np.float32), device)
+
+
+def test_scan_like_with_far_points(device):
+    rng = np.random.default_rng(1)
+    u = rng.uniform(-1, 1, (20000, 2))
+    surf = np.c_[8 * u[:, 0], 10 * u[:, 1], 3 * np.cos(u[:, 0]) + np.sin(2 * u[:, 1])].astype(np.float32)
+    q = surf[:4000] + rng.normal(scale=0.2, size=(4000, 3)).astype(np.float32)
+    q[:10] += np.float32(80.0)         # far outside the first search radius: must still be exact
+    _check(q, surf[4000:], device)
+
+
+def test_grouped_frames_only_see_their_own_points(device):
+    rng = np.random.default_rng(2)
+    frames = [rng.random((n, 3)).astype(np.float32) + 5 * f for f, n in enumerate((500, 800, 300))]
+    idx = PointIndex(frames, device=device)
+    q = rng.random((200, 3)).astype(np.float32) + 5.0          # near frame 1
+    g = np.full(200, 2, np.int32)                              # ...but asked against frame 2
+    d, i = idx.nearest(q, g)
+    d2, i2 = cKDTree(frames[2]).query(q)
+    assert np.allclose(d.numpy(), d2, atol=1e-5)
+    assert (i.numpy() - idx.offsets[2] == i2).all()
+
+
+def test_point_to_plane_on_a_plane(device):
+    rng = np.random.default_rng(3)
+    plane = np.c_[rng.uniform(-1, 1, (4000, 2)), np.zeros(4000)].astype(np.float32)
+    idx = PointIndex(plane, device=device)
+    q = np.c_[rng.uniform(-0.5, 0.5, (100, 2)), np.full(100, 0.05)].astype(np.float32)
+    _, i = idx.nearest(q)
+    e = idx.point_to_plane(q, i, idx.normals()).numpy()
+    assert np.allclose(e, 0.05, atol=1e-3)

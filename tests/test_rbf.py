@@ -1,0 +1,103 @@
+import numpy as np
+import pytest
+from scipy.interpolate import RBFInterpolator
+
+from warpface.rbf import compose_rigid, deform, deform_framed, evaluate_numpy, fit_rbf
+from warpface.settings import RBFSettings
+
+SCIPY_KERNEL = {"linear": "linear", "thin_plate": "thin_plate_spline", "cubic": "cubic", "gaussian": "gaussian"}
+
+
+def _data(rng, M=40, N=3000, T=3):
+    K0 = rng.uniform(-5, 5, (M, 3))
+    Kt = K0[None] + rng.normal(scale=0.3, size=(T, M, 3)) + np.array([0.5, -0.2, 0.1])
+    X = rng.uniform(-6, 6, (N, 3))
+    return K0, Kt, X
+
+
+@pytest.mark.parametrize("kernel", ["linear", "thin_plate", "cubic", "gaussian"])
+@pytest.mark.parametrize("smoothing", [0.0, 0.3])
+def test_displacement_mode_matches_scipy(device, kernel, smoothing):
+    rng = np.random.default_rng(1)
+    K0, Kt, X = _data(rng)
+    s = RBFSettings(kernel=kernel, mode="displacement", affine=True, smoothing=smoothing, width_mm=40.0)
+    model = fit_rbf(K0, Kt, np.ones(Kt.shape[:2], bool), s, mm_per_unit=10.0)
+    got = deform(X, model, device=device).numpy()
+    for t in range(Kt.shape[0]):
+        ref = X + RBFInterpolator(K0, Kt[t] - K0, kernel=SCIPY_KERNEL[kernel], degree=1, smoothing=smoothing,
+                                  epsilon=model.eps)(X)
+        rel = np.abs(got[t] - ref).max() / np.abs(ref).max()
+        assert rel <= 1e-4, (kernel, smoothing, t, rel)
+
+
+def test_paper_mode_gaussian_matches_scipy_without_polynomial(device):
+    rng = np.random.default_rng(2)
+    K0, Kt, X = _data(rng, M=30)
+    s = RBFSettings(kernel="gaussian", mode="paper", smoothing=0.0, width_mm=30.0)
+    model = fit_rbf(K0, Kt, np.ones(Kt.shape[:2], bool), s, mm_per_unit=10.0)
+    got = deform(X, model, device=device).numpy()
+    ref = RBFInterpolator(K0, Kt[0], kernel="gaussian", degree=-1, epsilon=model.eps)(X)
+    assert np.abs(got[0] - ref).max() / np.abs(ref).max() <= 1e-4
+    # the paper's weakness: far from every key point, absolute-position RBFs collapse towards the origin
+    far = np.array([[60.0, 60.0, 60.0]])
+    assert np.linalg.norm(deform(far, model, device=device).numpy()[0, 0]) < 1.0
+
+
+def test_paper_kernel_interpolates_key_points_exactly(device):
+    rng = np.random.default_rng(3)
+    K0, Kt, _ = _data(rng, M=25)
+    model = fit_rbf(K0, Kt, np.ones(Kt.shape[:2], bool), RBFSettings(kernel="paper", mode="paper", smoothing=0.0),
+                    mm_per_unit=10.0)
+    got = deform(K0, model, device=device).numpy()
+    assert np.abs(got - Kt).max() < 2e-3
+
+
+def test_missing_key_points_are_left_out_of_that_frame(device):
+    rng = np.random.default_rng(4)
+    K0, Kt, X = _data(rng, M=30, T=2)
+    valid = np.ones((2, 30), bool)
+    valid[1, :5] = False
+    Kt_bad = Kt.copy()
+    Kt_bad[1, :5] = np.nan
+    s = RBFSettings(kernel="linear", affine=True, smoothing=0.0)
+    model = fit_rbf(K0, Kt_bad, valid, s, mm_per_unit=10.0)
+    ref = X + RBFInterpolator(K0[5:], Kt[1, 5:] - K0[5:], kernel="linear", degree=1)(X)
+    got = deform(X, model, device=device).numpy()[1]
+    assert np.isfinite(got).all()
+    assert np.abs(got - ref).max() / np.abs(ref).max() <= 1e-4
+
+
+def test_inverse_direction_with_per_frame_centres(device):
+    rng = np.random.default_rng(5)
+    K0, Kt, _ = _data(rng, M=30, T=3)
+    s = RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0)
+    inv = fit_rbf(Kt, np.broadcast_to(K0, Kt.shape), np.ones(Kt.shape[:2], bool), s, mm_per_unit=10.0)
+    pts = [rng.uniform(-5, 5, (n, 3)) for n in (100, 250, 70)]
+    frame = np.concatenate([np.full(len(p), t, np.int32) for t, p in enumerate(pts)])
+    got = deform_framed(np.concatenate(pts), frame, inv, device=device).numpy()
+    ref = np.concatenate([p + RBFInterpolator(Kt[t], K0 - Kt[t], kernel="thin_plate_spline", degree=1)(p)
+                          for t, p in enumerate(pts)])
+    assert np.abs(got - ref).max() / np.abs(ref).max() <= 1e-4
+    # key points of every frame map back onto the reference key points
+    back = deform_framed(Kt.reshape(-1, 3), np.repeat(np.arange(3, dtype=np.int32), 30), inv, device=device).numpy()
+    assert np.abs(back - np.tile(K0, (3, 1))).max() < 1e-3
+
+
+def test_compose_rigid_is_exact(device):
+    rng = np.random.default_rng(6)
+    K0, Kt, X = _data(rng, M=20, T=2)
+    model = fit_rbf(K0, Kt, np.ones(Kt.shape[:2], bool), RBFSettings(kernel="gaussian", affine=False, width_mm=40),
+                    mm_per_unit=10.0)
+    th = 0.3
+    R = np.stack([np.eye(3), [[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]]])
+    t = np.array([[0, 0, 0], [1.0, 2.0, -0.5]])
+    comp = compose_rigid(model, R, t)
+    got = deform(X, comp, device=device).numpy()
+    for f in range(2):
+        ref = evaluate_numpy(model, X, f) @ R[f].T + t[f]
+        assert np.abs(got[f] - ref).max() < 1e-3
+
+
+def test_settings_reject_unknown_kernel():
+    with pytest.raises(ValueError, match="kernel"):
+        RBFSettings(kernel="spline")

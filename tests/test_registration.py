@@ -1,0 +1,108 @@
+import numpy as np
+import pytest
+import warp as wp
+
+from warpface.kernels import gmm as _k
+from warpface.registration import make_patch_pairs, register_rigid, rigid_cost_and_gradient
+from warpface.rigid import _rotvec
+
+
+def _surface(rng, n, r):
+    """A bumpy skin-like patch: two blobs on a gentle bowl, sampled uniformly by area (approximately)."""
+    u = rng.uniform(-r, r, (4 * n, 2))
+    x, y = u[:, 0], u[:, 1]
+    g1 = np.exp(-((x - 0.15) ** 2 + (y - 0.1) ** 2) / 0.04)
+    g2 = np.exp(-((x + 0.2) ** 2 + (y + 0.15) ** 2) / 0.02)
+    z = 0.2 * x ** 2 + 0.25 * g1 - 0.15 * g2
+    pts = np.c_[u, z]
+    return pts[np.linalg.norm(u, axis=1) < r][:n]
+
+
+def _pairs(rng, P=6, noise=0.005, outliers=0, warp=0.0):
+    src, tgt, truth = [], [], []
+    for _ in range(P):
+        x = _surface(rng, 300, 0.5)
+        R = _rotvec(rng.normal(size=3) * 0.05)
+        t = rng.normal(size=3) * 0.08
+        y = _surface(rng, 1200, 1.0)
+        y = y + warp * np.c_[np.zeros((len(y), 2)), np.sin(2 * y[:, 0]) * np.cos(2 * y[:, 1])]   # smooth non-rigid part
+        y = y @ R.T + t + rng.normal(scale=noise, size=y.shape)
+        if outliers:
+            y = np.concatenate([y, rng.uniform(-1, 1, (outliers, 3))])
+        src.append(x)
+        tgt.append(y)
+        truth.append((R, t))
+    return src, tgt, truth
+
+
+def _numpy_cost(src, tgt, R, t, sigma):
+    z = src @ R.T + t
+    d2 = ((z[:, None] - tgt[None]) ** 2).sum(-1)
+    return -np.exp(-d2 / (4 * sigma ** 2)).sum() / (len(src) * len(tgt))
+
+
+def test_cost_and_gradient_match_numpy_and_finite_differences(device):
+    rng = np.random.default_rng(0)
+    src, tgt, _ = _pairs(rng, P=3)
+    pp = make_patch_pairs(src, tgt, device=device)
+    R = np.stack([_rotvec(rng.normal(size=3) * 0.1) for _ in range(3)])
+    t = rng.normal(size=(3, 3)) * 0.05
+    sigma = 0.1
+    c, gt, gw = rigid_cost_and_gradient(pp, R, t, sigma)
+    ref = np.array([_numpy_cost(src[p].astype(np.float32).astype(np.float64), tgt[p].astype(np.float32).astype(np.float64),
+                                R[p], t[p], sigma) for p in range(3)])
+    assert np.allclose(c, ref, rtol=1e-4)
+    h = 1e-4
+    for k in range(3):
+        e = np.eye(3)[k]
+        fd_t = np.array([(_numpy_cost(src[p], tgt[p], R[p], t[p] + h * e, sigma) -
+                          _numpy_cost(src[p], tgt[p], R[p], t[p] - h * e, sigma)) / (2 * h) for p in range(3)])
+        fd_w = np.array([(_numpy_cost(src[p], tgt[p], _rotvec(h * e) @ R[p], t[p], sigma) -
+                          _numpy_cost(src[p], tgt[p], _rotvec(-h * e) @ R[p], t[p], sigma)) / (2 * h) for p in range(3)])
+        assert np.allclose(gt[:, k], fd_t, rtol=2e-3, atol=1e-7)
+        assert np.allclose(gw[:, k], fd_w, rtol=2e-3, atol=1e-7)
+
+
+def test_translation_gradient_matches_warp_tape(device):
+    rng = np.random.default_rng(1)
+    src, tgt, _ = _pairs(rng, P=2)
+    pp = make_patch_pairs(src, tgt, device=device)
+    R = np.tile(np.eye(3), (2, 1, 1))
+    t = np.array([[0.02, -0.01, 0.03], [0.0, 0.04, -0.02]])
+    _, gt, _ = rigid_cost_and_gradient(pp, R, t, 0.1)
+    trans = wp.array(t.astype(np.float32), dtype=wp.vec3, device=device, requires_grad=True)
+    rot = wp.array(R.astype(np.float32), dtype=wp.mat33, device=device)
+    cost = wp.zeros(2, dtype=float, device=device, requires_grad=True)
+    norm = wp.array((1.0 / (pp.m * pp.n)).astype(np.float32), dtype=float, device=device)
+    sig = wp.array(np.full(2, 0.1, np.float32), dtype=float, device=device)
+    tape = wp.Tape()
+    with tape:
+        wp.launch(_k.rigid_cost, dim=pp.src.shape[0], inputs=[pp.src, pp.src_patch, pp.tgt, pp.tgt_start, rot, trans, sig,
+                                                               norm], outputs=[cost], device=device)
+    tape.backward(grads={cost: wp.array(np.ones(2, np.float32), dtype=float, device=device)})
+    assert np.allclose(trans.grad.numpy(), gt, rtol=1e-3, atol=1e-6)
+
+
+def test_registration_recovers_rigid_offset_with_warp_noise_and_outliers(device):
+    rng = np.random.default_rng(2)
+    src, tgt, truth = _pairs(rng, P=6, noise=0.01, outliers=60, warp=0.01)
+    pp = make_patch_pairs(src, tgt, device=device)
+    R, t, inl = register_rigid(pp, (0.2, 0.1, 0.05, 0.03), iterations=8)
+    err = np.array([np.linalg.norm(t[p] - truth[p][1]) for p in range(6)])
+    start = np.array([np.linalg.norm(truth[p][1]) for p in range(6)])
+    # the patch centre lands within ~5 % of the patch radius (0.5), far closer than where it started
+    assert np.median(err) < 0.03
+    assert (err < 0.05).all() and err.mean() < 0.3 * start.mean()
+    assert (inl > 0.8).all()
+
+
+def test_stiffness_keeps_sliding_but_follows_the_normal(device):
+    rng = np.random.default_rng(3)
+    src, tgt, truth = _pairs(rng, P=6, noise=0.005)
+    pp = make_patch_pairs(src, tgt, device=device)
+    _, t_free, _ = register_rigid(pp, (0.2, 0.1, 0.05), iterations=6)
+    _, t_stiff, _ = register_rigid(pp, (0.2, 0.1, 0.05), iterations=6, stiffness=0.05)
+    tz = np.array([tr[1][2] for tr in truth])
+    # along the normal (z) the data wins; tangentially the prior holds the patch nearer its start
+    assert np.abs(t_stiff[:, 2] - tz).mean() < 0.5 * np.abs(tz).mean()
+    assert np.linalg.norm(t_stiff[:, :2], axis=1).mean() < np.linalg.norm(t_free[:, :2], axis=1).mean()

@@ -1,0 +1,213 @@
+"""The ``warpface`` command line. Messages go to stderr; exit codes: 0 ok, 1 failed, 2 bad usage."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+
+from .errors import WarpfaceError
+
+EPILOG_USD = """\
+examples:
+  warpface usd capture.usdc tracked.usdc
+  warpface usd capture.usdc tracked.usdc --frames 0:40x2 --reference-frame 10
+  warpface usd capture.usdc tracked.usda --iterations 0          # landmark-only RBF (paper section 4)
+  warpface usd capture.usdc tracked.usdc --mode paper --kernel paper  # the paper's own RBF variant
+  warpface usd capture.usdc tracked.usdc --report run.json --plot convergence.png
+
+The capture holds a PointBased scan (/Capture/scan) with time-sampled points and a Points prim of key
+points (/Capture/landmarks); see docs/usd-contract.md. The output holds /Tracked/face (the reference
+frame's points in every frame, with primvars:trackingError and an error heat map in displayColor) and
+/Tracked/keypoints, with provenance in customLayerData. Lengths given in mm are converted with the
+capture's metersPerUnit.
+"""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        print(f"warpface: usage error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _parser() -> argparse.ArgumentParser:
+    from .settings import RBF_KERNELS, RBF_MODES, InsertionSettings, RBFSettings
+    r, i = RBFSettings(), InsertionSettings()
+    p = _Parser(prog="warpface", description="Track 4D face captures and transfer their motion (NVIDIA Warp + OpenUSD).")
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
+
+    u = sub.add_parser("usd", help="track a capture into a time-sampled point cache",
+                       description="Track a time-sampled USD capture: the reference frame's points follow the face "
+                                   "through every frame.", epilog=EPILOG_USD, formatter_class=argparse.RawDescriptionHelpFormatter)
+    u.add_argument("input", metavar="IN", help="capture (.usd, .usdc, .usda)")
+    u.add_argument("output", metavar="OUT", help="tracked result; .usdc unless the name ends in .usda")
+    g = u.add_argument_group("frames and prims")
+    g.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when available)")
+    g.add_argument("--frames", metavar="FRAMESPEC", help="time codes to track, e.g. 0:40x2 or 1,5,10:20 (default: all)")
+    g.add_argument("--reference-frame", type=float, metavar="T", help="time code whose points are tracked (default: first)")
+    g.add_argument("--scan-prim", metavar="PATH", help="scan prim (default /Capture/scan, else the only animated PointBased prim)")
+    g.add_argument("--keypoints-prim", metavar="PATH", help="key-points prim (default /Capture/landmarks)")
+    g = u.add_argument_group("RBF deformation (paper section 4)")
+    g.add_argument("--kernel", choices=RBF_KERNELS, default=r.kernel, help=f"RBF kernel (default {r.kernel})")
+    g.add_argument("--mode", choices=RBF_MODES, default=r.mode,
+                   help="displacement: interpolate K^t-K^0 with an affine term; paper: absolute positions, no polynomial "
+                        f"(default {r.mode})")
+    g.add_argument("--smoothing", type=float, default=r.smoothing, help=f"RBF smoothing lambda (default {r.smoothing:g})")
+    g.add_argument("--width-mm", type=float, default=None, help="gaussian/paper kernel width (default: 3x key-point spacing)")
+    g.add_argument("--affine", action="store_true", help="add an affine term to displacement mode (default: off; the rigid "
+                   "head motion carries points far from key points)")
+    g.add_argument("--no-head-motion", action="store_true", help="skip the per-frame rigid head-motion estimate")
+    g.add_argument("--keypoint-smoothing", type=float, default=1.5, metavar="FRAMES",
+                   help="temporal Gaussian sigma over key-point trajectories, in frames; 0 = off (default 1.5)")
+    g = u.add_argument_group("key-point insertion (paper section 5)")
+    g.add_argument("--iterations", type=int, default=i.iterations, help=f"max insertion iterations; 0 = landmarks only (default {i.iterations})")
+    g.add_argument("--tolerance", type=float, default=i.tolerance, help=f"stop below this relative improvement (default {i.tolerance:g})")
+    g.add_argument("--candidates", type=int, default=i.candidates, help=f"candidates sampled per iteration (default {i.candidates})")
+    g.add_argument("--radius-mm", type=float, default=i.radius_mm, help=f"neighbourhood radius R (default {i.radius_mm:g})")
+    g.add_argument("--max-new", type=int, default=i.max_new, help=f"key points added per iteration at most (default {i.max_new})")
+    g.add_argument("--selection", choices=("error", "random"), default=i.selection, help="candidate selection (default error)")
+    g.add_argument("--no-temporal-filter", action="store_true", help="skip the temporal-consistency filter (5.3)")
+    g.add_argument("--refine", choices=("gmm", "nearest"), default=i.refine, help="placement of new key points (default gmm)")
+    g.add_argument("--no-prune", action="store_true", help="never drop existing key points")
+    g.add_argument("--prune-landmarks", action="store_true", help="allow dropping the input landmarks too, as the paper does")
+    g.add_argument("--error-metric", choices=("point", "plane"), default=i.error_metric, help="error field (default point)")
+    g.add_argument("--seed", type=int, default=i.seed, help="random seed (default 0)")
+    g = u.add_argument_group("output")
+    g.add_argument("--heatmap-max-mm", type=float, default=2.0, help="error at the red end of displayColor (default 2)")
+    g.add_argument("--report", metavar="FILE.json", help="write the run summary and per-iteration table as JSON")
+    g.add_argument("--plot", metavar="FILE.png", help="draw the convergence curve (needs matplotlib: pip install 'warpface[plot]')")
+    g.add_argument("--quiet", "-q", action="store_true", help="no progress bars or summary")
+
+    c = sub.add_parser("check", help="validate a file: UsdValidation plus the output-contract checks",
+                       description="Run UsdValidation and the geometry checks of the warpface output contract.")
+    c.add_argument("file", metavar="FILE")
+    c.add_argument("--capture", action="store_true", help="only UsdValidation (for captures, not tracked results)")
+
+    n = sub.add_parser("info", help="summarise what a USD file holds")
+    n.add_argument("file", metavar="FILE")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from . import __version__
+        print(__version__)
+        return 0
+    if not args.command:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return {"usd": _cmd_usd, "check": _cmd_check, "info": _cmd_info}[args.command](args, argv)
+    except WarpfaceError as e:
+        print(f"warpface: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("warpface: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - a pipeline tool reports, it does not dump tracebacks
+        if os.environ.get("WARPFACE_DEBUG"):
+            raise
+        print(f"warpface: internal error: {type(e).__name__}: {e} (set WARPFACE_DEBUG=1 for a traceback)", file=sys.stderr)
+        return 1
+
+
+def _cmd_usd(args, argv) -> int:
+    from . import __version__
+    from .progress import Reporter
+    from .settings import InsertionSettings, RBFSettings, TrackSettings
+    from .track import track, vertex_normals
+    from .usd import read_capture, write_tracked
+    from .usd.stage import check_output_path
+
+    report = Reporter(args.quiet)
+    try:
+        settings = TrackSettings(
+            device=args.device, frames=args.frames, reference_frame=args.reference_frame,
+            rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,
+                            affine=args.affine),
+            head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
+            insertion=InsertionSettings(iterations=args.iterations, tolerance=args.tolerance, candidates=args.candidates,
+                                        radius_mm=args.radius_mm, max_new=args.max_new, selection=args.selection,
+                                        temporal_filter=not args.no_temporal_filter, refine=args.refine,
+                                        prune=not args.no_prune, keep_landmarks=not args.prune_landmarks,
+                                        error_metric=args.error_metric, seed=args.seed),
+            heatmap_max_mm=args.heatmap_max_mm)
+    except ValueError as e:
+        print(f"warpface: usage error: {e}", file=sys.stderr)
+        return 2
+    if args.frames:
+        from .frames import parse_frame_spec
+        try:
+            parse_frame_spec(args.frames)
+        except ValueError as e:
+            print(f"warpface: usage error: --frames: {e}", file=sys.stderr)
+            return 2
+    check_output_path(args.output, args.input)
+    t0 = time.perf_counter()
+    with report.bar(1, "reading capture") as bar:
+        cap = read_capture(args.input, scan_prim=args.scan_prim, keypoints_prim=args.keypoints_prim,
+                           frames=args.frames, reference_frame=args.reference_frame)
+        bar.update()
+    for w in cap.warnings:
+        report.warn(w)
+    t_read = time.perf_counter() - t0
+    result = track(cap, settings, quiet=args.quiet)
+    t1 = time.perf_counter()
+    command = "warpface " + " ".join(shlex.quote(a) for a in argv)
+    with report.bar(1, "writing point cache") as bar:
+        normals = vertex_normals(result.points, result.topology.triangles(), device=result.device) if result.topology else None
+        write_tracked(args.output, result, cap, command=command, version=__version__,
+                      heatmap_max=args.heatmap_max_mm / cap.mm_per_unit, normals=normals,
+                      extra={"device": result.device, "input": os.path.abspath(args.input)})
+        bar.update()
+    t_write = time.perf_counter() - t1
+    last = result.iterations[-1] if not result.iterations[-1].get("rejected") else result.iterations[-2]
+    summary = dict(input=args.input, output=args.output, frames=int(cap.frames), points=int(result.points.shape[1]),
+                   keypoints=int(result.keypoints.shape[1]),
+                   added=int(sum(o == "added" for o in result.keypoint_origin)),
+                   mean_mm=last["mean_mm"], rmse_mm=last["rmse_mm"], device=result.device,
+                   seconds=round(time.perf_counter() - t0, 2), read_seconds=round(t_read, 2),
+                   track_seconds=round(result.seconds, 2), write_seconds=round(t_write, 2),
+                   iterations=result.iterations, warnings=cap.warnings)
+    if not args.quiet:
+        print(f"warpface: {summary['frames']} frames, {summary['points']} points, {summary['keypoints']} key points "
+              f"({summary['added']} added), error mean {summary['mean_mm']:.3f} mm rmse {summary['rmse_mm']:.3f} mm, "
+              f"{summary['seconds']:.1f} s on {result.device} -> {args.output}", file=sys.stderr)
+    if args.report:
+        _atomic_text(args.report, json.dumps(summary, indent=2))
+    if args.plot:
+        from .plots import convergence_plot
+        convergence_plot(result.iterations, args.plot)
+    return 0
+
+
+def _atomic_text(path: str, text: str):
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _cmd_check(args, argv) -> int:
+    from .usd import check_file
+    problems = check_file(args.file, tracked=not args.capture)
+    for p in problems:
+        print(f"{args.file}: {p}", file=sys.stderr)
+    if problems:
+        print(f"warpface: check failed: {len(problems)} problem(s) in {args.file}", file=sys.stderr)
+        return 1
+    print(f"{args.file}: ok", file=sys.stderr)
+    return 0
+
+
+def _cmd_info(args, argv) -> int:
+    from .usd import describe_capture
+    print(describe_capture(args.file))
+    return 0

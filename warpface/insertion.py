@@ -1,0 +1,170 @@
+"""Automatic key-point insertion (paper section 5): candidates, temporal filter, GMM refinement.
+
+Shapes: T frames, N reference points, C candidates, K selected candidates. Lengths in stage units.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .kernels import gmm as _g
+from .kernels import nearest as _n
+from .nearest import PointIndex
+from .registration import make_patch_pairs, register_rigid
+from .settings import InsertionSettings
+
+__all__ = ["select_candidates", "refine_candidates", "RefineSettings"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class RefineSettings:
+    """Patch registration of section 5.4. sigmas are fractions of R, coarse to fine; caps bound patch sizes."""
+
+    sigmas: tuple = (0.4, 0.2, 0.1, 0.06)
+    iterations: int = 6
+    source_cap: int = 160
+    target_cap: int = 640
+    min_inliers: float = 0.6
+    stiffness: float = 0.0
+
+
+def _neighbourhood(index: PointIndex, values: np.ndarray, queries: np.ndarray, radius: float):
+    dev = index.device
+    C = len(queries)
+    s = wp.zeros(C, dtype=float, device=dev)
+    m = wp.zeros(C, dtype=float, device=dev)
+    c = wp.zeros(C, dtype=wp.int32, device=dev)
+    wp.launch(_n.neighbourhood_stats, dim=C, inputs=[index.grid_for(radius).id, index.points,
+                                                     wp.array(values.astype(np.float32), dtype=float, device=dev),
+                                                     wp.array(queries.astype(np.int32), dtype=wp.int32, device=dev), float(radius)],
+              outputs=[s, m, c], device=dev)
+    return s.numpy(), m.numpy(), c.numpy()
+
+
+def inlier_mask(ref_index: PointIndex, spacing: float, min_neighbours: int = 5) -> np.ndarray:
+    """(N,) bool: reference points with at least ``min_neighbours`` others within 3 spacings (not stray outliers)."""
+    n = len(ref_index.points_np)
+    _, _, count = _neighbourhood(ref_index, np.ones(n, np.float32), np.arange(n), 3.0 * spacing)
+    return count > min_neighbours
+
+
+def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.ndarray, ref_frame: int,
+                      s: InsertionSettings, radius: float, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """Reference-point indices (K,) of new key points, and counts of each stage.
+
+    error: (T, N) error field. eligible: (N,) bool. Sections 5.2 (neighbourhood error sum above the mean, a local
+    maximum of the smoothed error among candidates) and 5.3 (temporal correlation with neighbours above the mean)."""
+    T, N = error.shape
+    frames = np.array([t for t in range(T) if t != ref_frame])
+    E = error[frames].mean(0)
+    pool = np.flatnonzero(eligible)
+    C = min(s.candidates, len(pool))
+    cand = np.sort(rng.choice(pool, size=C, replace=False))
+    info = {"sampled": int(C)}
+    if s.selection == "random":
+        pick = rng.choice(cand, size=min(s.max_new, C), replace=False)
+        info["selected"] = len(pick)
+        return np.sort(pick), info
+    total, _, count = _neighbourhood(ref_index, E, cand, radius)
+    mean = total / np.maximum(count, 1)
+    keep = total > total.mean()
+    # local maximum of the smoothed error among candidates within R: one key point per error peak
+    order = np.argsort(-mean)
+    pos = ref_index.points_np[cand]
+    taken = np.zeros(C, bool)
+    suppressed = ~keep
+    for o in order:
+        if suppressed[o]:
+            continue
+        taken[o] = True
+        suppressed |= np.linalg.norm(pos - pos[o], axis=1) <= radius
+    sel = np.flatnonzero(taken)
+    info["above_threshold"] = int(keep.sum())
+    info["local_maxima"] = int(len(sel))
+    if s.temporal_filter and len(sel) > 1 and len(frames) > 2:
+        series = error[frames].T.astype(np.float64)            # (N, T')
+        series = series - series.mean(1, keepdims=True)
+        series /= np.maximum(np.linalg.norm(series, axis=1, keepdims=True), 1e-12)
+        dev = ref_index.device
+        corr = wp.zeros(len(sel), dtype=float, device=dev)
+        wp.launch(_n.neighbourhood_correlation, dim=len(sel),
+                  inputs=[ref_index.grid_for(radius).id, ref_index.points,
+                          wp.array(series.astype(np.float32), dtype=float, device=dev),
+                          wp.array(cand[sel].astype(np.int32), dtype=wp.int32, device=dev), float(radius)],
+                  outputs=[corr], device=dev)
+        c = corr.numpy()
+        sel = sel[c >= c.mean()]
+        info["temporal"] = int(len(sel))
+    sel = sel[np.argsort(-total[sel])][: s.max_new]
+    info["selected"] = int(len(sel))
+    return np.sort(cand[sel]), info
+
+
+def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int):
+    """Indices of an even subsample (at most ``cap``) of the points within radius of each centre."""
+    dev = index.device
+    P = len(centres)
+    c = wp.array(centres.astype(np.float32), dtype=wp.vec3, device=dev)
+    g = wp.array(groups.astype(np.int32), dtype=wp.int32, device=dev)
+    grid = index.grid_for(radius)
+    count = wp.zeros(P, dtype=wp.int32, device=dev)
+    wp.launch(_g.count_within, dim=P, inputs=[grid.id, index.points, c, g, float(radius)], outputs=[count], device=dev)
+    n = count.numpy().astype(np.int64)
+    stride = np.maximum(1, -(-n // cap))
+    take = np.where(n > 0, -(-n // stride), 0)
+    start = np.concatenate([[0], np.cumsum(take)]).astype(np.int32)
+    out = wp.zeros(max(int(start[-1]), 1), dtype=wp.int32, device=dev)
+    wp.launch(_g.gather_within, dim=P, inputs=[grid.id, index.points, c, g, float(radius),
+                                               wp.array(stride.astype(np.int32), dtype=wp.int32, device=dev),
+                                               wp.array(start, dtype=wp.int32, device=dev)], outputs=[out], device=dev)
+    return out.numpy()[: start[-1]], start, take
+
+
+def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index: PointIndex, deformed: np.ndarray,
+                      ref_frame: int, s: InsertionSettings, radius: float, rs: RefineSettings | None = None):
+    """Place each picked reference point in every frame (section 5.4).
+
+    picked (K,) reference indices; deformed (T, N, 3) current D(F^0 -> F^t) of the reference points.
+    Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
+    overlap: occlusion, holes, parted lips)."""
+    rs = rs or RefineSettings()
+    T = deformed.shape[0]
+    K = len(picked)
+    frames = np.array([t for t in range(T) if t != ref_frame])
+    pos = np.zeros((T, K, 3))
+    valid = np.ones((T, K), bool)
+    pos[ref_frame] = ref_index.points_np[picked]
+    if K == 0 or len(frames) == 0:
+        return pos, valid
+    centres = deformed[frames][:, picked]                   # (T', K, 3)
+    flat_c = centres.reshape(-1, 3)
+    flat_g = np.repeat(frames, K)
+    if s.refine == "nearest":
+        d, idx = scan_index.nearest(flat_c, flat_g)
+        pos[frames] = scan_index.points_np[idx.numpy()].reshape(len(frames), K, 3)
+        return pos, valid
+    # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
+    src_idx, src_start, src_take = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, rs.source_cap)
+    # target: the scan of that frame within 2R of the current estimate
+    tgt_idx, tgt_start, tgt_take = _gather(scan_index, flat_c, flat_g, 2.0 * radius, rs.target_cap)
+    sources, targets = [], []
+    for f in range(len(frames)):
+        t = frames[f]
+        for k in range(K):
+            p = f * K + k
+            sources.append((deformed[t, src_idx[src_start[k]:src_start[k + 1]]] - centres[f, k]) / radius)
+            tt = tgt_idx[tgt_start[p]:tgt_start[p + 1]]
+            targets.append((scan_index.points_np[tt] - centres[f, k]) / radius if len(tt) else np.zeros((0, 3)))
+    ok = np.array([len(a) >= 8 and len(b) >= 8 for a, b in zip(sources, targets)])
+    pp = make_patch_pairs([a if o else np.zeros((1, 3)) for a, o in zip(sources, ok)],
+                          [b if o else np.full((1, 3), 1e3) for b, o in zip(targets, ok)], device=ref_index.device)
+    spacing = scan_index.cell / 3.0 / radius
+    sig = tuple(max(x, 0.75 * spacing) for x in rs.sigmas)
+    R, tr, inl = register_rigid(pp, sig, iterations=rs.iterations, stiffness=rs.stiffness)
+    shift = tr * radius                                       # the patch centre maps to t (centre at the origin)
+    good = ok & (inl >= rs.min_inliers) & (np.linalg.norm(tr, axis=1) <= 0.5)
+    pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)
+    valid[frames] = good.reshape(len(frames), K)
+    return pos, valid

@@ -1,0 +1,37 @@
+"""Pictures: the convergence curve of paper Fig. 6. matplotlib is the optional 'plot' extra."""
+from __future__ import annotations
+
+import os
+
+from .errors import WarpfaceError
+
+__all__ = ["convergence_plot"]
+
+
+def convergence_plot(iterations: list, path: str) -> None:
+    """Mean and RMSE error (mm) and key-point count per iteration, saved as a PNG at ``path``."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise WarpfaceError("--plot needs matplotlib: pip install 'warpface[plot]'") from None
+    rows = [r for r in iterations if not r.get("rejected")]
+    it = [r["iteration"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    ax.plot(it, [r["mean_mm"] for r in rows], "o-", label="mean error")
+    ax.plot(it, [r["rmse_mm"] for r in rows], "s--", label="RMSE")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("error to nearest scan point (mm)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.bar(it, [r["keypoints"] for r in rows], alpha=0.15, color="k", label="key points")
+    ax2.set_ylabel("key points")
+    ax.legend(loc="upper right")
+    ax.set_title("warpface convergence")
+    fig.tight_layout()
+    tmp = f"{path}.{os.getpid()}.tmp.png"
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)

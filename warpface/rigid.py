@@ -1,0 +1,81 @@
+"""Rigid head motion per frame: robust point-to-plane ICP of the reference scan onto every frame's scan.
+
+The key-point RBFs then model expression in the head's frame, so skin that only rides on the skull
+(forehead, temples, nose bridge) follows the whole face's rigid motion instead of an extrapolation of noisy
+landmarks. Shapes: T frames; rotations (T, 3, 3), translations (T, 3), x_t = R_t x_0 + t_t, stage units.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .nearest import PointIndex
+
+__all__ = ["kabsch", "head_motion"]
+
+
+def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None):
+    """Least-squares rigid R (3, 3), t (3,) with R a + t ~ b for points a, b (n, 3) and optional weights (n,)."""
+    w = np.ones(len(a)) if w is None else w
+    ws = max(w.sum(), 1e-30)
+    ca, cb = (w[:, None] * a).sum(0) / ws, (w[:, None] * b).sum(0) / ws
+    H = ((a - ca) * w[:, None]).T @ (b - cb)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cb - R @ ca
+
+
+def _rotvec(w):
+    th = np.linalg.norm(w)
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def head_motion(scan_index: PointIndex, scan_normals, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
+                valid: np.ndarray, *, samples: int = 4000, iterations: int = 12, seed: int = 0):
+    """Rigid motion of the reference scan onto each frame.
+
+    scan_index: grouped index of all frames' scans; scan_normals: its per-point normals (Warp vec3 array).
+    ref_points (N, 3); keypoints (T, K, 3) and valid (T, K) seed each frame with a landmark Kabsch fit.
+    Returns R (T, 3, 3), t (T, 3) float64; the reference frame gets the identity."""
+    T = keypoints.shape[0]
+    rng = np.random.default_rng(seed)
+    src = ref_points[rng.choice(len(ref_points), size=min(samples, len(ref_points)), replace=False)].astype(np.float64)
+    n = len(src)
+    normals = scan_normals.numpy().astype(np.float64)
+    R = np.tile(np.eye(3), (T, 1, 1))
+    t = np.zeros((T, 3))
+    for f in range(T):
+        ok = valid[f] & valid[ref]
+        if f != ref and ok.sum() >= 3:
+            R[f], t[f] = kabsch(keypoints[ref, ok].astype(np.float64), keypoints[f, ok].astype(np.float64))
+    frames = np.array([f for f in range(T) if f != ref])
+    groups = np.repeat(frames.astype(np.int32), n)
+    for _ in range(iterations):
+        z = np.einsum("fij,nj->fni", R[frames], src) + t[frames][:, None]          # (F, n, 3)
+        _, idx = scan_index.nearest(z.reshape(-1, 3), groups)
+        idx = idx.numpy()
+        y = scan_index.points_np[idx].reshape(len(frames), n, 3).astype(np.float64)
+        nn = normals[idx].reshape(len(frames), n, 3)
+        r = np.einsum("fni,fni->fn", z - y, nn)
+        dist = np.linalg.norm(z - y, axis=2)
+        done = True
+        for k, f in enumerate(frames):
+            med = np.median(np.abs(r[k])) + 1e-9
+            gate = dist[k] <= 4.0 * (np.median(dist[k]) + 1e-9)
+            w = gate / (1.0 + (r[k] / (2.0 * med)) ** 2) ** 2               # Geman-McClure: expression is an outlier
+            J = np.concatenate([np.cross(z[k], nn[k]), nn[k]], 1)           # d r / d (omega, tau)
+            A = (J * w[:, None]).T @ J + 1e-9 * np.eye(6)
+            b = -(J * w[:, None]).T @ r[k]
+            x = np.linalg.solve(A, b)
+            dR = _rotvec(x[:3])
+            R[f] = dR @ R[f]
+            t[f] = dR @ t[f] + x[3:]
+            if np.linalg.norm(x[:3]) > 1e-6 or np.linalg.norm(x[3:]) > 1e-6 * (1 + np.abs(t[f]).max()):
+                done = False
+        if done:
+            break
+    return R, t

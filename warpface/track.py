@@ -1,0 +1,179 @@
+"""Tracking: the reference frame's points follow the face through every frame (paper sections 4 and 5)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import warp as wp
+
+from .capture import Capture, TrackResult
+from .device import resolve_device
+from .errors import WarpfaceError
+from .insertion import inlier_mask, refine_candidates, select_candidates
+from .kernels import geometry as _geo
+from .keypoints import KeyPointSet
+from .nearest import PointIndex, surface_spacing
+from .progress import Reporter
+from .rbf import compose_rigid, deform, evaluate_numpy, fit_rbf
+from .rigid import head_motion
+from .settings import TrackSettings
+
+__all__ = ["track", "vertex_normals"]
+
+
+class _Tracker:
+    def __init__(self, capture: Capture, settings: TrackSettings, device: str, report: Reporter):
+        self.cap, self.s, self.device, self.report = capture, settings, device, report
+        self.T = capture.frames
+        self.ref = capture.reference
+        self.F0 = np.asarray(capture.scans[capture.reference], np.float32)
+        self.N = len(self.F0)
+        self.mmu = capture.mm_per_unit
+        with report.bar(2, "indexing scans") as bar:
+            self.scan_index = PointIndex(capture.scans, device=device)
+            bar.update()
+            self.ref_index = PointIndex(self.F0, device=device)
+            bar.update()
+        self.F0_wp = wp.array(self.F0, dtype=wp.vec3, device=device)
+        self.groups = wp.array(np.repeat(np.arange(self.T, dtype=np.int32), self.N), dtype=wp.int32, device=device)
+        self.others = np.array([t for t in range(self.T) if t != self.ref])
+        self.use_head = settings.head_motion and settings.rbf.mode == "displacement"
+        need_normals = settings.insertion.error_metric == "plane" or self.use_head
+        self.scan_normals = self.scan_index.normals() if need_normals else None
+        self.plane_error = settings.insertion.error_metric == "plane"
+        self.head_R = np.tile(np.eye(3), (self.T, 1, 1))
+        self.head_t = np.zeros((self.T, 3))
+
+    def estimate_head_motion(self, kp: KeyPointSet):
+        if self.use_head:
+            with self.report.bar(1, "head motion") as bar:
+                self.head_R, self.head_t = head_motion(self.scan_index, self.scan_normals, self.F0, self.ref,
+                                                       kp.frames, kp.valid, seed=self.s.insertion.seed)
+                bar.update()
+
+    def evaluate(self, kp: KeyPointSet):
+        """Fit, deform and measure: (deformed (T, N, 3) numpy, nearest distance (T, N), metric error (T, N))."""
+        if self.use_head:
+            local = np.einsum("tji,tmj->tmi", self.head_R, kp.frames - self.head_t[:, None])   # R^T (K - t)
+            model = fit_rbf(kp.ref, local, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times)
+            model = compose_rigid(model, self.head_R, self.head_t)
+        else:
+            model = fit_rbf(kp.ref, kp.frames, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times)
+        P = deform(self.F0_wp, model, device=self.device)
+        flat = P.flatten()
+        dist, idx = self.scan_index.nearest(flat, self.groups)
+        d = dist.numpy().reshape(self.T, self.N)
+        if self.plane_error:
+            e = self.scan_index.point_to_plane(flat, idx, self.scan_normals).numpy().reshape(self.T, self.N)
+        else:
+            e = d
+        return model, P.numpy(), d, e
+
+    def stats(self, e: np.ndarray) -> tuple[float, float]:
+        x = e[self.others].astype(np.float64) * self.mmu
+        return float(x.mean()), float(np.sqrt((x * x).mean()))
+
+    def keypoint_error(self, kp: KeyPointSet) -> np.ndarray:
+        """(M,) mean distance from each key point's frame positions to that frame's scan, over valid frames."""
+        M = kp.count
+        pos = np.where(np.isfinite(kp.frames), kp.frames, 0.0).reshape(-1, 3)
+        d, _ = self.scan_index.nearest(pos, np.repeat(np.arange(self.T, dtype=np.int32), M))
+        d = d.numpy().reshape(self.T, M)
+        v = kp.valid.copy()
+        v[self.ref] = False
+        return np.where(v, d, 0.0).sum(0) / np.maximum(v.sum(0), 1)
+
+
+def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: bool = True) -> TrackResult:
+    """Track ``capture``: deform its reference frame onto every frame with key-point RBFs, inserting key points
+    where the error is high (paper section 5) until it stops improving.
+
+    Returns a :class:`TrackResult` with points (T, N, 3) and error (T, N) in stage units."""
+    s = settings or TrackSettings()
+    report = Reporter(quiet)
+    device = resolve_device(s.device)
+    t_start = time.perf_counter()
+    tr = _Tracker(capture, s, device, report)
+    ins = s.insertion
+    radius = ins.radius_mm / tr.mmu
+    rng = np.random.default_rng(ins.seed)
+    kp = KeyPointSet.from_landmarks(capture.keypoints, capture.keypoint_ids, capture.reference)
+    if kp.count == 0:
+        raise WarpfaceError(f"{capture.path}: no usable key points at the reference frame")
+    ksig = s.keypoint_smoothing_frames
+    kp = kp.smoothed(ksig, capture.times, capture.reference)
+    tr.estimate_head_motion(kp)
+
+    model, P, dist, err = tr.evaluate(kp)
+    mean, rmse = tr.stats(err)
+    iterations = [dict(iteration=0, mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=kp.count, added=0,
+                       removed=0, seconds=round(time.perf_counter() - t_start, 3))]
+    report.info(f"iteration 0: {kp.count} key points, mean {mean:.3f} mm, rmse {rmse:.3f} mm")
+    eligible = inlier_mask(tr.ref_index, surface_spacing(tr.F0)) if ins.iterations else None
+    with report.bar(ins.iterations, "inserting key points") as bar:
+        for it in range(1, ins.iterations + 1):
+            t0 = time.perf_counter()
+            # points already near a key point cannot become one again
+            near_kp = np.zeros(tr.N, bool)
+            if kp.count:
+                _, kidx = tr.ref_index.nearest(kp.ref)
+                near_kp[kidx.numpy()] = True
+            picked, info = select_candidates(tr.ref_index, err, eligible & ~near_kp, tr.ref, ins, radius, rng)
+            if len(picked) == 0:
+                report.info(f"iteration {it}: no candidates left; stopping")
+                break
+            pos, valid = refine_candidates(picked, tr.ref_index, tr.scan_index, P, tr.ref, ins, radius)
+            new = kp.extend(tr.F0[picked].astype(np.float64), pos, valid)
+            is_added = np.arange(new.count) >= kp.count
+            new = new.smoothed(ksig, capture.times, capture.reference, columns=is_added)
+            removed = 0
+            if ins.prune:
+                ke = tr.keypoint_error(new)
+                is_new = np.arange(new.count) >= kp.count
+                thresh = ke[is_new].max() if is_new.any() else np.inf
+                drop = (~is_new) & (ke > thresh)
+                if ins.keep_landmarks:
+                    drop &= ~new.is_landmark()
+                removed = int(drop.sum())
+                new = new.subset(~drop)
+            model_n, P_n, dist_n, err_n = tr.evaluate(new)
+            mean_n, rmse_n = tr.stats(err_n)
+            improvement = (mean - mean_n) / max(mean, 1e-12)
+            row = dict(iteration=it, mean_mm=round(mean_n, 4), rmse_mm=round(rmse_n, 4), keypoints=new.count,
+                       added=int(len(picked)), removed=removed, seconds=round(time.perf_counter() - t0, 3), **info)
+            if mean_n >= mean:
+                row["rejected"] = True
+                iterations.append(row)
+                report.info(f"iteration {it}: error rose to {mean_n:.3f} mm; keeping the previous key points")
+                break
+            kp, model, P, dist, err, mean, rmse = new, model_n, P_n, dist_n, err_n, mean_n, rmse_n
+            iterations.append(row)
+            report.info(f"iteration {it}: +{len(picked)} -{removed} -> {kp.count} key points, mean {mean:.3f} mm, "
+                        f"rmse {rmse:.3f} mm ({row['seconds']:.1f} s)")
+            bar.update()
+            if improvement < ins.tolerance:
+                break
+
+    # positions of every key point in every frame: the fitted ones where valid, the deformation elsewhere
+    Kdef = np.stack([_deform_points(model, kp.ref, t, device) for t in range(tr.T)])
+    kpos = np.where(kp.valid[..., None], kp.frames, Kdef).astype(np.float32)
+    return TrackResult(times=capture.times, points=P.astype(np.float32), error=dist.astype(np.float32), keypoints=kpos,
+                       keypoint_ids=kp.ids, keypoint_origin=list(kp.origin), keypoint_valid=kp.valid,
+                       iterations=iterations, topology=capture.topology, settings_json=s.to_json(), device=device,
+                       seconds=time.perf_counter() - t_start)
+
+
+def _deform_points(model, pts, t, device):
+    return evaluate_numpy(model, pts, t)
+
+
+def vertex_normals(points: np.ndarray, triangles: np.ndarray, *, device: str) -> np.ndarray:
+    """Area-weighted unit vertex normals (T, N, 3) float32 of points (T, N, 3) on triangles (F, 3)."""
+    T, N, _ = points.shape
+    p = wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
+    tri = wp.array(np.ascontiguousarray(triangles, np.int32), dtype=wp.vec3i, device=device)
+    out = wp.zeros((T, N), dtype=wp.vec3, device=device)
+    if len(triangles):
+        wp.launch(_geo.accumulate_vertex_normals, dim=(T, len(triangles)), inputs=[p, tri], outputs=[out], device=device)
+    wp.launch(_geo.normalize_vec3, dim=(T, N), inputs=[out], device=device)
+    return out.numpy()
