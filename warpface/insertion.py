@@ -27,7 +27,7 @@ class RefineSettings:
     source_cap: int = 160
     target_cap: int = 640
     min_inliers: float = 0.6
-    stiffness: float = 0.0
+    stiffness: float = 0.3
 
 
 def _neighbourhood(index: PointIndex, values: np.ndarray, queries: np.ndarray, radius: float):

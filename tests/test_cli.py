@@ -1,0 +1,110 @@
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from warpface.cli import main
+
+FAST = ["--iterations", "1", "--candidates", "400", "--device", "cpu", "--quiet"]
+
+
+def run_cli(*args):
+    p = subprocess.run([sys.executable, "-m", "warpface", *args], capture_output=True, text=True)
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_usd_end_to_end_with_report_and_plot(small_capture, tmp_path):
+    src, _ = small_capture
+    cap = str(tmp_path / "in.usdc")
+    shutil.copy(src, cap)
+    before = open(cap, "rb").read()
+    out, rep, png = str(tmp_path / "out.usdc"), str(tmp_path / "r.json"), str(tmp_path / "c.png")
+    rc, _, err = run_cli("usd", cap, out, *FAST, "--report", rep, "--plot", png)
+    assert rc == 0, err
+    assert "Traceback" not in err
+    assert open(cap, "rb").read() == before
+    r = json.load(open(rep))
+    assert r["frames"] == 6 and r["keypoints"] >= 30 and r["iterations"][0]["iteration"] == 0
+    assert os.path.getsize(png) > 5000 and open(png, "rb").read(4) == b"\x89PNG"
+    rc, _, err = run_cli("check", out)
+    assert rc == 0, err
+    rc, info, _ = run_cli("info", out)
+    assert rc == 0 and "/Tracked/face" in info
+    assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
+
+
+def test_frames_option(small_capture, tmp_path):
+    out = str(tmp_path / "f.usda")
+    assert main(["usd", small_capture[0], out, "--frames", "0:4x2", "--iterations", "0", "--quiet", "--device", "cpu"]) == 0
+    from pxr import Usd, UsdGeom
+    st = Usd.Stage.Open(out)
+    assert UsdGeom.Points(st.GetPrimAtPath("/Tracked/face")).GetPointsAttr().GetTimeSamples() == [0, 2, 4]
+
+
+def test_help_teaches():
+    rc, out, _ = run_cli("usd", "--help")
+    assert rc == 0 and "examples:" in out and "--frames" in out and "FRAMESPEC" in out
+
+
+@pytest.mark.parametrize("args, code", [
+    (["usd"], 2),
+    (["usd", "a.usdc"], 2),
+    (["usd", "x.usdc", "y.usdc", "--kernel", "bogus"], 2),
+    (["usd", "x.usdc", "y.usdc", "--frames", "9:1"], 2),
+    ([], 2),
+])
+def test_usage_errors_exit_2(args, code):
+    rc, _, err = run_cli(*args)
+    assert rc == code and "Traceback" not in err
+
+
+def _bad_inputs(tmp_path, small_capture, sample):
+    d = {}
+    d["missing"] = str(tmp_path / "nope.usdc")
+    p = str(tmp_path / "text.usda")
+    open(p, "w").write("not usd at all")
+    d["text"] = p
+    p = str(tmp_path / "trunc.usdc")
+    data = open(small_capture[0], "rb").read()
+    open(p, "wb").write(data[:4000])
+    d["truncated"] = p
+    p = str(tmp_path / "one.usdc")
+    sample.write_capture(p, sample.build_capture(points=800, frames=1))
+    d["one_frame"] = p
+    return d
+
+
+@pytest.mark.parametrize("which", ["missing", "text", "truncated", "one_frame"])
+def test_bad_input_exits_1_with_one_line_and_no_output(tmp_path, small_capture, sample, which):
+    inp = _bad_inputs(tmp_path, small_capture, sample)[which]
+    out = str(tmp_path / "out.usdc")
+    rc, _, err = run_cli("usd", inp, out, *FAST)
+    lines = [ln for ln in err.splitlines() if ln.startswith("warpface: error")]
+    assert rc == 1 and len(lines) == 1 and "Traceback" not in err, err
+    assert not os.path.exists(out)
+
+
+def test_refuses_to_overwrite_input_and_directory_output(small_capture, tmp_path):
+    src = str(tmp_path / "same.usdc")
+    shutil.copy(small_capture[0], src)
+    before = open(src, "rb").read()
+    rc, _, err = run_cli("usd", src, src, *FAST)
+    assert rc == 1 and "input" in err and open(src, "rb").read() == before
+    rc, _, err = run_cli("usd", src, str(tmp_path), *FAST)
+    assert rc == 1 and "directory" in err
+
+
+def test_missing_gpu_is_a_clean_error(small_capture, tmp_path):
+    import warp as wp
+    if wp.is_cuda_available():
+        pytest.skip("a GPU is present")
+    rc, _, err = run_cli("usd", small_capture[0], str(tmp_path / "o.usdc"), "--device", "cuda", "--quiet")
+    assert rc == 1 and "CUDA" in err and "Traceback" not in err
+
+
+def test_check_fails_on_a_capture(small_capture):
+    rc, _, err = run_cli("check", small_capture[0])
+    assert rc == 1 and "/Tracked" in err or "face" in err

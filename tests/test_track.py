@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+
+import warpface
+from warpface.insertion import select_candidates
+from warpface.nearest import PointIndex
+from warpface.settings import InsertionSettings, RBFSettings, TrackSettings
+
+
+def _true_error(res, cap_dict, ref):
+    # the sample generator keeps where each reference sample really went (outliers excluded)
+    truth = cap_dict["truth"]
+    n = truth.shape[1]
+    return np.linalg.norm(res.points[1:, :n] - truth[1:], axis=2).mean()
+
+
+def test_candidate_selection_finds_planted_error_peaks(device):
+    rng = np.random.default_rng(0)
+    g = np.linspace(-10, 10, 120)
+    X, Y = np.meshgrid(g, g)
+    pts = np.c_[X.ravel(), Y.ravel(), np.zeros(X.size)].astype(np.float32)
+    peaks = np.array([[-5.0, -5.0], [5.0, 4.0], [0.0, 6.0]])
+    T = 6
+    amp = np.linspace(0, 1, T)
+    bump = sum(np.exp(-((pts[:, 0] - px) ** 2 + (pts[:, 1] - py) ** 2) / 2.0) for px, py in peaks)
+    err = amp[:, None] * bump[None] + 0.02 * rng.random((T, len(pts)))
+    idx = PointIndex(pts, device=device)
+    s = InsertionSettings(candidates=3000, max_new=10)
+    picked, info = select_candidates(idx, err.astype(np.float32), np.ones(len(pts), bool), 0, s, 2.5, rng)
+    found = pts[picked][:, :2]
+    for p in peaks:
+        assert np.linalg.norm(found - p, axis=1).min() < 1.0, (p, found)
+    assert len(picked) <= 10
+
+
+@pytest.mark.parametrize("mode", ["error", "random"])
+def test_insertion_lowers_the_error_and_stops(device, sample, mode):
+    cap_dict = sample.build_capture(points=4000, frames=5, seed=5)
+    import tempfile, os
+    with tempfile.TemporaryDirectory() as d:
+        p = os.path.join(d, "c.usdc")
+        sample.write_capture(p, cap_dict)
+        cap = warpface.read_capture(p)
+    s0 = TrackSettings(device=device, insertion=InsertionSettings(iterations=0))
+    s3 = TrackSettings(device=device, insertion=InsertionSettings(iterations=4, candidates=1500, selection=mode,
+                                                                  tolerance=0.01))
+    r0 = warpface.track(cap, s0)
+    r3 = warpface.track(cap, s3)
+    table = [r for r in r3.iterations if not r.get("rejected")]
+    assert table[-1]["mean_mm"] < r0.iterations[0]["mean_mm"]
+    assert len(r3.iterations) <= 5
+    # stopping rule: the loop ended because of the iteration cap, a rejected step, or < 1 % improvement
+    last = r3.iterations[-1]
+    if len(r3.iterations) < 5 and not last.get("rejected"):
+        prev = r3.iterations[-2]
+        assert (prev["mean_mm"] - last["mean_mm"]) / prev["mean_mm"] < 0.01 or last.get("selected", 1) == 0
+    assert (np.array(r3.keypoint_origin) == "added").sum() > 0
+    if mode == "error":
+        assert _true_error(r3, cap_dict, 0) < _true_error(r0, cap_dict, 0) * 1.05
+
+
+def test_deterministic_for_a_seed(device, small_capture):
+    cap = warpface.read_capture(small_capture[0])
+    s = TrackSettings(device=device, insertion=InsertionSettings(iterations=1, candidates=500, seed=4))
+    a, b = warpface.track(cap, s), warpface.track(cap, s)
+    assert np.array_equal(a.points, b.points) and np.array_equal(a.keypoints, b.keypoints)
+
+
+def test_paper_variant_runs_and_differs(device, small_capture):
+    cap = warpface.read_capture(small_capture[0])
+    paper = TrackSettings(device=device, keypoint_smoothing_frames=0, head_motion=False,
+                          rbf=RBFSettings(kernel="paper", mode="paper", smoothing=0.0),
+                          insertion=InsertionSettings(iterations=0))
+    ours = TrackSettings(device=device, insertion=InsertionSettings(iterations=0))
+    rp, ro = warpface.track(cap, paper), warpface.track(cap, ours)
+    assert ro.iterations[0]["mean_mm"] < rp.iterations[0]["mean_mm"]

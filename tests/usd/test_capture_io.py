@@ -1,0 +1,137 @@
+import numpy as np
+import pytest
+from pxr import Sdf, Usd, UsdGeom, Vt
+
+from warpface.errors import WarpfaceError
+from warpface.usd import read_capture
+
+
+def test_reads_points_capture(small_capture):
+    path, cap = small_capture
+    c = read_capture(path)
+    assert c.frames == 6 and c.scan_prim == "/Capture/scan"
+    assert c.keypoints.shape == (6, 30, 3) and c.keypoints.dtype == np.float32
+    assert [len(s) for s in c.scans] == [len(s) for s in cap["scans"]]
+    assert c.meters_per_unit == pytest.approx(0.01) and c.topology is None
+    assert np.allclose(c.scans[2], cap["scans"][2])
+
+
+def test_frames_and_reference_selection(small_capture):
+    path, _ = small_capture
+    c = read_capture(path, frames="0:4x2", reference_frame=3)
+    assert list(c.times) == [0, 2, 3, 4]
+    assert c.times[c.reference] == 3
+
+
+def test_missing_keypoints_nan_and_confidence(tmp_path, sample):
+    path = str(tmp_path / "c.usda")
+    cap = sample.build_capture(points=2000, frames=4, seed=1)
+    cap["keypoints"][2, 5] = np.nan
+    sample.write_capture(path, cap)
+    st = Usd.Stage.Open(path)
+    conf = UsdGeom.PrimvarsAPI(st.GetPrimAtPath("/Capture/landmarks")).CreatePrimvar(
+        "confidence", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
+    for t in range(4):
+        c = np.ones(30, np.float32)
+        if t == 1:
+            c[7] = 0
+        conf.Set(Vt.FloatArray.FromNumpy(c), t)
+    st.GetRootLayer().Save()
+    c = read_capture(path)
+    assert np.isnan(c.keypoints[2, 5]).all() and np.isnan(c.keypoints[1, 7]).all()
+    assert np.isfinite(c.keypoints[0]).all()
+
+
+def test_mesh_with_time_sampled_topology_and_value_clips(tmp_path, sample):
+    # a mesh scan whose frames live in clip layers, composed through Usd.Stage
+    cap = sample.build_capture(points=2000, frames=3, seed=2)
+    uv, counts, idx = sample.grid_mesh(20)
+    clips = []
+    for t in range(3):
+        p = str(tmp_path / f"clip{t}.usdc")
+        st = Usd.Stage.CreateNew(p)
+        m = UsdGeom.Mesh.Define(st, "/Capture/scan")
+        pts = sample.surface(uv[:, 0], uv[:, 1], *cap["weights"][t]).astype(np.float32)
+        m.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(pts), t)
+        m.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(counts), t)
+        m.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(idx.astype(np.int32)), t)
+        st.SetStartTimeCode(t)
+        st.SetEndTimeCode(t)
+        st.GetRootLayer().Save()
+        clips.append(p)
+    main = str(tmp_path / "main.usda")
+    st = Usd.Stage.CreateNew(main)
+    UsdGeom.SetStageMetersPerUnit(st, 0.01)
+    m = UsdGeom.Mesh.Define(st, "/Capture/scan")
+    clip = Usd.ClipsAPI(m.GetPrim())
+    clip.SetClipAssetPaths(Sdf.AssetPathArray([f"./clip{t}.usdc" for t in range(3)]))
+    clip.SetClipPrimPath("/Capture/scan")
+    clip.SetClipActive(Vt.Vec2dArray([(t, t) for t in range(3)]))
+    clip.SetClipTimes(Vt.Vec2dArray([(t, t) for t in range(3)]))
+    lm = UsdGeom.Points.Define(st, "/Capture/landmarks")
+    for t in range(3):
+        lm.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(cap["keypoints"][t]), t)
+    st.GetRootLayer().Save()
+    c = read_capture(main)
+    assert c.frames == 3 and c.topology is not None
+    assert len(c.topology.counts) == len(counts)
+    assert c.scans[1].shape == (len(uv), 3)
+
+
+def test_missing_meters_per_unit_warns(tmp_path, sample):
+    path = str(tmp_path / "nounits.usda")
+    sample.write_capture(path, sample.build_capture(points=1500, frames=3), meters_per_unit=None)
+    c = read_capture(path)
+    assert c.meters_per_unit == 0.01
+    assert any("metersPerUnit" in w for w in c.warnings)
+
+
+@pytest.mark.parametrize("case", ["no_file", "not_usd", "truncated", "no_pointbased", "one_frame", "no_keypoints",
+                                  "count_changes"])
+def test_bad_input_gives_one_line_error(tmp_path, sample, small_capture, case):
+    p = str(tmp_path / "bad.usda")
+    if case == "no_file":
+        p = str(tmp_path / "missing.usdc")
+    elif case == "not_usd":
+        open(p, "w").write("hello, I am not USD\n")
+    elif case == "truncated":
+        p = str(tmp_path / "trunc.usdc")
+        data = open(small_capture[0], "rb").read()
+        open(p, "wb").write(data[: len(data) // 3])
+    elif case == "no_pointbased":
+        st = Usd.Stage.CreateNew(p)
+        UsdGeom.Xform.Define(st, "/Capture")
+        st.GetRootLayer().Save()
+    elif case == "one_frame":
+        sample.write_capture(p, sample.build_capture(points=1000, frames=1))
+    elif case == "no_keypoints":
+        sample.write_capture(p, sample.build_capture(points=1000, frames=3))
+        st = Usd.Stage.Open(p)
+        st.RemovePrim("/Capture/landmarks")
+        st.GetRootLayer().Save()
+    elif case == "count_changes":
+        sample.write_capture(p, sample.build_capture(points=1000, frames=3))
+        st = Usd.Stage.Open(p)
+        a = UsdGeom.Points(st.GetPrimAtPath("/Capture/landmarks")).GetPointsAttr()
+        a.Set(Vt.Vec3fArray.FromNumpy(np.zeros((12, 3), np.float32)), 2)
+        st.GetRootLayer().Save()
+    with pytest.raises(WarpfaceError) as e:
+        read_capture(p)
+    msg = str(e.value)
+    assert "\n" not in msg and p in msg or "/Capture" in msg
+
+
+def test_nan_points_and_empty_frames_are_skipped_with_warnings(tmp_path, sample):
+    cap = sample.build_capture(points=1500, frames=4)
+    cap["scans"][1][:10] = np.nan
+    cap["scans"][2] = np.zeros((0, 3), np.float32)
+    p = str(tmp_path / "holes.usdc")
+    sample.write_capture(p, cap)
+    c = read_capture(p)
+    assert c.frames == 3 and list(c.times) == [0, 1, 3]
+    assert np.isfinite(c.scans[1]).all()
+    assert any("NaN" in w for w in c.warnings) and any("empty" in w for w in c.warnings)
+    cap["scans"][0][0] = np.nan
+    sample.write_capture(str(tmp_path / "refnan.usdc"), cap)
+    with pytest.raises(WarpfaceError, match="reference frame"):
+        read_capture(str(tmp_path / "refnan.usdc"))

@@ -1,0 +1,97 @@
+import json
+
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom
+
+import warpface
+from warpface.settings import InsertionSettings, TrackSettings
+from warpface.usd import check_file, read_tracked
+from warpface.usd.validate import usd_validation_errors
+
+
+@pytest.fixture(scope="module")
+def tracked(small_capture, tmp_path_factory):
+    path, _ = small_capture
+    cap = warpface.read_capture(path)
+    res = warpface.track(cap, TrackSettings(device="cpu", insertion=InsertionSettings(iterations=1, candidates=500)))
+    out = str(tmp_path_factory.mktemp("out") / "tracked.usdc")
+    warpface.write_tracked(out, res, cap)
+    return out, res, cap
+
+
+def test_output_contract(tracked):
+    out, res, cap = tracked
+    st = Usd.Stage.Open(out)
+    assert st.GetDefaultPrim().GetPath() == "/Tracked"
+    assert UsdGeom.GetStageMetersPerUnit(st) == pytest.approx(cap.meters_per_unit)
+    assert st.GetStartTimeCode() == cap.times[0] and st.GetEndTimeCode() == cap.times[-1]
+    assert st.GetTimeCodesPerSecond() == cap.time_codes_per_second
+    face = UsdGeom.Points(st.GetPrimAtPath("/Tracked/face"))
+    times = face.GetPointsAttr().GetTimeSamples()
+    assert times == list(cap.times)
+    assert face.GetExtentAttr().GetTimeSamples() == times
+    n = len(cap.scans[cap.reference])
+    for t in times:
+        assert len(face.GetPointsAttr().Get(t)) == n
+    err = UsdGeom.PrimvarsAPI(face).GetPrimvar("trackingError")
+    assert err.GetInterpolation() == "vertex" and len(err.Get(times[1])) == n
+    col = face.GetDisplayColorPrimvar()
+    assert col.GetInterpolation() == "vertex" and len(col.Get(times[1])) == n
+    kp = st.GetPrimAtPath("/Tracked/keypoints")
+    origin = list(kp.GetAttribute("warpface:origin").Get())
+    assert set(origin) <= {"landmark", "added"} and "added" in origin
+    assert len(UsdGeom.Points(kp).GetIdsAttr().Get()) == len(origin)
+    cld = st.GetRootLayer().customLayerData["warpface"]
+    assert all(isinstance(v, str) for v in cld.values())
+    table = json.loads(cld["iterations"])
+    assert table[0]["iteration"] == 0 and {"mean_mm", "rmse_mm", "keypoints", "seconds"} <= set(table[0])
+    json.loads(cld["parameters"])
+
+
+def test_usd_validation_and_check_are_clean(tracked):
+    out, _, _ = tracked
+    assert usd_validation_errors(Usd.Stage.Open(out)) == []
+    assert check_file(out) == []
+
+
+def test_reference_frame_is_the_reference_scan(tracked):
+    out, res, cap = tracked
+    assert np.allclose(res.points[cap.reference], cap.scans[cap.reference], atol=1e-4)
+
+
+def test_read_tracked_round_trip(tracked):
+    out, res, _ = tracked
+    d = read_tracked(out)
+    assert np.allclose(d["points"], res.points)
+    assert list(d["keypoint_origin"]) == list(res.keypoint_origin)
+
+
+def test_mesh_output_keeps_static_topology_and_normals(tmp_path, sample):
+    path = str(tmp_path / "mesh.usdc")
+    sample.write_capture(path, sample.build_capture(points=2000, frames=3), mesh=True)
+    cap = warpface.read_capture(path)
+    res = warpface.track(cap, TrackSettings(device="cpu", insertion=InsertionSettings(iterations=0)))
+    out = str(tmp_path / "tracked.usda")
+    warpface.write_tracked(out, res, cap)
+    assert open(out).read(8) == "#usda 1."
+    st = Usd.Stage.Open(out)
+    m = UsdGeom.Mesh(st.GetPrimAtPath("/Tracked/face"))
+    assert m.GetSubdivisionSchemeAttr().Get() == "none"
+    assert m.GetFaceVertexIndicesAttr().GetNumTimeSamples() == 0
+    assert len(m.GetNormalsAttr().GetTimeSamples()) == 3
+    nrm = np.asarray(m.GetNormalsAttr().Get(1))
+    assert np.allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-4)
+    assert check_file(out) == []
+
+
+def test_check_reports_broken_files(tmp_path, tracked):
+    out, _, _ = tracked
+    bad = str(tmp_path / "broken.usda")
+    st = Usd.Stage.Open(out)
+    st.Export(bad)
+    st = Usd.Stage.Open(bad)
+    UsdGeom.Points(st.GetPrimAtPath("/Tracked/face")).GetExtentAttr().Clear()
+    st.GetRootLayer().Save()
+    problems = check_file(bad)
+    assert any("extent" in p for p in problems)
