@@ -22,13 +22,19 @@ def test_usd_end_to_end_with_report_and_plot(small_capture, tmp_path):
     shutil.copy(src, cap)
     before = open(cap, "rb").read()
     out, rep, png = str(tmp_path / "out.usdc"), str(tmp_path / "r.json"), str(tmp_path / "c.png")
-    rc, _, err = run_cli("usd", cap, out, *FAST, "--report", rep, "--plot", png)
+    try:
+        import matplotlib  # noqa: F401  (the optional 'plot' extra)
+        plot = ["--plot", png]
+    except ImportError:
+        plot = []
+    rc, _, err = run_cli("usd", cap, out, *FAST, "--report", rep, *plot)
     assert rc == 0, err
     assert "Traceback" not in err
     assert open(cap, "rb").read() == before
     r = json.load(open(rep))
     assert r["frames"] == 6 and r["keypoints"] >= 30 and r["iterations"][0]["iteration"] == 0
-    assert os.path.getsize(png) > 5000 and open(png, "rb").read(4) == b"\x89PNG"
+    if plot:
+        assert os.path.getsize(png) > 5000 and open(png, "rb").read(4) == b"\x89PNG"
     rc, _, err = run_cli("check", out)
     assert rc == 0, err
     rc, info, _ = run_cli("info", out)

@@ -7,7 +7,13 @@
 """
 from __future__ import annotations
 
+import os as _os
 from importlib.metadata import PackageNotFoundError, version as _version
+
+import warp as _wp
+
+# Warp's start-up banner and per-module load lines would drown the CLI's own messages
+_wp.config.quiet = not _os.environ.get("WARPFACE_VERBOSE")
 
 from .capture import Capture, Topology, TrackResult
 from .errors import WarpfaceError

@@ -22,10 +22,11 @@ __all__ = ["select_candidates", "refine_candidates", "RefineSettings"]
 class RefineSettings:
     """Patch registration of section 5.4. sigmas are fractions of R, coarse to fine; caps bound patch sizes."""
 
-    sigmas: tuple = (0.4, 0.2, 0.1, 0.06)
-    iterations: int = 6
-    source_cap: int = 160
-    target_cap: int = 640
+    sigmas: tuple = (0.3, 0.15, 0.08)
+    iterations: int = 4
+    accel: tuple = (1.0, 3.0)
+    source_cap: int = 96
+    target_cap: int = 384
     min_inliers: float = 0.6
     stiffness: float = 0.3
 
@@ -162,7 +163,7 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index: Poi
                           [b if o else np.full((1, 3), 1e3) for b, o in zip(targets, ok)], device=ref_index.device)
     spacing = scan_index.cell / 3.0 / radius
     sig = tuple(max(x, 0.75 * spacing) for x in rs.sigmas)
-    R, tr, inl = register_rigid(pp, sig, iterations=rs.iterations, stiffness=rs.stiffness)
+    R, tr, inl = register_rigid(pp, sig, iterations=rs.iterations, accel=rs.accel, stiffness=rs.stiffness)
     shift = tr * radius                                       # the patch centre maps to t (centre at the origin)
     good = ok & (inl >= rs.min_inliers) & (np.linalg.norm(tr, axis=1) <= 0.5)
     pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)

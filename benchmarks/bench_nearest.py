@@ -1,0 +1,53 @@
+"""Exact nearest-point queries: Warp hash grid (CPU, CUDA) against scipy's cKDTree.
+
+    python benchmarks/bench_nearest.py [--n 150000] [--frames 40]
+
+Queries: the deformed reference of every frame (N x T points, a few mm off the surface, some far outliers)
+against that frame's scan (N points), all frames in one grouped launch. cKDTree builds one tree per frame.
+"""
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import devices, face_like, table, timeit  # noqa: E402
+
+from warpface.nearest import PointIndex  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=150_000)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--cpu-frames", type=int, default=4)
+    a = ap.parse_args()
+    rng = np.random.default_rng(0)
+    rows = []
+    for dev in devices():
+        T = a.frames if dev != "cpu" else min(a.cpu_frames, a.frames)
+        scans = [face_like(a.n, rng) for _ in range(T)]
+        q = np.concatenate([face_like(a.n, rng) + rng.normal(scale=0.2, size=(a.n, 3)).astype(np.float32) for _ in range(T)])
+        q[:: 5000] += np.float32(30.0)
+        g = np.repeat(np.arange(T, dtype=np.int32), a.n)
+        t0 = time.perf_counter()
+        idx = PointIndex(scans, device=dev)
+        t_build = time.perf_counter() - t0
+        t_q = timeit(lambda: idx.nearest(q, g), dev, repeat=3)
+        d, _ = idx.nearest(q, g)
+        d = d.numpy()
+        t0 = time.perf_counter()
+        ref = np.concatenate([cKDTree(scans[t]).query(q[t * a.n:(t + 1) * a.n])[0] for t in range(T)])
+        t_kd = time.perf_counter() - t0
+        rows.append(dict(device=dev, frames=T, build_ms=f"{t_build * 1e3:.0f}", query_ms=f"{t_q * 1e3:.1f}",
+                         per_frame_ms=f"{t_q / T * 1e3:.2f}", ckdtree_ms=f"{t_kd * 1e3:.0f}",
+                         speedup_vs_ckdtree=f"{t_kd / t_q:.1f}x", max_abs_err=f"{np.abs(d - ref).max():.1e}"))
+    print(f"nearest point, N={a.n} queries and targets per frame (cKDTree: build + query, one core)")
+    table(rows, ["device", "frames", "build_ms", "query_ms", "per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err"])
+
+
+if __name__ == "__main__":
+    main()

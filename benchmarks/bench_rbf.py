@@ -1,0 +1,64 @@
+"""Dense RBF deformation: Warp (CPU, CUDA) against scipy's RBFInterpolator, N points x M centres x T frames.
+
+    python benchmarks/bench_rbf.py [--n 150000] [--frames 40] [--centres 68 200 500]
+
+Both directions: forward D(F^0 -> F^t) (shared centres, one launch for all frames) and inverse D(F^t -> F^0)
+(new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first.
+"""
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+from scipy.interpolate import RBFInterpolator
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import devices, face_like, table, timeit  # noqa: E402
+
+from warpface.rbf import deform, deform_framed, fit_rbf  # noqa: E402
+from warpface.settings import RBFSettings  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=150_000)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--centres", type=int, nargs="+", default=[68, 200, 500])
+    ap.add_argument("--cpu-frames", type=int, default=4, help="frames timed on the CPU backend (scaled to --frames)")
+    a = ap.parse_args()
+    rng = np.random.default_rng(0)
+    X = face_like(a.n, rng)
+    rows = []
+    s = RBFSettings(kernel="linear", affine=True, smoothing=0.0)
+    for M in a.centres:
+        K0 = X[rng.choice(a.n, M, replace=False)].astype(np.float64)
+        Kt = K0[None] + rng.normal(scale=0.2, size=(a.frames, M, 3))
+        model = fit_rbf(K0, Kt, np.ones((a.frames, M), bool), s, mm_per_unit=10.0)
+        t0 = time.perf_counter()
+        sp = RBFInterpolator(K0, Kt[0] - K0, kernel="linear", degree=1)
+        ref = X + sp(X)
+        t_scipy = (time.perf_counter() - t0) * a.frames
+        for dev in devices():
+            T = a.frames if dev != "cpu" else min(a.cpu_frames, a.frames)
+            sub = fit_rbf(K0, Kt[:T], np.ones((T, M), bool), s, mm_per_unit=10.0)
+            got = deform(X, sub, device=dev).numpy()[0]
+            rel = float(np.abs(got - ref).max() / np.abs(ref).max())
+            import warp as wp
+            Xd = wp.array(X, dtype=wp.vec3, device=dev)
+            out = wp.empty((T, a.n), dtype=wp.vec3, device=dev)
+            t_fwd = timeit(lambda: deform(Xd, sub, device=dev, out=out), dev, repeat=3 if dev == "cpu" else 10) * a.frames / T
+            inv = fit_rbf(Kt[:T], np.broadcast_to(K0, (T, M, 3)), np.ones((T, M), bool), s, mm_per_unit=10.0)
+            pf = wp.array(np.repeat(np.arange(T, dtype=np.int32), a.n), dtype=wp.int32, device=dev)
+            Pd = wp.array(np.tile(X, (T, 1)), dtype=wp.vec3, device=dev)
+            t_inv = timeit(lambda: deform_framed(Pd, pf, inv, device=dev), dev, repeat=3 if dev == "cpu" else 10) * a.frames / T
+            pairs = a.n * M * a.frames
+            rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", inv_ms=f"{t_inv * 1e3:.2f}",
+                             Gpairs_s=f"{pairs / t_fwd / 1e9:.1f}", scipy_ms=f"{t_scipy * 1e3:.0f}",
+                             speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x", max_rel_err=f"{rel:.1e}"))
+    print(f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T)")
+    table(rows, ["M", "device", "fwd_ms", "inv_ms", "Gpairs_s", "scipy_ms", "speedup_vs_scipy", "max_rel_err"])
+
+
+if __name__ == "__main__":
+    main()
