@@ -44,4 +44,4 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
     if result.topology is not None:
         normals = vertex_normals(result.points, result.topology.triangles(), device=result.device)
     _write(path, result, capture, command=command, version=__version__, heatmap_max=heatmap_max_mm / capture.mm_per_unit,
-           normals=normals)
+           normals=normals, extra={"device": result.device, "referenceTime": repr(float(capture.times[capture.reference]))})

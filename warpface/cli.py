@@ -165,7 +165,8 @@ def _cmd_usd(args, argv) -> int:
         normals = vertex_normals(result.points, result.topology.triangles(), device=result.device) if result.topology else None
         write_tracked(args.output, result, cap, command=command, version=__version__,
                       heatmap_max=args.heatmap_max_mm / cap.mm_per_unit, normals=normals,
-                      extra={"device": result.device, "input": os.path.abspath(args.input)})
+                      extra={"device": result.device, "input": os.path.abspath(args.input),
+                             "referenceTime": repr(float(cap.times[cap.reference]))})
         bar.update()
     t_write = time.perf_counter() - t1
     last = result.iterations[-1] if not result.iterations[-1].get("rejected") else result.iterations[-2]

@@ -22,11 +22,11 @@ __all__ = ["select_candidates", "refine_candidates", "RefineSettings"]
 class RefineSettings:
     """Patch registration of section 5.4. sigmas are fractions of R, coarse to fine; caps bound patch sizes."""
 
-    sigmas: tuple = (0.3, 0.15, 0.08)
+    sigmas: tuple = (0.15, 0.08, 0.04)
     iterations: int = 4
     accel: tuple = (1.0, 3.0)
-    source_cap: int = 96
-    target_cap: int = 384
+    source_cap: int | None = None      # None: 96 on the CPU, 256 on CUDA
+    target_cap: int | None = None      # None: 384 on the CPU, 1024 on CUDA
     min_inliers: float = 0.6
     stiffness: float = 0.3
 
@@ -131,6 +131,9 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index: Poi
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
     overlap: occlusion, holes, parted lips)."""
     rs = rs or RefineSettings()
+    gpu = str(ref_index.device).startswith("cuda")
+    src_cap = rs.source_cap or (256 if gpu else 96)
+    tgt_cap = rs.target_cap or (1024 if gpu else 384)
     T = deformed.shape[0]
     K = len(picked)
     frames = np.array([t for t in range(T) if t != ref_frame])
@@ -147,9 +150,9 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index: Poi
         pos[frames] = scan_index.points_np[idx.numpy()].reshape(len(frames), K, 3)
         return pos, valid
     # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
-    src_idx, src_start, src_take = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, rs.source_cap)
+    src_idx, src_start, src_take = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
     # target: the scan of that frame within 2R of the current estimate
-    tgt_idx, tgt_start, tgt_take = _gather(scan_index, flat_c, flat_g, 2.0 * radius, rs.target_cap)
+    tgt_idx, tgt_start, tgt_take = _gather(scan_index, flat_c, flat_g, 2.0 * radius, tgt_cap)
     sources, targets = [], []
     for f in range(len(frames)):
         t = frames[f]
@@ -161,8 +164,9 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index: Poi
     ok = np.array([len(a) >= 8 and len(b) >= 8 for a, b in zip(sources, targets)])
     pp = make_patch_pairs([a if o else np.zeros((1, 3)) for a, o in zip(sources, ok)],
                           [b if o else np.full((1, 3), 1e3) for b, o in zip(targets, ok)], device=ref_index.device)
-    spacing = scan_index.cell / 3.0 / radius
-    sig = tuple(max(x, 0.75 * spacing) for x in rs.sigmas)
+    # sigma never drops below the spacing of the subsampled patches (in units of R), where the mixture breaks up
+    spacing = max(scan_index.cell / 3.0 / radius, np.sqrt(np.pi * 4.0 / tgt_cap), np.sqrt(np.pi / src_cap))
+    sig = tuple(max(x, 0.5 * spacing) for x in rs.sigmas)
     R, tr, inl = register_rigid(pp, sig, iterations=rs.iterations, accel=rs.accel, stiffness=rs.stiffness)
     shift = tr * radius                                       # the patch centre maps to t (centre at the origin)
     good = ok & (inl >= rs.min_inliers) & (np.linalg.norm(tr, axis=1) <= 0.5)

@@ -110,8 +110,9 @@ class PointIndex:
         return dist, index
 
     def normals(self, radius: float | None = None) -> wp.array:
-        """Unit normals (P,) of the targets by neighbourhood PCA within radius (default 2 cells)."""
-        r = float(radius) if radius else 2.0 * self.cell
+        """Unit normals (P,) of the targets by neighbourhood PCA within radius (default 2.5 point spacings,
+        about 20 neighbours: enough for a stable plane, few enough for 100k x 40 points)."""
+        r = float(radius) if radius else 2.5 * self.cell / 3.0
         groups = np.repeat(np.arange(len(self.offsets) - 1, dtype=np.int32), np.diff(self.offsets)) if self.grouped \
             else np.full(len(self.points_np), -1, np.int32)
         out = wp.empty(self.points.shape[0], dtype=wp.vec3, device=self.device)

@@ -128,7 +128,9 @@ def read_tracked(path: str) -> dict:
     if face.IsA(UsdGeom.Mesh):
         m = UsdGeom.Mesh(face)
         topo = (np.asarray(m.GetFaceVertexCountsAttr().Get(), np.int32), np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int32))
-    return dict(times=times, points=points, topology=topo, keypoints=keypoints,
+    cld = stage.GetRootLayer().customLayerData.get("warpface", {})
+    ref_time = float(cld.get("referenceTime", times[0]))
+    return dict(times=times, points=points, topology=topo, keypoints=keypoints, reference_time=ref_time,
                 keypoint_ids=np.asarray(UsdGeom.Points(kp).GetIdsAttr().Get(), np.int64),
                 keypoint_origin=list(kp.GetAttribute("warpface:origin").Get()),
                 meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)), up_axis=str(UsdGeom.GetStageUpAxis(stage)),
