@@ -19,6 +19,7 @@ from .capture import Capture, Topology, TrackResult
 from .errors import WarpfaceError
 from .settings import InsertionSettings, RBFSettings, TrackSettings
 from .track import track
+from .retarget import TransferSettings
 
 try:
     __version__ = _version("warpface")
@@ -26,7 +27,7 @@ except PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+src"
 
 __all__ = ["Capture", "Topology", "TrackResult", "WarpfaceError", "RBFSettings", "InsertionSettings", "TrackSettings",
-           "track", "read_capture", "write_tracked", "__version__"]
+           "track", "read_capture", "write_tracked", "transfer", "TransferSettings", "__version__"]
 
 
 def read_capture(path: str, **kwargs) -> Capture:
@@ -45,3 +46,29 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
         normals = vertex_normals(result.points, result.topology.triangles(), device=result.device)
     _write(path, result, capture, command=command, version=__version__, heatmap_max=heatmap_max_mm / capture.mm_per_unit,
            normals=normals, extra={"device": result.device, "referenceTime": repr(float(capture.times[capture.reference]))})
+
+
+def transfer(source: str, target: str, out: str | None = None, settings: TransferSettings | None = None, *,
+             command: str = "warpface.transfer"):
+    """Transfer the tracked motion in ``source`` (a ``warpface usd`` result) onto the face in ``target``.
+
+    Returns (times (T,), points (T, V, 3) float32); writes /Transferred/face to ``out`` when given."""
+    import numpy as np
+    from .track import vertex_normals
+    from .retarget import transfer_motion
+    from .usd import read_target, read_tracked, write_transferred
+    from .capture import Topology
+    s = settings or TransferSettings()
+    src = read_tracked(source)
+    tgt = read_target(target)
+    pts = transfer_motion(src, tgt["points"], tgt["landmarks"], tgt["ids"], s, what=target)
+    if out is not None:
+        normals = None
+        if tgt["topology"] is not None:
+            from .device import resolve_device
+            tris = Topology(*tgt["topology"]).triangles()
+            normals = vertex_normals(pts, tris, device=resolve_device(s.device))
+        import dataclasses, json
+        write_transferred(out, pts, src["times"], tgt, src, inputs=(source, target), command=command,
+                          version=__version__, parameters=json.dumps(dataclasses.asdict(s)), normals=normals)
+    return src["times"], np.asarray(pts)

@@ -87,6 +87,22 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("file", metavar="FILE")
     c.add_argument("--capture", action="store_true", help="only UsdValidation (for captures, not tracked results)")
 
+    x = sub.add_parser("transfer", help="transfer a tracked motion onto another face",
+                       description="Transfer the motion of a tracked result (from `warpface usd`) onto a target face. "
+                                   "TARGET's default prim holds a static 'face' (Mesh or Points) and 'landmarks' (Points "
+                                   "whose ids match the source's landmark key points).",
+                       epilog="example:\n  warpface transfer tracked.usdc double.usda transferred.usdc --method displacement",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    x.add_argument("source", metavar="SOURCE", help="a tracked result of `warpface usd`")
+    x.add_argument("target", metavar="TARGET", help="the face to animate")
+    x.add_argument("output", metavar="OUT", help="result with /Transferred/face")
+    x.add_argument("--method", choices=("displacement", "paper"), default="displacement",
+                   help="displacement (default, measured best) or paper (section 6)")
+    x.add_argument("--alpha", type=float, default=1.0, help="strength of the transferred motion (paper eq. 8; default 1)")
+    x.add_argument("--head-motion", action="store_true", help="separate the source's rigid head motion and apply it to the target")
+    x.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
+    x.add_argument("--quiet", "-q", action="store_true")
+
     n = sub.add_parser("info", help="summarise what a USD file holds")
     n.add_argument("file", metavar="FILE")
     return p
@@ -104,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        return {"usd": _cmd_usd, "check": _cmd_check, "info": _cmd_info}[args.command](args, argv)
+        return {"usd": _cmd_usd, "check": _cmd_check, "info": _cmd_info, "transfer": _cmd_transfer}[args.command](args, argv)
     except WarpfaceError as e:
         print(f"warpface: error: {e}", file=sys.stderr)
         return 1
@@ -205,6 +221,23 @@ def _cmd_check(args, argv) -> int:
         print(f"warpface: check failed: {len(problems)} problem(s) in {args.file}", file=sys.stderr)
         return 1
     print(f"{args.file}: ok", file=sys.stderr)
+    return 0
+
+
+def _cmd_transfer(args, argv) -> int:
+    from . import transfer
+    from .retarget import TransferSettings
+    try:
+        s = TransferSettings(method=args.method, alpha=args.alpha, head_motion=args.head_motion,
+                             remove_head_motion=args.head_motion, device=args.device)
+    except ValueError as e:
+        print(f"warpface: usage error: {e}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    times, pts = transfer(args.source, args.target, args.output, s, command="warpface " + " ".join(shlex.quote(a) for a in argv))
+    if not args.quiet:
+        print(f"warpface: {len(times)} frames, {pts.shape[1]} target points, method {args.method}, "
+              f"{time.perf_counter() - t0:.1f} s -> {args.output}", file=sys.stderr)
     return 0
 
 

@@ -1,0 +1,73 @@
+"""Motion transfer measured against ground truth on the ICT face model (../shared/data/ict-face).
+
+    python benchmarks/bench_transfer.py [--pairs 3] [--frames 12]
+
+Source: identity A with an expression sequence, perfectly tracked (its own vertices); target: identity B,
+neutral; truth: identity B with the same expression weights. Relative error = sum |pred - true| / sum |true - rest|
+over B's face area and all frames. Methods: warpface 'displacement', the paper's section 6, and a simple
+reference that copies the nearest source displacement through a landmark thin-plate map.
+"""
+import argparse
+import os
+import sys
+
+import numpy as np
+from scipy.interpolate import RBFInterpolator
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import table  # noqa: E402
+
+from warpface.retarget import TransferSettings, transfer_motion  # noqa: E402
+
+NPZ = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "ict-face", "ict_face_light.npz")
+SEQUENCES = [
+    {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0, "cheekSquint_L": 0.5, "cheekSquint_R": 0.5},
+    {"jawOpen": 0.7, "browInnerUp_L": 0.8, "browInnerUp_R": 0.8},
+    {"mouthFunnel": 0.8, "eyeBlink_L": 1.0, "mouthLeft": 0.5},
+]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--pairs", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--npz", default=NPZ)
+    a = ap.parse_args()
+    d = np.load(a.npz)
+    names = [str(s) for s in d["expression_names"]]
+    fe = int(d["face_vertex_end"])
+    lm = d["landmarks68"]
+    rows = []
+    for p in range(a.pairs):
+        rng = np.random.default_rng(100 + p)
+        wa, wb = rng.normal(size=100), rng.normal(size=100)
+        A = d["neutral"] + np.tensordot(wa, d["identity_deltas"], axes=1)
+        B = d["neutral"] + np.tensordot(wb, d["identity_deltas"], axes=1)
+        seq = {k: v for k, v in SEQUENCES[p % len(SEQUENCES)].items() if k in names}
+        amp = np.sin(np.linspace(0, np.pi, a.frames)) ** 2
+        E = [sum(w * amp[f] * d["expression_deltas"][names.index(k)] for k, w in seq.items()) for f in range(a.frames)]
+        S = np.stack([A + e for e in E])[:, :fe]
+        truth = np.stack([B + e for e in E])[:, :fe]
+        src = dict(points=S.astype(np.float32), keypoints=np.stack([A[lm] + e[lm] for e in E]).astype(np.float32),
+                   keypoint_ids=np.arange(68), keypoint_origin=["landmark"] * 68, times=np.arange(a.frames, dtype=float),
+                   reference_time=0.0)
+        T0 = B[:fe]
+        denom = np.linalg.norm(truth - T0[None], axis=2).sum()
+        res = {}
+        for method in ("displacement", "paper"):
+            pred = transfer_motion(src, T0, B[lm], np.arange(68), TransferSettings(method=method, device="cpu"))
+            res[method] = np.linalg.norm(pred - truth, axis=2).sum() / denom
+        # reference: target -> source by a landmark thin-plate map, copy the nearest source displacement
+        m = RBFInterpolator(B[lm], A[lm], kernel="thin_plate_spline", degree=1)
+        nn = cKDTree(S[0]).query(m(T0))[1]
+        pred = T0[None] + (S - S[0][None])[:, nn]
+        res["nearest-copy reference"] = np.linalg.norm(pred - truth, axis=2).sum() / denom
+        for k, v in res.items():
+            rows.append(dict(pair=p, expressions="+".join(seq), method=k, relative_error=f"{v:.4f}"))
+    print(f"motion transfer on ICT identities, {a.frames} frames per pair (lower is better; goal <= 0.05)")
+    table(rows, ["pair", "expressions", "method", "relative_error"])
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom, Vt
+
+import warpface
+from warpface.retarget import TransferSettings, transfer_motion
+from warpface.usd.validate import usd_validation_errors
+
+
+def _pair(sample, frames=4):
+    """Source: the procedural face with its expression; target: a wider, longer face; truth: the target with the
+    same expression displacements."""
+    uv, counts, idx = sample.grid_mesh(30)
+    w = np.stack([np.linspace(0, 1, frames), np.linspace(0, 0.6, frames), np.zeros(frames)], 1)
+    S = np.stack([sample.surface(uv[:, 0], uv[:, 1], *w[f]) for f in range(frames)]).astype(np.float32)
+    lm_uv = sample.KEYPOINT_UV
+    K = np.stack([sample.surface(lm_uv[:, 0], lm_uv[:, 1], *w[f]) for f in range(frames)]).astype(np.float32)
+    scale = np.array([1.15, 1.05, 1.0])
+    T0 = (S[0] * scale).astype(np.float32)
+    truth = T0[None] + (S - S[0][None])
+    src = dict(points=S, keypoints=K, keypoint_ids=np.arange(len(lm_uv)), keypoint_origin=["landmark"] * len(lm_uv),
+               times=np.arange(frames, dtype=float), reference_time=0.0, meters_per_unit=0.01, up_axis="Y",
+               time_codes_per_second=24.0, frames_per_second=24.0)
+    return src, T0, (K[0] * scale).astype(np.float32), truth, (counts, idx)
+
+
+@pytest.mark.parametrize("method", ["displacement", "paper"])
+def test_each_method_moves_the_target_like_the_source(device, sample, method):
+    src, T0, lm, truth, _ = _pair(sample)
+    pred = transfer_motion(src, T0, lm, np.arange(len(lm)), TransferSettings(method=method, device=device))
+    assert pred.shape == truth.shape
+    rel = np.linalg.norm(pred - truth, axis=2).sum() / np.linalg.norm(truth - T0[None], axis=2).sum()
+    assert rel < (0.2 if method == "displacement" else 1.5), rel
+    assert np.linalg.norm(pred[0] - T0, axis=1).max() < 0.05     # frame 0 is the rest pose
+
+
+def _write_target(path, T0, lm, ids, topo=None):
+    st = Usd.Stage.CreateNew(path)
+    UsdGeom.SetStageMetersPerUnit(st, 0.01)
+    root = UsdGeom.Xform.Define(st, "/Double")
+    st.SetDefaultPrim(root.GetPrim())
+    face = UsdGeom.Mesh.Define(st, "/Double/face")
+    face.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(T0))
+    face.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(topo[0]))
+    face.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(topo[1].astype(np.int32)))
+    p = UsdGeom.Points.Define(st, "/Double/landmarks")
+    if lm is not None:
+        p.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(lm))
+        p.CreateIdsAttr(Vt.Int64Array.FromNumpy(ids.astype(np.int64)))
+    st.GetRootLayer().Save()
+
+
+def test_cli_transfer_end_to_end_and_bad_inputs(sample, small_capture, tmp_path):
+    from test_cli import run_cli
+    tracked = str(tmp_path / "tracked.usdc")
+    rc, _, err = run_cli("usd", small_capture[0], tracked, "--iterations", "0", "--quiet", "--device", "cpu")
+    assert rc == 0, err
+    src = warpface.usd.read_tracked(tracked)
+    cap = warpface.read_capture(small_capture[0])
+    _, T0, _, _, topo = _pair(sample)
+    lm = cap.keypoints[0] * np.float32(1.1)
+    target = str(tmp_path / "double.usda")
+    _write_target(target, T0, lm, np.arange(30), topo)
+    out = str(tmp_path / "out.usdc")
+    rc, _, err = run_cli("transfer", tracked, target, out, "--device", "cpu", "--quiet")
+    assert rc == 0, err
+    st = Usd.Stage.Open(out)
+    face = UsdGeom.Mesh(st.GetPrimAtPath("/Transferred/face"))
+    assert face.GetPointsAttr().GetTimeSamples() == list(src["times"])
+    assert face.GetExtentAttr().GetTimeSamples() == list(src["times"])
+    assert face.GetSubdivisionSchemeAttr().Get() == "none"
+    assert usd_validation_errors(st) == []
+    # a raw capture is not a tracked result
+    rc, _, err = run_cli("transfer", small_capture[0], target, str(tmp_path / "x.usdc"), "--quiet")
+    assert rc == 1 and "warpface usd" in err and "Traceback" not in err
+    # landmark ids that do not match
+    bad = str(tmp_path / "badids.usda")
+    _write_target(bad, T0, lm, np.arange(1000, 1030), topo)
+    rc, _, err = run_cli("transfer", tracked, bad, str(tmp_path / "y.usdc"), "--quiet")
+    assert rc == 1 and "ids" in err
+    # no landmarks at all
+    nolm = str(tmp_path / "nolm.usda")
+    _write_target(nolm, T0, None, None, topo)
+    rc, _, err = run_cli("transfer", tracked, nolm, str(tmp_path / "z.usdc"), "--quiet")
+    assert rc == 1 and "landmarks" in err

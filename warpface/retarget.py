@@ -1,0 +1,169 @@
+"""Motion transfer (paper section 6): a tracked performance onto another face.
+
+Shapes: T frames; the source has N tracked points S (T, N, 3) and landmark key points; the target has V points
+T0 (V, 3) and L landmarks. Lengths in stage units.
+
+Methods:
+  'displacement' (default): a dense map from the source's reference face to the target through the landmark
+      correspondences (RBF, then snapped to the nearest source point), and each frame's source displacements,
+      taken in the source head's frame, carried across with the map's local Jacobian (the faces' proportions).
+  'paper': sections 6.1-6.4 as written: deform every source frame into the target's space with the landmark
+      RBF (eq. 6), sample key points on the target, pair them with the nearest deformed source points, and
+      move the target's key points along eq. 7's directions with eq. 8's weights (eq. 9).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import WarpfaceError
+from .nearest import PointIndex
+from .rbf import deform, deform_framed, evaluate_numpy, fit_rbf
+from .rigid import kabsch
+from .settings import RBFSettings
+
+__all__ = ["TransferSettings", "transfer_motion"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class TransferSettings:
+    """method: 'displacement' or 'paper'. alpha: strength of the transferred motion (paper eq. 8, where
+    1 reproduces the source's key-point motion magnitude). head_motion: also apply the source's rigid head motion.
+    keypoints: target key points sampled by the 'paper' method. neighbours: source points averaged per target point.
+    scale: carry displacements through the local Jacobian of the landmark map (the faces' proportions); off by
+    default because expression displacements measured on ICT identities do not scale with face size.
+    remove_head_motion: take displacements in the source head's frame (trimmed Kabsch of the tracked points); off
+    by default: on expressive sequences without head motion the estimate itself adds error (RESULTS.md)."""
+
+    method: str = "displacement"
+    alpha: float = 1.0
+    head_motion: bool = False
+    keypoints: int = 500
+    neighbours: int = 1
+    scale: bool = False
+    remove_head_motion: bool = False
+    seed: int = 0
+    device: str | None = None
+
+    def __post_init__(self):
+        if self.method not in ("displacement", "paper"):
+            raise ValueError(f"transfer method must be 'displacement' or 'paper', got {self.method!r}")
+
+
+def _landmark_pairs(src_kp, src_ids, src_origin, tgt_lm, tgt_ids, what):
+    lm = np.array([o == "landmark" for o in src_origin])
+    sid = {int(i): k for k, i in enumerate(src_ids) if lm[k]}
+    pairs = [(sid[int(i)], j) for j, i in enumerate(tgt_ids) if int(i) in sid]
+    if len(pairs) < 4:
+        raise WarpfaceError(f"{what}: {len(pairs)} target landmark ids match the source's landmark key points, "
+                            f"expected at least 4")
+    a, b = np.array(pairs).T
+    return a, b
+
+
+def _head_motion(S: np.ndarray, ref: int):
+    """Rigid motion of each frame of tracked points S (T, N, 3) relative to frame ref, robustly reweighted."""
+    T = S.shape[0]
+    R = np.tile(np.eye(3), (T, 1, 1))
+    t = np.zeros((T, 3))
+    x0 = S[ref].astype(np.float64)
+    for f in range(T):
+        w = np.ones(len(x0))
+        for _ in range(5):   # expression moves much of the face: fit the most rigid 30 % (trimmed Kabsch)
+            R[f], t[f] = kabsch(x0, S[f].astype(np.float64), w)
+            r = np.linalg.norm(x0 @ R[f].T + t[f] - S[f], axis=1)
+            w = (r <= np.quantile(r, 0.3)).astype(np.float64)
+    return R, t
+
+
+def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: np.ndarray, target_ids: np.ndarray,
+                    settings: TransferSettings | None = None, *, what: str = "target") -> np.ndarray:
+    """Transferred target points (T, V, 3) float32 for every source frame.
+
+    source: ``warpface.usd.read_tracked`` output (points (T, N, 3), keypoints (T, M, 3), keypoint_ids, keypoint_origin,
+    times, reference_time). target_points (V, 3); target_landmarks (L, 3) with target_ids (L,)."""
+    from .device import resolve_device
+    s = settings or TransferSettings()
+    dev = resolve_device(s.device)
+    S = np.asarray(source["points"], np.float64)
+    T = S.shape[0]
+    ref = int(np.argmin(np.abs(source["times"] - source.get("reference_time", source["times"][0]))))
+    a, b = _landmark_pairs(source["keypoints"][ref], source["keypoint_ids"], source["keypoint_origin"],
+                           target_landmarks, target_ids, what)
+    Ks = np.asarray(source["keypoints"], np.float64)[:, a]        # (T, L', 3)
+    Kt = np.asarray(target_landmarks, np.float64)[b]
+    T0 = np.asarray(target_points, np.float64)
+    rbf = RBFSettings(kernel="linear", affine=True, smoothing=0.01)
+    if s.method == "paper":
+        return _paper(S, Ks, Kt, T0, rbf, s, dev, ref)
+    # dense correspondence: each target point -> the source reference, through a landmark thin-plate map
+    # refined by snapping to the nearest source points (inverse-distance weights over k of them)
+    m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
+                smoothing=0.0), mm_per_unit=10.0)
+    T_in_S = deform(T0, m, device=dev).numpy()[0]
+    idx = PointIndex(S[ref].astype(np.float32), device=dev)
+    _, i0 = idx.nearest(T_in_S)
+    nn = i0.numpy()[:, None]
+    J = None
+    if s.scale:
+        # local Jacobian of the target->source map, inverted: source displacements scaled to the target's proportions
+        h = 0.05 * _spacing(T0) + 1e-4
+        Jt = np.empty((len(T0), 3, 3))
+        for c in range(3):
+            e = np.zeros(3)
+            e[c] = h
+            Jt[:, :, c] = (evaluate_numpy(m, T0 + e, 0) - evaluate_numpy(m, T0 - e, 0)) / (2 * h)
+        J = np.linalg.inv(Jt)
+    R, t = _head_motion(S, ref) if s.remove_head_motion else (np.tile(np.eye(3), (T, 1, 1)), np.zeros((T, 3)))
+    out = np.empty((T, len(T0), 3), np.float32)
+    for f in range(T):
+        local = (S[f] - t[f]) @ R[f]               # R^T (S - t): expression only, in the head's frame
+        disp = (local - S[ref])[nn].mean(1)
+        if J is not None:
+            disp = np.einsum("nij,nj->ni", J, disp)
+        y = T0 + s.alpha * disp
+        if s.head_motion:
+            # the target turns about its own centre as the source head turned, and travels as the source's centre did
+            cT, cS = T0.mean(0), S[ref].mean(0)
+            y = (y - cT) @ R[f].T + cT + (R[f] @ cS + t[f] - cS)
+        out[f] = y
+    return out
+
+
+def _spacing(p):
+    ext = np.sort(np.ptp(p, axis=0))[::-1]
+    return float(np.sqrt(max(ext[0] * ext[1], 1e-12) / len(p)))
+
+
+def _offsets(k, h):
+    base = [np.zeros(3), np.array([h, 0, 0]), np.array([0, h, 0]), np.array([-h, 0, 0]), np.array([0, -h, 0]),
+            np.array([0, 0, h]), np.array([0, 0, -h])]
+    return base[:k]
+
+
+def _paper(S, Ks, Kt, T0, rbf, s, dev, ref=0):
+    """Sections 6.1-6.4."""
+    T = S.shape[0]
+    rng = np.random.default_rng(s.seed)
+    sel = np.sort(rng.choice(len(T0), size=min(s.keypoints, len(T0)), replace=False))
+    Kt_i = T0[sel]                                                  # 6.2 (1)
+    # eq. 6: D^t(F^t -> T^0), a per-frame map with the source landmarks of that frame as centres
+    m = fit_rbf(Ks, np.broadcast_to(Kt, Ks.shape).copy(), np.ones(Ks.shape[:2], bool), rbf, mm_per_unit=10.0)
+    frame = np.repeat(np.arange(T, dtype=np.int32), S.shape[1])
+    FT = deform_framed(S.reshape(-1, 3), frame, m, device=dev).numpy().reshape(S.shape)
+    idx = PointIndex([FT[f] for f in range(T)], device=dev)
+    q = np.tile(Kt_i, (T, 1))
+    _, nn = idx.nearest(q, np.repeat(np.arange(T, dtype=np.int32), len(sel)))
+    Kf = idx.points_np[nn.numpy()].reshape(T, len(sel), 3).astype(np.float64)   # 6.2 (2)
+    # eq. 8 uses |Kf^0 - Kf^t| (how far the source moved, seen in the target's space); alpha scales it
+    W = s.alpha * np.linalg.norm(Kf[ref][None] - Kf, axis=2)          # (T, K)
+    V = Kf - Kt_i[None]
+    nrm = np.linalg.norm(V, axis=2, keepdims=True)
+    V = np.where(nrm > 1e-12, V / np.maximum(nrm, 1e-12), 0.0)        # eq. 7
+    # eq. 7's direction points from the target towards the deformed source; its change over time is the motion
+    disp = W[..., None] * np.sign(np.einsum("tkd,tkd->tk", V, Kf - Kf[ref][None]))[..., None] * V
+    dst = Kt_i[None] + disp                                         # eq. 9 key-point targets
+    m2 = fit_rbf(Kt_i, dst, np.ones(dst.shape[:2], bool), RBFSettings(kernel="linear", affine=True, smoothing=0.01),
+                 mm_per_unit=10.0)
+    return deform(T0, m2, device=dev).numpy().astype(np.float32)

@@ -1,0 +1,78 @@
+"""Transfer I/O: reading a target face and writing /Transferred/face (issue: motion transfer)."""
+from __future__ import annotations
+
+import numpy as np
+from pxr import Sdf, Usd, UsdGeom, Vt
+
+from ..errors import WarpfaceError
+from .stage import AtomicStage, check_output_path, int_array, open_stage, vec3f_array
+from .tracked import provenance, write_stage_metadata
+
+
+def read_target(path: str) -> dict:
+    """The default prim's ``face`` (static Mesh or Points) and ``landmarks`` (Points with ids)."""
+    stage = open_stage(path)
+    root = stage.GetDefaultPrim()
+    if not root:
+        raise WarpfaceError(f"{path}: no defaultPrim; expected one holding 'face' and 'landmarks'")
+    face = stage.GetPrimAtPath(root.GetPath().AppendChild("face"))
+    if not face or not face.IsA(UsdGeom.PointBased):
+        raise WarpfaceError(f"{path}: no PointBased prim at {root.GetPath()}/face")
+    lm = stage.GetPrimAtPath(root.GetPath().AppendChild("landmarks"))
+    if not lm or not lm.IsA(UsdGeom.Points):
+        raise WarpfaceError(f"{path}: no landmarks (UsdGeomPoints) at {root.GetPath()}/landmarks")
+    pts = UsdGeom.PointBased(face).GetPointsAttr().Get(Usd.TimeCode.EarliestTime())
+    if pts is None or len(pts) == 0:
+        raise WarpfaceError(f"{path}: {face.GetPath()} has no points")
+    lp = UsdGeom.Points(lm).GetPointsAttr().Get(Usd.TimeCode.EarliestTime())
+    ids = UsdGeom.Points(lm).GetIdsAttr().Get()
+    if lp is None or len(lp) == 0:
+        raise WarpfaceError(f"{path}: {lm.GetPath()} has no points")
+    if ids is None or len(ids) != len(lp):
+        raise WarpfaceError(f"{path}: {lm.GetPath()}.ids must name each of its {len(lp)} landmarks")
+    out = dict(points=np.asarray(pts, np.float32), landmarks=np.asarray(lp, np.float32), ids=np.asarray(ids, np.int64),
+               topology=None, st=None, normals=None, meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)))
+    if face.IsA(UsdGeom.Mesh):
+        m = UsdGeom.Mesh(face)
+        out["topology"] = (np.asarray(m.GetFaceVertexCountsAttr().Get(), np.int32),
+                           np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int32))
+        st = UsdGeom.PrimvarsAPI(face).GetPrimvar("st")
+        if st and st.HasAuthoredValue():
+            out["st"] = (np.asarray(st.Get(), np.float32), st.GetInterpolation(),
+                         np.asarray(st.GetIndices(), np.int32) if st.IsIndexed() else None)
+    return out
+
+
+def write_transferred(path: str, points: np.ndarray, times: np.ndarray, target: dict, source: dict, *,
+                      inputs: tuple, command: str, version: str, parameters: str, normals=None) -> None:
+    """points (T, V, 3) at ``times`` as /Transferred/face, with the target's topology and UVs."""
+    check_output_path(path, *inputs)
+    with AtomicStage(path) as out:
+        stage = out.stage
+        root = UsdGeom.Xform.Define(stage, "/Transferred")
+        write_stage_metadata(stage, meters_per_unit=source["meters_per_unit"], up_axis=source["up_axis"],
+                             tcps=source["time_codes_per_second"], fps=source["frames_per_second"],
+                             start=times[0], end=times[-1], default_prim=root.GetPrim())
+        if target["topology"] is not None:
+            face = UsdGeom.Mesh.Define(stage, "/Transferred/face")
+            face.CreateFaceVertexCountsAttr(int_array(target["topology"][0], "faceVertexCounts"))
+            face.CreateFaceVertexIndicesAttr(int_array(target["topology"][1], "faceVertexIndices"))
+            face.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            if target["st"] is not None:
+                vals, interp, idx = target["st"]
+                pv = UsdGeom.PrimvarsAPI(face.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, interp)
+                pv.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(vals.reshape(-1, 2), np.float32)))
+                if idx is not None:
+                    pv.SetIndices(int_array(idx, "st indices"))
+            face.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+        else:
+            face = UsdGeom.Points.Define(stage, "/Transferred/face")
+        pa, ea = face.GetPointsAttr(), face.CreateExtentAttr()
+        for f, t in enumerate(times):
+            arr = vec3f_array(points[f], "transferred points")
+            pa.Set(arr, Usd.TimeCode(float(t)))
+            ea.Set(UsdGeom.PointBased.ComputeExtent(arr), Usd.TimeCode(float(t)))
+            if normals is not None and target["topology"] is not None:
+                face.GetNormalsAttr().Set(vec3f_array(normals[f], "normals"), Usd.TimeCode(float(t)))
+        stage.GetRootLayer().customLayerData = {"warpface": provenance(version, command, parameters, [])}
+        out.commit()
