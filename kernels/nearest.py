@@ -158,3 +158,25 @@ def neighbourhood_correlation(
         out_corr[c] = acc / k
     else:
         out_corr[c] = 0.0
+
+
+@wp.kernel
+def project_to_plane(
+    queries: wp.array(dtype=wp.vec3),
+    nearest: wp.array(dtype=wp.int32),
+    targets: wp.array(dtype=wp.vec3),
+    target_normals: wp.array(dtype=wp.vec3),
+    max_step: float,
+    out: wp.array(dtype=wp.vec3),
+):
+    """Launch dim (Q,): move each query along its nearest target's normal onto that target's tangent plane,
+    by at most max_step (a larger gap is an occlusion or a hole, not surface noise)."""
+    i = wp.tid()
+    q = queries[i]
+    j = nearest[i]
+    if j >= 0:
+        n = target_normals[j]
+        d = wp.dot(q - targets[j], n)
+        if wp.abs(d) <= max_step:
+            q = q - d * n
+    out[i] = q

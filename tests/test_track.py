@@ -46,13 +46,16 @@ def test_insertion_lowers_the_error_and_stops(device, sample, mode):
                                                                   tolerance=0.01))
     r0 = warpface.track(cap, s0)
     r3 = warpface.track(cap, s3)
-    table = [r for r in r3.iterations if not r.get("rejected")]
+    loop = [r for r in r3.iterations if "stage" not in r]
+    table = [r for r in loop if not r.get("rejected")]
     assert table[-1]["mean_mm"] < r0.iterations[0]["mean_mm"]
-    assert len(r3.iterations) <= 5
+    assert len(loop) <= 5
+    assert r3.iterations[-1].get("stage") == "surface projection"
+    assert r3.iterations[-1]["mean_mm"] <= table[-1]["mean_mm"]
     # stopping rule: the loop ended because of the iteration cap, a rejected step, or < 1 % improvement
-    last = r3.iterations[-1]
-    if len(r3.iterations) < 5 and not last.get("rejected"):
-        prev = r3.iterations[-2]
+    last = loop[-1]
+    if len(loop) < 5 and not last.get("rejected"):
+        prev = loop[-2]
         assert (prev["mean_mm"] - last["mean_mm"]) / prev["mean_mm"] < 0.01 or last.get("selected", 1) == 0
     assert (np.array(r3.keypoint_origin) == "added").sum() > 0
     if mode == "error":

@@ -96,6 +96,8 @@ class TrackSettings:
     heatmap_max_mm:  error mapped to the hot end of primvars:displayColor.
     keypoint_smoothing_frames: sigma (in frames) of the Gaussian low-pass over key-point trajectories; 0 keeps
                      the per-frame values, as the paper does.
+    surface_projection: finally move each tracked point along the scan normal onto the scan's tangent plane
+                     (at most 2 mm): removes the off-surface residual the key-point RBF leaves between key points.
     head_motion:     estimate each frame's rigid head motion (robust point-to-plane ICP of the whole reference
                      scan) and fit the RBFs to the expression in the head's frame (displacement mode only).
     """
@@ -108,6 +110,7 @@ class TrackSettings:
     heatmap_max_mm: float = 2.0
     keypoint_smoothing_frames: float = 1.5
     head_motion: bool = True
+    surface_projection: bool = True
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)

@@ -11,6 +11,7 @@ from .device import resolve_device
 from .errors import WarpfaceError
 from .insertion import inlier_mask, refine_candidates, select_candidates
 from .kernels import geometry as _geo
+from .kernels import nearest as _nk
 from .keypoints import KeyPointSet
 from .nearest import PointIndex, surface_spacing
 from .progress import Reporter
@@ -68,6 +69,22 @@ class _Tracker:
         else:
             e = d
         return model, P.numpy(), d, e
+
+    def project(self, P: np.ndarray):
+        """Snap tracked points (T, N, 3) onto the scan's tangent planes; returns them and the new nearest distance."""
+        if self.scan_normals is None:
+            self.scan_normals = self.scan_index.normals()
+        flat = wp.array(P.reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=self.device)
+        _, idx = self.scan_index.nearest(flat, self.groups)
+        out = wp.empty_like(flat)
+        wp.launch(_nk.project_to_plane, dim=flat.shape[0], inputs=[flat, idx, self.scan_index.points, self.scan_normals,
+                                                                 float(2.0 / self.mmu)], outputs=[out], device=self.device)
+        Pn = out.numpy().reshape(P.shape)
+        Pn[self.ref] = self.F0
+        d, _ = self.scan_index.nearest(out, self.groups)
+        d = d.numpy().reshape(self.T, self.N)
+        d[self.ref] = 0.0
+        return Pn, d
 
     def stats(self, e: np.ndarray) -> tuple[float, float]:
         x = e[self.others].astype(np.float64) * self.mmu
@@ -153,6 +170,14 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
             bar.update()
             if improvement < ins.tolerance:
                 break
+
+    if s.surface_projection:
+        t0 = time.perf_counter()
+        P, dist = tr.project(P)
+        m_p, r_p = tr.stats(dist)
+        iterations.append(dict(iteration=iterations[-1]["iteration"] + 1, stage="surface projection",
+                               mean_mm=round(m_p, 4), rmse_mm=round(r_p, 4), keypoints=kp.count, added=0, removed=0,
+                               seconds=round(time.perf_counter() - t0, 3)))
 
     # positions of every key point in every frame: the fitted ones where valid, the deformation elsewhere
     Kdef = np.stack([_deform_points(model, kp.ref, t, device) for t in range(tr.T)])
