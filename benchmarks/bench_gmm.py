@@ -45,7 +45,7 @@ def main():
         pp = make_patch_pairs([src / 1.0], [tgt / 1.0], device=dev)
         register_rigid(pp, (0.3,), iterations=1)          # compile / warm up
         t0 = time.perf_counter()
-        Rw, tw, _ = register_rigid(pp, (0.3, 0.15, 0.08, 0.04), iterations=8, accel=(1.0, 2.0, 4.0))
+        Rw, tw, _ = register_rigid(pp, (0.15, 0.08, 0.04), iterations=12, accel=(1.0, 3.0))
         dt = time.perf_counter() - t0
         est = src @ Rw[0].T + tw[0]
         rows.append(dict(method="warpface rigid GMM L2", device=dev, seconds=f"{dt:.3f}",

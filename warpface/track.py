@@ -140,6 +140,12 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                 report.info(f"iteration {it}: no candidates left; stopping")
                 break
             pos, valid = refine_candidates(picked, tr.ref_index, tr.scan_index, P, tr.ref, ins, radius)
+            # a key point the registration could place in fewer than half of the frames carries no motion
+            placed = valid[tr.others].mean(0) >= 0.5 if len(tr.others) else np.ones(len(picked), bool)
+            picked, pos, valid = picked[placed], pos[:, placed], valid[:, placed]
+            if len(picked) == 0:
+                report.info(f"iteration {it}: no candidate could be registered; stopping")
+                break
             new = kp.extend(tr.F0[picked].astype(np.float64), pos, valid)
             is_added = np.arange(new.count) >= kp.count
             new = new.smoothed(ksig, capture.times, capture.reference, columns=is_added)
@@ -151,8 +157,10 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                 drop = (~is_new) & (ke > thresh)
                 if ins.keep_landmarks:
                     drop &= ~new.is_landmark()
-                removed = int(drop.sum())
-                new = new.subset(~drop)
+                # never prune a frame below a solvable fit
+                if (new.valid[:, ~drop].sum(1) >= 8).all():
+                    removed = int(drop.sum())
+                    new = new.subset(~drop)
             model_n, P_n, dist_n, err_n = tr.evaluate(new)
             mean_n, rmse_n = tr.stats(err_n)
             improvement = (mean - mean_n) / max(mean, 1e-12)
