@@ -61,6 +61,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--affine", action="store_true", help="add an affine term to displacement mode (default: off; the rigid "
                    "head motion carries points far from key points)")
     g.add_argument("--no-head-motion", action="store_true", help="skip the per-frame rigid head-motion estimate")
+    g.add_argument("--no-surface-projection", action="store_true",
+                   help="skip the final snap of tracked points onto the scan's tangent planes")
     g.add_argument("--keypoint-smoothing", type=float, default=1.5, metavar="FRAMES",
                    help="temporal Gaussian sigma over key-point trajectories, in frames; 0 = off (default 1.5)")
     g = u.add_argument_group("key-point insertion (paper section 5)")
@@ -149,6 +151,7 @@ def _cmd_usd(args, argv) -> int:
             rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,
                             affine=args.affine),
             head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
+            surface_projection=not args.no_surface_projection,
             insertion=InsertionSettings(iterations=args.iterations, tolerance=args.tolerance, candidates=args.candidates,
                                         radius_mm=args.radius_mm, max_new=args.max_new, selection=args.selection,
                                         temporal_filter=not args.no_temporal_filter, refine=args.refine,
