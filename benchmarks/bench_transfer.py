@@ -55,9 +55,11 @@ def main():
         T0 = B[:fe]
         denom = np.linalg.norm(truth - T0[None], axis=2).sum()
         res = {}
-        for method in ("displacement", "paper"):
-            pred = transfer_motion(src, T0, B[lm], np.arange(68), TransferSettings(method=method, device="cpu"))
-            res[method] = np.linalg.norm(pred - truth, axis=2).sum() / denom
+        for label, st in (("displacement", TransferSettings(device="cpu")),
+                          ("displacement, landmark correspondence", TransferSettings(correspondence="landmarks", device="cpu")),
+                          ("paper", TransferSettings(method="paper", device="cpu"))):
+            pred = transfer_motion(src, T0, B[lm], np.arange(68), st)
+            res[label] = np.linalg.norm(pred - truth, axis=2).sum() / denom
         # reference: target -> source by a landmark thin-plate map, copy the nearest source displacement
         m = RBFInterpolator(B[lm], A[lm], kernel="thin_plate_spline", degree=1)
         nn = cKDTree(S[0]).query(m(T0))[1]

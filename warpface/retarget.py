@@ -33,6 +33,8 @@ class TransferSettings:
     keypoints: target key points sampled by the 'paper' method. neighbours: source points averaged per target point.
     scale: carry displacements through the local Jacobian of the landmark map (the faces' proportions); off by
     default because expression displacements measured on ICT identities do not scale with face size.
+    correspondence: 'tracked' (the source reference tracked onto the target with key-point insertion) or
+    'landmarks' (thin-plate landmark map and nearest point only).
     remove_head_motion: take displacements in the source head's frame (trimmed Kabsch of the tracked points); off
     by default: on expressive sequences without head motion the estimate itself adds error (RESULTS.md)."""
 
@@ -43,10 +45,13 @@ class TransferSettings:
     neighbours: int = 1
     scale: bool = False
     remove_head_motion: bool = False
+    correspondence: str = "tracked"
     seed: int = 0
     device: str | None = None
 
     def __post_init__(self):
+        if self.correspondence not in ("tracked", "landmarks"):
+            raise ValueError(f"correspondence must be 'tracked' or 'landmarks', got {self.correspondence!r}")
         if self.method not in ("displacement", "paper"):
             raise ValueError(f"transfer method must be 'displacement' or 'paper', got {self.method!r}")
 
@@ -98,12 +103,17 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
     if s.method == "paper":
         return _paper(S, Ks, Kt, T0, rbf, s, dev, ref)
     # dense correspondence: each target point -> the source reference, through a landmark thin-plate map
-    # refined by snapping to the nearest source points (inverse-distance weights over k of them)
+    # refined by snapping to the nearest source point; with correspondence='tracked', the source reference is
+    # first tracked onto the target face with the section 5 machinery (a two-frame capture), and each target
+    # point takes the source point that landed nearest to it
     m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
                 smoothing=0.0), mm_per_unit=10.0)
-    T_in_S = deform(T0, m, device=dev).numpy()[0]
-    idx = PointIndex(S[ref].astype(np.float32), device=dev)
-    _, i0 = idx.nearest(T_in_S)
+    if s.correspondence == "tracked":
+        S_on_T = _track_onto(S[ref], Ks[ref], T0, Kt, dev, s.seed)
+        _, i0 = PointIndex(S_on_T.astype(np.float32), device=dev).nearest(T0.astype(np.float32))
+    else:
+        T_in_S = deform(T0, m, device=dev).numpy()[0]
+        _, i0 = PointIndex(S[ref].astype(np.float32), device=dev).nearest(T_in_S)
     nn = i0.numpy()[:, None]
     J = None
     if s.scale:
@@ -129,6 +139,20 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
             y = (y - cT) @ R[f].T + cT + (R[f] @ cS + t[f] - cS)
         out[f] = y
     return out
+
+
+def _track_onto(S0, K0, T0, KT, dev, seed):
+    """The source reference points S0 (N, 3) tracked onto the target face T0 (V, 3): (N, 3)."""
+    from .capture import Capture
+    from .settings import InsertionSettings, TrackSettings
+    from .track import track
+    cap = Capture(path="<transfer>", scan_prim="source", keypoints_prim="landmarks", times=np.array([0.0, 1.0]),
+                  scans=[S0.astype(np.float32), T0.astype(np.float32)],
+                  keypoints=np.stack([K0, KT]).astype(np.float32), keypoint_ids=np.arange(len(K0)), reference=0)
+    st = TrackSettings(device=dev, keypoint_smoothing_frames=0.0, surface_projection=True,
+                       rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0),
+                       insertion=InsertionSettings(iterations=4, seed=seed, temporal_filter=False))
+    return track(cap, st).points[1].astype(np.float64)
 
 
 def _spacing(p):
