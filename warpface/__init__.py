@@ -37,7 +37,7 @@ def read_capture(path: str, **kwargs) -> Capture:
 
 
 def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: str = "warpface.write_tracked",
-                  heatmap_max_mm: float = 2.0) -> None:
+                  heatmap_max_mm: float = 2.0, layout: str = "single") -> None:
     """Write a tracking result as a DCC-ready point cache (see docs/usd-contract.md), atomically."""
     from .track import vertex_normals
     from .usd import write_tracked as _write
@@ -45,7 +45,8 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
     if result.topology is not None:
         normals = vertex_normals(result.points, result.topology.triangles(), device=result.device)
     _write(path, result, capture, command=command, version=__version__, heatmap_max=heatmap_max_mm / capture.mm_per_unit,
-           normals=normals, extra={"device": result.device, "referenceTime": repr(float(capture.times[capture.reference]))})
+           normals=normals, extra={"device": result.device, "referenceTime": repr(float(capture.times[capture.reference]))},
+           layout=layout)
 
 
 def transfer(source: str, target: str, out: str | None = None, settings: TransferSettings | None = None, *,

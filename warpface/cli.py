@@ -79,6 +79,9 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--error-metric", choices=("point", "plane"), default=i.error_metric, help="error field (default point)")
     g.add_argument("--seed", type=int, default=i.seed, help="random seed (default 0)")
     g = u.add_argument_group("output")
+    g.add_argument("--layout", choices=("single", "per-frame-prims", "clips"), default="single",
+                   help="single: one animated prim (default); per-frame-prims: a static prim per frame with animated "
+                        "visibility (Maya's native importer); clips: per-frame layers in OUT_clips/ stitched with value clips")
     g.add_argument("--heatmap-max-mm", type=float, default=2.0, help="error at the red end of displayColor (default 2)")
     g.add_argument("--report", metavar="FILE.json", help="write the run summary and per-iteration table as JSON")
     g.add_argument("--plot", metavar="FILE.png", help="draw the convergence curve (needs matplotlib: pip install 'warpface[plot]')")
@@ -185,7 +188,7 @@ def _cmd_usd(args, argv) -> int:
         write_tracked(args.output, result, cap, command=command, version=__version__,
                       heatmap_max=args.heatmap_max_mm / cap.mm_per_unit, normals=normals,
                       extra={"device": result.device, "input": os.path.abspath(args.input),
-                             "referenceTime": repr(float(cap.times[cap.reference]))})
+                             "referenceTime": repr(float(cap.times[cap.reference]))}, layout=args.layout)
         bar.update()
     t_write = time.perf_counter() - t1
     last = result.iterations[-1] if not result.iterations[-1].get("rejected") else result.iterations[-2]

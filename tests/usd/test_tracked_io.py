@@ -95,3 +95,35 @@ def test_check_reports_broken_files(tmp_path, tracked):
     st.GetRootLayer().Save()
     problems = check_file(bad)
     assert any("extent" in p for p in problems)
+
+
+@pytest.mark.parametrize("layout", ["single", "per-frame-prims", "clips"])
+def test_layouts_round_trip_clean(tmp_path, sample, layout):
+    path = str(tmp_path / "mesh.usdc")
+    sample.write_capture(path, sample.build_capture(points=1500, frames=4), mesh=True)
+    cap = warpface.read_capture(path)
+    res = warpface.track(cap, TrackSettings(device="cpu", insertion=InsertionSettings(iterations=0)))
+    out = str(tmp_path / f"tracked-{layout}.usdc")
+    warpface.write_tracked(out, res, cap, layout=layout)
+    st = Usd.Stage.Open(out)
+    assert usd_validation_errors(st) == []
+    assert check_file(out) == []
+    if layout == "per-frame-prims":
+        kids = st.GetPrimAtPath("/Tracked/frames").GetChildren()
+        assert len(kids) == 4
+        for ti, k in enumerate(kids):
+            im = UsdGeom.Imageable(k)
+            assert im.ComputeVisibility(cap.times[ti]) == "inherited"
+            assert im.ComputeVisibility(cap.times[(ti + 1) % 4]) == "invisible"
+            assert np.allclose(np.asarray(UsdGeom.Mesh(k).GetPointsAttr().Get()), res.points[ti], atol=1e-5)
+    else:
+        face = UsdGeom.Mesh(st.GetPrimAtPath("/Tracked/face"))
+        for ti, t in enumerate(cap.times):
+            assert np.allclose(np.asarray(face.GetPointsAttr().Get(t)), res.points[ti], atol=1e-5)
+            assert face.GetExtentAttr().Get(t) is not None
+        if layout == "clips":
+            import os
+            clip_dir = out[:-5] + "_clips"
+            assert sorted(os.listdir(clip_dir)) == [f"frame_{i:04d}.usdc" for i in range(4)]
+            clip = Usd.Stage.Open(os.path.join(clip_dir, "frame_0002.usdc"))
+            assert clip.GetStartTimeCode() == clip.GetEndTimeCode() == cap.times[2]

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, Vt
@@ -14,6 +16,7 @@ from .stage import AtomicStage, check_output_path, float_array, int_array, open_
 ROOT = "/Tracked"
 FACE = "/Tracked/face"
 KEYPOINTS = "/Tracked/keypoints"
+FRAMES = "/Tracked/frames"
 
 
 def write_stage_metadata(stage, *, meters_per_unit, up_axis, tcps, fps, start, end, default_prim):
@@ -35,69 +38,144 @@ def provenance(version: str, command: str, parameters: str, iterations: list, ex
     return d
 
 
+LAYOUTS = ("single", "per-frame-prims", "clips")
+
+
+def _define_face(stage, path, result):
+    """The face prim at ``path``: a Mesh with the reference topology, or Points. Returns (prim schema, has normals)."""
+    if result.topology is not None:
+        face = UsdGeom.Mesh.Define(stage, path)
+        face.CreateFaceVertexCountsAttr(int_array(result.topology.counts, "faceVertexCounts"))
+        face.CreateFaceVertexIndicesAttr(int_array(result.topology.indices, "faceVertexIndices"))
+        face.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        face.CreateNormalsAttr()
+        face.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    else:
+        face = UsdGeom.Points.Define(stage, path)
+        face.CreateWidthsAttr(Vt.FloatArray([float(_point_width(result.points[0]))]))
+        face.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+    pv = UsdGeom.PrimvarsAPI(face.GetPrim())
+    err = pv.CreatePrimvar("trackingError", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
+    err.GetAttr().SetMetadata("documentation", "distance to the nearest scan point of the frame, stage units")
+    face.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
+    face.CreateExtentAttr()
+    return face
+
+
+def _face_sample(face, result, ti, tc, heatmap_max, normals):
+    """Author frame ti of the result on ``face`` at time code tc (points, extent, error, colour, normals)."""
+    pts = vec3f_array(result.points[ti], "tracked points")
+    face.GetPointsAttr().Set(pts, tc)
+    face.GetExtentAttr().Set(UsdGeom.PointBased.ComputeExtent(pts), tc)
+    pv = UsdGeom.PrimvarsAPI(face.GetPrim())
+    pv.GetPrimvar("trackingError").Set(float_array(result.error[ti], "trackingError"), tc)
+    face.GetDisplayColorPrimvar().Set(vec3f_array(heat_colors(result.error[ti], heatmap_max), "displayColor"), tc)
+    if normals is not None and face.GetPrim().IsA(UsdGeom.Mesh):
+        UsdGeom.Mesh(face.GetPrim()).GetNormalsAttr().Set(vec3f_array(normals[ti], "normals"), tc)
+
+
 def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: str, version: str,
-                  heatmap_max: float, normals: np.ndarray | None = None, extra: dict | None = None) -> None:
+                  heatmap_max: float, normals: np.ndarray | None = None, extra: dict | None = None,
+                  layout: str = "single") -> None:
     """Write ``result`` to ``path`` atomically (temporary file, then rename). heatmap_max in stage units.
 
-    result.points (T, N, 3), result.error (T, N); normals (T, N, 3) for a Mesh."""
+    result.points (T, N, 3), result.error (T, N); normals (T, N, 3) for a Mesh.
+    layout: 'single' (one animated /Tracked/face), 'per-frame-prims' (/Tracked/frames/f0000... static prims with
+    animated visibility, for Maya's native importer) or 'clips' (per-frame layers in OUT_clips/, stitched into
+    /Tracked/face with value clips, for long captures)."""
+    if layout not in LAYOUTS:
+        raise WarpfaceError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     check_output_path(path, capture.path)
     T, N, _ = result.points.shape
     if result.error.shape != (T, N):
         raise ValueError(f"error field has shape {result.error.shape}, expected {(T, N)}")
-    with AtomicStage(path) as out:
-        stage = out.stage
-        root = UsdGeom.Xform.Define(stage, ROOT)
-        write_stage_metadata(stage, meters_per_unit=capture.meters_per_unit, up_axis=capture.up_axis,
-                             tcps=capture.time_codes_per_second, fps=capture.frames_per_second,
-                             start=result.times[0], end=result.times[-1], default_prim=root.GetPrim())
-        if result.topology is not None:
-            face = UsdGeom.Mesh.Define(stage, FACE)
-            face.CreateFaceVertexCountsAttr(int_array(result.topology.counts, "faceVertexCounts"))
-            face.CreateFaceVertexIndicesAttr(int_array(result.topology.indices, "faceVertexIndices"))
-            face.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-            nattr = face.CreateNormalsAttr()
-            face.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-        else:
-            face = UsdGeom.Points.Define(stage, FACE)
-            face.CreateWidthsAttr(Vt.FloatArray([float(_point_width(result.points[0]))]))
-            face.SetWidthsInterpolation(UsdGeom.Tokens.constant)
-            nattr = None
-        pv = UsdGeom.PrimvarsAPI(face.GetPrim())
-        err = pv.CreatePrimvar("trackingError", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
-        err.GetAttr().SetMetadata("documentation", "distance to the nearest scan point of the frame, stage units")
-        col = face.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
-        pattr, eattr = face.GetPointsAttr(), face.CreateExtentAttr()
-        for ti, t in enumerate(result.times):
-            tc = Usd.TimeCode(float(t))
-            pts = vec3f_array(result.points[ti], "tracked points")
-            pattr.Set(pts, tc)
-            eattr.Set(UsdGeom.PointBased.ComputeExtent(pts), tc)
-            err.Set(float_array(result.error[ti], "trackingError"), tc)
-            col.Set(vec3f_array(heat_colors(result.error[ti], heatmap_max), "displayColor"), tc)
-            if nattr is not None and normals is not None:
-                nattr.Set(vec3f_array(normals[ti], "normals"), tc)
+    clip_dir = None
+    try:
+        if layout == "clips":
+            clip_dir = _write_clips(path, result, capture, heatmap_max, normals)
+        with AtomicStage(path) as out:
+            stage = out.stage
+            root = UsdGeom.Xform.Define(stage, ROOT)
+            write_stage_metadata(stage, meters_per_unit=capture.meters_per_unit, up_axis=capture.up_axis,
+                                 tcps=capture.time_codes_per_second, fps=capture.frames_per_second,
+                                 start=result.times[0], end=result.times[-1], default_prim=root.GetPrim())
+            if layout == "single":
+                face = _define_face(stage, FACE, result)
+                for ti, t in enumerate(result.times):
+                    _face_sample(face, result, ti, Usd.TimeCode(float(t)), heatmap_max, normals)
+            elif layout == "per-frame-prims":
+                UsdGeom.Scope.Define(stage, FRAMES)
+                for ti, t in enumerate(result.times):
+                    face = _define_face(stage, f"{FRAMES}/f{ti:04d}", result)
+                    _face_sample(face, result, ti, Usd.TimeCode.Default(), heatmap_max, normals)
+                    vis = face.CreateVisibilityAttr()
+                    for tj, u in enumerate(result.times):
+                        vis.Set(UsdGeom.Tokens.inherited if tj == ti else UsdGeom.Tokens.invisible, Usd.TimeCode(float(u)))
+            else:
+                face = _define_face(stage, FACE, result)
+                clips = Usd.ClipsAPI(face.GetPrim())
+                rel = os.path.basename(clip_dir)
+                clips.SetClipAssetPaths(Sdf.AssetPathArray([f"./{rel}/frame_{ti:04d}.usdc" for ti in range(T)]))
+                clips.SetClipPrimPath(FACE)
+                clips.SetClipActive(Vt.Vec2dArray([(float(t), float(ti)) for ti, t in enumerate(result.times)]))
+                clips.SetClipTimes(Vt.Vec2dArray([(float(t), float(t)) for t in result.times]))
+            _write_keypoints(stage, result)
+            stage.GetRootLayer().customLayerData = {"warpface": provenance(
+                version, command, result.settings_json, result.iterations, {**(extra or {}), "layout": layout})}
+            out.commit()
+    except BaseException:
+        if clip_dir and os.path.isdir(clip_dir):
+            shutil.rmtree(clip_dir, ignore_errors=True)
+        raise
 
-        kp = UsdGeom.Points.Define(stage, KEYPOINTS)
-        M = result.keypoints.shape[1]
-        kp.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.ascontiguousarray(result.keypoint_ids, np.int64)))
-        kp.CreateWidthsAttr(Vt.FloatArray([float(_point_width(result.points[0]) * 8)]))
-        kp.SetWidthsInterpolation(UsdGeom.Tokens.constant)
-        kp.GetPrim().CreateAttribute("warpface:origin", Sdf.ValueTypeNames.StringArray, custom=True,
-                                     variability=Sdf.VariabilityUniform).Set(Vt.StringArray(list(result.keypoint_origin)))
-        conf = UsdGeom.PrimvarsAPI(kp.GetPrim()).CreatePrimvar("confidence", Sdf.ValueTypeNames.FloatArray,
-                                                               UsdGeom.Tokens.vertex)
-        kpa, kpe = kp.GetPointsAttr(), kp.CreateExtentAttr()
-        for ti, t in enumerate(result.times):
-            tc = Usd.TimeCode(float(t))
-            pts = vec3f_array(result.keypoints[ti], "key points")
-            kpa.Set(pts, tc)
-            kpe.Set(UsdGeom.PointBased.ComputeExtent(pts), tc)
-            conf.Set(float_array(result.keypoint_valid[ti].astype(np.float32), "confidence"), tc)
-        if M == 0:
-            raise WarpfaceError("no key points to write")
-        stage.GetRootLayer().customLayerData = {"warpface": provenance(version, command, result.settings_json,
-                                                                        result.iterations, extra)}
-        out.commit()
+
+def _write_clips(path, result, capture, heatmap_max, normals) -> str:
+    """Per-frame clip layers in ``<stem>_clips/`` beside path, written to a temporary folder and renamed."""
+    stem = os.path.splitext(os.path.abspath(path))[0]
+    final = f"{stem}_clips"
+    tmp = f"{final}.{os.getpid()}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    for ti, t in enumerate(result.times):
+        st = Usd.Stage.CreateNew(os.path.join(tmp, f"frame_{ti:04d}.usdc"))
+        UsdGeom.SetStageMetersPerUnit(st, capture.meters_per_unit)
+        st.SetTimeCodesPerSecond(capture.time_codes_per_second)
+        st.SetStartTimeCode(float(t))
+        st.SetEndTimeCode(float(t))
+        face = UsdGeom.Mesh.Define(st, FACE) if result.topology is not None else UsdGeom.Points.Define(st, FACE)
+        face.CreateExtentAttr()
+        if result.topology is not None:
+            face.CreateNormalsAttr()
+        pv = UsdGeom.PrimvarsAPI(face.GetPrim())
+        pv.CreatePrimvar("trackingError", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
+        face.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
+        _face_sample(face, result, ti, Usd.TimeCode(float(t)), heatmap_max, normals)
+        st.GetRootLayer().Save()
+        del st
+    if os.path.isdir(final):
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def _write_keypoints(stage, result):
+    kp = UsdGeom.Points.Define(stage, KEYPOINTS)
+    if result.keypoints.shape[1] == 0:
+        raise WarpfaceError("no key points to write")
+    kp.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.ascontiguousarray(result.keypoint_ids, np.int64)))
+    kp.CreateWidthsAttr(Vt.FloatArray([float(_point_width(result.points[0]) * 8)]))
+    kp.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+    kp.GetPrim().CreateAttribute("warpface:origin", Sdf.ValueTypeNames.StringArray, custom=True,
+                                 variability=Sdf.VariabilityUniform).Set(Vt.StringArray(list(result.keypoint_origin)))
+    conf = UsdGeom.PrimvarsAPI(kp.GetPrim()).CreatePrimvar("confidence", Sdf.ValueTypeNames.FloatArray,
+                                                           UsdGeom.Tokens.vertex)
+    kpa, kpe = kp.GetPointsAttr(), kp.CreateExtentAttr()
+    for ti, t in enumerate(result.times):
+        tc = Usd.TimeCode(float(t))
+        pts = vec3f_array(result.keypoints[ti], "key points")
+        kpa.Set(pts, tc)
+        kpe.Set(UsdGeom.PointBased.ComputeExtent(pts), tc)
+        conf.Set(float_array(result.keypoint_valid[ti].astype(np.float32), "confidence"), tc)
 
 
 def _point_width(points: np.ndarray) -> float:

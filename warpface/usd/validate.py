@@ -39,6 +39,9 @@ def check_file(path: str, *, tracked: bool = True) -> list[str]:
         problems.append("stage: no defaultPrim")
         return problems
     root = dp.GetPath()
+    cld0 = stage.GetRootLayer().customLayerData.get("warpface") or {}
+    if cld0.get("layout") == "per-frame-prims":
+        return problems + _check_frame_prims(stage, root) + _check_keypoints_and_provenance(stage, root)
     face = stage.GetPrimAtPath(root.AppendChild("face"))
     if not face or not face.IsA(UsdGeom.PointBased):
         problems.append(f"{root}/face: missing or not PointBased")
@@ -84,6 +87,33 @@ def check_file(path: str, *, tracked: bool = True) -> list[str]:
         idx = np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int64)
         if n is not None and len(idx) and idx.max() >= n:
             problems.append(f"{fp}.faceVertexIndices: index {idx.max()} >= {n} points")
+    return problems + _check_keypoints_and_provenance(stage, root)
+
+
+def _check_frame_prims(stage, root) -> list[str]:
+    problems = []
+    frames = stage.GetPrimAtPath(root.AppendChild("frames"))
+    kids = [c for c in frames.GetChildren() if c.IsA(UsdGeom.PointBased)] if frames else []
+    if not kids:
+        return [f"{root}/frames: no per-frame PointBased prims"]
+    n = None
+    for c in kids:
+        pb = UsdGeom.PointBased(c)
+        if pb.GetPointsAttr().GetNumTimeSamples():
+            problems.append(f"{c.GetPath()}.points: time-sampled, expected one static frame")
+        pts = pb.GetPointsAttr().Get()
+        n = len(pts) if n is None else n
+        if pts is None or len(pts) != n:
+            problems.append(f"{c.GetPath()}.points: {0 if pts is None else len(pts)} points, expected {n}")
+        if not pb.GetExtentAttr().HasAuthoredValue():
+            problems.append(f"{c.GetPath()}.extent: missing")
+        if not UsdGeom.Imageable(c).GetVisibilityAttr().GetNumTimeSamples():
+            problems.append(f"{c.GetPath()}.visibility: not animated")
+    return problems
+
+
+def _check_keypoints_and_provenance(stage, root) -> list[str]:
+    problems = []
     kp = stage.GetPrimAtPath(root.AppendChild("keypoints"))
     if not kp or not kp.IsA(UsdGeom.Points):
         problems.append(f"{root}/keypoints: missing or not Points")
