@@ -10,6 +10,22 @@ C = -1/(m n) sum_ij exp(-|R x_i + t - y_j|^2 / (4 sigma^2)) (both mixtures isotr
 import warp as wp
 
 
+@wp.func
+def gauss_row(z: wp.vec3, tgt: wp.array(dtype=wp.vec3), start: int, end: int, inv: float):
+    """sum_j w_j, sum_j w_j y_j and min_j |z - y_j|^2 over targets [start, end), w_j = exp(-|z - y_j|^2 inv)."""
+    w_sum = float(0.0)
+    sy = wp.vec3(0.0)
+    best = float(1.0e30)
+    for j in range(start, end):
+        y = tgt[j]
+        d2 = wp.length_sq(z - y)
+        w = wp.exp(-d2 * inv)
+        w_sum += w
+        sy += w * y
+        best = wp.min(best, d2)
+    return w_sum, sy, best
+
+
 @wp.kernel
 def rigid_stats(
     src: wp.array(dtype=wp.vec3),
@@ -35,16 +51,7 @@ def rigid_stats(
     x = src[s]
     z = rot[p] * x + trans[p]
     inv = 1.0 / (4.0 * sigma[p] * sigma[p])
-    w_sum = float(0.0)
-    sy = wp.vec3(0.0)
-    best = float(1.0e30)
-    for j in range(tgt_start[p], tgt_start[p + 1]):
-        y = tgt[j]
-        d2 = wp.length_sq(z - y)
-        w = wp.exp(-d2 * inv)
-        w_sum += w
-        sy += w * y
-        best = wp.min(best, d2)
+    w_sum, sy, best = gauss_row(z, tgt, tgt_start[p], tgt_start[p + 1], inv)
     wp.atomic_add(out_w, p, w_sum)
     wp.atomic_add(out_sx, p, w_sum * x)
     wp.atomic_add(out_sy, p, sy)

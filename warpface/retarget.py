@@ -30,7 +30,7 @@ __all__ = ["TransferSettings", "transfer_motion"]
 class TransferSettings:
     """method: 'displacement' or 'paper'. alpha: strength of the transferred motion (paper eq. 8, where
     1 reproduces the source's key-point motion magnitude). head_motion: also apply the source's rigid head motion.
-    keypoints: target key points sampled by the 'paper' method. neighbours: source points averaged per target point.
+    keypoints: target key points sampled by the 'paper' method.
     scale: carry displacements through the local Jacobian of the landmark map (the faces' proportions); off by
     default because expression displacements measured on ICT identities do not scale with face size.
     correspondence: 'tracked' (the source reference tracked onto the target with key-point insertion) or
@@ -42,7 +42,6 @@ class TransferSettings:
     alpha: float = 1.0
     head_motion: bool = False
     keypoints: int = 500
-    neighbours: int = 1
     scale: bool = False
     remove_head_motion: bool = False
     correspondence: str = "tracked"
@@ -158,12 +157,6 @@ def _track_onto(S0, K0, T0, KT, dev, seed):
 def _spacing(p):
     ext = np.sort(np.ptp(p, axis=0))[::-1]
     return float(np.sqrt(max(ext[0] * ext[1], 1e-12) / len(p)))
-
-
-def _offsets(k, h):
-    base = [np.zeros(3), np.array([h, 0, 0]), np.array([0, h, 0]), np.array([-h, 0, 0]), np.array([0, -h, 0]),
-            np.array([0, 0, h]), np.array([0, 0, -h])]
-    return base[:k]
 
 
 def _paper(S, Ks, Kt, T0, rbf, s, dev, ref=0):

@@ -188,16 +188,12 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                                seconds=round(time.perf_counter() - t0, 3)))
 
     # positions of every key point in every frame: the fitted ones where valid, the deformation elsewhere
-    Kdef = np.stack([_deform_points(model, kp.ref, t, device) for t in range(tr.T)])
+    Kdef = np.stack([evaluate_numpy(model, kp.ref, t) for t in range(tr.T)])
     kpos = np.where(kp.valid[..., None], kp.frames, Kdef).astype(np.float32)
     return TrackResult(times=capture.times, points=P.astype(np.float32), error=dist.astype(np.float32), keypoints=kpos,
                        keypoint_ids=kp.ids, keypoint_origin=list(kp.origin), keypoint_valid=kp.valid,
                        iterations=iterations, topology=capture.topology, settings_json=s.to_json(), device=device,
                        seconds=time.perf_counter() - t_start)
-
-
-def _deform_points(model, pts, t, device):
-    return evaluate_numpy(model, pts, t)
 
 
 def vertex_normals(points: np.ndarray, triangles: np.ndarray, *, device: str) -> np.ndarray:
