@@ -73,6 +73,7 @@ class TrackResult:
     keypoints: (T, M, 3) float32 positions of the key points used; keypoint_ids (M,) int64;
     keypoint_origin: M strings, 'landmark' or 'added'. keypoint_valid (T, M) bool.
     iterations: one dict per iteration: mean_mm, rmse_mm, keypoints, seconds.
+    head_rotation (T, 3, 3), head_translation (T, 3): the rigid head motion, x_t = R_t x_ref + t_t (or None).
     """
 
     times: np.ndarray
@@ -87,3 +88,5 @@ class TrackResult:
     settings_json: str
     device: str
     seconds: float = 0.0
+    head_rotation: np.ndarray | None = None
+    head_translation: np.ndarray | None = None

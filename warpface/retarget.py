@@ -35,7 +35,8 @@ class TransferSettings:
     default because expression displacements measured on ICT identities do not scale with face size.
     correspondence: 'tracked' (the source reference tracked onto the target with key-point insertion) or
     'landmarks' (thin-plate landmark map and nearest point only).
-    remove_head_motion: take displacements in the source head's frame (trimmed Kabsch of the tracked points); off
+    remove_head_motion: take displacements in the source head's frame (the tracker's /Tracked/head when present,
+    else a trimmed Kabsch of the tracked points); off
     by default: on expressive sequences without head motion the estimate itself adds error (RESULTS.md)."""
 
     method: str = "displacement"
@@ -124,7 +125,12 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
             e[c] = h
             Jt[:, :, c] = (evaluate_numpy(m, T0 + e, 0) - evaluate_numpy(m, T0 - e, 0)) / (2 * h)
         J = np.linalg.inv(Jt)
-    R, t = _head_motion(S, ref) if s.remove_head_motion else (np.tile(np.eye(3), (T, 1, 1)), np.zeros((T, 3)))
+    if not s.remove_head_motion:
+        R, t = np.tile(np.eye(3), (T, 1, 1)), np.zeros((T, 3))
+    elif source.get("head") is not None:
+        R, t = source["head"]               # the tracker's own estimate (whole-scan robust ICP)
+    else:
+        R, t = _head_motion(S, ref)
     out = np.empty((T, len(T0), 3), np.float32)
     for f in range(T):
         local = (S[f] - t[f]) @ R[f]               # R^T (S - t): expression only, in the head's frame

@@ -193,7 +193,9 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     return TrackResult(times=capture.times, points=P.astype(np.float32), error=dist.astype(np.float32), keypoints=kpos,
                        keypoint_ids=kp.ids, keypoint_origin=list(kp.origin), keypoint_valid=kp.valid,
                        iterations=iterations, topology=capture.topology, settings_json=s.to_json(), device=device,
-                       seconds=time.perf_counter() - t_start)
+                       seconds=time.perf_counter() - t_start,
+                       head_rotation=tr.head_R if tr.use_head else None,
+                       head_translation=tr.head_t if tr.use_head else None)
 
 
 def vertex_normals(points: np.ndarray, triangles: np.ndarray, *, device: str) -> np.ndarray:

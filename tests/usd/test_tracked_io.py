@@ -127,3 +127,16 @@ def test_layouts_round_trip_clean(tmp_path, sample, layout):
             assert sorted(os.listdir(clip_dir)) == [f"frame_{i:04d}.usdc" for i in range(4)]
             clip = Usd.Stage.Open(os.path.join(clip_dir, "frame_0002.usdc"))
             assert clip.GetStartTimeCode() == clip.GetEndTimeCode() == cap.times[2]
+
+
+def test_head_motion_round_trips(tracked):
+    out, res, _ = tracked
+    d = read_tracked(out)
+    assert d["head"] is not None
+    R, t = d["head"]
+    assert np.allclose(R, res.head_rotation, atol=1e-6) and np.allclose(t, res.head_translation, atol=1e-5)
+    x = np.array([1.0, 2.0, 3.0])
+    st = Usd.Stage.Open(out)
+    m = UsdGeom.Xformable(st.GetPrimAtPath("/Tracked/head")).GetLocalTransformation(res.times[2])
+    got = np.array(m.Transform(tuple(x)))
+    assert np.allclose(got, res.head_rotation[2] @ x + res.head_translation[2], atol=1e-5)

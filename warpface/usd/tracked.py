@@ -6,7 +6,7 @@ import os
 import shutil
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from ..capture import Capture, TrackResult
 from ..errors import WarpfaceError
@@ -17,6 +17,7 @@ ROOT = "/Tracked"
 FACE = "/Tracked/face"
 KEYPOINTS = "/Tracked/keypoints"
 FRAMES = "/Tracked/frames"
+HEAD = "/Tracked/head"
 
 
 def write_stage_metadata(stage, *, meters_per_unit, up_axis, tcps, fps, start, end, default_prim):
@@ -120,6 +121,8 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
                 clips.SetClipActive(Vt.Vec2dArray([(float(t), float(ti)) for ti, t in enumerate(result.times)]))
                 clips.SetClipTimes(Vt.Vec2dArray([(float(t), float(t)) for t in result.times]))
             _write_keypoints(stage, result)
+            if result.head_rotation is not None:
+                _write_head(stage, result)
             stage.GetRootLayer().customLayerData = {"warpface": provenance(
                 version, command, result.settings_json, result.iterations, {**(extra or {}), "layout": layout})}
             out.commit()
@@ -156,6 +159,20 @@ def _write_clips(path, result, capture, heatmap_max, normals) -> str:
         shutil.rmtree(final)
     os.replace(tmp, final)
     return final
+
+
+def _write_head(stage, result):
+    """/Tracked/head: an Xform carrying the rigid head motion (parent props or cameras to it in a DCC)."""
+    head = UsdGeom.Xform.Define(stage, HEAD)
+    op = head.AddTransformOp()
+    for ti, t in enumerate(result.times):
+        m = Gf.Matrix4d(1.0)
+        R, tr = result.head_rotation[ti], result.head_translation[ti]
+        for i in range(3):
+            for j in range(3):
+                m[i, j] = float(R[j, i])       # USD multiplies row vectors: p' = p M
+            m[3, i] = float(tr[i])
+        op.Set(m, Usd.TimeCode(float(t)))
 
 
 def _write_keypoints(stage, result):
@@ -206,9 +223,15 @@ def read_tracked(path: str) -> dict:
     if face.IsA(UsdGeom.Mesh):
         m = UsdGeom.Mesh(face)
         topo = (np.asarray(m.GetFaceVertexCountsAttr().Get(), np.int32), np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int32))
+    head = None
+    hp = stage.GetPrimAtPath(HEAD)
+    if hp and hp.IsA(UsdGeom.Xform):
+        xf = UsdGeom.Xformable(hp)
+        mats = [np.array(xf.GetLocalTransformation(Usd.TimeCode(float(t))), np.float64) for t in times]
+        head = (np.stack([m[:3, :3].T for m in mats]), np.stack([m[3, :3] for m in mats]))
     cld = stage.GetRootLayer().customLayerData.get("warpface", {})
     ref_time = float(cld.get("referenceTime", times[0]))
-    return dict(times=times, points=points, topology=topo, keypoints=keypoints, reference_time=ref_time,
+    return dict(times=times, points=points, topology=topo, keypoints=keypoints, reference_time=ref_time, head=head,
                 keypoint_ids=np.asarray(UsdGeom.Points(kp).GetIdsAttr().Get(), np.int64),
                 keypoint_origin=list(kp.GetAttribute("warpface:origin").Get()),
                 meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)), up_axis=str(UsdGeom.GetStageUpAxis(stage)),
