@@ -21,6 +21,7 @@ def timeit(fn, device, repeat=5, warmup=1):
 
 def devices():
     wp.config.quiet = True
+    wp.config.log_level = 30
     wp.init()
     return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
 

@@ -13,7 +13,9 @@ from importlib.metadata import PackageNotFoundError, version as _version
 import warp as _wp
 
 # Warp's start-up banner and per-module load lines would drown the CLI's own messages
-_wp.config.quiet = not _os.environ.get("WARPFACE_VERBOSE")
+if not _os.environ.get("WARPFACE_VERBOSE"):
+    _wp.config.quiet = True
+    _wp.config.log_level = 30   # warp.LOG_WARNING: no banner, no per-module load lines
 
 from .capture import Capture, Topology, TrackResult
 from .errors import WarpfaceError

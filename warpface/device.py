@@ -15,7 +15,9 @@ _initialised = False
 def _init():
     global _initialised
     if not _initialised:
-        wp.config.quiet = True
+        if not os.environ.get("WARPFACE_VERBOSE"):
+            wp.config.quiet = True
+            wp.config.log_level = 30   # warp.LOG_WARNING
         wp.init()
         _initialised = True
 

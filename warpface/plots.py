@@ -28,6 +28,10 @@ def convergence_plot(iterations: list, path: str) -> None:
     ax2 = ax.twinx()
     ax2.bar(it, [r["keypoints"] for r in rows], alpha=0.15, color="k", label="key points")
     ax2.set_ylabel("key points")
+    for r in rows:
+        if r.get("stage"):
+            ax.annotate(r["stage"], (r["iteration"], r["mean_mm"]), textcoords="offset points", xytext=(-10, -14),
+                        ha="right", fontsize=8)
     ax.legend(loc="upper right")
     ax.set_title("warpface convergence")
     fig.tight_layout()
