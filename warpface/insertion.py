@@ -28,7 +28,7 @@ class RefineSettings:
     source_cap: int | None = None      # None: 96 on the CPU, 256 on CUDA
     target_cap: int | None = None      # None: 384 on the CPU, 1024 on CUDA
     min_inliers: float = 0.6
-    stiffness: float = 0.3
+    stiffness: float = 0.05
 
 
 def _neighbourhood(index: PointIndex, values: np.ndarray, queries: np.ndarray, radius: float):
