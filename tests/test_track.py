@@ -77,3 +77,12 @@ def test_paper_variant_runs_and_differs(device, small_capture):
     ours = TrackSettings(device=device, insertion=InsertionSettings(iterations=0))
     rp, ro = warpface.track(cap, paper), warpface.track(cap, ours)
     assert ro.iterations[0]["mean_mm"] < rp.iterations[0]["mean_mm"]
+
+
+def test_pruned_landmarks_stay_in_the_output(device, small_capture):
+    cap = warpface.read_capture(small_capture[0])
+    r = warpface.track(cap, TrackSettings(device=device, insertion=InsertionSettings(iterations=2, candidates=800,
+                                                                                     keep_landmarks=False)))
+    lm = [i for i, o in zip(r.keypoint_ids, r.keypoint_origin) if o == "landmark"]
+    assert sorted(lm) == list(cap.keypoint_ids)
+    assert np.isfinite(r.keypoints).all()

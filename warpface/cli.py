@@ -75,7 +75,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--no-temporal-filter", action="store_true", help="skip the temporal-consistency filter (5.3)")
     g.add_argument("--refine", choices=("gmm", "nearest"), default=i.refine, help="placement of new key points (default gmm)")
     g.add_argument("--no-prune", action="store_true", help="never drop existing key points")
-    g.add_argument("--prune-landmarks", action="store_true", help="allow dropping the input landmarks too, as the paper does")
+    g.add_argument("--keep-landmarks", action="store_true", help="never prune the input landmarks (default: prunable, as "
+                   "in the paper; pruned ones stay in the output with confidence 0)")
     g.add_argument("--error-metric", choices=("point", "plane"), default=i.error_metric, help="error field (default point)")
     g.add_argument("--seed", type=int, default=i.seed, help="random seed (default 0)")
     g = u.add_argument_group("output")
@@ -158,7 +159,7 @@ def _cmd_usd(args, argv) -> int:
             insertion=InsertionSettings(iterations=args.iterations, tolerance=args.tolerance, candidates=args.candidates,
                                         radius_mm=args.radius_mm, max_new=args.max_new, selection=args.selection,
                                         temporal_filter=not args.no_temporal_filter, refine=args.refine,
-                                        prune=not args.no_prune, keep_landmarks=not args.prune_landmarks,
+                                        prune=not args.no_prune, keep_landmarks=args.keep_landmarks,
                                         error_metric=args.error_metric, seed=args.seed),
             heatmap_max_mm=args.heatmap_max_mm)
     except ValueError as e:

@@ -57,7 +57,8 @@ class InsertionSettings:
     temporal_filter: reject candidates whose error series correlates with their neighbours' below the mean (5.3).
     refine:          'gmm' (GMM L2 registration, 5.4) or 'nearest' (nearest scan point, an ablation).
     prune:           drop existing key points whose error exceeds that of the new ones (5.5).
-    keep_landmarks:  never prune the input landmarks.
+    keep_landmarks:  never prune the input landmarks (the paper prunes them too; pruned landmarks stay in the
+                     output with confidence 0, positioned by the deformation).
     error_metric:    'point' (paper: distance to the nearest point) or 'plane' (point-to-plane).
     seed:            random seed; output is deterministic for a given seed.
     """
@@ -71,7 +72,7 @@ class InsertionSettings:
     temporal_filter: bool = True
     refine: str = "gmm"
     prune: bool = True
-    keep_landmarks: bool = True
+    keep_landmarks: bool = False
     error_metric: str = "point"
     seed: int = 0
 

@@ -120,6 +120,7 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     ksig = s.keypoint_smoothing_frames
     kp = kp.smoothed(ksig, capture.times, capture.reference)
     tr.estimate_head_motion(kp)
+    landmarks = kp
 
     model, P, dist, err = tr.evaluate(kp)
     mean, rmse = tr.stats(err)
@@ -187,6 +188,13 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                                mean_mm=round(m_p, 4), rmse_mm=round(r_p, 4), keypoints=kp.count, added=0, removed=0,
                                seconds=round(time.perf_counter() - t0, 3)))
 
+    # landmarks pruned on the way stay in the output (ids for transfer), never marked as used
+    gone = ~np.isin(landmarks.ids, kp.ids)
+    if gone.any():
+        kp = KeyPointSet(np.concatenate([kp.ref, landmarks.ref[gone]]),
+                         np.concatenate([kp.frames, landmarks.frames[:, gone]], axis=1),
+                         np.concatenate([kp.valid, np.zeros((tr.T, int(gone.sum())), bool)], axis=1),
+                         np.concatenate([kp.ids, landmarks.ids[gone]]), kp.origin + ["landmark"] * int(gone.sum()))
     # positions of every key point in every frame: the fitted ones where valid, the deformation elsewhere
     Kdef = np.stack([evaluate_numpy(model, kp.ref, t) for t in range(tr.T)])
     kpos = np.where(kp.valid[..., None], kp.frames, Kdef).astype(np.float32)
