@@ -106,8 +106,10 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
     # refined by snapping to the nearest source point; with correspondence='tracked', the source reference is
     # first tracked onto the target face with the section 5 machinery (a two-frame capture), and each target
     # point takes the source point that landed nearest to it
-    m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
-                smoothing=0.0), mm_per_unit=10.0)
+    m = None
+    if s.correspondence == "landmarks" or s.scale:
+        m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
+                    smoothing=0.0), mm_per_unit=10.0)
     if s.correspondence == "tracked":
         S_on_T = _track_onto(S[ref], Ks[ref], T0, Kt, dev, s.seed)
         _, i0 = PointIndex(S_on_T.astype(np.float32), device=dev).nearest(T0.astype(np.float32))
