@@ -33,8 +33,10 @@ class Capture:
 
     times:      (T,) float64 authored time codes, ascending.
     scans:      T arrays (n_t, 3) float32, stage units; the point count may differ per frame.
-    keypoints:  (T, K, 3) float32; NaN where a key point is missing in a frame.
-    keypoint_ids: (K,) int64. keypoint_names: K strings or None.
+    keypoints:  (T, K, 3) float32; NaN where a key point is missing in a frame. None until detected when the
+                capture has cameras with images instead of a key-points prim (warpface.detect_keypoints).
+    keypoint_ids: (K,) int64. keypoint_names: K strings or None. keypoint_confidence: (T, K) float32 or None.
+    views:      the cameras with images (warpface.cameras.View), or an empty list.
     reference:  index into ``times`` of the frame whose points are tracked.
     topology:   the reference frame's mesh topology, or None for a point cloud.
     """
@@ -44,9 +46,11 @@ class Capture:
     keypoints_prim: str
     times: np.ndarray
     scans: list
-    keypoints: np.ndarray
-    keypoint_ids: np.ndarray
+    keypoints: np.ndarray | None
+    keypoint_ids: np.ndarray | None
     keypoint_names: list | None = None
+    keypoint_confidence: np.ndarray | None = None
+    views: list = field(default_factory=list)
     topology: Topology | None = None
     reference: int = 0
     meters_per_unit: float = 0.01
@@ -62,6 +66,20 @@ class Capture:
     @property
     def frames(self) -> int:
         return len(self.times)
+
+    def check_keypoints(self) -> None:
+        """Raise WarpfaceError when no key point is usable at the reference frame; warn about missing ones."""
+        from .errors import WarpfaceError
+        if self.keypoints is None:
+            raise WarpfaceError(f"{self.path}: no key points: the capture has no key-points prim"
+                                + (" (detect them from its images first)" if self.views else ""))
+        missing = ~np.isfinite(self.keypoints[self.reference]).all(1)
+        if missing.all():
+            raise WarpfaceError(f"{self.path}: {self.keypoints_prim} has no valid key point at the reference frame "
+                                f"{self.times[self.reference]:g}")
+        if missing.any():
+            self.warnings.append(f"{self.keypoints_prim}: {int(missing.sum())} key point(s) missing at the reference "
+                                 f"frame are not used")
 
 
 @dataclass

@@ -17,9 +17,11 @@ examples:
   warpface usd capture.usdc tracked.usda --iterations 0          # landmark-only RBF (paper section 4)
   warpface usd capture.usdc tracked.usdc --mode paper --kernel paper  # the paper's own RBF variant
   warpface usd capture.usdc tracked.usdc --report run.json --plot convergence.png
+  warpface usd scanned.usdc tracked.usdc --landmarks dlib        # key points detected in the capture's images
 
-The capture holds a PointBased scan (/Capture/scan) with time-sampled points and a Points prim of key
-points (/Capture/landmarks); see docs/usd-contract.md. The output holds /Tracked/face (the reference
+The capture holds a PointBased scan (/Capture/scan) with time-sampled points and either a Points prim of key
+points (/Capture/landmarks) or cameras with images (UsdGeomCamera + warpface:image), in which 68 landmarks are
+detected and lifted onto each frame's scan; see docs/usd-contract.md. The output holds /Tracked/face (the reference
 frame's points in every frame, with primvars:trackingError and an error heat map in displayColor) and
 /Tracked/keypoints, with provenance in customLayerData. Lengths given in mm are converted with the
 capture's metersPerUnit.
@@ -51,6 +53,15 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--reference-frame", type=float, metavar="T", help="time code whose points are tracked (default: first)")
     g.add_argument("--scan-prim", metavar="PATH", help="scan prim (default /Capture/scan, else the only animated PointBased prim)")
     g.add_argument("--keypoints-prim", metavar="PATH", help="key-points prim (default /Capture/landmarks)")
+    g = u.add_argument_group("key points from images (when the capture has cameras instead of landmarks)")
+    g.add_argument("--landmarks", metavar="BACKEND", help="detect the key points in the images even when a key-points "
+                   "prim exists: dlib, mediapipe, opencv-lbf:PATH (default when needed: the first installed)")
+    g.add_argument("--lift", choices=("triangulate", "mean", "best"), default="triangulate",
+                   help="how views combine: triangulate the rays (default), average the per-view surface points, or "
+                        "take the most confident view")
+    g.add_argument("--no-flow", action="store_true", help="skip the Lucas-Kanade refinement of 2-D landmarks between frames")
+    g.add_argument("--landmark-calibration", metavar="FILE.json", help="per-landmark offsets from `warpface calibrate`, "
+                   "mapping the detector's landmark definitions onto your template's")
     g = u.add_argument_group("RBF deformation (paper section 4)")
     g.add_argument("--kernel", choices=RBF_KERNELS, default=r.kernel, help=f"RBF kernel (default {r.kernel})")
     g.add_argument("--mode", choices=RBF_MODES, default=r.mode,
@@ -109,6 +120,33 @@ def _parser() -> argparse.ArgumentParser:
     x.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
     x.add_argument("--quiet", "-q", action="store_true")
 
+    y = sub.add_parser("synth", help="scan an animated mesh with a virtual multi-view rig (images, cameras, truth)",
+                       description="Make a capture from an animated USD Mesh the way a multi-view scanner would: per-frame "
+                                   "point clouds of the visible surface (Warp ray casting) with noise and outliers, a grey "
+                                   "image from each camera, the cameras, and the ground-truth correspondence in "
+                                   "OUT's stem + '.truth.npz'. Images go to OUT's stem + '_images/'.",
+                       epilog="examples:\n  warpface synth performance.usdc capture.usdc --cameras 3 --points 100000\n"
+                              "  warpface synth performance.usdc capture.usdc --write-landmarks   # also /Capture/landmarks"
+                              "\n  warpface usd capture.usdc tracked.usdc                          # detects landmarks",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    y.add_argument("input", metavar="IN", help="USD with a Mesh whose points are time-sampled")
+    y.add_argument("output", metavar="OUT", help="capture to write (.usdc, .usd or .usda)")
+    y.add_argument("--mesh-prim", metavar="PATH", help="the animated mesh (default: the only one)")
+    y.add_argument("--frames", metavar="FRAMESPEC", help="time codes to scan (default: all)")
+    y.add_argument("--cameras", type=int, default=3, help="cameras on an arc in front of the face (default 3)")
+    y.add_argument("--spread-deg", type=float, default=35.0, help="yaw of the outer cameras (default 35)")
+    y.add_argument("--distance-mm", type=float, default=600.0, help="camera distance from the face (default 600)")
+    y.add_argument("--image-size", default="512x512", metavar="WxH", help="image size in pixels (default 512x512)")
+    y.add_argument("--points", type=int, default=100_000, help="scan points per frame (default 100000)")
+    y.add_argument("--noise-mm", type=float, default=0.1, help="depth noise sigma (default 0.1)")
+    y.add_argument("--outliers", type=float, default=0.002, help="fraction of stray points (default 0.002)")
+    y.add_argument("--forward", default="0,0,1", metavar="X,Y,Z", help="the direction the face looks (default 0,0,1)")
+    y.add_argument("--write-landmarks", action="store_true", help="also write /Capture/landmarks from the mesh's "
+                   "warpface:landmarkVertices (the true positions, for comparison)")
+    y.add_argument("--seed", type=int, default=0)
+    y.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
+    y.add_argument("--quiet", "-q", action="store_true")
+
     n = sub.add_parser("info", help="summarise what a USD file holds")
     n.add_argument("file", metavar="FILE")
     return p
@@ -126,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        return {"usd": _cmd_usd, "check": _cmd_check, "info": _cmd_info, "transfer": _cmd_transfer}[args.command](args, argv)
+        return {"usd": _cmd_usd, "check": _cmd_check, "info": _cmd_info, "transfer": _cmd_transfer,
+                "synth": _cmd_synth}[args.command](args, argv)
     except WarpfaceError as e:
         print(f"warpface: error: {e}", file=sys.stderr)
         return 1
@@ -176,10 +215,23 @@ def _cmd_usd(args, argv) -> int:
     t0 = time.perf_counter()
     with report.bar(1, "reading capture") as bar:
         cap = read_capture(args.input, scan_prim=args.scan_prim, keypoints_prim=args.keypoints_prim,
-                           frames=args.frames, reference_frame=args.reference_frame)
+                           frames=args.frames, reference_frame=args.reference_frame, detect=bool(args.landmarks))
         bar.update()
     for w in cap.warnings:
         report.warn(w)
+    landmark_summary = None
+    if cap.keypoints is None:
+        from .device import resolve_device
+        from .landmarks import LandmarkSettings, detect_keypoints, load_calibration
+        from .lift import LiftSettings
+        n_warn = len(cap.warnings)
+        ls = LandmarkSettings(backend=args.landmarks, optical_flow=not args.no_flow, lift=LiftSettings(combine=args.lift),
+                              calibration=load_calibration(args.landmark_calibration) if args.landmark_calibration else None)
+        lrep = detect_keypoints(cap, ls, device=resolve_device(args.device), report=report)
+        for w in cap.warnings[n_warn:]:
+            report.warn(w)
+        landmark_summary = lrep.summary()
+        report.info(f"warpface: {landmark_summary}")
     t_read = time.perf_counter() - t0
     result = track(cap, settings, quiet=args.quiet)
     t1 = time.perf_counter()
@@ -199,7 +251,7 @@ def _cmd_usd(args, argv) -> int:
                    mean_mm=last["mean_mm"], rmse_mm=last["rmse_mm"], device=result.device,
                    seconds=round(time.perf_counter() - t0, 2), read_seconds=round(t_read, 2),
                    track_seconds=round(result.seconds, 2), write_seconds=round(t_write, 2),
-                   iterations=result.iterations, warnings=cap.warnings)
+                   iterations=result.iterations, warnings=cap.warnings, landmarks=landmark_summary)
     if not args.quiet:
         print(f"warpface: {summary['frames']} frames, {summary['points']} points, {summary['keypoints']} key points "
               f"({summary['added']} added), error mean {summary['mean_mm']:.3f} mm rmse {summary['rmse_mm']:.3f} mm, "
@@ -245,6 +297,49 @@ def _cmd_transfer(args, argv) -> int:
     if not args.quiet:
         print(f"warpface: {len(times)} frames, {pts.shape[1]} target points, method {args.method}, "
               f"{time.perf_counter() - t0:.1f} s -> {args.output}", file=sys.stderr)
+    return 0
+
+
+def _cmd_synth(args, argv) -> int:
+    import numpy as np
+    from . import __version__
+    from .capture import Topology
+    from .device import resolve_device
+    from .synth import ScannerSettings, synthesize
+    from .usd.stage import check_output_path
+    from .usd.synthetic import read_animated_mesh, write_synthetic
+    try:
+        w, h = (int(v) for v in args.image_size.lower().split("x"))
+        fwd = tuple(float(v) for v in args.forward.split(","))
+        if len(fwd) != 3 or w < 16 or h < 16:
+            raise ValueError
+        st = ScannerSettings(cameras=args.cameras, spread_deg=args.spread_deg, distance_mm=args.distance_mm,
+                             image_size=(w, h), points=args.points, noise_mm=args.noise_mm, outliers=args.outliers,
+                             forward=fwd, seed=args.seed)
+    except ValueError:
+        print("warpface: usage error: --image-size takes WxH (at least 16x16) and --forward X,Y,Z", file=sys.stderr)
+        return 2
+    if args.cameras < 1 or args.points < 1:
+        print("warpface: usage error: --cameras and --points must be positive", file=sys.stderr)
+        return 2
+    check_output_path(args.output, args.input)
+    m = read_animated_mesh(args.input, mesh_prim=args.mesh_prim, frames=args.frames)
+    if args.write_landmarks and m["landmark_vertices"] is None:
+        raise WarpfaceError(f"{args.input}: --write-landmarks needs warpface:landmarkVertices (int[]) on {m['prim']}")
+    tris = Topology(m["counts"], m["indices"]).triangles()
+    mmu = m["meters_per_unit"] * 1000.0
+    syn = synthesize(m["vertices"], tris, m["times"], settings=st, mm_per_unit=mmu,
+                     device=resolve_device(args.device), landmark_vertices=m["landmark_vertices"], quiet=args.quiet)
+    import dataclasses
+    prov = {"version": __version__, "command": "warpface " + " ".join(shlex.quote(a) for a in argv),
+            "input": os.path.abspath(args.input), "scanner": json.dumps(dataclasses.asdict(st))}
+    extra = write_synthetic(args.output, syn, triangles=tris, vertices=m["vertices"], meters_per_unit=m["meters_per_unit"],
+                            up_axis=m["up_axis"], fps=m["fps"], tcps=m["tcps"], provenance=prov,
+                            write_landmarks=args.write_landmarks, landmark_vertices=m["landmark_vertices"])
+    if not args.quiet:
+        n = int(np.mean([len(s) for s in syn.scans]))
+        print(f"warpface: {len(syn.times)} frames, {len(syn.cameras)} cameras, ~{n} points per frame -> {args.output} "
+              f"(images in {extra['images']}, truth in {extra['truth']})", file=sys.stderr)
     return 0
 
 

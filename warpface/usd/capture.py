@@ -7,6 +7,7 @@ from pxr import Tf, Usd, UsdGeom
 from ..capture import Capture, Topology
 from ..errors import WarpfaceError
 from ..frames import select_times
+from .cameras import find_views
 from .stage import open_stage
 
 DEFAULT_SCAN = "/Capture/scan"
@@ -45,17 +46,20 @@ def find_scan_prim(stage, path: str, requested: str | None):
 
 
 def read_capture(path: str, *, scan_prim: str | None = None, keypoints_prim: str | None = None,
-                 frames: str | None = None, reference_frame: float | None = None) -> Capture:
-    """Read a capture file into a :class:`Capture`. Raises WarpfaceError with a one-line message on bad input."""
+                 frames: str | None = None, reference_frame: float | None = None, detect: bool = False) -> Capture:
+    """Read a capture file into a :class:`Capture`. Raises WarpfaceError with a one-line message on bad input.
+
+    Without a key-points prim, or with ``detect``, cameras carrying ``warpface:image`` are read into
+    ``capture.views`` and ``capture.keypoints`` is None: detect them with ``warpface.detect_keypoints``."""
     stage = open_stage(path)
     try:
-        return _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame)
+        return _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect)
     except Tf.ErrorException as e:
         msg = str(e).strip().splitlines()[-1][:200] if str(e).strip() else "unreadable data"
         raise WarpfaceError(f"{path}: could not read the capture ({msg})") from None
 
 
-def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame) -> Capture:
+def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect=False) -> Capture:
     warnings: list[str] = []
     prim = find_scan_prim(stage, path, scan_prim)
     sp = str(prim.GetPath())
@@ -86,12 +90,21 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame) -> Ca
         a = np.zeros((0, 3), np.float32) if v is None else np.asarray(v, dtype=np.float32).reshape(-1, 3)
         scans.append(a)
 
-    # key points
+    # key points: a prim, or cameras with images to detect them in
     kpath = keypoints_prim or DEFAULT_KEYPOINTS
     kprim = stage.GetPrimAtPath(kpath)
-    if not kprim or not kprim.IsValid():
+    have_prim = bool(kprim) and kprim.IsValid()
+    views = []
+    if detect or not have_prim:
+        views = find_views(stage, path, "/" + sp.split("/")[1], times)
+    if not have_prim and (keypoints_prim is not None or not views):
         raise WarpfaceError(f"{path}: no key-points prim at {kpath}; expected UsdGeomPoints with time-sampled points"
-                            f" (--keypoints-prim chooses another)")
+                            f" (--keypoints-prim chooses another) or cameras with warpface:image to detect them in")
+    if detect and not views:
+        raise WarpfaceError(f"{path}: no camera with a warpface:image attribute under {'/' + sp.split('/')[1]}; "
+                            f"landmarks can only be detected in a capture's images")
+    if not have_prim or detect:
+        return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, views)
     if not kprim.IsA(UsdGeom.Points):
         raise WarpfaceError(f"{path}: {kpath} is a {kprim.GetTypeName() or 'typeless prim'}, expected UsdGeomPoints")
     kg = UsdGeom.Points(kprim)
@@ -121,6 +134,10 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame) -> Ca
         raise WarpfaceError(f"{path}: {kpath}.ids has {len(ids)} entries, expected {K}")
     names_attr = kprim.GetAttribute("warpface:landmarkNames")
     names = list(names_attr.Get()) if names_attr and names_attr.HasAuthoredValue() else None
+    return _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views)
+
+
+def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views):
 
     # frames that cannot be used
     ref_index = 0 if reference_frame is None else int(np.flatnonzero(np.abs(times - reference_frame) < 1e-6)[0])
@@ -144,15 +161,14 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame) -> Ca
         ref_t = times[ref_index]
         times = times[keep]
         scans = [s for s, k in zip(scans, keep) if k]
-        keypoints = keypoints[keep]
+        if keypoints is not None:
+            keypoints = keypoints[keep]
+        for v in views:
+            v.cameras = [c for c, k in zip(v.cameras, keep) if k]
+            v.images = [c for c, k in zip(v.images, keep) if k]
         ref_index = int(np.flatnonzero(times == ref_t)[0])
     if len(times) < 2:
         raise WarpfaceError(f"{path}: fewer than 2 usable frames remain in {sp}")
-    missing_ref = ~np.isfinite(keypoints[ref_index]).all(1)
-    if missing_ref.all():
-        raise WarpfaceError(f"{path}: {kpath} has no valid key point at the reference frame {times[ref_index]:g}")
-    if missing_ref.any():
-        warnings.append(f"{kpath}: {int(missing_ref.sum())} key point(s) missing at the reference frame are not used")
 
     topology = None
     if prim.IsA(UsdGeom.Mesh):
@@ -174,10 +190,13 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame) -> Ca
         warnings.append(f"{path}: metersPerUnit not authored; assuming 0.01 (centimetres)")
     tcps = float(stage.GetTimeCodesPerSecond())
     fps = float(stage.GetFramesPerSecond())
-    return Capture(path=path, scan_prim=sp, keypoints_prim=kpath, times=times, scans=scans, keypoints=keypoints,
-                   keypoint_ids=ids, keypoint_names=names, topology=topology, reference=ref_index,
-                   meters_per_unit=mpu, up_axis=str(UsdGeom.GetStageUpAxis(stage)), time_codes_per_second=tcps,
-                   frames_per_second=fps, warnings=warnings)
+    cap = Capture(path=path, scan_prim=sp, keypoints_prim=kpath, times=times, scans=scans, keypoints=keypoints,
+                  keypoint_ids=ids, keypoint_names=names, topology=topology, reference=ref_index,
+                  meters_per_unit=mpu, up_axis=str(UsdGeom.GetStageUpAxis(stage)), time_codes_per_second=tcps,
+                  frames_per_second=fps, warnings=warnings, views=views)
+    if keypoints is not None:
+        cap.check_keypoints()
+    return cap
 
 
 def describe_capture(path: str) -> str:

@@ -1,0 +1,115 @@
+"""Images of meshes and point clouds from calibrated cameras: Warp ray casting (meshes) and splatting (points).
+
+Used by the virtual scanner (``warpface synth``), by the report's heat-map renders, and to give point-cloud captures
+an image when a detector needs one. Distortion is ignored here: images are ideal pinhole renders with the camera's K.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .cameras import Camera
+from .kernels import raycast as _k
+
+__all__ = ["Hits", "MeshCaster", "shade", "splat"]
+
+
+@dataclass
+class Hits:
+    """Per-pixel ray hits of one camera, on an (h, w) grid of image pixels (stride s, from pixel 0).
+
+    depth (h, w) float32 z along the optical axis, inf on a miss; face (h, w) int32 triangle, -1 on a miss;
+    bary (h, w, 2) float32 in Warp's mesh convention (p = u*a + v*b + (1-u-v)*c); normal (h, w, 3) unit, facing the
+    camera; position (h, w, 3) float32 world points; direction (h, w, 3) unit world ray directions."""
+
+    depth: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+    normal: np.ndarray
+    position: np.ndarray
+    direction: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        return self.face >= 0
+
+
+class MeshCaster:
+    """Ray casting against one triangle mesh whose vertices may move (refit, not rebuild).
+
+    vertices (V, 3) float32 stage units; triangles (F, 3) int."""
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, *, device: str):
+        self.device = device
+        v = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
+        self._points = wp.array(v, dtype=wp.vec3, device=device)
+        idx = wp.array(np.ascontiguousarray(triangles, np.int32).ravel(), dtype=wp.int32, device=device)
+        self.mesh = wp.Mesh(points=self._points, indices=idx)
+        self.triangles = np.asarray(triangles, np.int64).reshape(-1, 3)
+        self.diagonal = float(np.linalg.norm(np.ptp(v, axis=0)))
+
+    def update(self, vertices: np.ndarray):
+        """New vertex positions (V, 3), same topology."""
+        v = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
+        if v.shape != tuple(self._points.shape) + (3,):
+            raise ValueError(f"MeshCaster.update: expected {self._points.shape[0]} vertices, got {len(v)}")
+        self._points.assign(v)
+        self.mesh.refit()
+        self.diagonal = float(np.linalg.norm(np.ptp(v, axis=0)))
+
+    def cast(self, camera: Camera, *, stride: int = 1) -> Hits:
+        """Cast one ray through every ``stride``-th pixel of ``camera``."""
+        W, H = camera.image_size
+        w, h = (W + stride - 1) // stride, (H + stride - 1) // stride
+        d = self.device
+        out = dict(depth=wp.empty((h, w), dtype=wp.float32, device=d), face=wp.empty((h, w), dtype=wp.int32, device=d),
+                   bary=wp.empty((h, w), dtype=wp.vec2, device=d), normal=wp.empty((h, w), dtype=wp.vec3, device=d),
+                   position=wp.empty((h, w), dtype=wp.vec3, device=d))
+        Rcw = camera.R.T
+        C = camera.centre
+        max_t = float(np.linalg.norm(C) + 4.0 * self.diagonal + 1.0) * 4.0
+        wp.launch(_k.cast_pixels, dim=(h, w),
+                  inputs=[self.mesh.id, wp.mat33(*np.linalg.inv(camera.K).ravel()), wp.mat33(*Rcw.ravel()),
+                          wp.vec3(*C), int(stride), 0.0, 0.0, max_t],
+                  outputs=[out["depth"], out["face"], out["bary"], out["normal"], out["position"]], device=d)
+        res = {k: v.numpy() for k, v in out.items()}
+        jj, ii = np.meshgrid(np.arange(w) * stride, np.arange(h) * stride)
+        _, dirs = camera.rays(np.stack([jj.ravel(), ii.ravel()], 1).astype(np.float64))
+        return Hits(direction=dirs.reshape(h, w, 3).astype(np.float32), **res)
+
+
+def shade(hits: Hits, *, albedo: np.ndarray | None = None, ambient: float = 0.12, background: int = 0) -> np.ndarray:
+    """A grey Lambert image (h, w) uint8 lit from the camera. albedo: (h, w) in [0, 1] or None (0.8 everywhere)."""
+    lam = np.clip(-(hits.normal * hits.direction).sum(-1), 0.0, 1.0)
+    a = 0.8 if albedo is None else albedo
+    img = 255.0 * a * (ambient + (1.0 - ambient) * lam)
+    img = np.where(hits.hit, img, float(background))
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def splat(points: np.ndarray, values: np.ndarray, camera: Camera, *, device: str, radius: int = 1,
+          tolerance: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """Render points (n, 3) carrying scalars ``values`` (n,) as seen by ``camera``, with z-buffer visibility.
+
+    radius: splat half-size in pixels; tolerance: how far behind the front surface (stage units) a point still counts
+    as visible. Returns (image (H, W) float32 with NaN where nothing lands, depth (H, W) float32, inf where empty)."""
+    W, H = camera.image_size
+    n = len(points)
+    p = wp.array(np.ascontiguousarray(points, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+    val = wp.array(np.ascontiguousarray(values, np.float32).ravel(), dtype=wp.float32, device=device)
+    pix = wp.empty(n, dtype=wp.vec2, device=device)
+    z = wp.empty(n, dtype=wp.float32, device=device)
+    wp.launch(_k.project_points, dim=n, inputs=[p, wp.mat33(*camera.R.ravel()), wp.vec3(*camera.t),
+                                                wp.mat33(*camera.K.ravel())], outputs=[pix, z], device=device)
+    zbuf = wp.full((H, W), value=np.inf, dtype=wp.float32, device=device)
+    wp.launch(_k.splat_depth, dim=n, inputs=[pix, z, int(radius)], outputs=[zbuf], device=device)
+    total = wp.zeros((H, W), dtype=wp.float32, device=device)
+    weight = wp.zeros((H, W), dtype=wp.float32, device=device)
+    wp.launch(_k.splat_value, dim=n, inputs=[pix, z, val, int(radius), float(tolerance), zbuf],
+              outputs=[total, weight], device=device)
+    w = weight.numpy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        img = np.where(w > 1e-6, total.numpy() / w, np.nan).astype(np.float32)
+    return img, zbuf.numpy()

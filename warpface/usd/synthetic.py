@@ -1,0 +1,128 @@
+"""USD side of the virtual scanner: read an animated mesh, write a capture with cameras, images and the truth."""
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+from pxr import Sdf, Usd, UsdGeom, Vt
+
+from ..errors import WarpfaceError
+from ..frames import select_times
+from .cameras import define_camera
+from .stage import AtomicStage, int_array, open_stage, vec3f_array
+
+__all__ = ["read_animated_mesh", "write_synthetic"]
+
+LANDMARK_VERTICES_ATTR = "warpface:landmarkVertices"
+
+
+def read_animated_mesh(path: str, *, mesh_prim: str | None = None, frames: str | None = None) -> dict:
+    """An animated Mesh: the given prim, else the only Mesh with time-sampled points.
+
+    Returns dict(times (T,), vertices (T, V, 3) float32, counts, indices, prim, meters_per_unit, up_axis, fps, tcps,
+    landmark_vertices (L,) int64 or None from ``warpface:landmarkVertices``)."""
+    stage = open_stage(path)
+    if mesh_prim:
+        prim = stage.GetPrimAtPath(mesh_prim)
+        if not prim or not prim.IsA(UsdGeom.Mesh):
+            raise WarpfaceError(f"{path}: {mesh_prim} is not a Mesh prim")
+    else:
+        meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)
+                  and UsdGeom.Mesh(p).GetPointsAttr().GetNumTimeSamples() > 1]
+        if len(meshes) != 1:
+            raise WarpfaceError(f"{path}: expected one Mesh with time-sampled points, found {len(meshes)} "
+                                f"(--mesh-prim chooses one)")
+        prim = meshes[0]
+    mesh = UsdGeom.Mesh(prim)
+    times = np.array(mesh.GetPointsAttr().GetTimeSamples(), np.float64)
+    if len(times) < 1:
+        raise WarpfaceError(f"{path}: {prim.GetPath()}.points has no time samples")
+    try:
+        times = times[select_times(times, frames)]
+    except ValueError as e:
+        raise WarpfaceError(f"--frames: {e}") from None
+    verts = [np.asarray(mesh.GetPointsAttr().Get(Usd.TimeCode(t)), np.float32).reshape(-1, 3) for t in times]
+    if len({len(v) for v in verts}) != 1:
+        raise WarpfaceError(f"{path}: {prim.GetPath()} changes its point count over time; the scanner needs a "
+                            f"fixed topology")
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), np.int32)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), np.int32)
+    if counts.sum() != len(indices) or (len(indices) and indices.max() >= len(verts[0])):
+        raise WarpfaceError(f"{path}: {prim.GetPath()} topology does not match its {len(verts[0])} points")
+    lv = prim.GetAttribute(LANDMARK_VERTICES_ATTR)
+    lmv = np.asarray(lv.Get(), np.int64) if lv and lv.HasAuthoredValue() else None
+    return dict(times=times, vertices=np.stack(verts), counts=counts, indices=indices, prim=str(prim.GetPath()),
+                meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)), up_axis=str(UsdGeom.GetStageUpAxis(stage)),
+                fps=float(stage.GetFramesPerSecond()), tcps=float(stage.GetTimeCodesPerSecond()), landmark_vertices=lmv)
+
+
+def _png(path: str, image: np.ndarray):
+    import cv2
+    if not cv2.imwrite(path, image):
+        raise WarpfaceError(f"{path}: could not write the image")
+
+
+def write_synthetic(out: str, syn, *, triangles: np.ndarray, vertices: np.ndarray, meters_per_unit: float,
+                    up_axis: str, fps: float, tcps: float, provenance: dict, write_landmarks: bool = False,
+                    landmark_vertices: np.ndarray | None = None) -> dict:
+    """Write the capture to ``out`` with its images in ``<stem>_images/`` and the truth in ``<stem>.truth.npz``,
+    each atomically. Returns the two extra paths."""
+    stem = os.path.splitext(out)[0]
+    img_dir, truth = stem + "_images", stem + ".truth.npz"
+    tmp_dir = os.path.join(os.path.dirname(os.path.abspath(out)), f".{os.path.basename(img_dir)}.{os.getpid()}.tmp")
+    shutil.rmtree(tmp_dir, ignore_errors=True)
+    T = len(syn.times)
+    rel = []
+    try:
+        for v, cams in enumerate(syn.cameras):
+            name = cams[0].name
+            os.makedirs(os.path.join(tmp_dir, name))
+            paths = []
+            for t in range(T):
+                fn = f"{name}/frame_{t:04d}.png"
+                _png(os.path.join(tmp_dir, fn), syn.images[v][t])
+                paths.append(os.path.basename(img_dir) + "/" + fn)
+            rel.append(paths)
+        with AtomicStage(out) as a:
+            st = a.stage
+            UsdGeom.SetStageMetersPerUnit(st, meters_per_unit)
+            UsdGeom.SetStageUpAxis(st, up_axis)
+            st.SetFramesPerSecond(fps)
+            st.SetTimeCodesPerSecond(tcps)
+            st.SetStartTimeCode(float(syn.times[0]))
+            st.SetEndTimeCode(float(syn.times[-1]))
+            root = UsdGeom.Xform.Define(st, "/Capture")
+            st.SetDefaultPrim(root.GetPrim())
+            layer = st.GetRootLayer()
+            layer.customLayerData = {**layer.customLayerData, **{f"warpface:{k}": str(v) for k, v in provenance.items()}}
+            scan = UsdGeom.Points.Define(st, "/Capture/scan")
+            for t, P in zip(syn.times, syn.scans):
+                tc = Usd.TimeCode(float(t))
+                scan.GetPointsAttr().Set(vec3f_array(P, "scan points"), tc)
+                scan.GetExtentAttr().Set(UsdGeom.PointBased.ComputeExtent(vec3f_array(P, "scan points")), tc)
+            scan.GetWidthsAttr().Set(Vt.FloatArray([0.05]))
+            scan.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+            for v, cams in enumerate(syn.cameras):
+                define_camera(st, f"/Capture/cameras/{cams[0].name}", cams, syn.times, rel[v])
+            if write_landmarks and syn.landmarks is not None:
+                lm = UsdGeom.Points.Define(st, "/Capture/landmarks")
+                for t, K in zip(syn.times, syn.landmarks):
+                    lm.GetPointsAttr().Set(vec3f_array(K, "landmarks"), Usd.TimeCode(float(t)))
+                lm.GetIdsAttr().Set(Vt.Int64Array([int(i) for i in range(syn.landmarks.shape[1])]))
+            if os.path.exists(img_dir):
+                shutil.rmtree(img_dir)
+            os.replace(tmp_dir, img_dir)
+            a.commit()
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+    offsets = np.concatenate([[0], np.cumsum([len(f) for f in syn.truth_face])]).astype(np.int64)
+    tmp_npz = truth + f".{os.getpid()}.tmp.npz"
+    np.savez_compressed(tmp_npz, times=syn.times, vertices=np.asarray(vertices, np.float32),
+                        triangles=np.asarray(triangles, np.int32), offsets=offsets,
+                        face=np.concatenate(syn.truth_face), bary=np.concatenate(syn.truth_bary),
+                        landmarks=syn.landmarks if syn.landmarks is not None else np.zeros((0, 0, 3), np.float32),
+                        landmark_vertices=np.zeros(0, np.int64) if landmark_vertices is None
+                        else np.asarray(landmark_vertices, np.int64))
+    os.replace(tmp_npz, truth)
+    return {"images": img_dir, "truth": truth}
