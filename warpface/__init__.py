@@ -22,6 +22,9 @@ from .errors import WarpfaceError
 from .settings import InsertionSettings, RBFSettings, TrackSettings
 from .track import track
 from .retarget import TransferSettings
+from .landmarks import LandmarkSettings, detect_keypoints
+from .lift import LiftSettings
+from .synth import ScannerSettings, synthesize
 
 try:
     __version__ = _version("warpface")
@@ -29,11 +32,15 @@ except PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+src"
 
 __all__ = ["Capture", "Topology", "TrackResult", "WarpfaceError", "RBFSettings", "InsertionSettings", "TrackSettings",
-           "track", "read_capture", "write_tracked", "transfer", "TransferSettings", "__version__"]
+           "track", "read_capture", "write_tracked", "transfer", "TransferSettings", "LandmarkSettings", "LiftSettings",
+           "detect_keypoints", "ScannerSettings", "synthesize", "__version__"]
 
 
 def read_capture(path: str, **kwargs) -> Capture:
-    """Read a capture (see docs/usd-contract.md). Keywords: scan_prim, keypoints_prim, frames, reference_frame."""
+    """Read a capture (see docs/usd-contract.md). Keywords: scan_prim, keypoints_prim, frames, reference_frame, detect.
+
+    A capture with cameras and images but no key-points prim comes back with ``keypoints`` None: call
+    :func:`detect_keypoints` (``track`` does it for you with default settings)."""
     from .usd import read_capture as _read
     return _read(path, **kwargs)
 
@@ -47,7 +54,8 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
     if result.topology is not None:
         normals = vertex_normals(result.points, result.topology.triangles(), device=result.device)
     _write(path, result, capture, command=command, version=__version__, heatmap_max=heatmap_max_mm / capture.mm_per_unit,
-           normals=normals, extra={"device": result.device, "referenceTime": repr(float(capture.times[capture.reference]))},
+           normals=normals, extra={"device": result.device, "referenceTime": repr(float(capture.times[capture.reference])),
+                  "keypointsSource": capture.keypoints_prim},
            layout=layout)
 
 

@@ -241,7 +241,9 @@ def _cmd_usd(args, argv) -> int:
         write_tracked(args.output, result, cap, command=command, version=__version__,
                       heatmap_max=args.heatmap_max_mm / cap.mm_per_unit, normals=normals,
                       extra={"device": result.device, "input": os.path.abspath(args.input),
-                             "referenceTime": repr(float(cap.times[cap.reference]))}, layout=args.layout)
+                             "referenceTime": repr(float(cap.times[cap.reference])),
+                             "keypointsSource": cap.keypoints_prim,
+                             **({"landmarks": landmark_summary} if landmark_summary else {})}, layout=args.layout)
         bar.update()
     t_write = time.perf_counter() - t1
     last = result.iterations[-1] if not result.iterations[-1].get("rejected") else result.iterations[-2]

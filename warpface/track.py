@@ -109,6 +109,11 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     s = settings or TrackSettings()
     report = Reporter(quiet)
     device = resolve_device(s.device)
+    if capture.keypoints is None:
+        if not capture.views:
+            raise WarpfaceError(f"{capture.path}: the capture has no key points and no cameras with images")
+        from .landmarks import detect_keypoints
+        detect_keypoints(capture, device=device, report=report)
     t_start = time.perf_counter()
     tr = _Tracker(capture, s, device, report)
     ins = s.insertion

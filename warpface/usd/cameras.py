@@ -20,8 +20,13 @@ DIST_ATTR = "warpface:intrinsics:distortion"
 
 def _image_paths(prim, times) -> list:
     attr = prim.GetAttribute(IMAGE_ATTR)
+    # strings hold their value between samples: a frame without its own sample has no image
+    samples = np.array(attr.GetTimeSamples(), np.float64) if attr else np.zeros(0)
     out = []
     for t in times:
+        if len(samples) and not np.any(np.abs(samples - t) < 1e-6):
+            out.append(None)
+            continue
         v = attr.Get(Usd.TimeCode(t)) if attr else None
         if not v:
             out.append(None)
@@ -104,8 +109,10 @@ def find_views(stage, path: str, root: str, times) -> list[View]:
 def define_camera(stage, prim_path: str, cameras: list[Camera], times, images: list | None = None) -> None:
     """Author one UsdGeomCamera: intrinsics from cameras[0] (lens attributes and the exact OpenCV values),
     translate + orient ops (time-sampled when the camera moves) and ``warpface:image`` strings per time."""
-    cam = UsdGeom.Camera.Define(stage, prim_path)
     c0 = cameras[0]
+    if any(not np.allclose(c.K, c0.K) or c.image_size != c0.image_size for c in cameras):
+        raise ValueError(f"{prim_path}: intrinsics must be the same in every frame (only the pose may move)")
+    cam = UsdGeom.Camera.Define(stage, prim_path)
     for k, v in usd_lens_from_K(c0.K, c0.image_size).items():
         cam.GetPrim().GetAttribute(k).Set(float(v))
     cam.GetClippingRangeAttr().Set(Gf.Vec2f(0.1, 1.0e5))

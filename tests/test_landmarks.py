@@ -1,0 +1,144 @@
+"""Key points from images: detectors, calibration, and `warpface usd` on a capture that has images, not landmarks."""
+import importlib.util
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from warpface.detectors import INNER_51, make_detector
+from warpface.errors import WarpfaceError
+from warpface.landmarks import (LandmarkSettings, apply_calibration, detect_keypoints, face_frame, fit_calibration,
+                                load_calibration, save_calibration)
+
+HAVE_DLIB = bool(importlib.util.find_spec("dlib") and importlib.util.find_spec("face_recognition_models"))
+
+
+def _face68(rng):
+    """A plausible 68-landmark configuration (cm), eyes level, mouth below, facing +z."""
+    P = rng.normal(0, 0.3, (68, 3))
+    P[36:42] += [-3.0, 2.0, 0]
+    P[42:48] += [3.0, 2.0, 0]
+    P[48:68] += [0.0, -3.0, 1.0]
+    return P
+
+
+def _rot(rng):
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def test_calibration_recovers_offsets_in_the_face_frame():
+    rng = np.random.default_rng(0)
+    base = _face68(rng)
+    offsets = rng.normal(0, 0.1, (68, 3))
+    lifted, wanted = [], []
+    for _ in range(6):   # the face moves, turns and scales: offsets live in its own frame
+        R, s, t = _rot(rng), rng.uniform(0.8, 1.2), rng.normal(0, 5, 3)
+        P = (s * base) @ R.T + t
+        _, A, sc = face_frame(P)
+        lifted.append(P)
+        wanted.append(P + sc * offsets @ A.T)
+    np.testing.assert_allclose(fit_calibration(np.stack(lifted), np.stack(wanted)), offsets, atol=1e-9)
+    # applied: moved by the offsets, then onto the nearest scan point
+    scan = np.concatenate([wanted[0] + 1e-4, rng.normal(0, 10, (500, 3))]).astype(np.float32)
+    out = apply_calibration(np.stack(lifted[:1]), offsets, [scan], device="cpu")
+    np.testing.assert_allclose(out[0], wanted[0] + 1e-4, atol=1e-5)
+
+
+def test_calibration_file_round_trip_and_bad_files(tmp_path):
+    off = np.random.default_rng(1).normal(size=(68, 3))
+    p = str(tmp_path / "c.json")
+    save_calibration(p, off, {"detector": "dlib"})
+    np.testing.assert_allclose(load_calibration(p), off, atol=1e-6)
+    with pytest.raises(WarpfaceError, match="no such calibration"):
+        load_calibration(str(tmp_path / "none.json"))
+    (tmp_path / "bad.json").write_text('{"offsets": [[1, 2]]}')
+    with pytest.raises(WarpfaceError, match=r"expected \(68, 3\)"):
+        load_calibration(str(tmp_path / "bad.json"))
+
+
+def test_unknown_and_missing_backends_say_how_to_fix():
+    with pytest.raises(WarpfaceError, match="unknown landmark back-end"):
+        make_detector("nope")
+    with pytest.raises(WarpfaceError, match="not found"):
+        make_detector("opencv-lbf:/no/such/lbfmodel.yaml")
+    if importlib.util.find_spec("mediapipe") is None:
+        with pytest.raises(WarpfaceError, match=r"pip install 'warpface\[mediapipe\]'"):
+            make_detector("mediapipe")
+
+
+# ---- with the ICT face model and the dlib extra --------------------------------------------------------------
+
+def _ict_scan(shared, frames=3, points=40000):
+    from warpface.capture import Topology
+    from warpface.cameras import camera_rig
+    from warpface.synth import ScannerSettings, synthesize
+    d = np.load(os.path.join(shared, "data", "ict-face", "ict_face_light.npz"))
+    names = [str(s) for s in d["expression_names"]]
+    nf = len(d["neutral"])
+    tris = np.concatenate([Topology(d["face_vertex_counts"], d["face_vertex_indices"]).triangles(),
+                           Topology(d["eyes_face_vertex_counts"], d["eyes_face_vertex_indices"]).triangles() + nf])
+    scan_tris = (tris < int(d["face_vertex_end"])).all(1)
+    smile = np.concatenate([d["expression_deltas"][names.index("mouthSmile_L")],
+                            d["eyes_expression_deltas"][names.index("mouthSmile_L")]])
+    base = np.concatenate([d["neutral"], d["eyes_neutral"]])
+    V = np.stack([base + 0.8 * (t / max(frames - 1, 1)) * smile for t in range(frames)]).astype(np.float32)
+    lm = V[0][d["landmarks68"]]
+    cams = camera_rig(0.5 * (lm.min(0) + lm.max(0)), 0.5 * float(np.linalg.norm(np.ptp(lm, 0)[:2])), 60.0, fill=0.8)
+    syn = synthesize(V, tris, settings=ScannerSettings(points=points), mm_per_unit=10.0, scan_triangles=scan_tris,
+                     landmark_vertices=d["landmarks68"], cameras=cams)
+    return syn, tris, V
+
+
+@pytest.fixture(scope="module")
+def ict_images(shared_dir, tmp_path_factory):
+    if not HAVE_DLIB:
+        pytest.skip("the dlib extra is not installed (pip install 'warpface[dlib]')")
+    from warpface.usd.synthetic import write_synthetic
+    syn, tris, V = _ict_scan(shared_dir)
+    out = str(tmp_path_factory.mktemp("ictimg") / "scanned.usdc")
+    write_synthetic(out, syn, triangles=tris, vertices=V, meters_per_unit=0.01, up_axis="Y", fps=24.0, tcps=24.0,
+                    provenance={"test": "ict"})
+    return out, syn
+
+
+def test_dlib_finds_the_ict_face_and_lifts_it(ict_images):
+    from warpface.usd import read_capture
+    path, syn = ict_images
+    cap = read_capture(path)
+    assert cap.keypoints is None and len(cap.views) == 3
+    rep = detect_keypoints(cap, LandmarkSettings(backend="dlib"), device="cpu")
+    assert rep.detected.all()
+    err = np.linalg.norm(cap.keypoints - syn.landmarks, axis=-1)[:, INNER_51] * 10.0
+    assert np.nanmedian(err) < 7.0                  # mm, uncalibrated (bench: about 4.7)
+    assert np.isfinite(cap.keypoints[:, INNER_51]).all()
+    assert rep.jitter_px[1] <= rep.jitter_px[0] + 1e-9
+
+
+def test_usd_detects_reports_bad_frames_and_goes_on(ict_images, tmp_path):
+    import shutil
+    src, syn = ict_images
+    # a copy whose cam0 image at frame 1 is missing and whose cam2 image at frame 2 shows no face
+    work = tmp_path / "w"
+    shutil.copytree(os.path.dirname(src), work)
+    cap = str(work / os.path.basename(src))
+    imgs = work / "scanned_images"
+    os.remove(imgs / "cam0" / "frame_0001.png")
+    cv2.imwrite(str(imgs / "cam2" / "frame_0002.png"), np.zeros((512, 512), np.uint8))
+    out = str(tmp_path / "tracked.usdc")
+    p = subprocess.run([sys.executable, "-m", "warpface", "usd", cap, out, "--iterations", "0", "--device", "cpu"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "Traceback" not in p.stderr
+    assert "cam0 at time 1" in p.stderr and "missing" in p.stderr
+    assert "cam2 at time 2" in p.stderr and "no face found" in p.stderr
+    assert "landmarks: a face in 7 of 9 images" in p.stderr
+    from pxr import Usd, UsdGeom
+    st = Usd.Stage.Open(out)
+    kp = UsdGeom.Points(st.GetPrimAtPath("/Tracked/keypoints"))
+    assert len(kp.GetIdsAttr().Get()) == 68
+    p = subprocess.run([sys.executable, "-m", "warpface", "check", out], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
