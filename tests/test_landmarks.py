@@ -139,6 +139,7 @@ def test_usd_detects_reports_bad_frames_and_goes_on(ict_images, tmp_path):
     from pxr import Usd, UsdGeom
     st = Usd.Stage.Open(out)
     kp = UsdGeom.Points(st.GetPrimAtPath("/Tracked/keypoints"))
-    assert len(kp.GetIdsAttr().Get()) == 68
+    ids = np.asarray(kp.GetIdsAttr().Get())
+    assert len(ids) >= 51 and set(range(17, 68)) <= set(ids.tolist()) and not set(range(17)) & set(ids.tolist())
     p = subprocess.run([sys.executable, "-m", "warpface", "check", out], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr

@@ -67,8 +67,9 @@ class Capture:
     def frames(self) -> int:
         return len(self.times)
 
-    def check_keypoints(self) -> None:
-        """Raise WarpfaceError when no key point is usable at the reference frame; warn about missing ones."""
+    def check_keypoints(self, ignore: np.ndarray | None = None) -> None:
+        """Raise WarpfaceError when no key point is usable at the reference frame; warn about missing ones
+        (except the columns in ``ignore``, left out on purpose)."""
         from .errors import WarpfaceError
         if self.keypoints is None:
             raise WarpfaceError(f"{self.path}: no key points: the capture has no key-points prim"
@@ -77,6 +78,8 @@ class Capture:
         if missing.all():
             raise WarpfaceError(f"{self.path}: {self.keypoints_prim} has no valid key point at the reference frame "
                                 f"{self.times[self.reference]:g}")
+        if ignore is not None:
+            missing[np.asarray(ignore)] = False
         if missing.any():
             self.warnings.append(f"{self.keypoints_prim}: {int(missing.sum())} key point(s) missing at the reference "
                                  f"frame are not used")

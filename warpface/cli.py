@@ -59,7 +59,14 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--lift", choices=("triangulate", "mean", "best"), default="triangulate",
                    help="how views combine: triangulate the rays (default), average the per-view surface points, or "
                         "take the most confident view")
+    g.add_argument("--contour", action="store_true", help="also track with the 17 jaw-contour landmarks (default: "
+                   "left out; they mark the silhouette and slide over the skin)")
     g.add_argument("--no-flow", action="store_true", help="skip the Lucas-Kanade refinement of 2-D landmarks between frames")
+    g.add_argument("--scan-views", type=int, default=0, metavar="N",
+                   help="no images and no key points? detect the landmarks in N grey renders of the scan itself "
+                        "(an arc of cameras in front of the face; see --face-forward)")
+    g.add_argument("--face-forward", default="0,0,1", metavar="X,Y,Z",
+                   help="the direction the face looks, for --scan-views (default 0,0,1)")
     g.add_argument("--landmark-calibration", metavar="FILE.json", help="per-landmark offsets from `warpface calibrate`, "
                    "mapping the detector's landmark definitions onto your template's")
     g = u.add_argument_group("RBF deformation (paper section 4)")
@@ -204,6 +211,12 @@ def _cmd_usd(args, argv) -> int:
     except ValueError as e:
         print(f"warpface: usage error: {e}", file=sys.stderr)
         return 2
+    try:
+        if args.scan_views < 0 or len(tuple(float(v) for v in args.face_forward.split(","))) != 3:
+            raise ValueError
+    except ValueError:
+        print("warpface: usage error: --scan-views takes N >= 0 and --face-forward X,Y,Z", file=sys.stderr)
+        return 2
     if args.frames:
         from .frames import parse_frame_spec
         try:
@@ -215,7 +228,8 @@ def _cmd_usd(args, argv) -> int:
     t0 = time.perf_counter()
     with report.bar(1, "reading capture") as bar:
         cap = read_capture(args.input, scan_prim=args.scan_prim, keypoints_prim=args.keypoints_prim,
-                           frames=args.frames, reference_frame=args.reference_frame, detect=bool(args.landmarks))
+                           frames=args.frames, reference_frame=args.reference_frame,
+                           detect=bool(args.landmarks) and not args.scan_views, scan_only=args.scan_views > 0)
         bar.update()
     for w in cap.warnings:
         report.warn(w)
@@ -225,7 +239,14 @@ def _cmd_usd(args, argv) -> int:
         from .landmarks import LandmarkSettings, detect_keypoints, load_calibration
         from .lift import LiftSettings
         n_warn = len(cap.warnings)
+        if args.scan_views > 0:
+            from .landmarks import scan_views
+            fwd = tuple(float(v) for v in args.face_forward.split(","))
+            with report.bar(1, "rendering the scan") as bar:
+                cap.views = scan_views(cap, cameras=args.scan_views, forward=fwd, device=resolve_device(args.device))
+                bar.update()
         ls = LandmarkSettings(backend=args.landmarks, optical_flow=not args.no_flow, lift=LiftSettings(combine=args.lift),
+                              contour=args.contour,
                               calibration=load_calibration(args.landmark_calibration) if args.landmark_calibration else None)
         lrep = detect_keypoints(cap, ls, device=resolve_device(args.device), report=report)
         for w in cap.warnings[n_warn:]:

@@ -54,6 +54,16 @@ class Detector:
     def detect(self, image: np.ndarray) -> Detection | None:
         raise NotImplementedError
 
+    def close(self) -> None:
+        """Release the back-end's resources (a no-op for most)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
 
 def _grey(image: np.ndarray) -> np.ndarray:
     import cv2
@@ -175,6 +185,12 @@ class MediapipeDetector(Detector):
         opts = vision.FaceLandmarkerOptions(base_options=BaseOptions(model_asset_path=model), num_faces=1)
         self._mp = mp
         self._lm = vision.FaceLandmarker.create_from_options(opts)
+
+    def close(self):
+        # before interpreter shutdown: mediapipe's own __del__ fails once its thread pool is gone
+        if self._lm is not None:
+            self._lm.close()
+            self._lm = None
 
     def detect(self, image):
         import cv2

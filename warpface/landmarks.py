@@ -15,7 +15,7 @@ from .lift import LiftSettings, lift_landmarks
 from .progress import Reporter
 
 __all__ = ["LandmarkSettings", "LandmarkReport", "detect_keypoints", "IBUG68_NAMES", "face_frame", "fit_calibration",
-           "apply_calibration", "load_calibration", "save_calibration"]
+           "apply_calibration", "load_calibration", "save_calibration", "scan_views"]
 
 IBUG68_NAMES = ([f"jaw_{i:02d}" for i in range(17)] + [f"brow_r_{i}" for i in range(5)] + [f"brow_l_{i}" for i in range(5)]
                 + [f"nose_bridge_{i}" for i in range(4)] + [f"nose_base_{i}" for i in range(5)]
@@ -34,6 +34,8 @@ class LandmarkSettings:
     lift:        see :class:`warpface.lift.LiftSettings`.
     calibration: per-landmark offsets (68, 3) in face-frame units (see :func:`fit_calibration`) that map the
                  detector's landmark definitions onto the wanted ones, or None.
+    contour:     keep the 17 jaw-contour landmarks. They mark the silhouette, not a point of the skin, so they
+                 slide over the face as it turns or the jaw opens; by default they are marked missing (NaN).
     """
 
     backend: str | None = None
@@ -42,6 +44,7 @@ class LandmarkSettings:
     flow_max_error_px: float = 1.0
     lift: LiftSettings = field(default_factory=LiftSettings)
     calibration: np.ndarray | None = None
+    contour: bool = False
 
 
 @dataclass
@@ -111,7 +114,16 @@ def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
     views = capture.views or []
     if not views:
         raise ValueError("detect_keypoints: the capture has no cameras with images")
+    own = detector is None
     det = detector or make_detector(s.backend)
+    try:
+        return _detect(capture, s, views, det, device, report)
+    finally:
+        if own:
+            det.close()
+
+
+def _detect(capture, s, views, det, device, report) -> LandmarkReport:
     T, V, L = capture.frames, len(views), 68
     rep = report or Reporter(quiet=True)
     pixels = np.full((V, T, L, 2), np.nan)
@@ -150,13 +162,16 @@ def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
             bar.update(1)
     if s.calibration is not None:
         kp = apply_calibration(kp, s.calibration, capture.scans, device=device).astype(np.float32)
+    if not s.contour:
+        kp[:, :17] = np.nan
+        kconf[:, :17] = 0.0
     capture.keypoints = kp
     capture.keypoint_ids = np.arange(L, dtype=np.int64)
     capture.keypoint_names = list(IBUG68_NAMES)
     capture.keypoint_confidence = kconf
     capture.keypoints_prim = f"(detected: {det.name})"
     capture.warnings.extend(warnings)
-    capture.check_keypoints()
+    capture.check_keypoints(ignore=None if s.contour else np.arange(17))
     return LandmarkReport(pixels=refined, detected=detected, confidence=kconf,
                           jitter_px=(_jitter(pixels), _jitter(refined)),
                           jitter_mm=_jitter(kp.astype(np.float64)) * capture.mm_per_unit, warnings=warnings)
@@ -247,3 +262,48 @@ def load_calibration(path: str) -> np.ndarray:
     if off.shape != (68, 3):
         raise WarpfaceError(f"{path}: offsets have shape {off.shape}, expected (68, 3)")
     return off
+
+
+def scan_views(capture: Capture, *, cameras: int = 3, spread_deg: float = 30.0, image_size=(512, 512),
+               forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0.0), device: str = "cpu") -> list:
+    """Views of the scan itself, for captures with neither key points nor images: each frame's points are splatted
+    into ``cameras`` virtual cameras (an arc of +-``spread_deg`` around ``forward``, the direction the face looks) and
+    shaded by their normals. The detectors then see a grey render of the scan.
+
+    Returns V :class:`warpface.cameras.View` with in-memory images (H, W) uint8."""
+    from .cameras import View, camera_rig
+    from .nearest import PointIndex
+    from .render import splat
+    ref = np.asarray(capture.scans[capture.reference], np.float64)
+    lo, hi = np.percentile(ref, 2, axis=0), np.percentile(ref, 98, axis=0)   # outliers must not set the framing
+    centre = 0.5 * (lo + hi)
+    fwd, upv = np.asarray(forward, np.float64), np.asarray(up, np.float64)
+    side = np.cross(upv, fwd)
+    ext = hi - lo
+    radius = 0.5 * float(np.hypot(abs(ext @ side), abs(ext @ upv)))
+    yaws = np.linspace(-spread_deg, spread_deg, cameras) if cameras > 1 else np.zeros(1)
+    rig = camera_rig(centre, radius, 4.0 * radius, yaws_deg=tuple(yaws), image_size=image_size, up=upv, forward=fwd,
+                     fill=0.95)
+    import cv2
+    images = [[None] * capture.frames for _ in rig]
+    for t, P in enumerate(capture.scans):
+        P = np.asarray(P, np.float64)
+        idx = PointIndex(P, device=device)
+        n = idx.normals().numpy().astype(np.float64)
+        for v, cam in enumerate(rig):
+            d = P - cam.centre
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            lam = np.abs((n * d).sum(1))       # PCA normals have no sign
+            # a splat a little under the point spacing, then the remaining pinholes filled from their neighbours
+            spacing_px = (idx.cell / 3.0) * cam.K[0, 0] / float(np.linalg.norm(cam.centre - centre))
+            r = int(np.clip(np.floor(0.6 * spacing_px), 1, 4))
+            img, _ = splat(P, 0.12 + 0.88 * lam, cam, device=device, radius=r, tolerance=2.0 * idx.cell)
+            w = np.isfinite(img).astype(np.float32)
+            val = np.nan_to_num(img, nan=0.0).astype(np.float32)
+            sig = max(1.0, spacing_px)
+            wb = cv2.GaussianBlur(w, (0, 0), sig)
+            vb = cv2.GaussianBlur(val * w, (0, 0), sig)
+            fill = np.where(w > 0, val, np.where(wb > 0.25, vb / np.maximum(wb, 1e-6), 0.0))
+            images[v][t] = cv2.medianBlur(np.clip(fill * 0.8 * 255.0, 0, 255).astype(np.uint8), 3)
+    return [View(name=f"render{v}", prim="", cameras=[cam] * capture.frames, images=[None] * capture.frames,
+                 image_arrays=images[v]) for v, cam in enumerate(rig)]

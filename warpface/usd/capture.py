@@ -46,20 +46,22 @@ def find_scan_prim(stage, path: str, requested: str | None):
 
 
 def read_capture(path: str, *, scan_prim: str | None = None, keypoints_prim: str | None = None,
-                 frames: str | None = None, reference_frame: float | None = None, detect: bool = False) -> Capture:
+                 frames: str | None = None, reference_frame: float | None = None, detect: bool = False,
+                 scan_only: bool = False) -> Capture:
     """Read a capture file into a :class:`Capture`. Raises WarpfaceError with a one-line message on bad input.
 
     Without a key-points prim, or with ``detect``, cameras carrying ``warpface:image`` are read into
-    ``capture.views`` and ``capture.keypoints`` is None: detect them with ``warpface.detect_keypoints``."""
+    ``capture.views`` and ``capture.keypoints`` is None: detect them with ``warpface.detect_keypoints``.
+    ``scan_only`` reads neither key points nor cameras (the caller renders the scan to detect in)."""
     stage = open_stage(path)
     try:
-        return _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect)
+        return _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect, scan_only)
     except Tf.ErrorException as e:
         msg = str(e).strip().splitlines()[-1][:200] if str(e).strip() else "unreadable data"
         raise WarpfaceError(f"{path}: could not read the capture ({msg})") from None
 
 
-def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect=False) -> Capture:
+def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect=False, scan_only=False) -> Capture:
     warnings: list[str] = []
     prim = find_scan_prim(stage, path, scan_prim)
     sp = str(prim.GetPath())
@@ -94,6 +96,8 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
     kpath = keypoints_prim or DEFAULT_KEYPOINTS
     kprim = stage.GetPrimAtPath(kpath)
     have_prim = bool(kprim) and kprim.IsValid()
+    if scan_only:
+        return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, [])
     views = []
     if detect or not have_prim:
         views = find_views(stage, path, "/" + sp.split("/")[1], times)
