@@ -23,7 +23,8 @@ from warpface.capture import Topology  # noqa: E402
 from warpface.detectors import INNER_51, make_detector  # noqa: E402
 from warpface.cameras import View  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
-from warpface.landmarks import LandmarkSettings, detect_keypoints, fit_calibration, save_calibration  # noqa: E402
+from warpface.landmarks import (LandmarkSettings, detect_keypoints, fit_calibration, save_calibration,  # noqa: E402
+                                scan_views)
 from warpface.lift import LiftSettings  # noqa: E402
 from warpface.synth import ScannerSettings, synthesize  # noqa: E402
 
@@ -80,9 +81,13 @@ def scan_face(face, seed, frames, expressions, points, device, scanner_seed):
     return syn, views
 
 
-def capture_of(syn, views, name):
-    return Capture(path=name, scan_prim="/Capture/scan", keypoints_prim="", times=syn.times, scans=syn.scans,
-                   keypoints=None, keypoint_ids=None, meters_per_unit=0.01, views=views)
+def capture_of(syn, views, name, source="images", device="cpu"):
+    """A capture of the synthetic scan; source 'scan' swaps the camera images for renders of the scan itself."""
+    cap = Capture(path=name, scan_prim="/Capture/scan", keypoints_prim="", times=syn.times, scans=syn.scans,
+                  keypoints=None, keypoint_ids=None, meters_per_unit=0.01, views=views)
+    if source == "scan":
+        cap.views = scan_views(cap, device=device)
+    return cap
 
 
 def main():
@@ -94,6 +99,8 @@ def main():
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--save-calibration", metavar="FILE.json")
+    ap.add_argument("--views", choices=("images", "scan"), default="images",
+                    help="detect in the scanner's mesh renders (default) or in renders of the scan points")
     a = ap.parse_args()
     face = ICTFace()
     det = make_detector(a.backend)
@@ -101,20 +108,20 @@ def main():
     lifted, wanted = [], []
     for f in range(a.train_faces):
         syn, views = scan_face(face, 300 + f, a.frames, SEQUENCES[f % len(SEQUENCES)], a.points, a.device, 50 + f)
-        cap = capture_of(syn, views, f"train-{f}")
-        detect_keypoints(cap, LandmarkSettings(), device=a.device, detector=det)
+        cap = capture_of(syn, views, f"train-{f}", a.views, a.device)
+        detect_keypoints(cap, LandmarkSettings(contour=True), device=a.device, detector=det)
         lifted.append(cap.keypoints.astype(np.float64))
         wanted.append(syn.landmarks.astype(np.float64))
     calib = fit_calibration(np.concatenate(lifted), np.concatenate(wanted)) if lifted else None
     if a.save_calibration and calib is not None:
         save_calibration(a.save_calibration, calib, {"detector": det.name, "source": "ICT renders, bench_landmarks.py",
                                                      "train_faces": a.train_faces})
-    variants = [("triangulate, flow", LandmarkSettings()),
-                ("triangulate, no flow", LandmarkSettings(optical_flow=False)),
-                ("mean of views, flow", LandmarkSettings(lift=LiftSettings(combine="mean"))),
-                ("best view, flow", LandmarkSettings(lift=LiftSettings(combine="best")))]
+    variants = [("triangulate, flow", LandmarkSettings(contour=True)),
+                ("triangulate, no flow", LandmarkSettings(contour=True, optical_flow=False)),
+                ("mean of views, flow", LandmarkSettings(contour=True, lift=LiftSettings(combine="mean"))),
+                ("best view, flow", LandmarkSettings(contour=True, lift=LiftSettings(combine="best")))]
     if calib is not None:
-        variants.append(("triangulate, flow, calibrated", LandmarkSettings(calibration=calib)))
+        variants.append(("triangulate, flow, calibrated", LandmarkSettings(contour=True, calibration=calib)))
     rows = []
     for f in range(a.faces):
         t0 = time.perf_counter()
@@ -122,12 +129,16 @@ def main():
         t_scan = time.perf_counter() - t0
         truth = syn.landmarks.astype(np.float64)
         front = len(views) // 2
+        rendered = None
         for label, st in variants:
-            cap = capture_of(syn, views, f"ict-{f}")
+            cap = capture_of(syn, views, f"ict-{f}", "images")
+            if a.views == "scan":
+                rendered = rendered or scan_views(cap, device=a.device)
+                cap.views = rendered
             t0 = time.perf_counter()
             rep = detect_keypoints(cap, st, device=a.device, detector=det)
             secs = time.perf_counter() - t0
-            uv = np.stack([views[front].cameras[t].project(truth[t])[0] for t in range(a.frames)])
+            uv = np.stack([cap.views[front].cameras[t].project(truth[t])[0] for t in range(a.frames)])
             e2 = np.linalg.norm(rep.pixels[front] - uv, axis=-1)[:, INNER_51]
             e3 = np.linalg.norm(cap.keypoints - truth, axis=-1) * 10.0
             inner = e3[:, INNER_51]

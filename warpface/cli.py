@@ -101,6 +101,11 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--layout", choices=("single", "per-frame-prims", "clips"), default="single",
                    help="single: one animated prim (default); per-frame-prims: a static prim per frame with animated "
                         "visibility (Maya's native importer); clips: per-frame layers in OUT_clips/ stitched with value clips")
+    g.add_argument("--template", metavar="HEAD.usd", help="track this mesh instead of the scan points: its default prim "
+                   "holds 'face' (a Mesh, with UVs if you like) and 'landmarks' (Points whose ids match the capture's "
+                   "key points); it is fitted to the reference frame first")
+    g.add_argument("--include-scan", action="store_true", help="reference the input scan under /Tracked/scan, to "
+                   "overlay it in a DCC")
     g.add_argument("--heatmap-max-mm", type=float, default=2.0, help="error at the red end of displayColor (default 2)")
     g.add_argument("--report", metavar="FILE.json", help="write the run summary and per-iteration table as JSON")
     g.add_argument("--plot", metavar="FILE.png", help="draw the convergence curve (needs matplotlib: pip install 'warpface[plot]')")
@@ -224,7 +229,7 @@ def _cmd_usd(args, argv) -> int:
         except ValueError as e:
             print(f"warpface: usage error: --frames: {e}", file=sys.stderr)
             return 2
-    check_output_path(args.output, args.input)
+    check_output_path(args.output, args.input, *([args.template] if args.template else []))
     t0 = time.perf_counter()
     with report.bar(1, "reading capture") as bar:
         cap = read_capture(args.input, scan_prim=args.scan_prim, keypoints_prim=args.keypoints_prim,
@@ -254,7 +259,16 @@ def _cmd_usd(args, argv) -> int:
         landmark_summary = lrep.summary()
         report.info(f"warpface: {landmark_summary}")
     t_read = time.perf_counter() - t0
-    result = track(cap, settings, quiet=args.quiet)
+    if args.template:
+        from .template import track_template
+        from .usd import read_target
+        tmpl = read_target(args.template)
+        scale = tmpl["meters_per_unit"] / cap.meters_per_unit
+        if abs(scale - 1.0) > 1e-9:
+            tmpl["points"], tmpl["landmarks"] = tmpl["points"] * scale, tmpl["landmarks"] * scale
+        result, _ = track_template(cap, tmpl, settings, quiet=args.quiet)
+    else:
+        result = track(cap, settings, quiet=args.quiet)
     t1 = time.perf_counter()
     command = "warpface " + " ".join(shlex.quote(a) for a in argv)
     with report.bar(1, "writing point cache") as bar:
@@ -264,7 +278,9 @@ def _cmd_usd(args, argv) -> int:
                       extra={"device": result.device, "input": os.path.abspath(args.input),
                              "referenceTime": repr(float(cap.times[cap.reference])),
                              "keypointsSource": cap.keypoints_prim,
-                             **({"landmarks": landmark_summary} if landmark_summary else {})}, layout=args.layout)
+                             **({"landmarks": landmark_summary} if landmark_summary else {}),
+                             **({"template": os.path.abspath(args.template)} if args.template else {})},
+                      layout=args.layout, include_scan=args.include_scan)
         bar.update()
     t_write = time.perf_counter() - t1
     last = result.iterations[-1] if not result.iterations[-1].get("rejected") else result.iterations[-2]

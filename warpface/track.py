@@ -70,19 +70,24 @@ class _Tracker:
             e = d
         return model, P.numpy(), d, e
 
-    def project(self, P: np.ndarray):
-        """Snap tracked points (T, N, 3) onto the scan's tangent planes; returns them and the new nearest distance."""
+    def project(self, P: np.ndarray, reference: np.ndarray | None = None):
+        """Snap tracked points (T, n, 3) onto the scan's tangent planes; returns them and the new nearest distance.
+
+        reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan)."""
         if self.scan_normals is None:
             self.scan_normals = self.scan_index.normals()
+        n = P.shape[1]
+        groups = self.groups if n == self.N else wp.array(np.repeat(np.arange(self.T, dtype=np.int32), n),
+                                                           dtype=wp.int32, device=self.device)
         flat = wp.array(P.reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=self.device)
-        _, idx = self.scan_index.nearest(flat, self.groups)
+        _, idx = self.scan_index.nearest(flat, groups)
         out = wp.empty_like(flat)
         wp.launch(_nk.project_to_plane, dim=flat.shape[0], inputs=[flat, idx, self.scan_index.points, self.scan_normals,
                                                                  float(2.0 / self.mmu)], outputs=[out], device=self.device)
         Pn = out.numpy().reshape(P.shape)
-        Pn[self.ref] = self.F0
-        d, _ = self.scan_index.nearest(out, self.groups)
-        d = d.numpy().reshape(self.T, self.N)
+        Pn[self.ref] = self.F0 if reference is None else reference
+        d, _ = self.scan_index.nearest(out, groups)
+        d = d.numpy().reshape(self.T, n)
         d[self.ref] = 0.0
         return Pn, d
 
@@ -101,9 +106,13 @@ class _Tracker:
         return np.where(v, d, 0.0).sum(0) / np.maximum(v.sum(0), 1)
 
 
-def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: bool = True) -> TrackResult:
+def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: bool = True,
+          carry: np.ndarray | None = None) -> TrackResult:
     """Track ``capture``: deform its reference frame onto every frame with key-point RBFs, inserting key points
     where the error is high (paper section 5) until it stops improving.
+
+    carry: other points (V, 3) on the reference frame's surface (a fitted template) that follow the same final
+    deformation and surface projection; they come back as ``result.carried`` (T, V, 3) and ``carried_error``.
 
     Returns a :class:`TrackResult` with points (T, N, 3) and error (T, N) in stage units."""
     s = settings or TrackSettings()
@@ -193,6 +202,17 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                                mean_mm=round(m_p, 4), rmse_mm=round(r_p, 4), keypoints=kp.count, added=0, removed=0,
                                seconds=round(time.perf_counter() - t0, 3)))
 
+    carried = carried_err = None
+    if carry is not None:
+        C = np.ascontiguousarray(carry, np.float32).reshape(-1, 3)
+        Pc = deform(wp.array(C, dtype=wp.vec3, device=device), model, device=device).numpy()
+        if s.surface_projection:
+            Pc, carried_err = tr.project(Pc, reference=C)
+        else:
+            g = np.repeat(np.arange(tr.T, dtype=np.int32), len(C))
+            carried_err = tr.scan_index.nearest(Pc.reshape(-1, 3), g)[0].numpy().reshape(tr.T, len(C))
+        Pc[tr.ref] = C
+        carried = Pc.astype(np.float32)
     # landmarks pruned on the way stay in the output (ids for transfer), never marked as used
     gone = ~np.isin(landmarks.ids, kp.ids)
     if gone.any():
@@ -208,7 +228,8 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                        iterations=iterations, topology=capture.topology, settings_json=s.to_json(), device=device,
                        seconds=time.perf_counter() - t_start,
                        head_rotation=tr.head_R if tr.use_head else None,
-                       head_translation=tr.head_t if tr.use_head else None)
+                       head_translation=tr.head_t if tr.use_head else None,
+                       carried=carried, carried_error=None if carried_err is None else carried_err.astype(np.float32))
 
 
 def vertex_normals(points: np.ndarray, triangles: np.ndarray, *, device: str) -> np.ndarray:

@@ -51,6 +51,16 @@ def _define_face(stage, path, result):
         face.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
         face.CreateNormalsAttr()
         face.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+        uv = getattr(result, "uvs", None)
+        if uv is not None:
+            st = UsdGeom.PrimvarsAPI(face.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                                     uv["interpolation"])
+            vals = np.asarray(uv["values"], np.float32)
+            if vals.ndim != 2 or vals.shape[1] != 2:
+                raise ValueError(f"template st: expected shape (n, 2), got {vals.shape}")
+            st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(vals)))
+            if uv.get("indices") is not None:
+                st.SetIndices(int_array(uv["indices"], "st indices"))
     else:
         face = UsdGeom.Points.Define(stage, path)
         face.CreateWidthsAttr(Vt.FloatArray([float(_point_width(result.points[0]))]))
@@ -77,13 +87,14 @@ def _face_sample(face, result, ti, tc, heatmap_max, normals):
 
 def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: str, version: str,
                   heatmap_max: float, normals: np.ndarray | None = None, extra: dict | None = None,
-                  layout: str = "single") -> None:
+                  layout: str = "single", include_scan: bool = False) -> None:
     """Write ``result`` to ``path`` atomically (temporary file, then rename). heatmap_max in stage units.
 
     result.points (T, N, 3), result.error (T, N); normals (T, N, 3) for a Mesh.
     layout: 'single' (one animated /Tracked/face), 'per-frame-prims' (/Tracked/frames/f0000... static prims with
     animated visibility, for Maya's native importer) or 'clips' (per-frame layers in OUT_clips/, stitched into
-    /Tracked/face with value clips, for long captures)."""
+    /Tracked/face with value clips, for long captures).
+    include_scan: reference the capture's scan prim as /Tracked/scan (a relative path to the input), for overlays."""
     if layout not in LAYOUTS:
         raise WarpfaceError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     check_output_path(path, capture.path)
@@ -120,6 +131,11 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
                 clips.SetClipPrimPath(FACE)
                 clips.SetClipActive(Vt.Vec2dArray([(float(t), float(ti)) for ti, t in enumerate(result.times)]))
                 clips.SetClipTimes(Vt.Vec2dArray([(float(t), float(t)) for t in result.times]))
+            if include_scan:
+                scan = stage.DefinePrim(f"{ROOT}/scan")
+                rel = os.path.relpath(os.path.abspath(capture.path), os.path.dirname(os.path.abspath(path)))
+                scan.GetReferences().AddReference("./" + rel.replace(os.sep, "/") if not rel.startswith("..") else rel,
+                                                  Sdf.Path(capture.scan_prim))
             _write_keypoints(stage, result)
             if result.head_rotation is not None:
                 _write_head(stage, result)

@@ -1,0 +1,100 @@
+"""Tracking a template mesh (its own topology, UVs and landmarks) instead of the scan points."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd, UsdGeom, Vt
+
+from conftest import usd_validation_errors
+
+
+def _template_file(path, sample, n=28):
+    """A coarser grid over a slightly different face (wider, flatter nose): the 'artist's head', with UVs."""
+    uv, counts, idx = sample.grid_mesh(n)
+    P = sample.surface(uv[:, 0], uv[:, 1]) * np.array([1.06, 0.97, 1.0]) - np.array([0.0, 0.0, 0.3])
+    L = sample.surface(sample.KEYPOINT_UV[:, 0], sample.KEYPOINT_UV[:, 1]) * np.array([1.06, 0.97, 1.0]) - np.array([0, 0, 0.3])
+    st = Usd.Stage.CreateNew(path)
+    UsdGeom.SetStageMetersPerUnit(st, 0.01)
+    root = UsdGeom.Xform.Define(st, "/Head")
+    st.SetDefaultPrim(root.GetPrim())
+    m = UsdGeom.Mesh.Define(st, "/Head/face")
+    m.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(P.astype(np.float32)))
+    m.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(counts))
+    m.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
+    pv = UsdGeom.PrimvarsAPI(m.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex)
+    pv.Set(Vt.Vec2fArray.FromNumpy((0.5 * (uv + 1)).astype(np.float32)))
+    lm = UsdGeom.Points.Define(st, "/Head/landmarks")
+    lm.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(L.astype(np.float32)))
+    lm.GetIdsAttr().Set(Vt.Int64Array.FromNumpy(np.arange(len(L), dtype=np.int64)))
+    st.GetRootLayer().Save()
+    return uv
+
+
+def test_template_follows_the_face(sample, tmp_path, device):
+    import warpface
+    from warpface.settings import InsertionSettings, TrackSettings
+    from warpface.template import track_template
+    from warpface.usd import read_target
+    cap_path = str(tmp_path / "cap.usdc")
+    truth_cap = sample.build_capture(points=12000, frames=5, seed=4)
+    sample.write_capture(cap_path, truth_cap)
+    uv = _template_file(str(tmp_path / "head.usda"), sample)
+    cap = warpface.read_capture(cap_path)
+    tmpl = read_target(str(tmp_path / "head.usda"))
+    res, scan_res = track_template(cap, tmpl, TrackSettings(device=device, insertion=InsertionSettings(iterations=2, candidates=1000)))
+    T = cap.frames
+    assert res.points.shape == (T, len(uv), 3) and res.topology.counts.shape[0] == len(tmpl["topology"][0])
+    # where the template's surface points really went: the same (u, v) of the capture's face in every frame
+    ts = np.linspace(0, 1, T)
+
+    def face(u, v, f):
+        R, t = sample._pose(ts[f])
+        return sample.surface(u, v, *truth_cap["weights"][f]) @ R.T + t
+
+    # the surface point each fitted vertex sits on (closest of a dense (u, v) sampling of the reference face)...
+    g = np.linspace(-1, 1, 500)
+    gu, gv = (a.ravel() for a in np.meshgrid(g, g))
+    from warpface.nearest import nearest
+    _, j = nearest(res.points[0], face(gu, gv, 0).astype(np.float32))
+    su, sv = gu[j], gv[j]
+    truth = np.stack([face(su, sv, f) for f in range(T)])
+    inner = (uv[:, 0] ** 2 / 0.9 + uv[:, 1] ** 2) < 0.6     # away from the open border
+    true_err = np.linalg.norm(res.points - truth, axis=2)[1:, inner].mean() * 10
+    n0 = truth_cap["truth"].shape[1]     # the scan's outliers come last and have no truth
+    scan_err = np.linalg.norm(scan_res.points[:, :n0] - truth_cap["truth"], axis=2)[1:].mean() * 10
+    # ...and where that point really went: the template tracks as well as the scan points do
+    assert true_err < max(1.3 * scan_err, 0.6), (true_err, scan_err)
+    nominal = np.stack([face(uv[:, 0], uv[:, 1], 0)])[0]
+    fit_err = np.linalg.norm(res.points[0] - nominal, axis=1)[inner].mean() * 10
+    assert fit_err < 4.0, fit_err                              # mm: fitted onto the reference scan near its (u, v)
+    # and it lies on the scans as closely as the tracked scan points do
+    assert res.error[1:, inner].mean() < 1.3 * scan_res.error[1:].mean()
+
+
+def test_template_cli_output_and_errors(sample, small_capture, tmp_path):
+    cap, _ = small_capture
+    _template_file(str(tmp_path / "head.usda"), sample)
+    out = str(tmp_path / "t.usdc")
+    p = subprocess.run([sys.executable, "-m", "warpface", "usd", cap, out, "--template", str(tmp_path / "head.usda"),
+                        "--iterations", "0", "--include-scan", "--device", "cpu", "--quiet"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert usd_validation_errors(out) == []
+    st = Usd.Stage.Open(out)
+    face = UsdGeom.Mesh(st.GetPrimAtPath("/Tracked/face"))
+    assert face.GetFaceVertexCountsAttr().GetNumTimeSamples() == 0
+    assert UsdGeom.PrimvarsAPI(face.GetPrim()).GetPrimvar("st").HasAuthoredValue()
+    assert face.GetPointsAttr().GetNumTimeSamples() == 6 and face.GetNormalsAttr().GetNumTimeSamples() == 6
+    scan = st.GetPrimAtPath("/Tracked/scan")
+    assert scan and scan.IsA(UsdGeom.Points) and UsdGeom.Points(scan).GetPointsAttr().GetNumTimeSamples() == 6
+    p = subprocess.run([sys.executable, "-m", "warpface", "check", out], capture_output=True, text=True)
+    assert p.returncode == 0, p.stdout + p.stderr
+    # a template whose landmark ids do not match
+    bad = str(tmp_path / "bad.usda")
+    _template_file(bad, sample)
+    s = Usd.Stage.Open(bad)
+    UsdGeom.Points(s.GetPrimAtPath("/Head/landmarks")).GetIdsAttr().Set(Vt.Int64Array.FromNumpy(np.arange(100, 130, dtype=np.int64)))
+    s.GetRootLayer().Save()
+    p = subprocess.run([sys.executable, "-m", "warpface", "usd", cap, str(tmp_path / "x.usdc"), "--template", bad, "--quiet"],
+                       capture_output=True, text=True)
+    assert p.returncode == 1 and "ids match only 0" in p.stderr and "Traceback" not in p.stderr

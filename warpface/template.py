@@ -1,0 +1,73 @@
+"""Tracking an artist's template mesh instead of the raw scan points.
+
+The template (a Mesh with its own landmarks, ids matching the capture's key points) is first fitted to the
+reference frame's scan: a landmark RBF, then the section 5 key-point insertion with the template as F^0 and the
+scan as the only other frame. The capture is then tracked as usual and the fitted template follows the same final
+deformation (``track(carry=...)``) and surface projection. The result has the template's topology and UVs.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .capture import Capture, Topology, TrackResult
+from .errors import WarpfaceError
+from .settings import InsertionSettings, RBFSettings, TrackSettings
+
+__all__ = ["fit_to_scan", "track_template"]
+
+
+def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, scan_keypoints: np.ndarray, *,
+                device: str, seed: int = 0, iterations: int = 4, mm_per_unit: float = 10.0) -> np.ndarray:
+    """Points (V, 3) of a surface with landmarks (L, 3), deformed onto ``scan`` (N, 3) whose matching key points
+    are scan_keypoints (L, 3) (NaN: not used). Thin-plate landmark RBF with an affine term, then key-point insertion
+    against the scan, then a snap onto its tangent planes. Returns (V, 3) float64, stage units."""
+    from .track import track
+    ok = np.isfinite(landmarks).all(1) & np.isfinite(scan_keypoints).all(1)
+    if ok.sum() < 4:
+        raise WarpfaceError(f"the template fit needs at least 4 landmarks seen in both, found {int(ok.sum())}")
+    cap = Capture(path="<template fit>", scan_prim="template", keypoints_prim="landmarks", times=np.array([0.0, 1.0]),
+                  scans=[np.asarray(points, np.float32), np.asarray(scan, np.float32)],
+                  keypoints=np.stack([landmarks[ok], scan_keypoints[ok]]).astype(np.float32),
+                  keypoint_ids=np.flatnonzero(ok).astype(np.int64), reference=0, meters_per_unit=mm_per_unit / 1000.0)
+    st = TrackSettings(device=device, keypoint_smoothing_frames=0.0, surface_projection=True, head_motion=False,
+                       rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0),
+                       insertion=InsertionSettings(iterations=iterations, seed=seed, temporal_filter=False))
+    return track(cap, st).points[1].astype(np.float64)
+
+
+def track_template(capture: Capture, template: dict, settings: TrackSettings | None = None, *,
+                   quiet: bool = True) -> tuple[TrackResult, TrackResult]:
+    """Track ``capture`` and carry the fitted ``template`` through it.
+
+    template: dict(points (V, 3), landmarks (L, 3), ids (L,), topology (counts, indices) or None, st (values,
+    interpolation, indices) or None) in the capture's units (see warpface.usd.read_target).
+    Returns (template result: points (T, V, 3) with the template's topology and UVs, scan result)."""
+    from .device import resolve_device
+    from .track import track
+    s = settings or TrackSettings()
+    if capture.keypoints is None:
+        from .landmarks import detect_keypoints
+        detect_keypoints(capture, device=resolve_device(s.device))
+    if template["topology"] is None:
+        raise WarpfaceError("the template must be a Mesh (its topology is what gets animated)")
+    pos = {int(i): k for k, i in enumerate(capture.keypoint_ids)}
+    shared = [k for k, i in enumerate(template["ids"]) if int(i) in pos]
+    if len(shared) < 4:
+        raise WarpfaceError(f"template landmark ids match only {len(shared)} of the capture's key-point ids "
+                            f"({len(capture.keypoint_ids)}); expected at least 4")
+    tl = template["landmarks"][shared].astype(np.float64)
+    ck = capture.keypoints[capture.reference][[pos[int(template["ids"][k])] for k in shared]].astype(np.float64)
+    dev = resolve_device(s.device)
+    fitted = fit_to_scan(template["points"], tl, capture.scans[capture.reference], ck, device=dev,
+                         seed=s.insertion.seed, mm_per_unit=capture.mm_per_unit)
+    scan_result = track(capture, s, quiet=quiet, carry=fitted)
+    topo = Topology(np.asarray(template["topology"][0], np.int32), np.asarray(template["topology"][1], np.int32))
+    uvs = None
+    if template.get("st") is not None:
+        vals, interp, idx = template["st"]
+        uvs = dict(values=vals, interpolation=interp, indices=idx)
+    res = dataclasses.replace(scan_result, points=scan_result.carried, error=scan_result.carried_error,
+                              topology=topo, uvs=uvs, carried=None, carried_error=None)
+    return res, scan_result
