@@ -159,6 +159,21 @@ def _parser() -> argparse.ArgumentParser:
     y.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
     y.add_argument("--quiet", "-q", action="store_true")
 
+    r = sub.add_parser("report", help="an HTML report of a tracked result: convergence, per-frame error, heat maps",
+                       description="Write one HTML page with PNGs beside it (in REPORT-stem_files/): the convergence "
+                                   "curve, per-frame error statistics, error heat-map renders of chosen frames (ray cast "
+                                   "with Warp) and the key points over the reference face.",
+                       epilog="example:\n  warpface report tracked.usdc -o report.html --frames 0,12,24",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("input", metavar="TRACKED", help="a result of `warpface usd`")
+    r.add_argument("-o", "--output", required=True, metavar="REPORT.html")
+    r.add_argument("--frames", metavar="FRAMESPEC", help="time codes to render (default: reference, median and worst)")
+    r.add_argument("--size", type=int, default=640, help="render size in pixels (default 640)")
+    r.add_argument("--heatmap-max-mm", type=float, default=2.0, help="error at the red end (default 2)")
+    r.add_argument("--face-forward", default="0,0,1", metavar="X,Y,Z", help="the direction the face looks (default 0,0,1)")
+    r.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
+    r.add_argument("--quiet", "-q", action="store_true")
+
     n = sub.add_parser("info", help="summarise what a USD file holds")
     n.add_argument("file", metavar="FILE")
     return p
@@ -177,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return {"usd": _cmd_usd, "check": _cmd_check, "info": _cmd_info, "transfer": _cmd_transfer,
-                "synth": _cmd_synth}[args.command](args, argv)
+                "synth": _cmd_synth, "report": _cmd_report}[args.command](args, argv)
     except WarpfaceError as e:
         print(f"warpface: error: {e}", file=sys.stderr)
         return 1
@@ -379,6 +394,42 @@ def _cmd_synth(args, argv) -> int:
         n = int(np.mean([len(s) for s in syn.scans]))
         print(f"warpface: {len(syn.times)} frames, {len(syn.cameras)} cameras, ~{n} points per frame -> {args.output} "
               f"(images in {extra['images']}, truth in {extra['truth']})", file=sys.stderr)
+    return 0
+
+
+def _cmd_report(args, argv) -> int:
+    import numpy as np
+    from .device import resolve_device
+    from .frames import select_times
+    from .report import write_report
+    from .usd import read_tracked
+    try:
+        fwd = tuple(float(v) for v in args.face_forward.split(","))
+        if len(fwd) != 3 or args.size < 32:
+            raise ValueError
+    except ValueError:
+        print("warpface: usage error: --face-forward takes X,Y,Z and --size at least 32", file=sys.stderr)
+        return 2
+    if not args.output.lower().endswith((".html", ".htm")):
+        print("warpface: usage error: -o must name an .html file", file=sys.stderr)
+        return 2
+    if os.path.abspath(args.output) == os.path.abspath(args.input):
+        raise WarpfaceError(f"{args.output}: is the input file; refusing to overwrite it")
+    tr = read_tracked(args.input)
+    frames = None
+    if args.frames:
+        try:
+            frames = select_times(tr["times"], args.frames)
+        except ValueError as e:
+            print(f"warpface: usage error: --frames: {e}", file=sys.stderr)
+            return 2
+        if len(frames) == 0:
+            raise WarpfaceError(f"{args.input}: --frames {args.frames} selects none of its time codes")
+    out = write_report(tr, args.output, frames=None if frames is None else np.asarray(frames), size=args.size,
+                       heatmap_max_mm=args.heatmap_max_mm, forward=fwd, device=resolve_device(args.device),
+                       source=os.path.abspath(args.input))
+    if not args.quiet:
+        print(f"warpface: report with {len(out['images'])} images -> {args.output}", file=sys.stderr)
     return 0
 
 

@@ -247,7 +247,21 @@ def read_tracked(path: str) -> dict:
         head = (np.stack([m[:3, :3].T for m in mats]), np.stack([m[3, :3] for m in mats]))
     cld = stage.GetRootLayer().customLayerData.get("warpface", {})
     ref_time = float(cld.get("referenceTime", times[0]))
+    err_pv = UsdGeom.PrimvarsAPI(face).GetPrimvar("trackingError")
+    error = None
+    if err_pv and err_pv.HasAuthoredValue():
+        error = np.stack([np.asarray(err_pv.Get(Usd.TimeCode(t)), np.float32) for t in times])
+    conf_pv = UsdGeom.PrimvarsAPI(kp).GetPrimvar("confidence")
+    kvalid = None
+    if conf_pv and conf_pv.HasAuthoredValue():
+        kvalid = np.stack([np.asarray(conf_pv.Get(Usd.TimeCode(t)), np.float32) > 0 for t in times])
+    import json
+    try:
+        iterations = json.loads(cld.get("iterations", "[]"))
+    except ValueError:
+        iterations = []
     return dict(times=times, points=points, topology=topo, keypoints=keypoints, reference_time=ref_time, head=head,
+                error=error, keypoint_valid=kvalid, iterations=iterations, provenance={k: str(v) for k, v in cld.items()},
                 keypoint_ids=np.asarray(UsdGeom.Points(kp).GetIdsAttr().Get(), np.int64),
                 keypoint_origin=list(kp.GetAttribute("warpface:origin").Get()),
                 meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)), up_axis=str(UsdGeom.GetStageUpAxis(stage)),
