@@ -25,6 +25,7 @@ from warpface.cameras import View  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
 from warpface.landmarks import (LandmarkSettings, detect_keypoints, fit_calibration, save_calibration,  # noqa: E402
                                 scan_views)
+from warpface.landmarks import _jitter  # noqa: E402
 from warpface.lift import LiftSettings  # noqa: E402
 from warpface.synth import ScannerSettings, synthesize  # noqa: E402
 
@@ -93,7 +94,7 @@ def capture_of(syn, views, name, source="images", device="cpu"):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--faces", type=int, default=3, help="test identities")
-    ap.add_argument("--train-faces", type=int, default=3, help="identities (disjoint) that fit the calibration")
+    ap.add_argument("--train-faces", type=int, default=5, help="identities (disjoint) that fit the calibration")
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--backend", default=None)
     ap.add_argument("--points", type=int, default=100_000)
@@ -122,7 +123,7 @@ def main():
                 ("best view, flow", LandmarkSettings(contour=True, lift=LiftSettings(combine="best")))]
     if calib is not None:
         variants.append(("triangulate, flow, calibrated", LandmarkSettings(contour=True, calibration=calib)))
-    rows = []
+    rows, pooled = [], {}
     for f in range(a.faces):
         t0 = time.perf_counter()
         syn, views = scan_face(face, 200 + f, a.frames, SEQUENCES[f % len(SEQUENCES)], a.points, a.device, f)
@@ -142,13 +143,14 @@ def main():
             e2 = np.linalg.norm(rep.pixels[front] - uv, axis=-1)[:, INNER_51]
             e3 = np.linalg.norm(cap.keypoints - truth, axis=-1) * 10.0
             inner = e3[:, INNER_51]
+            pooled.setdefault(label, []).append(inner.ravel())
             rows.append({"face": f, "variant": label, "2d px (front, inner51)": f"{np.nanmedian(e2):.2f}",
                          "3d median mm (inner51)": f"{np.nanmedian(inner):.2f}",
                          "3d p90 mm": f"{np.nanpercentile(inner, 90):.2f}",
                          "3d median mm (jaw)": f"{np.nanmedian(e3[:, :17]):.2f}",
                          "missing": int((~np.isfinite(inner)).sum()),
                          "jitter px raw/flow": f"{rep.jitter_px[0]:.2f}/{rep.jitter_px[1]:.2f}",
-                         "jitter mm": f"{rep.jitter_mm:.2f}",
+                         "jitter mm (truth)": f"{rep.jitter_mm:.2f} ({_jitter(truth) * 10.0:.2f})",
                          "s": f"{secs:.1f}", "scan s": f"{t_scan:.1f}"})
             print(rows[-1], flush=True)
     print()
@@ -157,9 +159,9 @@ def main():
     by = {}
     for r in rows:
         by.setdefault(r["variant"], []).append(float(r["3d median mm (inner51)"]))
-    table([{"variant": k, "median over faces of the 3d median (mm, inner51)": f"{np.median(v):.2f}",
-            "worst face": f"{max(v):.2f}"} for k, v in by.items()],
-          ["variant", "median over faces of the 3d median (mm, inner51)", "worst face"])
+    summary = [{"variant": k, "3d median mm (inner51, all faces and frames)": f"{np.nanmedian(np.concatenate(pooled[k])):.2f}",
+                "worst face": f"{max(v):.2f}"} for k, v in by.items()]
+    table(summary, list(summary[0].keys()))
 
 
 if __name__ == "__main__":

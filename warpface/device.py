@@ -7,7 +7,7 @@ import warp as wp
 
 from .errors import WarpfaceError
 
-__all__ = ["resolve_device"]
+__all__ = ["resolve_device", "host_threads", "run_split"]
 
 _initialised = False
 
@@ -41,3 +41,41 @@ def resolve_device(device: str | None = None) -> str:
     elif device != "cpu":
         raise WarpfaceError(f"unknown device {device!r}: expected cpu, cuda or cuda:N")
     return device
+
+
+_POOL = None
+
+
+def host_threads(device: str) -> int:
+    """Worker threads for CPU launches: Warp runs a CPU kernel on one core, and releases the GIL while it runs, so
+    independent slices of one launch can run on every core. 1 on CUDA. ``WARPFACE_CPU_THREADS`` overrides."""
+    if not str(device).startswith("cpu"):
+        return 1
+    env = os.environ.get("WARPFACE_CPU_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:
+        n = os.cpu_count() or 1
+    return max(1, min(n, 8))
+
+
+def run_split(device: str, n: int, fn, *, min_chunk: int = 2048, module=None) -> None:
+    """Call fn(a, b) over contiguous slices [a, b) of range(n), in parallel threads on the CPU.
+
+    module: the Python module of the kernels fn launches, loaded first so no two threads compile it at once."""
+    global _POOL
+    k = host_threads(device)
+    if k <= 1 or n < 2 * min_chunk:
+        fn(0, n)
+        return
+    if module is not None:
+        wp.load_module(module, device=device)
+    k = min(k, max(1, n // min_chunk))
+    edges = [round(i * n / k) for i in range(k + 1)]
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _POOL = ThreadPoolExecutor(max_workers=host_threads(device), thread_name_prefix="warpface-cpu")
+    for f in [_POOL.submit(fn, a, b) for a, b in zip(edges[:-1], edges[1:])]:
+        f.result()

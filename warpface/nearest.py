@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .device import run_split
 from .kernels import nearest as _k
 
 __all__ = ["PointIndex", "nearest", "surface_spacing"]
@@ -94,8 +95,13 @@ class PointIndex:
         while active.shape[0] > 0:
             while r > 4.0 * self._level(level)[0]:
                 level += 1
-            wp.launch(_k.nearest_within, dim=active.shape[0], inputs=[self._level(level)[1].id, q, g, active, self.points, r],
-                      outputs=[dist, index], device=dev)
+            grid = self._level(level)[1]
+
+            def chunk(a, b, grid=grid, act=active, r=r):
+                wp.launch(_k.nearest_within, dim=b - a, inputs=[grid.id, q, g, act[a:b], self.points, r],
+                          outputs=[dist, index], device=dev)
+
+            run_split(dev, active.shape[0], chunk, module=_k)
             idx = index.numpy()
             left = np.flatnonzero(idx < 0).astype(np.int32)
             if len(left) == 0:

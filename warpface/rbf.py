@@ -11,6 +11,7 @@ import warp as wp
 from threadpoolctl import threadpool_limits
 
 from .errors import WarpfaceError
+from .device import run_split
 from .kernels import rbf as _k
 from .settings import RBFSettings
 
@@ -173,8 +174,13 @@ def deform(points, model: RBFModel, *, device: str, out=None) -> wp.array:
     T, N = model.frames, pts.shape[0]
     if out is None:
         out = wp.empty((T, N), dtype=wp.vec3, device=device)
-    wp.launch(_k.deform_shared_points, dim=(T, N), inputs=[pts, c, w, a, _KIND[model.kernel], float(model.eps),
-                                                         int(model.add_input)], outputs=[out], device=device)
+
+    def chunk(f0, f1):
+        wp.launch(_k.deform_shared_points, dim=(f1 - f0, N), inputs=[pts, c[f0:f1], w[f0:f1], a[f0:f1], _KIND[model.kernel],
+                                                                   float(model.eps), int(model.add_input)],
+                  outputs=[out[f0:f1]], device=device)
+
+    run_split(device, T, chunk, min_chunk=1, module=_k)
     return out
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .device import run_split
 from .kernels import gmm as _k
 
 __all__ = ["PatchPairs", "make_patch_pairs", "register_rigid", "rigid_cost_and_gradient"]
@@ -54,17 +55,25 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
 
 
 def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray):
-    dev = pp.src.device
+    dev = str(pp.src.device)
     P = pp.count
-    outs = [wp.zeros(P, dtype=float, device=dev), wp.zeros(P, dtype=wp.vec3, device=dev),
-            wp.zeros(P, dtype=wp.vec3, device=dev), wp.zeros(P, dtype=wp.mat33, device=dev),
-            wp.zeros(P, dtype=float, device=dev)]
-    wp.launch(_k.rigid_stats, dim=pp.src.shape[0],
-              inputs=[pp.src, pp.src_patch, pp.tgt, pp.tgt_start, wp.array(R.astype(np.float32), dtype=wp.mat33, device=dev),
-                      wp.array(t.astype(np.float32), dtype=wp.vec3, device=dev),
-                      wp.array(np.asarray(sigma, np.float32), dtype=float, device=dev)],
-              outputs=outs, device=dev)
-    W, sx, sy, sxy, inl = (o.numpy().astype(np.float64) for o in outs)
+    Rw = wp.array(R.astype(np.float32), dtype=wp.mat33, device=dev)
+    tw = wp.array(t.astype(np.float32), dtype=wp.vec3, device=dev)
+    sw = wp.array(np.asarray(sigma, np.float32), dtype=float, device=dev)
+    parts = {}
+
+    def chunk(a, b):
+        # each slice of source points accumulates into its own moments; they are summed below
+        outs = [wp.zeros(P, dtype=float, device=dev), wp.zeros(P, dtype=wp.vec3, device=dev),
+                wp.zeros(P, dtype=wp.vec3, device=dev), wp.zeros(P, dtype=wp.mat33, device=dev),
+                wp.zeros(P, dtype=float, device=dev)]
+        wp.launch(_k.rigid_stats, dim=b - a, inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw, tw, sw],
+                  outputs=outs, device=dev)
+        parts[a] = [o.numpy().astype(np.float64) for o in outs]
+
+    run_split(dev, pp.src.shape[0], chunk, min_chunk=1024, module=_k)
+    order = [parts[a] for a in sorted(parts)]       # a fixed order: the same sums every run
+    W, sx, sy, sxy, inl = (sum(p[i] for p in order) for i in range(5))
     return W, sx, sy, sxy, inl
 
 
