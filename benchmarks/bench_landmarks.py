@@ -117,12 +117,13 @@ def main():
     if a.save_calibration and calib is not None:
         save_calibration(a.save_calibration, calib, {"detector": det.name, "source": "ICT renders, bench_landmarks.py",
                                                      "train_faces": a.train_faces})
-    variants = [("triangulate, flow", LandmarkSettings(contour=True)),
+    variants = [("triangulate, flow, despike", LandmarkSettings(contour=True)),
+                ("triangulate, flow, no despike", LandmarkSettings(contour=True, despike_mm=0.0)),
                 ("triangulate, no flow", LandmarkSettings(contour=True, optical_flow=False)),
                 ("mean of views, flow", LandmarkSettings(contour=True, lift=LiftSettings(combine="mean"))),
                 ("best view, flow", LandmarkSettings(contour=True, lift=LiftSettings(combine="best")))]
     if calib is not None:
-        variants.append(("triangulate, flow, calibrated", LandmarkSettings(contour=True, calibration=calib)))
+        variants.append(("triangulate, flow, despike, calibrated", LandmarkSettings(contour=True, calibration=calib)))
     rows, pooled = [], {}
     for f in range(a.faces):
         t0 = time.perf_counter()
@@ -159,6 +160,7 @@ def main():
     by = {}
     for r in rows:
         by.setdefault(r["variant"], []).append(float(r["3d median mm (inner51)"]))
+    det.close()
     summary = [{"variant": k, "3d median mm (inner51, all faces and frames)": f"{np.nanmedian(np.concatenate(pooled[k])):.2f}",
                 "worst face": f"{max(v):.2f}"} for k, v in by.items()]
     table(summary, list(summary[0].keys()))

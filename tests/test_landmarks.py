@@ -143,3 +143,16 @@ def test_usd_detects_reports_bad_frames_and_goes_on(ict_images, tmp_path):
     assert len(ids) >= 51 and set(range(17, 68)) <= set(ids.tolist()) and not set(range(17)) & set(ids.tolist())
     p = subprocess.run([sys.executable, "-m", "warpface", "check", out], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
+
+
+def test_despike_finds_spikes_not_fast_motion():
+    from warpface.landmarks import despike
+    t = np.linspace(0, 1, 12)
+    smooth = np.stack([np.c_[np.sin(3 * t) * 2.0, t ** 2, np.zeros_like(t)] for _ in range(4)], 1)   # cm, fast
+    tracks = smooth.copy()
+    tracks[5, 1] += [1.0, 0, 0]            # a 1 cm jump in one frame
+    tracks[0, 2] += [0, 0.8, 0]            # and one at the start
+    tracks[7, 3] = np.nan
+    sp = despike(tracks, 0.5)
+    assert sp[5, 1] and sp[0, 2] and sp.sum() == 2
+    assert not despike(smooth, 0.5).any()

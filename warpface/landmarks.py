@@ -31,6 +31,8 @@ class LandmarkSettings:
     optical_flow: refine each view's 2-D landmarks between frames with pyramidal Lucas-Kanade (cv2).
     flow_weight: weight of the flow-carried position against the new detection (0 = detection only).
     flow_max_error_px: forward-backward flow error above which the flow is not trusted.
+    despike_mm:  a lifted landmark further than this from the median of its own trajectory over the 5 frames
+                 around it is a spike (a ray that found the wrong surface) and is marked missing there; 0 = off.
     lift:        see :class:`warpface.lift.LiftSettings`.
     calibration: per-landmark offsets (68, 3) in face-frame units (see :func:`fit_calibration`) that map the
                  detector's landmark definitions onto the wanted ones, or None.
@@ -42,6 +44,7 @@ class LandmarkSettings:
     optical_flow: bool = True
     flow_weight: float = 1.0
     flow_max_error_px: float = 1.0
+    despike_mm: float = 5.0
     lift: LiftSettings = field(default_factory=LiftSettings)
     calibration: np.ndarray | None = None
     contour: bool = False
@@ -75,6 +78,29 @@ def _jitter(tracks: np.ndarray) -> float:
     n = np.linalg.norm(a, axis=-1)
     n = n[np.isfinite(n)]
     return float(np.sqrt((n ** 2).mean())) if len(n) else 0.0
+
+
+def despike(tracks: np.ndarray, threshold: float) -> np.ndarray:
+    """(T, L) bool: spikes in 3-D tracks (T, L, 3).
+
+    Each sample is compared with what its neighbours predict without it: the mean of the two either side, and the
+    linear extrapolations from the two before and the two after. Its residual is the smallest of those misses, so
+    one bad neighbour cannot make a good sample look bad, and a spike is far from every prediction. Smooth motion,
+    even fast, leaves residuals of about the frame-to-frame acceleration. NaN samples are never spikes; T < 5 finds
+    none."""
+    T = len(tracks)
+    out = np.zeros(tracks.shape[:2], bool)
+    if T < 5:
+        return out      # too short to tell a spike from the motion
+    x = np.asarray(tracks, np.float64)
+    nan = np.full_like(x[:1], np.nan)
+    prev1, prev2 = np.concatenate([nan, x[:-1]]), np.concatenate([nan, nan, x[:-2]])
+    next1, next2 = np.concatenate([x[1:], nan]), np.concatenate([x[2:], nan, nan])
+    preds = np.stack([0.5 * (prev1 + next1), 2 * prev1 - prev2, 2 * next1 - next2])
+    r = np.linalg.norm(x[None] - preds, axis=-1)
+    with np.errstate(invalid="ignore"):
+        r = np.where(np.isfinite(r), r, np.inf).min(0)
+    return np.isfinite(r) & (r > threshold) & np.isfinite(x).all(-1)
 
 
 def _flow_refine(images: list, pixels: np.ndarray, s: LandmarkSettings) -> np.ndarray:
@@ -160,6 +186,10 @@ def _detect(capture, s, views, det, device, report) -> LandmarkReport:
                                       confidence=conf[:, t])
                 kp[t], kconf[t] = P.astype(np.float32), c.astype(np.float32)
             bar.update(1)
+    if s.despike_mm > 0:
+        spikes = despike(kp, s.despike_mm / capture.mm_per_unit)
+        kp[spikes] = np.nan
+        kconf[spikes] = 0.0
     if s.calibration is not None:
         kp = apply_calibration(kp, s.calibration, capture.scans, device=device).astype(np.float32)
     if not s.contour:
@@ -183,11 +213,12 @@ _LEFT_EYE, _RIGHT_EYE, _MOUTH = np.arange(36, 42), np.arange(42, 48), np.arange(
 def face_frame(points: np.ndarray):
     """A similarity frame of a face from its 68 landmarks (68, 3): (origin (3,), axes (3, 3) as columns x, y, z,
     scale = the distance between the eye centres). x runs from the image-left eye to the other, y from the mouth up
-    to the eyes, z out of the face. None when eyes or mouth are missing."""
-    el, er, mo = (np.nanmean(points[i], 0) for i in (_LEFT_EYE, _RIGHT_EYE, _MOUTH)) \
-        if np.isfinite(points[np.r_[_LEFT_EYE, _RIGHT_EYE, _MOUTH]]).all() else (None, None, None)
-    if el is None:
+    to the eyes, z out of the face. None when fewer than 3 points of an eye or of the mouth are present."""
+    groups = [points[i][np.isfinite(points[i]).all(1)] for i in (_LEFT_EYE, _RIGHT_EYE, _MOUTH)]
+    if min(len(g) for g in groups) < 3:
         return None
+    # the full groups' centres, from the points present: missing ones are replaced by the group's own mean
+    el, er, mo = (g.mean(0) for g in groups)
     x = er - el
     scale = float(np.linalg.norm(x))
     if scale <= 0:
