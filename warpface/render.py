@@ -59,6 +59,16 @@ class MeshCaster:
         self.mesh.refit()
         self.diagonal = float(np.linalg.norm(np.ptp(v, axis=0)))
 
+    def closest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest surface point of each query (Q, 3): (face (Q,) int32, -1 if none; bary (Q, 2) float32)."""
+        from .kernels import geometry as _g
+        q = wp.array(np.ascontiguousarray(queries, np.float32).reshape(-1, 3), dtype=wp.vec3, device=self.device)
+        face = wp.empty(q.shape[0], dtype=wp.int32, device=self.device)
+        bary = wp.empty(q.shape[0], dtype=wp.vec2, device=self.device)
+        wp.launch(_g.closest_on_mesh, dim=q.shape[0], inputs=[self.mesh.id, q, float(4.0 * self.diagonal + 1.0)],
+                  outputs=[face, bary], device=self.device)
+        return face.numpy(), bary.numpy()
+
     def cast(self, camera: Camera, *, stride: int = 1) -> Hits:
         """Cast one ray through every ``stride``-th pixel of ``camera``."""
         W, H = camera.image_size

@@ -2,7 +2,7 @@
 
 The template (a Mesh with its own landmarks, ids matching the capture's key points) is first fitted to the
 reference frame's scan: a landmark RBF, then the section 5 key-point insertion with the template as F^0 and the
-scan as the only other frame. The capture is then tracked as usual and the fitted template follows the same final
+scan as the only other frame, then a smooth non-rigid ICP along the scan normals (:func:`conform`). The capture is then tracked as usual and the fitted template follows the same final
 deformation (``track(carry=...)``) and surface projection. The result has the template's topology and UVs.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ from .capture import Capture, Topology, TrackResult
 from .errors import WarpfaceError
 from .settings import InsertionSettings, RBFSettings, TrackSettings
 
-__all__ = ["fit_to_scan", "track_template"]
+__all__ = ["fit_to_scan", "conform", "track_template"]
 
 
 def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, scan_keypoints: np.ndarray, *,
@@ -35,6 +35,40 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
                        rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0),
                        insertion=InsertionSettings(iterations=iterations, seed=seed, temporal_filter=False))
     return track(cap, st).points[1].astype(np.float64)
+
+
+def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, device: str, rounds: int = 8,
+            smoothing: int = 10, max_step: float | None = None) -> np.ndarray:
+    """Close the remaining gap between a fitted mesh (V, 3) and a scan (N, 3): a few rounds of non-rigid ICP in which
+    every vertex moves along its nearest scan point's normal onto that point's tangent plane, with the moves
+    smoothed over the mesh (``smoothing`` umbrella passes) so neighbours travel together and nothing slides.
+    Vertices whose nearest scan point is further than ``max_step`` (default: 8 scan spacings) are where the scan
+    has nothing (the back of the head) and only follow their neighbours. Returns (V, 3) float64."""
+    from .nearest import PointIndex
+    P = np.asarray(points, np.float64).copy()
+    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
+    edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    deg = np.bincount(edges[:, 0], minlength=len(P)).astype(np.float64)
+    idx = PointIndex(np.asarray(scan, np.float32), device=device)
+    normals = idx.normals().numpy().astype(np.float64)
+    S = np.asarray(scan, np.float64)
+    limit = float(max_step) if max_step else 8.0 * idx.cell / 3.0
+    for _ in range(rounds):
+        d, j = idx.nearest(P.astype(np.float32))
+        d, j = d.numpy(), j.numpy()
+        n = normals[j]
+        move = -(((P - S[j]) * n).sum(1))[:, None] * n
+        w = (d <= limit).astype(np.float64)
+        move *= w[:, None]
+        for _ in range(smoothing):
+            # umbrella passes that keep the measured moves as anchors
+            acc = np.zeros_like(move)
+            np.add.at(acc, edges[:, 0], move[edges[:, 1]])
+            avg = acc / np.maximum(deg, 1)[:, None]
+            move = np.where(w[:, None] > 0, 0.5 * (move + avg), avg)
+        P += move
+    return P
 
 
 def track_template(capture: Capture, template: dict, settings: TrackSettings | None = None, *,
@@ -62,8 +96,9 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
     dev = resolve_device(s.device)
     fitted = fit_to_scan(template["points"], tl, capture.scans[capture.reference], ck, device=dev,
                          seed=s.insertion.seed, mm_per_unit=capture.mm_per_unit)
-    scan_result = track(capture, s, quiet=quiet, carry=fitted)
     topo = Topology(np.asarray(template["topology"][0], np.int32), np.asarray(template["topology"][1], np.int32))
+    fitted = conform(fitted, topo.triangles(), capture.scans[capture.reference], device=dev)
+    scan_result = track(capture, s, quiet=quiet, carry=fitted)
     uvs = None
     if template.get("st") is not None:
         vals, interp, idx = template["st"]
