@@ -130,3 +130,42 @@ def test_synth_bad_input(tmp_path):
     rc, err = _cli("synth", str(tmp_path / "static.usda"), str(tmp_path / "o.usdc"))
     assert rc == 1 and "time-sampled points" in err
     assert not os.path.exists(str(tmp_path / "o.usdc"))
+
+
+def test_synth_reads_blend_shape_weights(tmp_path):
+    """A mesh plus blend-shape weights (UsdSkel) is an animated mesh too."""
+    from pxr import Sdf, UsdSkel
+    from warpface.usd.synthetic import read_animated_mesh
+    V, F = _ball(1)
+    path = str(tmp_path / "bs.usda")
+    st = Usd.Stage.CreateNew(path)
+    root = UsdSkel.Root.Define(st, "/Rig")
+    st.SetDefaultPrim(root.GetPrim())
+    skel = UsdSkel.Skeleton.Define(st, "/Rig/skel")
+    anim = UsdSkel.Animation.Define(st, "/Rig/skel/anim")
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    m = UsdGeom.Mesh.Define(st, "/Rig/head")
+    m.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(V[0])))
+    m.GetFaceVertexCountsAttr().Set(Vt.IntArray([3] * len(F)))
+    m.GetFaceVertexIndicesAttr().Set(Vt.IntArray(F.ravel().tolist()))
+    b = UsdSkel.BindingAPI.Apply(m.GetPrim())
+    b.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    b.CreateBlendShapesAttr().Set(["puff", "lift"])
+    shapes = []
+    for name, off, idx in (("puff", 0.1 * V[0], None), ("lift", np.tile([0, 1.0, 0], (3, 1)), [0, 1, 2])):
+        bs = UsdSkel.BlendShape.Define(st, f"/Rig/head/{name}")
+        bs.CreateOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(off, np.float32)))
+        if idx is not None:
+            bs.CreatePointIndicesAttr().Set(Vt.IntArray(idx))
+        shapes.append(bs.GetPath())
+    b.CreateBlendShapeTargetsRel().SetTargets(shapes)
+    anim.CreateBlendShapesAttr().Set(["lift", "puff"])
+    for t, (wl, wp_) in enumerate([(0.0, 0.0), (1.0, 0.5), (0.5, 1.0)]):
+        anim.CreateBlendShapeWeightsAttr().Set(Vt.FloatArray([wl, wp_]), t)
+    st.GetRootLayer().Save()
+    m = read_animated_mesh(path)
+    assert m["vertices"].shape == (3, len(V[0]), 3) and list(m["times"]) == [0.0, 1.0, 2.0]
+    want = V[0] * 1.05
+    want[:3] += [0, 1.0, 0]
+    np.testing.assert_allclose(m["vertices"][1], want, atol=1e-5)
+    np.testing.assert_allclose(m["vertices"][0], V[0], atol=1e-6)

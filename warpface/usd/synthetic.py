@@ -5,12 +5,12 @@ import os
 import shutil
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Usd, UsdGeom, Vt
 
 from ..errors import WarpfaceError
 from ..frames import select_times
 from .cameras import define_camera
-from .stage import AtomicStage, int_array, open_stage, vec3f_array
+from .stage import AtomicStage, open_stage, vec3f_array
 
 __all__ = ["read_animated_mesh", "write_synthetic"]
 
@@ -18,7 +18,8 @@ LANDMARK_VERTICES_ATTR = "warpface:landmarkVertices"
 
 
 def read_animated_mesh(path: str, *, mesh_prim: str | None = None, frames: str | None = None) -> dict:
-    """An animated Mesh: the given prim, else the only Mesh with time-sampled points.
+    """An animated Mesh: the given prim, else the only Mesh with time-sampled points or blend shapes driven by a
+    UsdSkel animation (``blendShapeWeights`` time samples; points = rest + sum of weight x offsets).
 
     Returns dict(times (T,), vertices (T, V, 3) float32, counts, indices, prim, meters_per_unit, up_axis, fps, tcps,
     landmark_vertices (L,) int64 or None from ``warpface:landmarkVertices``)."""
@@ -29,20 +30,24 @@ def read_animated_mesh(path: str, *, mesh_prim: str | None = None, frames: str |
             raise WarpfaceError(f"{path}: {mesh_prim} is not a Mesh prim")
     else:
         meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)
-                  and UsdGeom.Mesh(p).GetPointsAttr().GetNumTimeSamples() > 1]
+                  and (UsdGeom.Mesh(p).GetPointsAttr().GetNumTimeSamples() > 1 or _blend_shape_animation(p) is not None)]
         if len(meshes) != 1:
-            raise WarpfaceError(f"{path}: expected one Mesh with time-sampled points, found {len(meshes)} "
-                                f"(--mesh-prim chooses one)")
+            raise WarpfaceError(f"{path}: expected one Mesh with time-sampled points or animated blend shapes, "
+                                f"found {len(meshes)} (--mesh-prim chooses one)")
         prim = meshes[0]
     mesh = UsdGeom.Mesh(prim)
-    times = np.array(mesh.GetPointsAttr().GetTimeSamples(), np.float64)
+    blend = _blend_shape_animation(prim) if mesh.GetPointsAttr().GetNumTimeSamples() <= 1 else None
+    times = np.array(blend[0] if blend is not None else mesh.GetPointsAttr().GetTimeSamples(), np.float64)
     if len(times) < 1:
-        raise WarpfaceError(f"{path}: {prim.GetPath()}.points has no time samples")
+        raise WarpfaceError(f"{path}: {prim.GetPath()}.points has no time samples and no animated blend shapes")
     try:
         times = times[select_times(times, frames)]
     except ValueError as e:
         raise WarpfaceError(f"--frames: {e}") from None
-    verts = [np.asarray(mesh.GetPointsAttr().Get(Usd.TimeCode(t)), np.float32).reshape(-1, 3) for t in times]
+    if blend is not None:
+        verts = [_blend(prim, blend[1], t, path) for t in times]
+    else:
+        verts = [np.asarray(mesh.GetPointsAttr().Get(Usd.TimeCode(t)), np.float32).reshape(-1, 3) for t in times]
     if len({len(v) for v in verts}) != 1:
         raise WarpfaceError(f"{path}: {prim.GetPath()} changes its point count over time; the scanner needs a "
                             f"fixed topology")
@@ -55,6 +60,56 @@ def read_animated_mesh(path: str, *, mesh_prim: str | None = None, frames: str |
     return dict(times=times, vertices=np.stack(verts), counts=counts, indices=indices, prim=str(prim.GetPath()),
                 meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)), up_axis=str(UsdGeom.GetStageUpAxis(stage)),
                 fps=float(stage.GetFramesPerSecond()), tcps=float(stage.GetTimeCodesPerSecond()), landmark_vertices=lmv)
+
+
+def _blend_shape_animation(prim):
+    """(weight time samples, SkelAnimation prim) when the mesh is bound to blend shapes driven by a SkelAnimation
+    (UsdSkel: the mesh's skel:blendShapes and skel:blendShapeTargets, the bound skeleton's animationSource)."""
+    from pxr import UsdSkel
+    binding = UsdSkel.BindingAPI(prim)
+    if not binding.GetBlendShapeTargetsRel().GetTargets():
+        return None
+    skel = binding.GetInheritedSkeleton()
+    anim = UsdSkel.BindingAPI(skel.GetPrim()).GetInheritedAnimationSource() if skel else None
+    if not anim or not anim.IsA(UsdSkel.Animation):
+        anim = binding.GetInheritedAnimationSource()
+    if not anim or not anim.IsA(UsdSkel.Animation):
+        return None
+    times = UsdSkel.Animation(anim).GetBlendShapeWeightsAttr().GetTimeSamples()
+    return (times, anim) if len(times) else None
+
+
+def _blend(prim, anim_prim, t, path) -> np.ndarray:
+    """Rest points plus the weighted blend-shape offsets at time t: (V, 3) float32."""
+    from pxr import UsdSkel
+    stage = prim.GetStage()
+    rest = np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(), np.float64).reshape(-1, 3)
+    binding = UsdSkel.BindingAPI(prim)
+    names = list(binding.GetBlendShapesAttr().Get() or [])
+    targets = binding.GetBlendShapeTargetsRel().GetTargets()
+    anim = UsdSkel.Animation(anim_prim)
+    anim_names = list(anim.GetBlendShapesAttr().Get() or [])
+    weights = np.asarray(anim.GetBlendShapeWeightsAttr().Get(Usd.TimeCode(t)) or [], np.float64)
+    if len(weights) != len(anim_names):
+        raise WarpfaceError(f"{path}: {anim_prim.GetPath()}.blendShapeWeights has {len(weights)} values at time {t:g}, "
+                            f"expected {len(anim_names)}")
+    if len(names) != len(targets):
+        raise WarpfaceError(f"{path}: {prim.GetPath()} names {len(names)} blend shapes but targets {len(targets)}")
+    out = rest.copy()
+    for name, target in zip(names, targets):
+        if name not in anim_names:
+            continue
+        w = weights[anim_names.index(name)]
+        bs = UsdSkel.BlendShape(stage.GetPrimAtPath(target))
+        off = np.asarray(bs.GetOffsetsAttr().Get(), np.float64).reshape(-1, 3)
+        idx = bs.GetPointIndicesAttr().Get()
+        if idx is not None and len(idx):
+            out[np.asarray(idx, np.int64)] += w * off
+        else:
+            if len(off) != len(rest):
+                raise WarpfaceError(f"{path}: {target} has {len(off)} offsets for {len(rest)} points")
+            out += w * off
+    return out.astype(np.float32)
 
 
 def _png(path: str, image: np.ndarray):
