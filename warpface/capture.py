@@ -95,6 +95,8 @@ class TrackResult:
     keypoint_origin: M strings, 'landmark' or 'added'. keypoint_valid (T, M) bool.
     iterations: one dict per iteration: mean_mm, rmse_mm, keypoints, seconds.
     head_rotation (T, 3, 3), head_translation (T, 3): the rigid head motion, x_t = R_t x_ref + t_t (or None).
+    keypoint_confidence (T, M) float32: 0 where not used; detected landmarks carry their lifting confidence, other
+    used key points 1 (None: keypoint_valid as 0/1).
     carried (T, V, 3), carried_error (T, V): extra points that followed the same deformation (track(carry=...)).
     uvs: the texture coordinates to write with a template's topology: dict(values (U, 2) float32, indices (I,) int32
     or None, interpolation 'vertex' | 'faceVarying'), or None.
@@ -114,6 +116,7 @@ class TrackResult:
     seconds: float = 0.0
     head_rotation: np.ndarray | None = None
     head_translation: np.ndarray | None = None
+    keypoint_confidence: np.ndarray | None = None
     carried: np.ndarray | None = None
     carried_error: np.ndarray | None = None
     uvs: dict | None = None

@@ -223,8 +223,15 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     # positions of every key point in every frame: the fitted ones where valid, the deformation elsewhere
     Kdef = np.stack([evaluate_numpy(model, kp.ref, t) for t in range(tr.T)])
     kpos = np.where(kp.valid[..., None], kp.frames, Kdef).astype(np.float32)
+    kconf = kp.valid.astype(np.float32)
+    if capture.keypoint_confidence is not None:
+        col = {int(i): c for c, i in enumerate(capture.keypoint_ids)}
+        for m, (i, o) in enumerate(zip(kp.ids, kp.origin)):
+            if o == "landmark" and int(i) in col:
+                kconf[:, m] *= np.asarray(capture.keypoint_confidence, np.float32)[:, col[int(i)]]
     return TrackResult(times=capture.times, points=P.astype(np.float32), error=dist.astype(np.float32), keypoints=kpos,
                        keypoint_ids=kp.ids, keypoint_origin=list(kp.origin), keypoint_valid=kp.valid,
+                       keypoint_confidence=kconf,
                        iterations=iterations, topology=capture.topology, settings_json=s.to_json(), device=device,
                        seconds=time.perf_counter() - t_start,
                        head_rotation=tr.head_R if tr.use_head else None,

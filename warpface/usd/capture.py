@@ -116,7 +116,7 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
     if not kattr.HasAuthoredValue():
         raise WarpfaceError(f"{path}: {kpath}.points has no authored values")
     conf_attr = UsdGeom.PrimvarsAPI(kprim).GetPrimvar("confidence")
-    kps, K = [], None
+    kps, confs, K = [], [], None
     for t in times:
         v = kattr.Get(Usd.TimeCode(t))
         a = np.zeros((0, 3), np.float32) if v is None else np.asarray(v, dtype=np.float32).reshape(-1, 3).copy()
@@ -128,6 +128,9 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
             c = conf_attr.Get(Usd.TimeCode(t))
             if c is not None and len(c) == K:
                 a[np.asarray(c, np.float32) <= 0] = np.nan
+                confs.append(np.clip(np.asarray(c, np.float32), 0.0, 1.0))
+            else:
+                confs.append(np.ones(K, np.float32))
         kps.append(a)
     if not K:
         raise WarpfaceError(f"{path}: {kpath} holds no key points")
@@ -138,10 +141,16 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
         raise WarpfaceError(f"{path}: {kpath}.ids has {len(ids)} entries, expected {K}")
     names_attr = kprim.GetAttribute("warpface:landmarkNames")
     names = list(names_attr.Get()) if names_attr and names_attr.HasAuthoredValue() else None
-    return _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views)
+    kept: list = []
+    cap = _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
+                  keep_out=kept)
+    if conf_attr and conf_attr.HasAuthoredValue():
+        cap.keypoint_confidence = np.stack(confs)[kept[0]] if kept else np.stack(confs)
+    return cap
 
 
-def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views):
+def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
+            keep_out=None):
 
     # frames that cannot be used
     ref_index = 0 if reference_frame is None else int(np.flatnonzero(np.abs(times - reference_frame) < 1e-6)[0])
@@ -161,6 +170,8 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
         if len(scans[i]) == 0:
             warnings.append(f"{sp} at time {t:g}: empty frame skipped")
             keep[i] = False
+    if keep_out is not None:
+        keep_out.append(keep)
     if not keep.all():
         ref_t = times[ref_index]
         times = times[keep]

@@ -208,7 +208,8 @@ def _write_keypoints(stage, result):
         pts = vec3f_array(result.keypoints[ti], "key points")
         kpa.Set(pts, tc)
         kpe.Set(UsdGeom.PointBased.ComputeExtent(pts), tc)
-        conf.Set(float_array(result.keypoint_valid[ti].astype(np.float32), "confidence"), tc)
+        c = result.keypoint_confidence if result.keypoint_confidence is not None else result.keypoint_valid
+        conf.Set(float_array(np.asarray(c[ti], np.float32), "confidence"), tc)
 
 
 def _point_width(points: np.ndarray) -> float:
