@@ -169,3 +169,16 @@ def test_synth_reads_blend_shape_weights(tmp_path):
     want[:3] += [0, 1.0, 0]
     np.testing.assert_allclose(m["vertices"][1], want, atol=1e-5)
     np.testing.assert_allclose(m["vertices"][0], V[0], atol=1e-6)
+
+
+def test_sample_performance_scans_into_a_capture_with_images(sample, tmp_path):
+    perf = str(tmp_path / "perf.usdc")
+    sample.write_performance(perf, frames=3, n=30)
+    out = str(tmp_path / "scanned.usdc")
+    rc, err = _cli("synth", perf, out, "--points", "4000", "--image-size", "96x96", "--write-landmarks", "--quiet",
+                   "--device", "cpu")
+    assert rc == 0, err
+    from warpface.usd import read_capture
+    cap = read_capture(out)
+    assert cap.keypoints.shape == (3, len(sample.KEYPOINT_UV), 3) and np.isfinite(cap.keypoints).all()
+    assert cap.frames == 3 and len(cap.scans[0]) > 3000

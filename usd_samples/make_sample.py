@@ -6,7 +6,12 @@ The face is an analytic height field (forehead, brows, eye sockets, nose, cheeks
 Each frame is an independent random sample of the moving surface (no correspondence between frames) with
 sensor noise and a few stray outliers; 30 key points ride on the surface with 0.5 mm of detector-like noise.
 The motion is a smile, a jaw drop and a brow raise, plus a small head turn. With --mesh the scan is a
-triangulated grid Mesh (same topology every frame) instead of a point cloud.
+triangulated grid Mesh (same topology every frame) instead of a point cloud. With --performance it writes the face
+as an animated Mesh with its key points as landmark vertices, for the virtual scanner:
+
+    python usd_samples/make_sample.py perf.usdc --performance
+    warpface synth perf.usdc scanned.usdc --write-landmarks     # point clouds, 3 cameras, images, truth
+    warpface usd scanned.usdc tracked.usdc                      # tracks with the written landmarks
 This module is also imported by the tests (``build_capture``, ``write_capture``).
 """
 from __future__ import annotations
@@ -150,6 +155,36 @@ def write_capture(path, cap=None, *, mesh=False, fps=24.0, meters_per_unit=0.01,
     return cap
 
 
+def write_performance(path, *, frames=10, n=80):
+    """The procedural face as an animated Mesh (time-sampled points) with warpface:landmarkVertices: the input of
+    `warpface synth`, which turns it into a capture with cameras and images."""
+    from pxr import Sdf, Usd, UsdGeom, Vt
+    uv, counts, idx = grid_mesh(n)
+    # the key points become vertices of the grid: append them, so the mesh carries its own landmarks
+    uv = np.concatenate([uv, KEYPOINT_UV])
+    ts = np.linspace(0.0, 1.0, frames)
+    amp = np.sin(np.pi * ts) ** 2
+    weights = np.stack([amp, 0.6 * amp, 0.8 * np.sin(np.pi * ts) ** 4], 1)
+    stage = Usd.Stage.CreateNew(path)
+    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(frames - 1)
+    root = UsdGeom.Xform.Define(stage, "/Performance")
+    stage.SetDefaultPrim(root.GetPrim())
+    m = UsdGeom.Mesh.Define(stage, "/Performance/face")
+    m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+    m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
+    m.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    m.GetPrim().CreateAttribute("warpface:landmarkVertices", Sdf.ValueTypeNames.IntArray, custom=True).Set(
+        Vt.IntArray.FromNumpy(np.arange(len(uv) - len(KEYPOINT_UV), len(uv), dtype=np.int32)))
+    for f, t in enumerate(ts):
+        R, tr = _pose(t)
+        p = (surface(uv[:, 0], uv[:, 1], *weights[f]) @ R.T + tr).astype(np.float32)
+        m.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(p), f)
+    stage.GetRootLayer().Save()
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out", nargs="?", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "face_capture.usdc"))
@@ -157,8 +192,13 @@ if __name__ == "__main__":
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--mesh", action="store_true")
+    ap.add_argument("--performance", action="store_true", help="write the animated face Mesh instead (the input of "
+                    "`warpface synth OUT capture.usdc --write-landmarks`, which scans it with cameras and images)")
     a = ap.parse_args()
     tmp = a.out + ".tmp.usdc"
-    write_capture(tmp, mesh=a.mesh, frames=a.frames, points=a.points, seed=a.seed)
+    if a.performance:
+        write_performance(tmp, frames=a.frames)
+    else:
+        write_capture(tmp, mesh=a.mesh, frames=a.frames, points=a.points, seed=a.seed)
     os.replace(tmp, a.out)
     print(f"wrote {a.out} ({os.path.getsize(a.out) / 1e6:.1f} MB)")
