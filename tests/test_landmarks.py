@@ -171,3 +171,20 @@ def test_despike_finds_spikes_not_fast_motion():
     sp = despike(tracks, 0.5)
     assert sp[5, 1] and sp[0, 2] and sp.sum() == 2
     assert not despike(smooth, 0.5).any()
+
+
+def test_scan_views_render_the_scan_for_the_detector(ict_images):
+    """No images at all: grey renders of the scan points are enough for dlib."""
+    from warpface.capture import Capture
+    from warpface.detectors import make_detector
+    from warpface.landmarks import scan_views
+    _, syn = ict_images
+    cap = Capture(path="scan-only", scan_prim="/Capture/scan", keypoints_prim="", times=syn.times, scans=syn.scans,
+                  keypoints=None, keypoint_ids=None, meters_per_unit=0.01)
+    views = scan_views(cap, cameras=3, device="cpu")
+    assert len(views) == 3 and views[1].image(0).shape == (512, 512) and views[1].image(0).dtype == np.uint8
+    det = make_detector("dlib")
+    found = [det.detect(v.image(0)) for v in views]
+    assert sum(d is not None for d in found) >= 2
+    uv, _ = views[1].cameras[0].project(syn.landmarks[0])
+    assert np.median(np.linalg.norm(found[1].points - uv, axis=1)[INNER_51]) < 15.0
