@@ -188,3 +188,28 @@ def test_scan_views_render_the_scan_for_the_detector(ict_images):
     assert sum(d is not None for d in found) >= 2
     uv, _ = views[1].cameras[0].project(syn.landmarks[0])
     assert np.median(np.linalg.norm(found[1].points - uv, axis=1)[INNER_51]) < 15.0
+
+
+def test_calibrate_command_and_its_use(ict_images, tmp_path):
+    """`warpface calibrate` on a capture with images and wanted landmarks, then `usd --landmark-calibration`."""
+    import shutil
+    from warpface.usd.synthetic import write_synthetic
+    from warpface.landmarks import load_calibration
+    src, syn = ict_images
+    # the same scan with its true landmarks written as the wanted ones
+    cal_cap = str(tmp_path / "cal.usdc")
+    write_synthetic(cal_cap, syn, triangles=np.zeros((1, 3), np.int32), vertices=np.zeros((1, 3, 3), np.float32),
+                    meters_per_unit=0.01, up_axis="Y", fps=24.0, tcps=24.0, provenance={}, write_landmarks=True)
+    out = str(tmp_path / "dlib.json")
+    p = subprocess.run([sys.executable, "-m", "warpface", "calibrate", cal_cap, out, "--landmarks", "dlib",
+                        "--device", "cpu"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    off = load_calibration(out)
+    assert np.isfinite(off[17:]).all() and np.abs(off[17:27, 1]).mean() > 0.05   # the brows move up the face
+    tracked = str(tmp_path / "t.usdc")
+    p = subprocess.run([sys.executable, "-m", "warpface", "usd", src, tracked, "--iterations", "0", "--device", "cpu",
+                        "--landmark-calibration", out, "--quiet"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    p = subprocess.run([sys.executable, "-m", "warpface", "calibrate", src, str(tmp_path / "x.json")],
+                       capture_output=True, text=True)
+    assert p.returncode == 1 and "no key-points prim" in p.stderr

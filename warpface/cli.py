@@ -174,6 +174,24 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
     r.add_argument("--quiet", "-q", action="store_true")
 
+    k = sub.add_parser("calibrate", help="fit per-landmark offsets from a detector's landmarks to the ones you want",
+                       description="Detect landmarks in a capture's images and fit the per-landmark offsets (in a "
+                                   "face-aligned frame) that carry them onto the capture's own key points, which must "
+                                   "be the 68 iBUG landmarks as you define them (ids 0-67). Use a capture of your "
+                                   "template or rig with known landmarks, e.g. from `warpface synth --write-landmarks`; "
+                                   "pass the result to `warpface usd --landmark-calibration`.",
+                       epilog="example:\n  warpface synth head_rom.usdc calib_capture.usdc --write-landmarks\n"
+                              "  warpface calibrate calib_capture.usdc dlib_to_head.json --landmarks dlib\n"
+                              "  warpface usd shoot.usdc tracked.usdc --landmark-calibration dlib_to_head.json",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    k.add_argument("input", metavar="CAPTURE", help="a capture with cameras, images and its wanted landmarks")
+    k.add_argument("output", metavar="OUT.json")
+    k.add_argument("--landmarks", metavar="BACKEND", help="dlib, mediapipe or opencv-lbf:PATH (default: first installed)")
+    k.add_argument("--lift", choices=("triangulate", "mean", "best"), default="triangulate")
+    k.add_argument("--frames", metavar="FRAMESPEC")
+    k.add_argument("--device", default=None)
+    k.add_argument("--quiet", "-q", action="store_true")
+
     n = sub.add_parser("info", help="summarise what a USD file holds")
     n.add_argument("file", metavar="FILE")
     return p
@@ -192,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return {"usd": _cmd_usd, "check": _cmd_check, "info": _cmd_info, "transfer": _cmd_transfer,
-                "synth": _cmd_synth, "report": _cmd_report}[args.command](args, argv)
+                "synth": _cmd_synth, "report": _cmd_report, "calibrate": _cmd_calibrate}[args.command](args, argv)
     except WarpfaceError as e:
         print(f"warpface: error: {e}", file=sys.stderr)
         return 1
@@ -430,6 +448,51 @@ def _cmd_report(args, argv) -> int:
                        source=os.path.abspath(args.input))
     if not args.quiet:
         print(f"warpface: report with {len(out['images'])} images -> {args.output}", file=sys.stderr)
+    return 0
+
+
+def _cmd_calibrate(args, argv) -> int:
+    import numpy as np
+    from . import __version__
+    from .device import resolve_device
+    from .landmarks import LandmarkSettings, detect_keypoints, fit_calibration, save_calibration
+    from .lift import LiftSettings
+    from .progress import Reporter
+    from .usd import read_capture
+    if not args.output.lower().endswith(".json"):
+        print("warpface: usage error: OUT must be a .json file", file=sys.stderr)
+        return 2
+    if os.path.abspath(args.output) == os.path.abspath(args.input):
+        raise WarpfaceError(f"{args.output}: is the input file; refusing to overwrite it")
+    wanted_cap = read_capture(args.input, frames=args.frames)
+    if wanted_cap.keypoints is None:
+        raise WarpfaceError(f"{args.input}: no key-points prim at {wanted_cap.keypoints_prim}; calibration needs the "
+                            f"wanted landmarks beside the images (warpface synth --write-landmarks writes them)")
+    ids = [int(i) for i in wanted_cap.keypoint_ids]
+    if not set(range(17, 68)) <= set(ids):
+        raise WarpfaceError(f"{args.input}: {wanted_cap.keypoints_prim} must hold the iBUG landmarks (ids 0-67, at "
+                            f"least 17-67), found ids {min(ids)}-{max(ids)} ({len(ids)} points)")
+    wanted = np.full((wanted_cap.frames, 68, 3), np.nan)
+    for c, i in enumerate(ids):
+        if 0 <= i < 68:
+            wanted[:, i] = wanted_cap.keypoints[:, c]
+    cap = read_capture(args.input, frames=args.frames, detect=True)
+    report = Reporter(args.quiet)
+    ls = LandmarkSettings(backend=args.landmarks, lift=LiftSettings(combine=args.lift), contour=True)
+    rep = detect_keypoints(cap, ls, device=resolve_device(args.device), report=report)
+    for w in rep.warnings:
+        report.warn(w)
+    try:
+        off = fit_calibration(cap.keypoints.astype(np.float64), wanted)
+    except ValueError as e:
+        raise WarpfaceError(f"{args.input}: {e}") from None
+    before = np.nanmedian(np.linalg.norm(cap.keypoints - wanted, axis=-1)[:, 17:]) * cap.mm_per_unit
+    save_calibration(args.output, off, {"detector": cap.keypoints_prim, "capture": os.path.abspath(args.input),
+                                        "frames": cap.frames, "lift": args.lift, "version": __version__,
+                                        "median_error_mm_before": f"{before:.3f}"})
+    if not args.quiet:
+        print(f"warpface: {cap.frames} frames; detected landmarks were {before:.2f} mm (median, inner 51) from the "
+              f"wanted ones -> {args.output}", file=sys.stderr)
     return 0
 
 
