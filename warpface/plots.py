@@ -5,17 +5,44 @@ import os
 
 from .errors import WarpfaceError
 
-__all__ = ["convergence_plot"]
+__all__ = ["convergence_plot", "frame_error_plot"]
 
 
-def convergence_plot(iterations: list, path: str) -> None:
-    """Mean and RMSE error (mm) and key-point count per iteration, saved as a PNG at ``path``."""
+def _pyplot():
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise WarpfaceError("--plot needs matplotlib: pip install 'warpface[plot]'") from None
+        raise WarpfaceError("plots need matplotlib: pip install 'warpface[plot]'") from None
+    return plt
+
+
+def _save(fig, plt, path):
+    fig.tight_layout()
+    tmp = f"{path}.{os.getpid()}.tmp.png"
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def frame_error_plot(times, stats: list, path: str) -> None:
+    """Mean and p95 error (mm) per frame (``stats`` from warpface.report.frame_statistics), saved as a PNG."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
+    ax.plot(times, [s["mean"] for s in stats], "o-", label="mean")
+    ax.plot(times, [s["p95"] for s in stats], "s--", label="p95")
+    ax.set_xlabel("time code")
+    ax.set_ylabel("error to nearest scan point (mm)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    _save(fig, plt, path)
+
+
+def convergence_plot(iterations: list, path: str) -> None:
+    """Mean and RMSE error (mm) and key-point count per iteration, saved as a PNG at ``path``."""
+    plt = _pyplot()
     rows = [r for r in iterations if not r.get("rejected")]
     it = [r["iteration"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
@@ -34,8 +61,4 @@ def convergence_plot(iterations: list, path: str) -> None:
                         ha="right", fontsize=8)
     ax.legend(loc="upper right")
     ax.set_title("warpface convergence")
-    fig.tight_layout()
-    tmp = f"{path}.{os.getpid()}.tmp.png"
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
+    _save(fig, plt, path)

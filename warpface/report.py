@@ -84,27 +84,6 @@ def _keypoint_image(points, triangles, kp, origin, camera, device, vmax):
     return img
 
 
-def _series_plot(times, stats, path):
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return False
-    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
-    ax.plot(times, [s["mean"] for s in stats], "o-", label="mean")
-    ax.plot(times, [s["p95"] for s in stats], "s--", label="p95")
-    ax.set_xlabel("time code")
-    ax.set_ylabel("error to nearest scan point (mm)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return True
-
-
 def write_report(tracked: dict, html_path: str, *, frames: np.ndarray | None = None, size: int = 640,
                  heatmap_max_mm: float = 2.0, forward=(0.0, 0.0, 1.0), device: str = "cpu", source: str = "") -> dict:
     """Write ``html_path`` and its PNGs (in ``<stem>_files/``) for a tracked result from
@@ -134,15 +113,15 @@ def write_report(tracked: dict, html_path: str, *, frames: np.ndarray | None = N
     rel = os.path.basename(final_dir)
     items = []
     try:
-        if _series_plot(times, stats, os.path.join(tmp_dir, "frame_error.png")):
+        from .plots import convergence_plot, frame_error_plot
+        try:     # the plots need the optional matplotlib; the renders do not
+            frame_error_plot(times, stats, os.path.join(tmp_dir, "frame_error.png"))
             items.append(("Error per frame", "frame_error.png"))
-        if tracked.get("iterations"):
-            try:
-                from .plots import convergence_plot
+            if tracked.get("iterations"):
                 convergence_plot(tracked["iterations"], os.path.join(tmp_dir, "convergence.png"))
                 items.insert(0, ("Convergence (paper Fig. 6)", "convergence.png"))
-            except WarpfaceError:
-                pass
+        except WarpfaceError:
+            pass
         renders = []
         for i in frames:
             img = render_frame(P[i], err_mm[i], cam, triangles=tri, vmax=heatmap_max_mm, device=device)
