@@ -15,7 +15,7 @@ from .lift import LiftSettings, lift_landmarks
 from .progress import Reporter
 
 __all__ = ["LandmarkSettings", "LandmarkReport", "detect_keypoints", "IBUG68_NAMES", "face_frame", "fit_calibration",
-           "apply_calibration", "load_calibration", "save_calibration", "scan_views"]
+           "apply_calibration", "load_calibration", "save_calibration", "scan_views", "despike"]
 
 IBUG68_NAMES = ([f"jaw_{i:02d}" for i in range(17)] + [f"brow_r_{i}" for i in range(5)] + [f"brow_l_{i}" for i in range(5)]
                 + [f"nose_bridge_{i}" for i in range(4)] + [f"nose_base_{i}" for i in range(5)]

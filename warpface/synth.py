@@ -15,7 +15,7 @@ from .cameras import Camera, camera_rig
 from .progress import Reporter
 from .render import MeshCaster, shade
 
-__all__ = ["ScannerSettings", "SyntheticCapture", "synthesize"]
+__all__ = ["ScannerSettings", "SyntheticCapture", "synthesize", "barycentric_points"]
 
 
 @dataclass(frozen=True, kw_only=True)
