@@ -86,3 +86,19 @@ def test_pruned_landmarks_stay_in_the_output(device, small_capture):
     lm = [i for i, o in zip(r.keypoint_ids, r.keypoint_origin) if o == "landmark"]
     assert sorted(lm) == list(cap.keypoint_ids)
     assert np.isfinite(r.keypoints).all()
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 4])
+def test_streaming_in_chunks_of_frames_gives_the_same_result(small_capture, device, chunk):
+    """frames_per_chunk keeps one chunk of scans on the device at a time; the tracking must not change."""
+    import warpface
+    from warpface.settings import InsertionSettings, TrackSettings
+    path, _ = small_capture
+    cap = warpface.read_capture(path)
+    ins = InsertionSettings(iterations=2, candidates=600)
+    whole = warpface.track(cap, TrackSettings(device=device, insertion=ins))
+    streamed = warpface.track(cap, TrackSettings(device=device, insertion=ins, frames_per_chunk=chunk))
+    assert streamed.keypoints.shape == whole.keypoints.shape
+    np.testing.assert_allclose(streamed.points, whole.points, atol=2e-5)
+    np.testing.assert_allclose(streamed.error, whole.error, atol=2e-5)
+    assert [r["keypoints"] for r in streamed.iterations] == [r["keypoints"] for r in whole.iterations]

@@ -51,6 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when available)")
     g.add_argument("--frames", metavar="FRAMESPEC", help="time codes to track, e.g. 0:40x2 or 1,5,10:20 (default: all)")
     g.add_argument("--reference-frame", type=float, metavar="T", help="time code whose points are tracked (default: first)")
+    g.add_argument("--frames-per-chunk", type=int, default=None, metavar="N",
+                   help="stream long captures: keep only N frames' scans on the device at a time (default: all)")
     g.add_argument("--scan-prim", metavar="PATH", help="scan prim (default /Capture/scan, else the only animated PointBased prim)")
     g.add_argument("--keypoints-prim", metavar="PATH", help="key-points prim (default /Capture/landmarks)")
     g = u.add_argument_group("key points from images (when the capture has cameras instead of landmarks)")
@@ -245,7 +247,7 @@ def _cmd_usd(args, argv) -> int:
                                         temporal_filter=not args.no_temporal_filter, refine=args.refine,
                                         prune=not args.no_prune, keep_landmarks=args.keep_landmarks,
                                         error_metric=args.error_metric, seed=args.seed),
-            heatmap_max_mm=args.heatmap_max_mm)
+            heatmap_max_mm=args.heatmap_max_mm, frames_per_chunk=args.frames_per_chunk)
     except ValueError as e:
         print(f"warpface: usage error: {e}", file=sys.stderr)
         return 2

@@ -123,11 +123,12 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
     return out.numpy()[: start[-1]], start, take
 
 
-def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index: PointIndex, deformed: np.ndarray,
+def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, deformed: np.ndarray,
                       ref_frame: int, s: InsertionSettings, radius: float, rs: RefineSettings | None = None):
     """Place each picked reference point in every frame (section 5.4).
 
-    picked (K,) reference indices; deformed (T, N, 3) current D(F^0 -> F^t) of the reference points.
+    picked (K,) reference indices; scan_index: the FrameIndex of every frame's scan; deformed (T, N, 3) current
+    D(F^0 -> F^t) of the reference points.
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
     overlap: occlusion, holes, parted lips)."""
     rs = rs or RefineSettings()
@@ -147,12 +148,12 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index: Poi
     flat_g = np.repeat(frames, K)
     if s.refine == "nearest":
         d, idx = scan_index.nearest(flat_c, flat_g)
-        pos[frames] = scan_index.points_np[idx.numpy()].reshape(len(frames), K, 3)
+        pos[frames] = scan_index.points_np[idx].reshape(len(frames), K, 3)
         return pos, valid
     # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
     src_idx, src_start, src_take = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
     # target: the scan of that frame within 2R of the current estimate
-    tgt_idx, tgt_start, tgt_take = _gather(scan_index, flat_c, flat_g, 2.0 * radius, tgt_cap)
+    tgt_idx, tgt_start, tgt_take = scan_index.gather(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
     sources, targets = [], []
     for f in range(len(frames)):
         t = frames[f]

@@ -10,7 +10,7 @@ import warp as wp
 from .device import run_split
 from .kernels import nearest as _k
 
-__all__ = ["PointIndex", "nearest", "surface_spacing"]
+__all__ = ["PointIndex", "FrameIndex", "nearest", "surface_spacing"]
 
 
 def surface_spacing(points: np.ndarray) -> float:
@@ -141,3 +141,85 @@ def nearest(queries: np.ndarray, targets: np.ndarray, *, device: str = "cpu"):
     idx = PointIndex(targets, device=device)
     d, i = idx.nearest(queries)
     return d.numpy(), i.numpy().astype(np.int64)
+
+
+class FrameIndex:
+    """Every frame's scan, indexed in chunks of consecutive frames so that a long capture never sits on the device
+    whole: each chunk is a grouped :class:`PointIndex` built when needed (only one is kept when streaming).
+
+    scans: T arrays (n_t, 3) float32. frames_per_chunk: None keeps all frames in one resident chunk.
+    Global point indices run over the concatenation of the scans (``points_np``, ``offsets`` (T + 1,))."""
+
+    def __init__(self, scans, *, device: str, frames_per_chunk: int | None = None):
+        self.scans = [np.ascontiguousarray(s, np.float32).reshape(-1, 3) for s in scans]
+        self.T = len(self.scans)
+        self.device = device
+        counts = np.array([len(s) for s in self.scans], np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(counts)])
+        self.points_np = np.concatenate(self.scans) if self.T else np.zeros((0, 3), np.float32)
+        spacing = float(np.median([surface_spacing(s) for s in self.scans if len(s)]))
+        self.cell = 3.0 * spacing
+        self.chunk = int(frames_per_chunk) if frames_per_chunk else max(self.T, 1)
+        self._resident: dict[int, PointIndex] = {}
+        self._normals: np.ndarray | None = None
+
+    @property
+    def streaming(self) -> bool:
+        return self.chunk < self.T
+
+    def ranges(self):
+        """The chunks as (first frame, end frame) pairs."""
+        return [(a, min(a + self.chunk, self.T)) for a in range(0, self.T, self.chunk)]
+
+    def index(self, a: int) -> PointIndex:
+        """The grouped index of the chunk starting at frame ``a`` (groups are frames a.. as 0..)."""
+        if a not in self._resident:
+            if self.streaming:
+                self._resident.clear()           # one chunk on the device at a time
+            b = min(a + self.chunk, self.T)
+            self._resident[a] = PointIndex(self.scans[a:b], device=self.device, cell=self.cell)
+        return self._resident[a]
+
+    def normals_np(self) -> np.ndarray:
+        """(P, 3) float32 unit normals of every scan point (PCA of its neighbourhood), computed chunk by chunk."""
+        if self._normals is None:
+            parts = [self.index(a).normals().numpy() for a, _ in self.ranges()]
+            self._normals = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+        return self._normals
+
+    def chunk_normals(self, a: int) -> wp.array:
+        b = min(a + self.chunk, self.T)
+        return wp.array(self.normals_np()[self.offsets[a]:self.offsets[b]], dtype=wp.vec3, device=self.device)
+
+    def nearest(self, queries: np.ndarray, groups: np.ndarray):
+        """Nearest scan point of each query (Q, 3) in its frame ``groups`` (Q,): (dist (Q,) float32, global index
+        (Q,) int64), numpy."""
+        q = np.ascontiguousarray(queries, np.float32).reshape(-1, 3)
+        g = np.asarray(groups, np.int64)
+        dist = np.zeros(len(q), np.float32)
+        idx = np.zeros(len(q), np.int64)
+        for a, b in self.ranges():
+            sel = np.flatnonzero((g >= a) & (g < b))
+            if len(sel) == 0:
+                continue
+            d, i = self.index(a).nearest(q[sel], (g[sel] - a).astype(np.int32))
+            dist[sel] = d.numpy()
+            idx[sel] = i.numpy().astype(np.int64) + self.offsets[a]
+        return dist, idx
+
+    def gather(self, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, gather_fn):
+        """``gather_fn(index, centres, local_groups, radius, cap) -> (idx, start, take)`` chunk by chunk, with the
+        results put back in the order of ``centres`` and made global."""
+        g = np.asarray(groups, np.int64)
+        lists = [None] * len(centres)
+        for a, b in self.ranges():
+            sel = np.flatnonzero((g >= a) & (g < b))
+            if len(sel) == 0:
+                continue
+            idx, start, _ = gather_fn(self.index(a), centres[sel], g[sel] - a, radius, cap)
+            for k, s in enumerate(sel):
+                lists[s] = idx[start[k]:start[k + 1]].astype(np.int64) + self.offsets[a]
+        lists = [x if x is not None else np.zeros(0, np.int64) for x in lists]
+        take = np.array([len(x) for x in lists], np.int64)
+        start = np.concatenate([[0], np.cumsum(take)]).astype(np.int64)
+        return (np.concatenate(lists) if len(lists) else np.zeros(0, np.int64)), start, take

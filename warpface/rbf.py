@@ -15,7 +15,7 @@ from .device import run_split
 from .kernels import rbf as _k
 from .settings import RBFSettings
 
-__all__ = ["RBFModel", "fit_rbf", "compose_rigid", "deform", "deform_framed", "evaluate_numpy", "phi_numpy", "default_width"]
+__all__ = ["RBFModel", "fit_rbf", "compose_rigid", "deform", "frames_of", "deform_framed", "evaluate_numpy", "phi_numpy", "default_width"]
 
 _KIND = {"gaussian": 0, "paper": 1, "thin_plate": 2, "linear": 3, "cubic": 4}
 
@@ -165,6 +165,11 @@ def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int) -> np.ndarray:
 def _device_model(model: RBFModel, device):
     f32 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=wp.vec3, device=device)  # noqa: E731
     return f32(model.centres), f32(model.coeffs), f32(model.affine)
+
+
+def frames_of(model: RBFModel, a: int, b: int) -> RBFModel:
+    """The maps of frames a..b-1 only."""
+    return RBFModel(model.centres[a:b], model.coeffs[a:b], model.affine[a:b], model.kernel, model.eps, model.add_input)
 
 
 def deform(points, model: RBFModel, *, device: str, out=None) -> wp.array:

@@ -34,18 +34,18 @@ def _rotvec(w):
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
-def head_motion(scan_index: PointIndex, scan_normals, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
+def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
                 valid: np.ndarray, *, samples: int = 4000, iterations: int = 12, seed: int = 0):
     """Rigid motion of the reference scan onto each frame.
 
-    scan_index: grouped index of all frames' scans; scan_normals: its per-point normals (Warp vec3 array).
+    scan_index: the :class:`warpface.nearest.FrameIndex` of every frame's scan (its normals are used).
     ref_points (N, 3); keypoints (T, K, 3) and valid (T, K) seed each frame with a landmark Kabsch fit.
     Returns R (T, 3, 3), t (T, 3) float64; the reference frame gets the identity."""
     T = keypoints.shape[0]
     rng = np.random.default_rng(seed)
     src = ref_points[rng.choice(len(ref_points), size=min(samples, len(ref_points)), replace=False)].astype(np.float64)
     n = len(src)
-    normals = scan_normals.numpy().astype(np.float64)
+    normals = scan_index.normals_np().astype(np.float64)
     R = np.tile(np.eye(3), (T, 1, 1))
     t = np.zeros((T, 3))
     for f in range(T):
@@ -57,7 +57,6 @@ def head_motion(scan_index: PointIndex, scan_normals, ref_points: np.ndarray, re
     for _ in range(iterations):
         z = np.einsum("fij,nj->fni", R[frames], src) + t[frames][:, None]          # (F, n, 3)
         _, idx = scan_index.nearest(z.reshape(-1, 3), groups)
-        idx = idx.numpy()
         y = scan_index.points_np[idx].reshape(len(frames), n, 3).astype(np.float64)
         nn = normals[idx].reshape(len(frames), n, 3)
         r = np.einsum("fni,fni->fn", z - y, nn)

@@ -101,6 +101,8 @@ class TrackSettings:
                      (at most 2 mm): removes the off-surface residual the key-point RBF leaves between key points.
     head_motion:     estimate each frame's rigid head motion (robust point-to-plane ICP of the whole reference
                      scan) and fit the RBFs to the expression in the head's frame (displacement mode only).
+    frames_per_chunk: stream long captures: index, deform and measure this many frames at a time, so only one
+                     chunk of scans sits on the device (None: every frame at once, fastest for short captures).
     """
 
     device: str | None = None
@@ -112,6 +114,11 @@ class TrackSettings:
     keypoint_smoothing_frames: float = 1.5
     head_motion: bool = True
     surface_projection: bool = True
+    frames_per_chunk: int | None = None
+
+    def __post_init__(self):
+        if self.frames_per_chunk is not None and self.frames_per_chunk < 1:
+            raise ValueError(f"frames_per_chunk must be at least 1, got {self.frames_per_chunk}")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)

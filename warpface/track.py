@@ -13,9 +13,9 @@ from .insertion import inlier_mask, refine_candidates, select_candidates
 from .kernels import geometry as _geo
 from .kernels import nearest as _nk
 from .keypoints import KeyPointSet
-from .nearest import PointIndex, surface_spacing
+from .nearest import FrameIndex, PointIndex, surface_spacing
 from .progress import Reporter
-from .rbf import compose_rigid, deform, evaluate_numpy, fit_rbf
+from .rbf import compose_rigid, deform, evaluate_numpy, fit_rbf, frames_of
 from .rigid import head_motion
 from .settings import TrackSettings
 
@@ -31,24 +31,25 @@ class _Tracker:
         self.N = len(self.F0)
         self.mmu = capture.mm_per_unit
         with report.bar(2, "indexing scans") as bar:
-            self.scan_index = PointIndex(capture.scans, device=device)
+            # frames_per_chunk streams long captures: only one chunk of frames is on the device at a time
+            self.scan_index = FrameIndex(capture.scans, device=device, frames_per_chunk=settings.frames_per_chunk)
             bar.update()
             self.ref_index = PointIndex(self.F0, device=device)
             bar.update()
         self.F0_wp = wp.array(self.F0, dtype=wp.vec3, device=device)
-        self.groups = wp.array(np.repeat(np.arange(self.T, dtype=np.int32), self.N), dtype=wp.int32, device=device)
         self.others = np.array([t for t in range(self.T) if t != self.ref])
         self.use_head = settings.head_motion and settings.rbf.mode == "displacement"
-        need_normals = settings.insertion.error_metric == "plane" or self.use_head
-        self.scan_normals = self.scan_index.normals() if need_normals else None
         self.plane_error = settings.insertion.error_metric == "plane"
         self.head_R = np.tile(np.eye(3), (self.T, 1, 1))
         self.head_t = np.zeros((self.T, 3))
 
+    def _groups(self, frames: int, n: int) -> wp.array:
+        return wp.array(np.repeat(np.arange(frames, dtype=np.int32), n), dtype=wp.int32, device=self.device)
+
     def estimate_head_motion(self, kp: KeyPointSet):
         if self.use_head:
             with self.report.bar(1, "head motion") as bar:
-                self.head_R, self.head_t = head_motion(self.scan_index, self.scan_normals, self.F0, self.ref,
+                self.head_R, self.head_t = head_motion(self.scan_index, self.F0, self.ref,
                                                        kp.frames, kp.valid, seed=self.s.insertion.seed)
                 bar.update()
 
@@ -60,36 +61,47 @@ class _Tracker:
             model = compose_rigid(model, self.head_R, self.head_t)
         else:
             model = fit_rbf(kp.ref, kp.frames, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times)
-        P = deform(self.F0_wp, model, device=self.device)
-        flat = P.flatten()
-        dist, idx = self.scan_index.nearest(flat, self.groups)
-        d = dist.numpy().reshape(self.T, self.N)
-        if self.plane_error:
-            e = self.scan_index.point_to_plane(flat, idx, self.scan_normals).numpy().reshape(self.T, self.N)
-        else:
-            e = d
-        return model, P.numpy(), d, e
+        P = np.empty((self.T, self.N, 3), np.float32)
+        d = np.empty((self.T, self.N), np.float32)
+        e = d if not self.plane_error else np.empty((self.T, self.N), np.float32)
+        for a, b in self.scan_index.ranges():
+            idx_c = self.scan_index.index(a)
+            Pc = deform(self.F0_wp, frames_of(model, a, b), device=self.device)
+            flat = Pc.flatten()
+            dist, idx = idx_c.nearest(flat, self._groups(b - a, self.N))
+            d[a:b] = dist.numpy().reshape(b - a, self.N)
+            if self.plane_error:
+                e[a:b] = idx_c.point_to_plane(flat, idx, self.scan_index.chunk_normals(a)).numpy().reshape(b - a, self.N)
+            P[a:b] = Pc.numpy()
+        return model, P, d, e
 
     def project(self, P: np.ndarray, reference: np.ndarray | None = None):
         """Snap tracked points (T, n, 3) onto the scan's tangent planes; returns them and the new nearest distance.
 
         reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan)."""
-        if self.scan_normals is None:
-            self.scan_normals = self.scan_index.normals()
         n = P.shape[1]
-        groups = self.groups if n == self.N else wp.array(np.repeat(np.arange(self.T, dtype=np.int32), n),
-                                                           dtype=wp.int32, device=self.device)
-        flat = wp.array(P.reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=self.device)
-        _, idx = self.scan_index.nearest(flat, groups)
-        out = wp.empty_like(flat)
-        wp.launch(_nk.project_to_plane, dim=flat.shape[0], inputs=[flat, idx, self.scan_index.points, self.scan_normals,
-                                                                 float(2.0 / self.mmu)], outputs=[out], device=self.device)
-        Pn = out.numpy().reshape(P.shape)
+        Pn = np.empty_like(P, dtype=np.float32)
+        d = np.empty((self.T, n), np.float32)
+        for a, b in self.scan_index.ranges():
+            idx_c = self.scan_index.index(a)
+            groups = self._groups(b - a, n)
+            flat = wp.array(np.ascontiguousarray(P[a:b].reshape(-1, 3), np.float32), dtype=wp.vec3, device=self.device)
+            _, idx = idx_c.nearest(flat, groups)
+            out = wp.empty_like(flat)
+            wp.launch(_nk.project_to_plane, dim=flat.shape[0],
+                      inputs=[flat, idx, idx_c.points, self.scan_index.chunk_normals(a), float(2.0 / self.mmu)],
+                      outputs=[out], device=self.device)
+            Pn[a:b] = out.numpy().reshape(b - a, n, 3)
+            dd, _ = idx_c.nearest(out, groups)
+            d[a:b] = dd.numpy().reshape(b - a, n)
         Pn[self.ref] = self.F0 if reference is None else reference
-        d, _ = self.scan_index.nearest(out, groups)
-        d = d.numpy().reshape(self.T, n)
         d[self.ref] = 0.0
         return Pn, d
+
+    def distance(self, P: np.ndarray) -> np.ndarray:
+        """(T, n) distance from points (T, n, 3) to the nearest scan point of their frame."""
+        T, n, _ = P.shape
+        return self.scan_index.nearest(P.reshape(-1, 3), np.repeat(np.arange(T), n))[0].reshape(T, n)
 
     def stats(self, e: np.ndarray) -> tuple[float, float]:
         x = e[self.others].astype(np.float64) * self.mmu
@@ -97,10 +109,8 @@ class _Tracker:
 
     def keypoint_error(self, kp: KeyPointSet) -> np.ndarray:
         """(M,) mean distance from each key point's frame positions to that frame's scan, over valid frames."""
-        M = kp.count
-        pos = np.where(np.isfinite(kp.frames), kp.frames, 0.0).reshape(-1, 3)
-        d, _ = self.scan_index.nearest(pos, np.repeat(np.arange(self.T, dtype=np.int32), M))
-        d = d.numpy().reshape(self.T, M)
+        pos = np.where(np.isfinite(kp.frames), kp.frames, 0.0)
+        d = self.distance(pos)
         v = kp.valid.copy()
         v[self.ref] = False
         return np.where(v, d, 0.0).sum(0) / np.maximum(v.sum(0), 1)
@@ -205,12 +215,13 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     carried = carried_err = None
     if carry is not None:
         C = np.ascontiguousarray(carry, np.float32).reshape(-1, 3)
-        Pc = deform(wp.array(C, dtype=wp.vec3, device=device), model, device=device).numpy()
+        Cw = wp.array(C, dtype=wp.vec3, device=device)
+        Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=device).numpy()
+                             for a, b in tr.scan_index.ranges()])
         if s.surface_projection:
             Pc, carried_err = tr.project(Pc, reference=C)
         else:
-            g = np.repeat(np.arange(tr.T, dtype=np.int32), len(C))
-            carried_err = tr.scan_index.nearest(Pc.reshape(-1, 3), g)[0].numpy().reshape(tr.T, len(C))
+            carried_err = tr.distance(Pc)
         Pc[tr.ref] = C
         carried = Pc.astype(np.float32)
     # landmarks pruned on the way stay in the output (ids for transfer), never marked as used
