@@ -85,6 +85,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="skip the final snap of tracked points onto the scan's tangent planes")
     g.add_argument("--keypoint-smoothing", type=float, default=1.5, metavar="FRAMES",
                    help="temporal Gaussian sigma over key-point trajectories, in frames; 0 = off (default 1.5)")
+    g.add_argument("--added-smoothing", type=float, default=None, metavar="FRAMES",
+                   help="the same sigma for the key points added by section 5 (default: --keypoint-smoothing)")
     g = u.add_argument_group("key-point insertion (paper section 5)")
     g.add_argument("--iterations", type=int, default=i.iterations, help=f"max insertion iterations; 0 = landmarks only (default {i.iterations})")
     g.add_argument("--tolerance", type=float, default=i.tolerance, help=f"stop below this relative improvement (default {i.tolerance:g})")
@@ -241,6 +243,7 @@ def _cmd_usd(args, argv) -> int:
             rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,
                             affine=args.affine),
             head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
+            added_smoothing_frames=args.added_smoothing,
             surface_projection=not args.no_surface_projection,
             insertion=InsertionSettings(iterations=args.iterations, tolerance=args.tolerance, candidates=args.candidates,
                                         radius_mm=args.radius_mm, max_new=args.max_new, selection=args.selection,

@@ -72,6 +72,18 @@ class KeyPointSet:
         f[reference, lm] = ref[lm]
         return KeyPointSet(ref, f, self.valid.copy(), self.ids.copy(), list(self.origin))
 
+    def smoothed_in_head(self, R: np.ndarray | None, t: np.ndarray | None, sigma_frames: float, times: np.ndarray,
+                         reference: int, columns: np.ndarray | None = None) -> "KeyPointSet":
+        """:meth:`smoothed`, in the head's frame: the rigid head motion x = R_t y + t_t (R (T, 3, 3), t (T, 3)) is
+        taken out before the low-pass and put back after, so a turning head does not lag behind. R None: world."""
+        if R is None or sigma_frames <= 0:
+            return self.smoothed(sigma_frames, times, reference, columns)
+        local = np.einsum("tji,tmj->tmi", R, self.frames - t[:, None])            # R^T (K - t)
+        sm = KeyPointSet(self.ref, local, self.valid, self.ids, list(self.origin)).smoothed(
+            sigma_frames, times, reference, columns)
+        back = np.einsum("tij,tmj->tmi", R, sm.frames) + t[:, None]
+        return KeyPointSet(sm.ref, np.where(np.isfinite(back), back, self.frames), sm.valid, sm.ids, sm.origin)
+
     def subset(self, keep: np.ndarray) -> "KeyPointSet":
         keep = np.asarray(keep, bool)
         return KeyPointSet(self.ref[keep], self.frames[:, keep], self.valid[:, keep], self.ids[keep],

@@ -78,3 +78,4 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
         if done:
             break
     return R, t
+

@@ -97,6 +97,8 @@ class TrackSettings:
     heatmap_max_mm:  error mapped to the hot end of primvars:displayColor.
     keypoint_smoothing_frames: sigma (in frames) of the Gaussian low-pass over key-point trajectories; 0 keeps
                      the per-frame values, as the paper does.
+    added_smoothing_frames: the same for the key points added by section 5 (registered, not detected, so they
+                     may need less); None uses keypoint_smoothing_frames.
     surface_projection: finally move each tracked point along the scan normal onto the scan's tangent plane
                      (at most 2 mm): removes the off-surface residual the key-point RBF leaves between key points.
     head_motion:     estimate each frame's rigid head motion (robust point-to-plane ICP of the whole reference
@@ -112,6 +114,7 @@ class TrackSettings:
     insertion: InsertionSettings = field(default_factory=InsertionSettings)
     heatmap_max_mm: float = 2.0
     keypoint_smoothing_frames: float = 1.5
+    added_smoothing_frames: float | None = None
     head_motion: bool = True
     surface_projection: bool = True
     frames_per_chunk: int | None = None

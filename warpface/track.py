@@ -142,8 +142,11 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     if kp.count == 0:
         raise WarpfaceError(f"{capture.path}: no usable key points at the reference frame")
     ksig = s.keypoint_smoothing_frames
-    kp = kp.smoothed(ksig, capture.times, capture.reference)
+    # the head motion first (from the raw landmarks and the whole scans), then the landmarks' low-pass runs in the
+    # head's frame, so a turning head does not lag behind (public-smile: 1.22 -> 0.79 mm true error)
     tr.estimate_head_motion(kp)
+    head = (tr.head_R, tr.head_t) if tr.use_head else (None, None)
+    kp = kp.smoothed_in_head(*head, ksig, capture.times, capture.reference)
     landmarks = kp
 
     model, P, dist, err = tr.evaluate(kp)
@@ -173,7 +176,8 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                 break
             new = kp.extend(tr.F0[picked].astype(np.float64), pos, valid)
             is_added = np.arange(new.count) >= kp.count
-            new = new.smoothed(ksig, capture.times, capture.reference, columns=is_added)
+            asig = ksig if s.added_smoothing_frames is None else s.added_smoothing_frames
+            new = new.smoothed_in_head(*head, asig, capture.times, capture.reference, columns=is_added)
             removed = 0
             if ins.prune:
                 ke = tr.keypoint_error(new)
