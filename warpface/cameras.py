@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Camera", "View", "look_at", "usd_lens_from_K", "K_from_usd_lens", "camera_rig"]
+__all__ = ["Camera", "View", "look_at", "usd_lens_from_K", "K_from_usd_lens", "camera_rig", "frame_points"]
 
 # The film width we author when converting from K; only the ratios matter for projection.
 DEFAULT_HORIZONTAL_APERTURE = 36.0
@@ -140,6 +140,18 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     y = np.cross(z, x)
     R = np.stack([x, y, z])
     return R, -R @ eye
+
+
+def frame_points(points: np.ndarray, forward, up, *, percentile: float = 2.0) -> tuple[np.ndarray, float]:
+    """Centre (3,) and radius of what a front view of points (n, 3) must show: the box between the given
+    percentiles (stray outliers must not set the framing), measured across the view (``forward`` the direction the
+    face looks, ``up`` the image up)."""
+    P = np.asarray(points, np.float64)
+    lo, hi = np.percentile(P, percentile, axis=0), np.percentile(P, 100.0 - percentile, axis=0)
+    fwd, upv = np.asarray(forward, np.float64), np.asarray(up, np.float64)
+    side = np.cross(upv, fwd)
+    ext = hi - lo
+    return 0.5 * (lo + hi), 0.5 * float(np.hypot(abs(ext @ side), abs(ext @ upv)))
 
 
 def camera_rig(centre, radius: float, distance: float, *, yaws_deg=(-35.0, 0.0, 35.0), pitch_deg: float = 0.0,

@@ -255,8 +255,9 @@ def _cmd_usd(args, argv) -> int:
         print(f"warpface: usage error: {e}", file=sys.stderr)
         return 2
     try:
-        if args.scan_views < 0 or len(tuple(float(v) for v in args.face_forward.split(","))) != 3:
+        if args.scan_views < 0:
             raise ValueError
+        fwd = _xyz(args.face_forward)
     except ValueError:
         print("warpface: usage error: --scan-views takes N >= 0 and --face-forward X,Y,Z", file=sys.stderr)
         return 2
@@ -284,7 +285,6 @@ def _cmd_usd(args, argv) -> int:
         n_warn = len(cap.warnings)
         if args.scan_views > 0:
             from .landmarks import scan_views
-            fwd = tuple(float(v) for v in args.face_forward.split(","))
             with report.bar(1, "rendering the scan") as bar:
                 cap.views = scan_views(cap, cameras=args.scan_views, forward=fwd, device=resolve_device(args.device))
                 bar.update()
@@ -341,6 +341,14 @@ def _cmd_usd(args, argv) -> int:
     return 0
 
 
+def _xyz(text: str) -> tuple:
+    """'X,Y,Z' -> a 3-tuple of floats; ValueError otherwise."""
+    v = tuple(float(x) for x in text.split(","))
+    if len(v) != 3:
+        raise ValueError(text)
+    return v
+
+
 def _atomic_text(path: str, text: str):
     tmp = f"{path}.{os.getpid()}.tmp"
     with open(tmp, "w") as f:
@@ -387,8 +395,8 @@ def _cmd_synth(args, argv) -> int:
     from .usd.synthetic import read_animated_mesh, write_synthetic
     try:
         w, h = (int(v) for v in args.image_size.lower().split("x"))
-        fwd = tuple(float(v) for v in args.forward.split(","))
-        if len(fwd) != 3 or w < 16 or h < 16:
+        fwd = _xyz(args.forward)
+        if w < 16 or h < 16:
             raise ValueError
         st = ScannerSettings(cameras=args.cameras, spread_deg=args.spread_deg, distance_mm=args.distance_mm,
                              image_size=(w, h), points=args.points, noise_mm=args.noise_mm, outliers=args.outliers,
@@ -427,8 +435,8 @@ def _cmd_report(args, argv) -> int:
     from .report import write_report
     from .usd import read_tracked
     try:
-        fwd = tuple(float(v) for v in args.face_forward.split(","))
-        if len(fwd) != 3 or args.size < 32:
+        fwd = _xyz(args.face_forward)
+        if args.size < 32:
             raise ValueError
     except ValueError:
         print("warpface: usage error: --face-forward takes X,Y,Z and --size at least 32", file=sys.stderr)

@@ -302,16 +302,11 @@ def scan_views(capture: Capture, *, cameras: int = 3, spread_deg: float = 30.0, 
     shaded by their normals. The detectors then see a grey render of the scan.
 
     Returns V :class:`warpface.cameras.View` with in-memory images (H, W) uint8."""
-    from .cameras import View, camera_rig
+    from .cameras import View, camera_rig, frame_points
     from .nearest import PointIndex
-    from .render import splat
-    ref = np.asarray(capture.scans[capture.reference], np.float64)
-    lo, hi = np.percentile(ref, 2, axis=0), np.percentile(ref, 98, axis=0)   # outliers must not set the framing
-    centre = 0.5 * (lo + hi)
+    from .render import point_lighting, splat
+    centre, radius = frame_points(capture.scans[capture.reference], forward, up, percentile=2.0)
     fwd, upv = np.asarray(forward, np.float64), np.asarray(up, np.float64)
-    side = np.cross(upv, fwd)
-    ext = hi - lo
-    radius = 0.5 * float(np.hypot(abs(ext @ side), abs(ext @ upv)))
     yaws = np.linspace(-spread_deg, spread_deg, cameras) if cameras > 1 else np.zeros(1)
     rig = camera_rig(centre, radius, 4.0 * radius, yaws_deg=tuple(yaws), image_size=image_size, up=upv, forward=fwd,
                      fill=0.95)
@@ -320,13 +315,10 @@ def scan_views(capture: Capture, *, cameras: int = 3, spread_deg: float = 30.0, 
     for t, P in enumerate(capture.scans):
         P = np.asarray(P, np.float64)
         idx = PointIndex(P, device=device)
-        n = idx.normals().numpy().astype(np.float64)
+        n = idx.normals().numpy()
         for v, cam in enumerate(rig):
-            d = P - cam.centre
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
-            lam = np.abs((n * d).sum(1))       # PCA normals have no sign
+            lam, spacing_px = point_lighting(P, n, cam, cell=idx.cell, centre=centre)
             # a splat a little under the point spacing, then the remaining pinholes filled from their neighbours
-            spacing_px = (idx.cell / 3.0) * cam.K[0, 0] / float(np.linalg.norm(cam.centre - centre))
             r = int(np.clip(np.floor(0.6 * spacing_px), 1, 4))
             img, _ = splat(P, 0.12 + 0.88 * lam, cam, device=device, radius=r, tolerance=2.0 * idx.cell)
             w = np.isfinite(img).astype(np.float32)

@@ -161,6 +161,7 @@ class FrameIndex:
         self.cell = 3.0 * spacing
         self.chunk = int(frames_per_chunk) if frames_per_chunk else max(self.T, 1)
         self._resident: dict[int, PointIndex] = {}
+        self._resident_normals: dict = {}
         self._normals: np.ndarray | None = None
 
     @property
@@ -188,8 +189,15 @@ class FrameIndex:
         return self._normals
 
     def chunk_normals(self, a: int) -> wp.array:
-        b = min(a + self.chunk, self.T)
-        return wp.array(self.normals_np()[self.offsets[a]:self.offsets[b]], dtype=wp.vec3, device=self.device)
+        """The normals of the chunk starting at frame ``a``, on the device (kept while the chunk is resident)."""
+        key = ("normals", a)
+        if key not in self._resident_normals:
+            if self.streaming:
+                self._resident_normals.clear()
+            b = min(a + self.chunk, self.T)
+            self._resident_normals[key] = wp.array(self.normals_np()[self.offsets[a]:self.offsets[b]], dtype=wp.vec3,
+                                                   device=self.device)
+        return self._resident_normals[key]
 
     def nearest(self, queries: np.ndarray, groups: np.ndarray):
         """Nearest scan point of each query (Q, 3) in its frame ``groups`` (Q,): (dist (Q,) float32, global index
@@ -211,6 +219,9 @@ class FrameIndex:
         """``gather_fn(index, centres, local_groups, radius, cap) -> (idx, start, take)`` chunk by chunk, with the
         results put back in the order of ``centres`` and made global."""
         g = np.asarray(groups, np.int64)
+        if not self.streaming:      # one chunk holding every frame: its indices are already global
+            idx, start, take = gather_fn(self.index(0), centres, g, radius, cap)
+            return idx.astype(np.int64), start.astype(np.int64), take
         lists = [None] * len(centres)
         for a, b in self.ranges():
             sel = np.flatnonzero((g >= a) & (g < b))

@@ -13,7 +13,7 @@ import warp as wp
 from .cameras import Camera
 from .kernels import raycast as _k
 
-__all__ = ["Hits", "MeshCaster", "shade", "splat"]
+__all__ = ["Hits", "MeshCaster", "shade", "splat", "point_lighting"]
 
 
 @dataclass
@@ -97,6 +97,18 @@ def shade(hits: Hits, *, albedo: np.ndarray | None = None, ambient: float = 0.12
     img = 255.0 * a * (ambient + (1.0 - ambient) * lam)
     img = np.where(hits.hit, img, float(background))
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def point_lighting(points: np.ndarray, normals: np.ndarray, camera: Camera, *, cell: float,
+                   centre: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Headlight Lambert term (n,) of points (n, 3) with PCA normals (n, 3) (no sign, so |n . d|), and the point
+    spacing in pixels at ``centre`` (default: the points' mean), for choosing a splat size. cell: the points'
+    PointIndex cell (3 spacings)."""
+    P = np.asarray(points, np.float64)
+    d = P - camera.centre
+    lam = np.abs((np.asarray(normals, np.float64) * d).sum(1)) / np.linalg.norm(d, axis=1)
+    c = P.mean(0) if centre is None else np.asarray(centre, np.float64)
+    return lam, (cell / 3.0) * camera.K[0, 0] / float(np.linalg.norm(camera.centre - c))
 
 
 def splat(points: np.ndarray, values: np.ndarray, camera: Camera, *, device: str, radius: int = 1,

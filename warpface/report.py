@@ -11,11 +11,11 @@ import shutil
 
 import numpy as np
 
-from .cameras import camera_rig
+from .cameras import camera_rig, frame_points
 from .capture import Topology
 from .errors import WarpfaceError
 from .heatmap import heat_colors
-from .render import MeshCaster, splat
+from .render import MeshCaster, point_lighting, splat
 
 __all__ = ["write_report", "frame_statistics", "render_frame"]
 
@@ -31,13 +31,8 @@ def frame_statistics(error_mm: np.ndarray) -> list[dict]:
 
 
 def _front_camera(points: np.ndarray, size: int, forward, up):
-    lo, hi = np.percentile(points, 1, axis=0), np.percentile(points, 99, axis=0)
-    c = 0.5 * (lo + hi)
-    up, fwd = np.asarray(up, np.float64), np.asarray(forward, np.float64)
-    side = np.cross(up, fwd)
-    ext = hi - lo
-    r = 0.5 * float(np.hypot(abs(ext @ side), abs(ext @ up)))
-    return camera_rig(c, r, 4.0 * r, yaws_deg=(0.0,), image_size=(size, size), up=up, forward=fwd, fill=0.95)[0]
+    c, r = frame_points(points, forward, up, percentile=1.0)
+    return camera_rig(c, r, 4.0 * r, yaws_deg=(0.0,), image_size=(size, size), up=up, forward=forward, fill=0.95)[0]
 
 
 def render_frame(points: np.ndarray, values: np.ndarray, camera, *, triangles: np.ndarray | None, vmax: float,
@@ -57,10 +52,7 @@ def render_frame(points: np.ndarray, values: np.ndarray, camera, *, triangles: n
     else:
         from .nearest import PointIndex
         idx = PointIndex(points, device=device)
-        n = idx.normals().numpy()
-        d = points - camera.centre
-        lam = np.abs((n * d).sum(1)) / np.linalg.norm(d, axis=1)
-        spacing_px = (idx.cell / 3.0) * camera.K[0, 0] / float(np.linalg.norm(camera.centre - points.mean(0)))
+        lam, spacing_px = point_lighting(points, idx.normals().numpy(), camera, cell=idx.cell)
         r = int(np.clip(np.ceil(0.6 * spacing_px), 1, 4))
         chans = []
         for k in range(3):

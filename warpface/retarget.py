@@ -111,7 +111,8 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
         m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
                     smoothing=0.0), mm_per_unit=10.0)
     if s.correspondence == "tracked":
-        S_on_T = _track_onto(S[ref], Ks[ref], T0, Kt, dev, s.seed)
+        from .template import fit_to_scan
+        S_on_T = fit_to_scan(S[ref], Ks[ref], T0, Kt, device=dev, seed=s.seed, head_motion=True)
         _, i0 = PointIndex(S_on_T.astype(np.float32), device=dev).nearest(T0.astype(np.float32))
     else:
         T_in_S = deform(T0, m, device=dev).numpy()[0]
@@ -146,20 +147,6 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
             y = (y - cT) @ R[f].T + cT + (R[f] @ cS + t[f] - cS)
         out[f] = y
     return out
-
-
-def _track_onto(S0, K0, T0, KT, dev, seed):
-    """The source reference points S0 (N, 3) tracked onto the target face T0 (V, 3): (N, 3)."""
-    from .capture import Capture
-    from .settings import InsertionSettings, TrackSettings
-    from .track import track
-    cap = Capture(path="<transfer>", scan_prim="source", keypoints_prim="landmarks", times=np.array([0.0, 1.0]),
-                  scans=[S0.astype(np.float32), T0.astype(np.float32)],
-                  keypoints=np.stack([K0, KT]).astype(np.float32), keypoint_ids=np.arange(len(K0)), reference=0)
-    st = TrackSettings(device=dev, keypoint_smoothing_frames=0.0, surface_projection=True,
-                       rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0),
-                       insertion=InsertionSettings(iterations=4, seed=seed, temporal_filter=False))
-    return track(cap, st).points[1].astype(np.float64)
 
 
 def _spacing(p):

@@ -19,10 +19,13 @@ __all__ = ["fit_to_scan", "conform", "track_template"]
 
 
 def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, scan_keypoints: np.ndarray, *,
-                device: str, seed: int = 0, iterations: int = 4, mm_per_unit: float = 10.0) -> np.ndarray:
+                device: str, seed: int = 0, iterations: int = 4, mm_per_unit: float = 10.0,
+                head_motion: bool = False) -> np.ndarray:
     """Points (V, 3) of a surface with landmarks (L, 3), deformed onto ``scan`` (N, 3) whose matching key points
     are scan_keypoints (L, 3) (NaN: not used). Thin-plate landmark RBF with an affine term, then key-point insertion
-    against the scan, then a snap onto its tangent planes. Returns (V, 3) float64, stage units."""
+    against the scan, then a snap onto its tangent planes (a two-frame capture through :func:`warpface.track`).
+    head_motion: estimate a rigid motion first (the transfer's source-onto-target fit uses it).
+    Returns (V, 3) float64, stage units."""
     from .track import track
     ok = np.isfinite(landmarks).all(1) & np.isfinite(scan_keypoints).all(1)
     if ok.sum() < 4:
@@ -31,7 +34,7 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
                   scans=[np.asarray(points, np.float32), np.asarray(scan, np.float32)],
                   keypoints=np.stack([landmarks[ok], scan_keypoints[ok]]).astype(np.float32),
                   keypoint_ids=np.flatnonzero(ok).astype(np.int64), reference=0, meters_per_unit=mm_per_unit / 1000.0)
-    st = TrackSettings(device=device, keypoint_smoothing_frames=0.0, surface_projection=True, head_motion=False,
+    st = TrackSettings(device=device, keypoint_smoothing_frames=0.0, surface_projection=True, head_motion=head_motion,
                        rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0),
                        insertion=InsertionSettings(iterations=iterations, seed=seed, temporal_filter=False))
     return track(cap, st).points[1].astype(np.float64)

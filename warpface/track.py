@@ -42,9 +42,15 @@ class _Tracker:
         self.plane_error = settings.insertion.error_metric == "plane"
         self.head_R = np.tile(np.eye(3), (self.T, 1, 1))
         self.head_t = np.zeros((self.T, 3))
+        self._group_cache: dict = {}
 
     def _groups(self, frames: int, n: int) -> wp.array:
-        return wp.array(np.repeat(np.arange(frames, dtype=np.int32), n), dtype=wp.int32, device=self.device)
+        """The frame (0..frames-1 within a chunk) of each of frames x n flattened queries, made once per shape."""
+        key = (frames, n)
+        if key not in self._group_cache:
+            self._group_cache[key] = wp.array(np.repeat(np.arange(frames, dtype=np.int32), n), dtype=wp.int32,
+                                              device=self.device)
+        return self._group_cache[key]
 
     def estimate_head_motion(self, kp: KeyPointSet):
         if self.use_head:

@@ -141,16 +141,13 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
         raise WarpfaceError(f"{path}: {kpath}.ids has {len(ids)} entries, expected {K}")
     names_attr = kprim.GetAttribute("warpface:landmarkNames")
     names = list(names_attr.Get()) if names_attr and names_attr.HasAuthoredValue() else None
-    kept: list = []
-    cap = _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
-                  keep_out=kept)
-    if conf_attr and conf_attr.HasAuthoredValue():
-        cap.keypoint_confidence = np.stack(confs)[kept[0]] if kept else np.stack(confs)
-    return cap
+    confidence = np.stack(confs) if conf_attr and conf_attr.HasAuthoredValue() else None
+    return _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
+                   confidence)
 
 
 def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
-            keep_out=None):
+            confidence=None):
 
     # frames that cannot be used
     ref_index = 0 if reference_frame is None else int(np.flatnonzero(np.abs(times - reference_frame) < 1e-6)[0])
@@ -170,14 +167,14 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
         if len(scans[i]) == 0:
             warnings.append(f"{sp} at time {t:g}: empty frame skipped")
             keep[i] = False
-    if keep_out is not None:
-        keep_out.append(keep)
     if not keep.all():
         ref_t = times[ref_index]
         times = times[keep]
         scans = [s for s, k in zip(scans, keep) if k]
         if keypoints is not None:
             keypoints = keypoints[keep]
+        if confidence is not None:
+            confidence = confidence[keep]
         for v in views:
             v.cameras = [c for c, k in zip(v.cameras, keep) if k]
             v.images = [c for c, k in zip(v.images, keep) if k]
@@ -208,7 +205,7 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
     cap = Capture(path=path, scan_prim=sp, keypoints_prim=kpath, times=times, scans=scans, keypoints=keypoints,
                   keypoint_ids=ids, keypoint_names=names, topology=topology, reference=ref_index,
                   meters_per_unit=mpu, up_axis=str(UsdGeom.GetStageUpAxis(stage)), time_codes_per_second=tcps,
-                  frames_per_second=fps, warnings=warnings, views=views)
+                  frames_per_second=fps, warnings=warnings, views=views, keypoint_confidence=confidence)
     if keypoints is not None:
         cap.check_keypoints()
     return cap

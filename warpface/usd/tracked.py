@@ -51,7 +51,7 @@ def _define_face(stage, path, result):
         face.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
         face.CreateNormalsAttr()
         face.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-        uv = getattr(result, "uvs", None)
+        uv = result.uvs
         if uv is not None:
             st = UsdGeom.PrimvarsAPI(face.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
                                                                      uv["interpolation"])
