@@ -321,6 +321,7 @@ def _cmd_usd(args, argv) -> int:
                       layout=args.layout, include_scan=args.include_scan)
         bar.update()
     t_write = time.perf_counter() - t1
+    from .device import peak_device_bytes
     last = result.iterations[-1] if not result.iterations[-1].get("rejected") else result.iterations[-2]
     summary = dict(input=args.input, output=args.output, frames=int(cap.frames), points=int(result.points.shape[1]),
                    keypoints=int(result.keypoints.shape[1]),
@@ -328,6 +329,7 @@ def _cmd_usd(args, argv) -> int:
                    mean_mm=last["mean_mm"], rmse_mm=last["rmse_mm"], device=result.device,
                    seconds=round(time.perf_counter() - t0, 2), read_seconds=round(t_read, 2),
                    track_seconds=round(result.seconds, 2), write_seconds=round(t_write, 2),
+                   peak_device_bytes=peak_device_bytes(result.device),
                    iterations=result.iterations, warnings=cap.warnings, landmarks=landmark_summary)
     if not args.quiet:
         print(f"warpface: {summary['frames']} frames, {summary['points']} points, {summary['keypoints']} key points "

@@ -7,7 +7,7 @@ import warp as wp
 
 from .errors import WarpfaceError
 
-__all__ = ["resolve_device", "host_threads", "run_split"]
+__all__ = ["resolve_device", "host_threads", "run_split", "peak_device_bytes"]
 
 _initialised = False
 
@@ -41,6 +41,19 @@ def resolve_device(device: str | None = None) -> str:
     elif device != "cpu":
         raise WarpfaceError(f"unknown device {device!r}: expected cpu, cuda or cuda:N")
     return device
+
+
+def peak_device_bytes(device: str) -> int | None:
+    """High-water mark of Warp's CUDA memory pool on ``device``, in bytes, since the process started (None on the
+    CPU, or where the pool is off and nothing is tracked)."""
+    if not str(device).startswith("cuda"):
+        return None
+    try:
+        if not wp.is_mempool_enabled(device):
+            return None
+        return int(wp.get_mempool_used_mem_high(device))
+    except Exception:   # older Warp without the query: report nothing rather than fail a finished run
+        return None
 
 
 _POOL = None
