@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import table  # noqa: E402
 
+from warpface.capture import Topology  # noqa: E402
 from warpface.retarget import TransferSettings, transfer_motion  # noqa: E402
 
 NPZ = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "ict-face", "ict_face_light.npz")
@@ -38,6 +39,9 @@ def main():
     names = [str(s) for s in d["expression_names"]]
     fe = int(d["face_vertex_end"])
     lm = d["landmarks68"]
+    counts, indices = d["face_vertex_counts"], d["face_vertex_indices"]
+    tris = Topology(counts, indices).triangles()
+    tris = tris[(tris < fe).all(1)]                     # the face region's triangles
     rows = []
     for p in range(a.pairs):
         rng = np.random.default_rng(100 + p)
@@ -51,14 +55,15 @@ def main():
         truth = np.stack([B + e for e in E])[:, :fe]
         src = dict(points=S.astype(np.float32), keypoints=np.stack([A[lm] + e[lm] for e in E]).astype(np.float32),
                    keypoint_ids=np.arange(68), keypoint_origin=["landmark"] * 68, times=np.arange(a.frames, dtype=float),
-                   reference_time=0.0)
+                   reference_time=0.0, triangles=tris)
         T0 = B[:fe]
         denom = np.linalg.norm(truth - T0[None], axis=2).sum()
         res = {}
         for label, st in (("displacement", TransferSettings(device="cpu")),
+                          ("displacement, tracked correspondence", TransferSettings(correspondence="tracked", device="cpu")),
                           ("displacement, landmark correspondence", TransferSettings(correspondence="landmarks", device="cpu")),
                           ("paper", TransferSettings(method="paper", device="cpu"))):
-            pred = transfer_motion(src, T0, B[lm], np.arange(68), st)
+            pred = transfer_motion(src, T0, B[lm], np.arange(68), st, target_triangles=tris)
             res[label] = np.linalg.norm(pred - truth, axis=2).sum() / denom
         # reference: target -> source by a landmark thin-plate map, copy the nearest source displacement
         m = RBFInterpolator(B[lm], A[lm], kernel="thin_plate_spline", degree=1)

@@ -45,6 +45,39 @@ def nearest_within(
 
 
 @wp.kernel
+def nearest_facing_within(
+    grid: wp.uint64,
+    queries: wp.array(dtype=wp.vec3),
+    query_normals: wp.array(dtype=wp.vec3),
+    active: wp.array(dtype=wp.int32),
+    targets: wp.array(dtype=wp.vec3),
+    target_normals: wp.array(dtype=wp.vec3),
+    radius: float,
+    min_cos: float,
+    out_dist: wp.array(dtype=float),
+    out_index: wp.array(dtype=wp.int32),
+):
+    """Launch dim (A,): as :func:`nearest_within`, over the targets whose normal is within acos(min_cos) of the
+    query's (ungrouped grids only). Keeps a match from crossing to a facing surface: the lower lip for the upper."""
+    a = wp.tid()
+    q = active[a]
+    p = queries[q]
+    nq = query_normals[q]
+    best = radius
+    best_i = int(-1)
+    query = wp.hash_grid_query(grid, p, radius)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if wp.dot(target_normals[j], nq) >= min_cos:
+            d = wp.length(targets[j] - p)
+            if d < best or (d == best and (best_i < 0 or j < best_i)):
+                best = d
+                best_i = j
+    out_dist[q] = best
+    out_index[q] = best_i
+
+
+@wp.kernel
 def point_to_plane(
     queries: wp.array(dtype=wp.vec3),
     nearest: wp.array(dtype=wp.int32),

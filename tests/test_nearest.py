@@ -48,3 +48,27 @@ def test_point_to_plane_on_a_plane(device):
     _, i = idx.nearest(q)
     e = idx.point_to_plane(q, i, idx.normals()).numpy()
     assert np.allclose(e, 0.05, atol=1e-3)
+
+
+def test_facing_nearest_skips_the_facing_sheet(device):
+    # two parallel sheets 1 mm apart that face each other, like the lips at rest: a query just under the upper
+    # sheet with the upper sheet's normal must get the upper sheet even where the lower one is nearer
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-1, 1, (3000, 2))
+    upper = np.c_[xy, np.full(3000, 0.05)]
+    lower = np.c_[xy[:, ::-1], np.full(3000, -0.05)]
+    pts = np.concatenate([upper, lower]).astype(np.float32)
+    nrm = np.concatenate([np.tile([0, 0, -1.0], (3000, 1)), np.tile([0, 0, 1.0], (3000, 1))]).astype(np.float32)
+    idx = PointIndex(pts, device=device)
+    q = np.c_[rng.uniform(-0.5, 0.5, (200, 2)), np.full(200, -0.03)].astype(np.float32)
+    qn = np.tile([0, 0, -1.0], (200, 1))
+    plain = idx.nearest(q)[1].numpy()
+    assert (plain >= 3000).all()                               # without normals: the lower sheet, 2 mm nearer
+    d, i = idx.nearest(q, facing=(qn, nrm, 0.5))
+    i = i.numpy()
+    assert (i < 3000).all()
+    ref = np.linalg.norm(upper[None, :, :] - q[:, None, :], axis=2)
+    assert (i == ref.argmin(1)).all()                          # and the exact nearest of the upper sheet
+    assert np.allclose(d.numpy(), ref.min(1), atol=1e-5)
+    _, none = idx.nearest(q, facing=(np.tile([1.0, 0, 0], (200, 1)), nrm, 0.5))
+    assert (none.numpy() == -1).all()                          # nothing faces +x anywhere

@@ -83,3 +83,33 @@ def test_cli_transfer_end_to_end_and_bad_inputs(sample, small_capture, tmp_path)
     _write_target(nolm, T0, None, None, topo)
     rc, _, err = run_cli("transfer", tracked, nolm, str(tmp_path / "z.usdc"), "--quiet")
     assert rc == 1 and "landmarks" in err
+
+
+def test_surface_correspondence_on_ict_beats_the_landmark_reference(shared_dir):
+    # ICT identities A (source, smiling and opening the jaw) and B (target); the truth is B with the same
+    # expression: the landmark-map nearest copy crosses the lips and goes wrong where the jaw opens
+    import os
+    from warpface.capture import Topology
+    d = np.load(os.path.join(shared_dir, "data", "ict-face", "ict_face_light.npz"))
+    names = [str(s) for s in d["expression_names"]]
+    fe, lm = int(d["face_vertex_end"]), d["landmarks68"]
+    tris = Topology(d["face_vertex_counts"], d["face_vertex_indices"]).triangles()
+    tris = tris[(tris < fe).all(1)]
+    rng = np.random.default_rng(101)
+    A = d["neutral"] + np.tensordot(rng.normal(size=100), d["identity_deltas"], axes=1)
+    B = d["neutral"] + np.tensordot(rng.normal(size=100), d["identity_deltas"], axes=1)
+    E = [w * (0.7 * d["expression_deltas"][names.index("jawOpen")] + d["expression_deltas"][names.index("mouthSmile_L")])
+         for w in (0.0, 0.5, 1.0)]
+    S = np.stack([A + e for e in E])[:, :fe].astype(np.float32)
+    truth = np.stack([B + e for e in E])[:, :fe]
+    src = dict(points=S, keypoints=np.stack([A[lm] + e[lm] for e in E]).astype(np.float32), keypoint_ids=np.arange(68),
+               keypoint_origin=["landmark"] * 68, times=np.arange(3.0), reference_time=0.0, triangles=tris)
+    T0 = B[:fe]
+
+    def rel(st):
+        pred = transfer_motion(src, T0, B[lm], np.arange(68), st, target_triangles=tris)
+        return np.linalg.norm(pred - truth, axis=2).sum() / np.linalg.norm(truth - T0[None], axis=2).sum()
+
+    surface = rel(TransferSettings(device="cpu", refine=2))
+    landmarks = rel(TransferSettings(device="cpu", correspondence="landmarks"))
+    assert surface < 0.05 and surface < 0.6 * landmarks, (surface, landmarks)

@@ -72,12 +72,12 @@ def transfer(source: str, target: str, out: str | None = None, settings: Transfe
     s = settings or TransferSettings()
     src = read_tracked(source)
     tgt = read_target(target)
-    pts = transfer_motion(src, tgt["points"], tgt["landmarks"], tgt["ids"], s, what=target)
+    tris = Topology(*tgt["topology"]).triangles() if tgt["topology"] is not None else None
+    pts = transfer_motion(src, tgt["points"], tgt["landmarks"], tgt["ids"], s, target_triangles=tris, what=target)
     if out is not None:
         normals = None
         if tgt["topology"] is not None:
             from .device import resolve_device
-            tris = Topology(*tgt["topology"]).triangles()
             normals = vertex_normals(pts, tris, device=resolve_device(s.device))
         import dataclasses, json
         write_transferred(out, pts, src["times"], tgt, src, inputs=(source, target), command=command,

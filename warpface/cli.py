@@ -132,6 +132,10 @@ def _parser() -> argparse.ArgumentParser:
     x.add_argument("--method", choices=("displacement", "paper"), default="displacement",
                    help="displacement (default, measured best) or paper (section 6)")
     x.add_argument("--alpha", type=float, default=1.0, help="strength of the transferred motion (paper eq. 8; default 1)")
+    x.add_argument("--correspondence", choices=("surface", "tracked", "landmarks"), default="surface",
+                   help="how target points find their source points: 'surface' (default) landmark thin-plate map, "
+                        "then the nearest source point facing the same way, refined by smooth non-rigid ICP; "
+                        "'tracked' the source face tracked onto the target; 'landmarks' the map and plain nearest")
     x.add_argument("--head-motion", action="store_true", help="separate the source's rigid head motion and apply it to the target")
     x.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
     x.add_argument("--quiet", "-q", action="store_true")
@@ -375,7 +379,8 @@ def _cmd_transfer(args, argv) -> int:
     from .retarget import TransferSettings
     try:
         s = TransferSettings(method=args.method, alpha=args.alpha, head_motion=args.head_motion,
-                             remove_head_motion=args.head_motion, device=args.device)
+                             remove_head_motion=args.head_motion, correspondence=args.correspondence,
+                             device=args.device)
     except ValueError as e:
         print(f"warpface: usage error: {e}", file=sys.stderr)
         return 2

@@ -73,13 +73,24 @@ class PointIndex:
             k += 1
         return self._level(k)[1]
 
-    def nearest(self, queries, groups=None, *, radius: float | None = None):
+    def nearest(self, queries, groups=None, *, radius: float | None = None, facing=None):
         """Distance to, and global index of, the nearest target of each query.
 
         queries: (Q, 3) numpy or a Warp vec3 array. groups: (Q,) int32 frame of each query (grouped index only).
+        facing: optional (query_normals (Q, 3), target_normals (P, 3), min_cos): only targets whose unit normal
+        is within acos(min_cos) of the query's count (ungrouped indexes only); a query with no such target anywhere
+        gets index -1.
         Returns (dist (Q,) float32, index (Q,) int32) as Warp arrays. Exact: queries with nothing inside the
         search radius are retried with a doubled radius until the radius covers every target."""
         dev = self.device
+        if facing is not None:
+            if groups is not None or self.grouped:
+                raise ValueError("PointIndex.nearest: facing= needs an ungrouped index and no groups")
+            qn = wp.array(np.ascontiguousarray(facing[0], np.float32).reshape(-1, 3), dtype=wp.vec3, device=dev)
+            tn = wp.array(np.ascontiguousarray(facing[1], np.float32).reshape(-1, 3), dtype=wp.vec3, device=dev)
+            min_cos = float(facing[2])
+            if tn.shape[0] != self.points.shape[0]:
+                raise ValueError(f"PointIndex.nearest: {tn.shape[0]} target normals for {self.points.shape[0]} targets")
         q = queries if isinstance(queries, wp.array) else wp.array(np.ascontiguousarray(queries, np.float32), dtype=wp.vec3, device=dev)
         n = q.shape[0]
         if groups is None:
@@ -98,8 +109,13 @@ class PointIndex:
             grid = self._level(level)[1]
 
             def chunk(a, b, grid=grid, act=active, r=r):
-                wp.launch(_k.nearest_within, dim=b - a, inputs=[grid.id, q, g, act[a:b], self.points, r],
-                          outputs=[dist, index], device=dev)
+                if facing is None:
+                    wp.launch(_k.nearest_within, dim=b - a, inputs=[grid.id, q, g, act[a:b], self.points, r],
+                              outputs=[dist, index], device=dev)
+                else:
+                    wp.launch(_k.nearest_facing_within, dim=b - a,
+                              inputs=[grid.id, q, qn, act[a:b], self.points, tn, r, min_cos],
+                              outputs=[dist, index], device=dev)
 
             run_split(dev, active.shape[0], chunk, module=_k)
             idx = index.numpy()

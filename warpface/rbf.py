@@ -70,11 +70,12 @@ def _cdist(a, b):
 
 
 def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSettings, *, mm_per_unit: float,
-            frame_labels=None) -> RBFModel:
+            frame_labels=None, point_smoothing: np.ndarray | None = None) -> RBFModel:
     """Fit one map per frame taking src[t] onto dst[t].
 
     src: (M, 3) shared centres (the forward direction) or (T, M, 3) per-frame centres.
     dst: (T, M, 3). valid: (T, M) bool, key points used in each frame's fit (others get zero weight).
+    point_smoothing: optional (M,) extra smoothing per centre, added to settings.smoothing (exact where 0).
     Frames with equal masks and shared centres share one factorisation."""
     dst = np.asarray(dst, np.float64)
     T, M, _ = dst.shape
@@ -105,7 +106,9 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
             if key is not None and key in cache:
                 lu = cache[key]
             else:
-                lu = _system(X, kernel, eps, settings.smoothing, poly)
+                sm = settings.smoothing if point_smoothing is None else \
+                    settings.smoothing + np.asarray(point_smoothing, np.float64)[idx]
+                lu = _system(X, kernel, eps, sm, poly)
                 if key is not None:
                     cache[key] = lu
             A, shift, scale = lu
@@ -126,7 +129,7 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
 
 def _system(X, kernel, eps, smoothing, displacement):
     m = len(X)
-    Phi = phi_numpy(_cdist(X, X), kernel, eps) + smoothing * np.eye(m)
+    Phi = phi_numpy(_cdist(X, X), kernel, eps) + np.diag(np.broadcast_to(np.asarray(smoothing, np.float64), (m,)))
     if not displacement:
         return Phi, None, None
     lo, hi = X.min(0), X.max(0)

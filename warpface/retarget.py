@@ -33,8 +33,12 @@ class TransferSettings:
     keypoints: target key points sampled by the 'paper' method.
     scale: carry displacements through the local Jacobian of the landmark map (the faces' proportions); off by
     default because expression displacements measured on ICT identities do not scale with face size.
-    correspondence: 'tracked' (the source reference tracked onto the target with key-point insertion) or
-    'landmarks' (thin-plate landmark map and nearest point only).
+    correspondence: 'surface' (default: a thin-plate landmark map, then a nearest point that faces the same way,
+    refined by ``refine`` rounds of smooth non-rigid ICP), 'tracked' (the source reference tracked onto the target
+    with key-point insertion) or 'landmarks' (thin-plate landmark map and plain nearest point: the reference).
+    refine: ICP rounds of the 'surface' correspondence; refine_points: target points that steer each round;
+    refine_smoothing: their smoothing (at a face scale of ~38 units across: unit-free); facing_cos: the least
+    cosine between a target point's mapped normal and its match's (keeps lips from matching the facing lip).
     remove_head_motion: take displacements in the source head's frame (the tracker's /Tracked/head when present,
     else a trimmed Kabsch of the tracked points); off
     by default: on expressive sequences without head motion the estimate itself adds error (RESULTS.md)."""
@@ -45,13 +49,19 @@ class TransferSettings:
     keypoints: int = 500
     scale: bool = False
     remove_head_motion: bool = False
-    correspondence: str = "tracked"
+    correspondence: str = "surface"
+    refine: int = 5
+    refine_points: int = 1500
+    refine_smoothing: float = 5.0
+    facing_cos: float = 0.5
     seed: int = 0
     device: str | None = None
 
     def __post_init__(self):
-        if self.correspondence not in ("tracked", "landmarks"):
-            raise ValueError(f"correspondence must be 'tracked' or 'landmarks', got {self.correspondence!r}")
+        if self.correspondence not in ("surface", "tracked", "landmarks"):
+            raise ValueError(f"correspondence must be 'surface', 'tracked' or 'landmarks', got {self.correspondence!r}")
+        if self.refine < 0 or self.refine_points < 1 or self.refine_smoothing < 0 or not -1.0 <= self.facing_cos <= 1.0:
+            raise ValueError("refine >= 0, refine_points >= 1, refine_smoothing >= 0 and -1 <= facing_cos <= 1 expected")
         if self.method not in ("displacement", "paper"):
             raise ValueError(f"transfer method must be 'displacement' or 'paper', got {self.method!r}")
 
@@ -82,12 +92,75 @@ def _head_motion(S: np.ndarray, ref: int):
     return R, t
 
 
+def oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, device: str) -> np.ndarray:
+    """Unit normals (N, 3) float64 of points (N, 3): area-weighted vertex normals when triangles (F, 3) are given,
+    else neighbourhood-PCA normals turned away from the points' centroid (right for a face seen from the front,
+    not inside the mouth)."""
+    P = np.asarray(points, np.float64)
+    if triangles is not None and len(triangles):
+        from .track import vertex_normals
+        n = vertex_normals(P[None], np.asarray(triangles, np.int64), device=device)[0].astype(np.float64)
+    else:
+        n = PointIndex(P.astype(np.float32), device=device).normals().numpy().astype(np.float64)
+        n *= np.where(((P - P.mean(0)) * n).sum(1) < 0, -1.0, 1.0)[:, None]
+    return n
+
+
+def _mapped_normals(Q, nQ, m, dev, h):
+    """Normals (V, 3) of the target points Q (V, 3) with normals nQ after the map m: two tangent vectors carried
+    by the map (finite differences of step h), crossed."""
+    a = np.where(np.abs(nQ[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t1 = np.cross(nQ, a)
+    t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-12)
+    t2 = np.cross(nQ, t1)
+    y = deform(np.concatenate([Q, Q + h * t1, Q + h * t2]), m, device=dev).numpy()[0].astype(np.float64)
+    y0, y1, y2 = np.split(y, 3)
+    n = np.cross(y1 - y0, y2 - y0)
+    return y0, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np.ndarray, Kp: np.ndarray,
+                           Kq: np.ndarray, settings: TransferSettings, *, device: str) -> np.ndarray:
+    """Index (V,) int64 of the source point of P (N, 3) (unit normals nP) that matches each target point of
+    Q (V, 3) (normals nQ), given matching landmarks Kp, Kq (L, 3).
+
+    A thin-plate map Q -> P through the landmarks, then each mapped point's nearest source point among those facing
+    the same way (``facing_cos``); then ``refine`` rounds of non-rigid ICP: the map is refitted through the
+    landmarks (exact) and ``refine_points`` target points pulled to their matches (smoothed), so the surface
+    shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of ~38 units."""
+    s = settings
+    k = 38.0 / max(float(np.linalg.norm(np.ptp(Q, axis=0))), 1e-12)
+    P, Q, Kp, Kq = P * k, Q * k, Kp * k, Kq * k
+    idx = PointIndex(P.astype(np.float32), device=device)
+    tps = RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0)
+    sub = np.sort(np.random.default_rng(s.seed).choice(len(Q), size=min(s.refine_points, len(Q)), replace=False))
+    src, dst, smooth = Kq, Kp, np.zeros(len(Kq))
+    h = 0.5 * _spacing(Q) + 1e-6
+    for it in range(s.refine + 1):
+        m = fit_rbf(src, dst[None], np.ones((1, len(src)), bool), tps, mm_per_unit=10.0, point_smoothing=smooth)
+        mapped, n_m = _mapped_normals(Q, nQ, m, device, h)
+        _, j = idx.nearest(mapped.astype(np.float32), facing=(n_m, nP, s.facing_cos))
+        nn = j.numpy().astype(np.int64)
+        miss = nn < 0
+        if miss.any():     # nothing faces that way anywhere: fall back to the plain nearest point
+            nn[miss] = idx.nearest(mapped[miss].astype(np.float32))[1].numpy()
+        if it == s.refine:
+            return nn
+        src = np.concatenate([Kq, Q[sub]])
+        dst = np.concatenate([Kp, P[nn[sub]]])
+        smooth = np.concatenate([np.zeros(len(Kq)), np.full(len(sub), s.refine_smoothing)])
+    return nn
+
+
 def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: np.ndarray, target_ids: np.ndarray,
-                    settings: TransferSettings | None = None, *, what: str = "target") -> np.ndarray:
+                    settings: TransferSettings | None = None, *, target_triangles: np.ndarray | None = None,
+                    what: str = "target") -> np.ndarray:
     """Transferred target points (T, V, 3) float32 for every source frame.
 
     source: ``warpface.usd.read_tracked`` output (points (T, N, 3), keypoints (T, M, 3), keypoint_ids, keypoint_origin,
-    times, reference_time). target_points (V, 3); target_landmarks (L, 3) with target_ids (L,)."""
+    times, reference_time, optional topology (counts, indices) or triangles (F, 3)). target_points (V, 3);
+    target_landmarks (L, 3) with target_ids (L,); target_triangles (F, 3) when the target is a mesh (its normals
+    steer the 'surface' correspondence)."""
     from .device import resolve_device
     s = settings or TransferSettings()
     dev = resolve_device(s.device)
@@ -110,14 +183,18 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
     if s.correspondence == "landmarks" or s.scale:
         m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
                     smoothing=0.0), mm_per_unit=10.0)
-    if s.correspondence == "tracked":
+    if s.correspondence == "surface":
+        nP = oriented_normals(S[ref], _source_triangles(source), device=dev)
+        nQ = oriented_normals(T0, target_triangles, device=dev)
+        i0 = surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev)
+    elif s.correspondence == "tracked":
         from .template import fit_to_scan
         S_on_T = fit_to_scan(S[ref], Ks[ref], T0, Kt, device=dev, seed=s.seed, head_motion=True)
         _, i0 = PointIndex(S_on_T.astype(np.float32), device=dev).nearest(T0.astype(np.float32))
     else:
         T_in_S = deform(T0, m, device=dev).numpy()[0]
         _, i0 = PointIndex(S[ref].astype(np.float32), device=dev).nearest(T_in_S)
-    nn = i0.numpy()[:, None]
+    nn = (i0 if isinstance(i0, np.ndarray) else i0.numpy())[:, None]
     J = None
     if s.scale:
         # local Jacobian of the target->source map, inverted: source displacements scaled to the target's proportions
@@ -147,6 +224,17 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
             y = (y - cT) @ R[f].T + cT + (R[f] @ cS + t[f] - cS)
         out[f] = y
     return out
+
+
+def _source_triangles(source: dict):
+    """The source's triangles (F, 3), from 'triangles' or a 'topology' (counts, indices) pair; None for points."""
+    if source.get("triangles") is not None:
+        return np.asarray(source["triangles"], np.int64).reshape(-1, 3)
+    topo = source.get("topology")
+    if topo is None:
+        return None
+    from .capture import Topology
+    return Topology(*topo).triangles() if isinstance(topo, tuple) else topo.triangles()
 
 
 def _spacing(p):
