@@ -29,11 +29,15 @@ def patch(rng, n, r):
     return np.c_[u, z]
 
 
-def main():
+def parser():
     ap = argparse.ArgumentParser()
     ap.add_argument("--source", type=int, default=2000)
     ap.add_argument("--target", type=int, default=4000)
-    a = ap.parse_args()
+    return ap
+
+
+def measure(a):
+    """(title, rows, columns) of this benchmark for parsed arguments ``a``."""
     rng = np.random.default_rng(0)
     src = patch(rng, a.source, 1.0)                      # cm
     R = _rotvec(np.array([0.02, -0.03, 0.05]))
@@ -41,7 +45,7 @@ def main():
     truth = src @ R.T + t
     tgt = patch(rng, a.target, 2.0) @ R.T + t + rng.normal(scale=0.01, size=(a.target, 3))
     rows = [dict(method="none", device="-", seconds="-", err_mm=f"{np.linalg.norm(src - truth, axis=1).mean() * 10:.3f}")]
-    for dev in devices():
+    for dev in (getattr(a, "devices", None) or devices()):
         pp = make_patch_pairs([src / 1.0], [tgt / 1.0], device=dev)
         register_rigid(pp, (0.3,), iterations=1)          # compile / warm up
         t0 = time.perf_counter()
@@ -64,8 +68,13 @@ def main():
     for r in rows:
         if ref and r["seconds"] not in ("-",) and r["method"].startswith("warpface"):
             r["speedup_vs_pycpd"] = f"{ref / float(r['seconds']):.1f}x"
-    print(f"one {a.source}-point patch against one {a.target}-point patch")
-    table(rows, ["method", "device", "seconds", "err_mm", "speedup_vs_pycpd"])
+    return f"one {a.source}-point patch against one {a.target}-point patch", rows, ["method", "device", "seconds", "err_mm", "speedup_vs_pycpd"]
+
+
+def main():
+    title, rows, cols = measure(parser().parse_args())
+    print(title)
+    table(rows, cols)
 
 
 if __name__ == "__main__":

@@ -19,15 +19,19 @@ from _common import devices, face_like, table, timeit  # noqa: E402
 from warpface.nearest import PointIndex  # noqa: E402
 
 
-def main():
+def parser():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=150_000)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--cpu-frames", type=int, default=4)
-    a = ap.parse_args()
+    return ap
+
+
+def measure(a):
+    """(title, rows, columns) of this benchmark for parsed arguments ``a``."""
     rng = np.random.default_rng(0)
     rows = []
-    for dev in devices():
+    for dev in (getattr(a, "devices", None) or devices()):
         T = a.frames if dev != "cpu" else min(a.cpu_frames, a.frames)
         scans = [face_like(a.n, rng) for _ in range(T)]
         q = np.concatenate([face_like(a.n, rng) + rng.normal(scale=0.2, size=(a.n, 3)).astype(np.float32) for _ in range(T)])
@@ -45,8 +49,13 @@ def main():
         rows.append(dict(device=dev, frames=T, build_ms=f"{t_build * 1e3:.0f}", query_ms=f"{t_q * 1e3:.1f}",
                          per_frame_ms=f"{t_q / T * 1e3:.2f}", ckdtree_ms=f"{t_kd * 1e3:.0f}",
                          speedup_vs_ckdtree=f"{t_kd / t_q:.1f}x", max_abs_err=f"{np.abs(d - ref).max():.1e}"))
-    print(f"nearest point, N={a.n} queries and targets per frame (cKDTree: build + query, one core)")
-    table(rows, ["device", "frames", "build_ms", "query_ms", "per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err"])
+    return f"nearest point, N={a.n} queries and targets per frame (cKDTree: build + query, one core)", rows, ["device", "frames", "build_ms", "query_ms", "per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err"]
+
+
+def main():
+    title, rows, cols = measure(parser().parse_args())
+    print(title)
+    table(rows, cols)
 
 
 if __name__ == "__main__":

@@ -20,13 +20,17 @@ from warpface.rbf import deform, deform_framed, fit_rbf  # noqa: E402
 from warpface.settings import RBFSettings  # noqa: E402
 
 
-def main():
+def parser():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=150_000)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--centres", type=int, nargs="+", default=[68, 200, 500])
     ap.add_argument("--cpu-frames", type=int, default=4, help="frames timed on the CPU backend (scaled to --frames)")
-    a = ap.parse_args()
+    return ap
+
+
+def measure(a):
+    """(title, rows, columns) of this benchmark for parsed arguments ``a``."""
     rng = np.random.default_rng(0)
     X = face_like(a.n, rng)
     rows = []
@@ -39,7 +43,7 @@ def main():
         sp = RBFInterpolator(K0, Kt[0] - K0, kernel="linear", degree=1)
         ref = X + sp(X)
         t_scipy = (time.perf_counter() - t0) * a.frames
-        for dev in devices():
+        for dev in (getattr(a, "devices", None) or devices()):
             T = a.frames if dev != "cpu" else min(a.cpu_frames, a.frames)
             sub = fit_rbf(K0, Kt[:T], np.ones((T, M), bool), s, mm_per_unit=10.0)
             got = deform(X, sub, device=dev).numpy()[0]
@@ -56,8 +60,13 @@ def main():
             rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", inv_ms=f"{t_inv * 1e3:.2f}",
                              Gpairs_s=f"{pairs / t_fwd / 1e9:.1f}", scipy_ms=f"{t_scipy * 1e3:.0f}",
                              speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x", max_rel_err=f"{rel:.1e}"))
-    print(f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T)")
-    table(rows, ["M", "device", "fwd_ms", "inv_ms", "Gpairs_s", "scipy_ms", "speedup_vs_scipy", "max_rel_err"])
+    return f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T)", rows, ["M", "device", "fwd_ms", "inv_ms", "Gpairs_s", "scipy_ms", "speedup_vs_scipy", "max_rel_err"]
+
+
+def main():
+    title, rows, cols = measure(parser().parse_args())
+    print(title)
+    table(rows, cols)
 
 
 if __name__ == "__main__":

@@ -170,10 +170,12 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                 _, kidx = tr.ref_index.nearest(kp.ref)
                 near_kp[kidx.numpy()] = True
             picked, info = select_candidates(tr.ref_index, err, eligible & ~near_kp, tr.ref, ins, radius, rng)
+            t_cand = time.perf_counter()
             if len(picked) == 0:
                 report.info(f"iteration {it}: no candidates left; stopping")
                 break
             pos, valid = refine_candidates(picked, tr.ref_index, tr.scan_index, P, tr.ref, ins, radius)
+            t_ref = time.perf_counter()
             # a key point the registration could place in fewer than half of the frames carries no motion
             placed = valid[tr.others].mean(0) >= 0.5 if len(tr.others) else np.ones(len(picked), bool)
             picked, pos, valid = picked[placed], pos[:, placed], valid[:, placed]
@@ -196,8 +198,13 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                 if (new.valid[:, ~drop].sum(1) >= 8).all():
                     removed = int(drop.sum())
                     new = new.subset(~drop)
+            t_eval = time.perf_counter()
             model_n, P_n, dist_n, err_n = tr.evaluate(new)
             mean_n, rmse_n = tr.stats(err_n)
+            t_end = time.perf_counter()
+            # where the iteration's time went (evaluate: RBF fit, deformation both ways, nearest-point error)
+            info["stage_seconds"] = dict(candidates=round(t_cand - t0, 3), refine=round(t_ref - t_cand, 3),
+                                         evaluate=round(t_end - t_eval, 3))
             improvement = (mean - mean_n) / max(mean, 1e-12)
             row = dict(iteration=it, mean_mm=round(mean_n, 4), rmse_mm=round(rmse_n, 4), keypoints=new.count,
                        added=int(len(picked)), removed=removed, seconds=round(time.perf_counter() - t0, 3), **info)
