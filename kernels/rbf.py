@@ -47,11 +47,12 @@ def rbf_sum(
     affine: wp.array2d(dtype=wp.vec3),
     kind: int,
     eps: float,
+    scales: wp.array2d(dtype=float),
 ):
     acc = affine[t, 0] + x[0] * affine[t, 1] + x[1] * affine[t, 2] + x[2] * affine[t, 3]
     m = centres.shape[1]
     for j in range(m):
-        acc += rbf_phi(wp.length(x - centres[t, j]), kind, eps) * coeffs[t, j]
+        acc += rbf_phi(wp.length(x - centres[t, j]), kind, eps * scales[t, j]) * coeffs[t, j]
     return acc
 
 
@@ -63,15 +64,17 @@ def deform_shared_points(
     affine: wp.array2d(dtype=wp.vec3),
     kind: int,
     eps: float,
+    scales: wp.array2d(dtype=float),
     add_input: int,
     out: wp.array2d(dtype=wp.vec3),
 ):
     """Launch dim (T, N): out[t, i] = [points[i] +] rbf_t(points[i]).
 
-    points (N,), centres/coeffs (T, M), affine (T, 4), out (T, N)."""
+    points (N,), centres/coeffs/scales (T, M), affine (T, 4), out (T, N). Centre j of frame t has shape
+    parameter eps * scales[t, j] (per-centre widths; all ones for one width)."""
     t, i = wp.tid()
     x = points[i]
-    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps)
+    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales)
     if add_input != 0:
         y = y + x
     out[t, i] = y
@@ -86,16 +89,17 @@ def deform_framed_points(
     affine: wp.array2d(dtype=wp.vec3),
     kind: int,
     eps: float,
+    scales: wp.array2d(dtype=float),
     add_input: int,
     out: wp.array(dtype=wp.vec3),
 ):
     """Launch dim (P,): each point is deformed by the RBF of its own frame ``point_frame[p]``.
 
-    points, point_frame, out (P,); centres/coeffs (T, M); affine (T, 4)."""
+    points, point_frame, out (P,); centres/coeffs/scales (T, M); affine (T, 4)."""
     p = wp.tid()
     x = points[p]
     t = point_frame[p]
-    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps)
+    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales)
     if add_input != 0:
         y = y + x
     out[p] = y

@@ -101,3 +101,25 @@ def test_compose_rigid_is_exact(device):
 def test_settings_reject_unknown_kernel():
     with pytest.raises(ValueError, match="kernel"):
         RBFSettings(kernel="spline")
+
+
+def test_local_widths_interpolate_and_match_a_float64_reference(device):
+    # a tight cluster of key points beside sparse ones: 'local' gives the cluster narrower kernels, interpolates
+    # every key point exactly, and the Warp evaluation matches the float64 host reference with the same widths
+    rng = np.random.default_rng(5)
+    K0 = np.concatenate([rng.uniform(-1, 1, (8, 3)), rng.uniform(-5, 5, (25, 3))])
+    Kt = K0[None] + rng.normal(scale=0.2, size=(2, 33, 3))
+    s = RBFSettings(kernel="gaussian", smoothing=0.0, width="local")
+    model = fit_rbf(K0, Kt, np.ones((2, 33), bool), s, mm_per_unit=10.0)
+    sc = model.scale_array()
+    assert sc[:, :8].mean() > 1.3 * sc[:, 8:].mean()                 # the cluster's widths are the narrower
+    assert sc.max() <= 2.0 + 1e-9 and sc.min() >= 1.0 - 1e-9   # within [0.5, 1] x the global width
+    got = deform(K0, model, device=device).numpy()
+    assert np.abs(got - Kt).max() < 2e-4
+    X = rng.uniform(-6, 6, (2000, 3))
+    ref = evaluate_numpy(model, X, 1)
+    assert np.abs(deform(X, model, device=device).numpy()[1] - ref).max() / np.abs(ref).max() < 1e-4
+    glob = fit_rbf(K0, Kt, np.ones((2, 33), bool), RBFSettings(kernel="gaussian", smoothing=0.0), mm_per_unit=10.0)
+    assert glob.scales is None and not np.allclose(evaluate_numpy(glob, X, 1), ref)
+    with pytest.raises(ValueError):
+        RBFSettings(width="adaptive")

@@ -78,6 +78,9 @@ def _parser() -> argparse.ArgumentParser:
                         f"(default {r.mode})")
     g.add_argument("--smoothing", type=float, default=r.smoothing, help=f"RBF smoothing lambda (default {r.smoothing:g})")
     g.add_argument("--width-mm", type=float, default=None, help="gaussian/paper kernel width (default: 3x key-point spacing)")
+    g.add_argument("--width", choices=("global", "local"), default=r.width,
+                   help="one kernel width for every key point (global, default) or each its own from its local "
+                        "spacing (local: narrow at the lips, wide on the forehead and neck)")
     g.add_argument("--affine", action="store_true", help="add an affine term to displacement mode (default: off; the rigid "
                    "head motion carries points far from key points)")
     g.add_argument("--no-head-motion", action="store_true", help="skip the per-frame rigid head-motion estimate")
@@ -245,7 +248,7 @@ def _cmd_usd(args, argv) -> int:
         settings = TrackSettings(
             device=args.device, frames=args.frames, reference_frame=args.reference_frame,
             rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,
-                            affine=args.affine),
+                            affine=args.affine, width=args.width),
             head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
             added_smoothing_frames=args.added_smoothing,
             surface_projection=not args.no_surface_projection,

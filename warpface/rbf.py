@@ -22,7 +22,7 @@ _KIND = {"gaussian": 0, "paper": 1, "thin_plate": 2, "linear": 3, "cubic": 4}
 
 @dataclass
 class RBFModel:
-    """T per-frame RBF maps x -> [x +] affine_t(x) + sum_j phi(|x - c_tj|) w_tj.
+    """T per-frame RBF maps x -> [x +] affine_t(x) + sum_j phi(|x - c_tj|; eps s_tj) w_tj.
 
     centres (T, M, 3), coeffs (T, M, 3), affine (T, 4, 3) rows (b, a_x, a_y, a_z), all float64.
     Missing key points have zero coefficients. ``add_input`` is True in displacement mode."""
@@ -33,6 +33,11 @@ class RBFModel:
     kernel: str
     eps: float
     add_input: bool
+    scales: np.ndarray | None = None    # (T, M) per-centre multipliers of eps (local widths); None: all 1
+
+    def scale_array(self) -> np.ndarray:
+        """(T, M) float64 shape-parameter multipliers of every centre."""
+        return np.ones(self.centres.shape[:2]) if self.scales is None else self.scales
 
     @property
     def frames(self) -> int:
@@ -65,6 +70,19 @@ def default_width(keypoints: np.ndarray, factor: float) -> float:
     return float(factor * np.median(d.min(1)))
 
 
+def local_scales(X: np.ndarray, width: float, factor: float, k: int = 3) -> np.ndarray:
+    """(M,) multipliers of the shape parameter 1/width for centres X (M, 3): each centre's own width is ``factor``
+    times its mean distance to its k nearest other centres, kept within [0.5, 2] x ``width``. Dense key points
+    (the lips) then keep a narrow reach and isolated ones (forehead, neck) a wide one."""
+    M = len(X)
+    if M <= k:
+        return np.ones(M)
+    d = _cdist(X, X)
+    np.fill_diagonal(d, np.inf)
+    own = factor * np.sort(d, axis=1)[:, :k].mean(1)
+    return width / np.clip(own, 0.5 * width, 1.0 * width)
+
+
 def _cdist(a, b):
     return np.sqrt(np.maximum(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1), 0.0))
 
@@ -84,11 +102,13 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
     valid = np.asarray(valid, bool) & np.isfinite(dst).all(-1) & np.isfinite(srcT).all(-1)
     kernel, displacement = settings.kernel, settings.mode == "displacement"
     poly = displacement and settings.affine
+    local = kernel in ("gaussian", "paper") and settings.width == "local" and not settings.width_mm
     if kernel in ("gaussian", "paper"):
         w = settings.width_mm / mm_per_unit if settings.width_mm else default_width(srcT[0][valid[0]], settings.width_factor)
         eps = 1.0 / max(w, 1e-12)
     else:
         eps = 1.0
+    scales = np.ones((T, M))
     need = 4 if poly else 1
     centres = np.where(valid[..., None], srcT, 0.0)
     coeffs = np.zeros((T, M, 3))
@@ -102,13 +122,15 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
                 raise WarpfaceError(f"frame {label}: {len(idx)} usable key points, the RBF fit needs at least {need}")
             X = srcT[t, idx]
             Y = dst[t, idx] - X if displacement else dst[t, idx]
+            if local:
+                scales[t, idx] = local_scales(X, w, settings.width_factor)
             key = valid[t].tobytes() if shared else None
             if key is not None and key in cache:
                 lu = cache[key]
             else:
                 sm = settings.smoothing if point_smoothing is None else \
                     settings.smoothing + np.asarray(point_smoothing, np.float64)[idx]
-                lu = _system(X, kernel, eps, sm, poly)
+                lu = _system(X, kernel, eps * scales[t, idx][None, :], sm, poly)
                 if key is not None:
                     cache[key] = lu
             A, shift, scale = lu
@@ -124,7 +146,7 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
                 lin = p[1:] / scale[:, None]
                 affine[t, 0] = p[0] - (shift / scale) @ p[1:]
                 affine[t, 1:] = lin
-    return RBFModel(centres, coeffs, affine, kernel, eps, displacement)
+    return RBFModel(centres, coeffs, affine, kernel, eps, displacement, scales if local else None)
 
 
 def _system(X, kernel, eps, smoothing, displacement):
@@ -155,37 +177,40 @@ def compose_rigid(model: RBFModel, R: np.ndarray, t: np.ndarray) -> RBFModel:
     L = np.transpose(model.affine[:, 1:], (0, 2, 1))              # (T, 3, 3) columns a_k
     L2 = np.einsum("tij,tjk->tik", R, L) + R - np.eye(3)
     aff[:, 1:] = np.transpose(L2, (0, 2, 1))
-    return RBFModel(model.centres, coeffs, aff, model.kernel, model.eps, True)
+    return RBFModel(model.centres, coeffs, aff, model.kernel, model.eps, True, model.scales)
 
 
 def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int) -> np.ndarray:
     """Host float64 reference of frame t's map on points (N, 3) -> (N, 3)."""
     x = np.asarray(points, np.float64)
-    y = model.affine[t, 0] + x @ model.affine[t, 1:] + phi_numpy(_cdist(x, model.centres[t]), model.kernel, model.eps) @ model.coeffs[t]
+    eps = model.eps * model.scale_array()[t][None, :]
+    y = model.affine[t, 0] + x @ model.affine[t, 1:] + phi_numpy(_cdist(x, model.centres[t]), model.kernel, eps) @ model.coeffs[t]
     return y + x if model.add_input else y
 
 
 def _device_model(model: RBFModel, device):
     f32 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=wp.vec3, device=device)  # noqa: E731
-    return f32(model.centres), f32(model.coeffs), f32(model.affine)
+    sc = wp.array(np.ascontiguousarray(model.scale_array(), np.float32), dtype=float, device=device)
+    return f32(model.centres), f32(model.coeffs), f32(model.affine), sc
 
 
 def frames_of(model: RBFModel, a: int, b: int) -> RBFModel:
     """The maps of frames a..b-1 only."""
-    return RBFModel(model.centres[a:b], model.coeffs[a:b], model.affine[a:b], model.kernel, model.eps, model.add_input)
+    return RBFModel(model.centres[a:b], model.coeffs[a:b], model.affine[a:b], model.kernel, model.eps, model.add_input,
+                    None if model.scales is None else model.scales[a:b])
 
 
 def deform(points, model: RBFModel, *, device: str, out=None) -> wp.array:
     """Deform one point set (N, 3) by every frame's map. Returns a Warp array (T, N) of vec3 on ``device``."""
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
-    c, w, a = _device_model(model, device)
+    c, w, a, sc = _device_model(model, device)
     T, N = model.frames, pts.shape[0]
     if out is None:
         out = wp.empty((T, N), dtype=wp.vec3, device=device)
 
     def chunk(f0, f1):
         wp.launch(_k.deform_shared_points, dim=(f1 - f0, N), inputs=[pts, c[f0:f1], w[f0:f1], a[f0:f1], _KIND[model.kernel],
-                                                                   float(model.eps), int(model.add_input)],
+                                                                   float(model.eps), sc[f0:f1], int(model.add_input)],
                   outputs=[out[f0:f1]], device=device)
 
     run_split(device, T, chunk, min_chunk=1, module=_k)
@@ -196,8 +221,8 @@ def deform_framed(points, point_frame, model: RBFModel, *, device: str) -> wp.ar
     """Deform P points, each by the map of its frame. points (P, 3), point_frame (P,) int32. Returns (P,) vec3."""
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
-    c, w, a = _device_model(model, device)
+    c, w, a, sc = _device_model(model, device)
     out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
     wp.launch(_k.deform_framed_points, dim=pts.shape[0], inputs=[pts, pf, c, w, a, _KIND[model.kernel], float(model.eps),
-                                                               int(model.add_input)], outputs=[out], device=device)
+                                                               sc, int(model.add_input)], outputs=[out], device=device)
     return out

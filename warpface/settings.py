@@ -26,6 +26,8 @@ class RBFSettings:
                units); 0 interpolates the key points exactly.
     width_mm:  width w of the gaussian/paper kernels; None takes ``width_factor`` times the median
                nearest-neighbour spacing of the reference key points.
+    width:     'global' (one width for every centre) or 'local' (each centre ``width_factor`` times its mean
+               distance to its 3 nearest key points, within 0.5-2x the global width); ignored with width_mm.
     """
 
     kernel: str = "gaussian"
@@ -34,6 +36,7 @@ class RBFSettings:
     smoothing: float = 0.1
     width_mm: float | None = None
     width_factor: float = 3.0
+    width: str = "global"
 
     def __post_init__(self):
         if self.kernel not in RBF_KERNELS:
@@ -42,6 +45,8 @@ class RBFSettings:
             raise ValueError(f"rbf mode must be one of {RBF_MODES}, got {self.mode!r}")
         if self.smoothing < 0:
             raise ValueError(f"rbf smoothing must be >= 0, got {self.smoothing}")
+        if self.width not in ("global", "local"):
+            raise ValueError(f"rbf width must be 'global' or 'local', got {self.width!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
