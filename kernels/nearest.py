@@ -21,58 +21,38 @@ def nearest_within(
     active: wp.array(dtype=wp.int32),
     targets: wp.array(dtype=wp.vec3),
     radius: float,
+    query_normals: wp.array(dtype=wp.vec3),
+    target_normals: wp.array(dtype=wp.vec3),
+    min_cos: float,
+    facing: int,
     out_dist: wp.array(dtype=float),
     out_index: wp.array(dtype=wp.int32),
 ):
     """Launch dim (A,): for query ``q = active[a]``, the nearest target within ``radius``.
 
+    With ``facing`` != 0, only targets whose normal is within acos(min_cos) of the query's count (normals (Q,) and
+    (P,)); that keeps a match from crossing to a facing surface, the lower lip for the upper. Otherwise the normal
+    arrays are not read (pass empty ones).
     Writes out_index[q] = -1 where no target lies within radius; the caller retries those with a larger one.
     The answer is exact whenever it is found, since every target within radius is visited."""
     a = wp.tid()
     q = active[a]
     p = queries[q]
+    nq = wp.vec3(0.0)
+    if facing != 0:
+        nq = query_normals[q]
     best = radius
     best_i = int(-1)
     query = _query(grid, p, radius, query_group[q])
     j = int(0)
     while wp.hash_grid_query_next(query, j):
+        if facing != 0:
+            if wp.dot(target_normals[j], nq) < min_cos:
+                continue
         d = wp.length(targets[j] - p)
         if d < best or (d == best and (best_i < 0 or j < best_i)):
             best = d
             best_i = j
-    out_dist[q] = best
-    out_index[q] = best_i
-
-
-@wp.kernel
-def nearest_facing_within(
-    grid: wp.uint64,
-    queries: wp.array(dtype=wp.vec3),
-    query_normals: wp.array(dtype=wp.vec3),
-    active: wp.array(dtype=wp.int32),
-    targets: wp.array(dtype=wp.vec3),
-    target_normals: wp.array(dtype=wp.vec3),
-    radius: float,
-    min_cos: float,
-    out_dist: wp.array(dtype=float),
-    out_index: wp.array(dtype=wp.int32),
-):
-    """Launch dim (A,): as :func:`nearest_within`, over the targets whose normal is within acos(min_cos) of the
-    query's (ungrouped grids only). Keeps a match from crossing to a facing surface: the lower lip for the upper."""
-    a = wp.tid()
-    q = active[a]
-    p = queries[q]
-    nq = query_normals[q]
-    best = radius
-    best_i = int(-1)
-    query = wp.hash_grid_query(grid, p, radius)
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if wp.dot(target_normals[j], nq) >= min_cos:
-            d = wp.length(targets[j] - p)
-            if d < best or (d == best and (best_i < 0 or j < best_i)):
-                best = d
-                best_i = j
     out_dist[q] = best
     out_index[q] = best_i
 

@@ -53,6 +53,7 @@ class PointIndex:
         self._groups = None if groups is None else wp.array(groups, dtype=wp.int32, device=device)
         self._levels: list[tuple[float, wp.HashGrid]] = []
         self.grid = self._level(0)[1]
+        self._no_normals = wp.empty(0, dtype=wp.vec3, device=device)   # nearest() without facing= reads none
 
     def _level(self, k: int):
         """Grid k has cells 8^k times the base cell, so a far query never sweeps more than a few cells."""
@@ -83,6 +84,8 @@ class PointIndex:
         Returns (dist (Q,) float32, index (Q,) int32) as Warp arrays. Exact: queries with nothing inside the
         search radius are retried with a doubled radius until the radius covers every target."""
         dev = self.device
+        qn = tn = self._no_normals
+        min_cos = -2.0
         if facing is not None:
             if groups is not None or self.grouped:
                 raise ValueError("PointIndex.nearest: facing= needs an ungrouped index and no groups")
@@ -109,13 +112,9 @@ class PointIndex:
             grid = self._level(level)[1]
 
             def chunk(a, b, grid=grid, act=active, r=r):
-                if facing is None:
-                    wp.launch(_k.nearest_within, dim=b - a, inputs=[grid.id, q, g, act[a:b], self.points, r],
-                              outputs=[dist, index], device=dev)
-                else:
-                    wp.launch(_k.nearest_facing_within, dim=b - a,
-                              inputs=[grid.id, q, qn, act[a:b], self.points, tn, r, min_cos],
-                              outputs=[dist, index], device=dev)
+                wp.launch(_k.nearest_within, dim=b - a,
+                          inputs=[grid.id, q, g, act[a:b], self.points, r, qn, tn, min_cos, int(facing is not None)],
+                          outputs=[dist, index], device=dev)
 
             run_split(dev, active.shape[0], chunk, module=_k)
             idx = index.numpy()
