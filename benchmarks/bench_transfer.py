@@ -1,6 +1,6 @@
 """Motion transfer measured against ground truth on the ICT face model (../shared/data/ict-face).
 
-    python benchmarks/bench_transfer.py [--pairs 3] [--frames 12]
+    python benchmarks/bench_transfer.py [--pairs 3] [--frames 12] [--holdout]
 
 Source: identity A with an expression sequence, perfectly tracked (its own vertices); target: identity B,
 neutral; truth: identity B with the same expression weights. Relative error = sum |pred - true| / sum |true - rest|
@@ -27,6 +27,16 @@ SEQUENCES = [
     {"jawOpen": 0.7, "browInnerUp_L": 0.8, "browInnerUp_R": 0.8},
     {"mouthFunnel": 0.8, "eyeBlink_L": 1.0, "mouthLeft": 0.5},
 ]
+# a second set, built after the method and used only to pick the ICP's round count: other identities (seeds
+# 300+) and other expressions
+HOLDOUT = [
+    {"mouthPucker": 0.9, "browDown_L": 0.7, "browDown_R": 0.7},
+    {"jawOpen": 0.5, "mouthSmile_L": 0.8},
+    {"mouthStretch_L": 0.8, "mouthStretch_R": 0.8, "eyeSquint_L": 0.6, "eyeSquint_R": 0.6},
+    {"cheekPuff_L": 0.8, "cheekPuff_R": 0.8, "noseSneer_L": 0.6},
+    {"mouthFrown_L": 0.8, "mouthFrown_R": 0.8, "eyeWide_L": 0.7, "eyeWide_R": 0.7},
+    {"jawLeft": 0.6, "mouthRollLower": 0.7},
+]
 
 
 def main():
@@ -34,6 +44,7 @@ def main():
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--npz", default=NPZ)
+    ap.add_argument("--holdout", action="store_true", help="the held-out set (6 pairs, seeds 300+) instead")
     a = ap.parse_args()
     d = np.load(a.npz)
     names = [str(s) for s in d["expression_names"]]
@@ -43,12 +54,13 @@ def main():
     tris = Topology(counts, indices).triangles()
     tris = tris[(tris < fe).all(1)]                     # the face region's triangles
     rows = []
-    for p in range(a.pairs):
-        rng = np.random.default_rng(100 + p)
+    seqs, base = (HOLDOUT, 300) if a.holdout else (SEQUENCES, 100)
+    for p in range(len(seqs) if a.holdout else a.pairs):
+        rng = np.random.default_rng(base + p)
         wa, wb = rng.normal(size=100), rng.normal(size=100)
         A = d["neutral"] + np.tensordot(wa, d["identity_deltas"], axes=1)
         B = d["neutral"] + np.tensordot(wb, d["identity_deltas"], axes=1)
-        seq = {k: v for k, v in SEQUENCES[p % len(SEQUENCES)].items() if k in names}
+        seq = {k: v for k, v in seqs[p % len(seqs)].items() if k in names}
         amp = np.sin(np.linspace(0, np.pi, a.frames)) ** 2
         E = [sum(w * amp[f] * d["expression_deltas"][names.index(k)] for k, w in seq.items()) for f in range(a.frames)]
         S = np.stack([A + e for e in E])[:, :fe]

@@ -36,8 +36,9 @@ class TransferSettings:
     correspondence: 'surface' (default: a thin-plate landmark map, then a nearest point that faces the same way,
     refined by ``refine`` rounds of smooth non-rigid ICP), 'tracked' (the source reference tracked onto the target
     with key-point insertion) or 'landmarks' (thin-plate landmark map and plain nearest point: the reference).
-    refine: ICP rounds of the 'surface' correspondence; refine_points: target points that steer each round;
-    refine_smoothing: their smoothing (at a face scale of ~38 units across: unit-free); facing_cos: the least
+    refine: ICP rounds of the 'surface' correspondence; refine_points: target points that steer each round (drawn
+    afresh every round); refine_smoothing: their smoothing in the last round (at a face scale of ~38 units across:
+    unit-free), ``refine_anneal`` times larger each round before (stiff to soft); facing_cos: the least
     cosine between a target point's mapped normal and its match's (keeps lips from matching the facing lip).
     remove_head_motion: take displacements in the source head's frame (the tracker's /Tracked/head when present,
     else a trimmed Kabsch of the tracked points); off
@@ -50,9 +51,10 @@ class TransferSettings:
     scale: bool = False
     remove_head_motion: bool = False
     correspondence: str = "surface"
-    refine: int = 5
+    refine: int = 10
     refine_points: int = 1500
-    refine_smoothing: float = 5.0
+    refine_smoothing: float = 2.0
+    refine_anneal: float = 2.0
     facing_cos: float = 0.5
     seed: int = 0
     device: str | None = None
@@ -60,8 +62,10 @@ class TransferSettings:
     def __post_init__(self):
         if self.correspondence not in ("surface", "tracked", "landmarks"):
             raise ValueError(f"correspondence must be 'surface', 'tracked' or 'landmarks', got {self.correspondence!r}")
-        if self.refine < 0 or self.refine_points < 1 or self.refine_smoothing < 0 or not -1.0 <= self.facing_cos <= 1.0:
-            raise ValueError("refine >= 0, refine_points >= 1, refine_smoothing >= 0 and -1 <= facing_cos <= 1 expected")
+        if (self.refine < 0 or self.refine_points < 1 or self.refine_smoothing < 0 or self.refine_anneal < 1
+                or not -1.0 <= self.facing_cos <= 1.0):
+            raise ValueError("refine >= 0, refine_points >= 1, refine_smoothing >= 0, refine_anneal >= 1 and "
+                             "-1 <= facing_cos <= 1 expected")
         if self.method not in ("displacement", "paper"):
             raise ValueError(f"transfer method must be 'displacement' or 'paper', got {self.method!r}")
 
@@ -126,14 +130,15 @@ def surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np.
 
     A thin-plate map Q -> P through the landmarks, then each mapped point's nearest source point among those facing
     the same way (``facing_cos``); then ``refine`` rounds of non-rigid ICP: the map is refitted through the
-    landmarks (exact) and ``refine_points`` target points pulled to their matches (smoothed), so the surface
-    shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of ~38 units."""
+    landmarks (exact) and ``refine_points`` random target points pulled to their matches (smoothed, stiff to
+    soft), so the surface shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of
+    ~38 units."""
     s = settings
     k = 38.0 / max(float(np.linalg.norm(np.ptp(Q, axis=0))), 1e-12)
     P, Q, Kp, Kq = P * k, Q * k, Kp * k, Kq * k
     idx = PointIndex(P.astype(np.float32), device=device)
     tps = RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0)
-    sub = np.sort(np.random.default_rng(s.seed).choice(len(Q), size=min(s.refine_points, len(Q)), replace=False))
+    rng = np.random.default_rng(s.seed)
     src, dst, smooth = Kq, Kp, np.zeros(len(Kq))
     h = 0.5 * _spacing(Q) + 1e-6
     for it in range(s.refine + 1):
@@ -146,9 +151,13 @@ def surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np.
             nn[miss] = idx.nearest(mapped[miss].astype(np.float32))[1].numpy()
         if it == s.refine:
             return nn
+        # fresh steering points every round (no round's sampling biases the map), and a stiff-to-soft schedule:
+        # the first rounds fix the faces' overall proportions, the last ones local shape
+        sub = np.sort(rng.choice(len(Q), size=min(s.refine_points, len(Q)), replace=False))
         src = np.concatenate([Kq, Q[sub]])
         dst = np.concatenate([Kp, P[nn[sub]]])
-        smooth = np.concatenate([np.zeros(len(Kq)), np.full(len(sub), s.refine_smoothing)])
+        lam = s.refine_smoothing * s.refine_anneal ** (s.refine - 1 - it)
+        smooth = np.concatenate([np.zeros(len(Kq)), np.full(len(sub), lam)])
     return nn
 
 
