@@ -4,9 +4,10 @@ Shapes: T frames; the source has N tracked points S (T, N, 3) and landmark key p
 T0 (V, 3) and L landmarks. Lengths in stage units.
 
 Methods:
-  'displacement' (default): a dense map from the source's reference face to the target through the landmark
-      correspondences (RBF, then snapped to the nearest source point), and each frame's source displacements,
-      taken in the source head's frame, carried across with the map's local Jacobian (the faces' proportions).
+  'displacement' (default): a dense map from each target point to a point of the source's reference face (a
+      landmark thin-plate map, the nearest source point facing the same way, refined by a stiff-to-soft
+      non-rigid ICP), and each frame's source displacement copied across (optionally in the source head's frame
+      and through the map's local Jacobian).
   'paper': sections 6.1-6.4 as written: deform every source frame into the target's space with the landmark
       RBF (eq. 6), sample key points on the target, pair them with the nearest deformed source points, and
       move the target's key points along eq. 7's directions with eq. 8's weights (eq. 9).
@@ -96,7 +97,7 @@ def _head_motion(S: np.ndarray, ref: int):
     return R, t
 
 
-def oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, device: str) -> np.ndarray:
+def _oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, device: str) -> np.ndarray:
     """Unit normals (N, 3) float64 of points (N, 3): area-weighted vertex normals when triangles (F, 3) are given,
     else neighbourhood-PCA normals turned away from the points' centroid (right for a face seen from the front,
     not inside the mouth)."""
@@ -123,7 +124,7 @@ def _mapped_normals(Q, nQ, m, dev, h):
     return y0, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np.ndarray, Kp: np.ndarray,
+def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np.ndarray, Kp: np.ndarray,
                            Kq: np.ndarray, settings: TransferSettings, *, device: str) -> np.ndarray:
     """Index (V,) int64 of the source point of P (N, 3) (unit normals nP) that matches each target point of
     Q (V, 3) (normals nQ), given matching landmarks Kp, Kq (L, 3).
@@ -193,9 +194,9 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
         m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
                     smoothing=0.0), mm_per_unit=10.0)
     if s.correspondence == "surface":
-        nP = oriented_normals(S[ref], _source_triangles(source), device=dev)
-        nQ = oriented_normals(T0, target_triangles, device=dev)
-        i0 = surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev)
+        nP = _oriented_normals(S[ref], _source_triangles(source), device=dev)
+        nQ = _oriented_normals(T0, target_triangles, device=dev)
+        i0 = _surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev)
     elif s.correspondence == "tracked":
         from .template import fit_to_scan
         S_on_T = fit_to_scan(S[ref], Ks[ref], T0, Kt, device=dev, seed=s.seed, head_motion=True)
