@@ -38,7 +38,8 @@ class TransferSettings:
     refined by ``refine`` rounds of smooth non-rigid ICP), 'tracked' (the source reference tracked onto the target
     with key-point insertion) or 'landmarks' (thin-plate landmark map and plain nearest point: the reference).
     refine: ICP rounds of the 'surface' correspondence; refine_points: target points that steer each round (drawn
-    afresh every round); refine_smoothing: their smoothing in the last round (at a face scale of ~38 units across:
+    afresh every round); refine_reverse: source points that steer it the other way (each pulls the mapped target
+    point nearest it; 0: one-way); refine_smoothing: their smoothing in the last round (at a face scale of ~38 units across:
     unit-free), ``refine_anneal`` times larger each round before (stiff to soft); facing_cos: the least
     cosine between a target point's mapped normal and its match's (keeps lips from matching the facing lip).
     remove_head_motion: take displacements in the source head's frame (the tracker's /Tracked/head when present,
@@ -52,8 +53,9 @@ class TransferSettings:
     scale: bool = False
     remove_head_motion: bool = False
     correspondence: str = "surface"
-    refine: int = 10
+    refine: int = 16
     refine_points: int = 1500
+    refine_reverse: int = 1500
     refine_smoothing: float = 2.0
     refine_anneal: float = 2.0
     facing_cos: float = 0.5
@@ -63,7 +65,8 @@ class TransferSettings:
     def __post_init__(self):
         if self.correspondence not in ("surface", "tracked", "landmarks"):
             raise ValueError(f"correspondence must be 'surface', 'tracked' or 'landmarks', got {self.correspondence!r}")
-        if (self.refine < 0 or self.refine_points < 1 or self.refine_smoothing < 0 or self.refine_anneal < 1
+        if (self.refine < 0 or self.refine_points < 1 or self.refine_reverse < 0 or self.refine_smoothing < 0
+                or self.refine_anneal < 1
                 or not -1.0 <= self.facing_cos <= 1.0):
             raise ValueError("refine >= 0, refine_points >= 1, refine_smoothing >= 0, refine_anneal >= 1 and "
                              "-1 <= facing_cos <= 1 expected")
@@ -131,8 +134,8 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
 
     A thin-plate map Q -> P through the landmarks, then each mapped point's nearest source point among those facing
     the same way (``facing_cos``); then ``refine`` rounds of non-rigid ICP: the map is refitted through the
-    landmarks (exact) and ``refine_points`` random target points pulled to their matches (smoothed, stiff to
-    soft), so the surface shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of
+    landmarks (exact), ``refine_points`` random target points pulled to their matches and ``refine_reverse``
+    random source points pulling the mapped target point nearest them (smoothed, stiff to soft), so the surface shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of
     ~38 units."""
     s = settings
     k = 38.0 / max(float(np.linalg.norm(np.ptp(Q, axis=0))), 1e-12)
@@ -159,6 +162,21 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
         dst = np.concatenate([Kp, P[nn[sub]]])
         lam = s.refine_smoothing * s.refine_anneal ** (s.refine - 1 - it)
         smooth = np.concatenate([np.zeros(len(Kq)), np.full(len(sub), lam)])
+        if s.refine_reverse:
+            # the reverse direction too: random source points pull the mapped target point nearest them (facing the
+            # same way), so the map cannot leave parts of the source unmatched while squeezing others
+            ps = rng.choice(len(P), size=min(s.refine_reverse, len(P)), replace=False)
+            _, jj = PointIndex(mapped.astype(np.float32), device=device).nearest(
+                P[ps].astype(np.float32), facing=(nP[ps], n_m, s.facing_cos))
+            jj = jj.numpy().astype(np.int64)
+            ps, jj = ps[jj >= 0], jj[jj >= 0]
+            jj, first = np.unique(jj, return_index=True)        # one constraint per centre
+            ps = ps[first]
+            keep = ~np.isin(jj, sub)
+            jj, ps = jj[keep], ps[keep]
+            src = np.concatenate([src, Q[jj]])
+            dst = np.concatenate([dst, P[ps]])
+            smooth = np.concatenate([smooth, np.full(len(jj), lam)])
     return nn
 
 
