@@ -60,10 +60,11 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
 
 
 def transfer(source: str, target: str, out: str | None = None, settings: TransferSettings | None = None, *,
-             command: str = "warpface.transfer"):
+             command: str = "warpface.transfer", quiet: bool = True):
     """Transfer the tracked motion in ``source`` (a ``warpface usd`` result) onto the face in ``target``.
 
-    Returns (times (T,), points (T, V, 3) float32); writes /Transferred/face to ``out`` when given."""
+    Returns (times (T,), points (T, V, 3) float32); writes /Transferred/face to ``out`` when given.
+    quiet=False shows a progress bar on stderr."""
     import numpy as np
     from .track import vertex_normals
     from .retarget import transfer_motion
@@ -73,7 +74,9 @@ def transfer(source: str, target: str, out: str | None = None, settings: Transfe
     src = read_tracked(source)
     tgt = read_target(target)
     tris = Topology(*tgt["topology"]).triangles() if tgt["topology"] is not None else None
-    pts = transfer_motion(src, tgt["points"], tgt["landmarks"], tgt["ids"], s, target_triangles=tris, what=target)
+    from .progress import Reporter
+    pts = transfer_motion(src, tgt["points"], tgt["landmarks"], tgt["ids"], s, target_triangles=tris, what=target,
+                          report=Reporter(quiet))
     if out is not None:
         normals = None
         if tgt["topology"] is not None:

@@ -388,7 +388,8 @@ def _cmd_transfer(args, argv) -> int:
         print(f"warpface: usage error: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    times, pts = transfer(args.source, args.target, args.output, s, command="warpface " + " ".join(shlex.quote(a) for a in argv))
+    times, pts = transfer(args.source, args.target, args.output, s, quiet=args.quiet,
+                          command="warpface " + " ".join(shlex.quote(a) for a in argv))
     if not args.quiet:
         print(f"warpface: {len(times)} frames, {pts.shape[1]} target points, method {args.method}, "
               f"{time.perf_counter() - t0:.1f} s -> {args.output}", file=sys.stderr)

@@ -128,7 +128,7 @@ def _mapped_normals(Q, nQ, m, dev, h):
 
 
 def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np.ndarray, Kp: np.ndarray,
-                           Kq: np.ndarray, settings: TransferSettings, *, device: str) -> np.ndarray:
+                           Kq: np.ndarray, settings: TransferSettings, *, device: str, report=None) -> np.ndarray:
     """Index (V,) int64 of the source point of P (N, 3) (unit normals nP) that matches each target point of
     Q (V, 3) (normals nQ), given matching landmarks Kp, Kq (L, 3).
 
@@ -143,9 +143,17 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
     idx = PointIndex(P.astype(np.float32), device=device)
     tps = RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0)
     rng = np.random.default_rng(s.seed)
-    src, dst, smooth = Kq, Kp, np.zeros(len(Kq))
     h = 0.5 * _spacing(Q) + 1e-6
+    from .progress import Reporter
+    with (report or Reporter(True)).bar(s.refine + 1, "matching the faces") as bar:
+        return _icp_rounds(P, nP, Q, nQ, Kp, Kq, s, idx, tps, rng, h, device, bar)
+
+
+def _icp_rounds(P, nP, Q, nQ, Kp, Kq, s, idx, tps, rng, h, device, bar):
+    """The rounds of :func:`_surface_correspondence` (face-scaled inputs); ``bar`` advances once a round."""
+    src, dst, smooth = Kq, Kp, np.zeros(len(Kq))
     for it in range(s.refine + 1):
+        bar.update()
         m = fit_rbf(src, dst[None], np.ones((1, len(src)), bool), tps, mm_per_unit=10.0, point_smoothing=smooth)
         mapped, n_m = _mapped_normals(Q, nQ, m, device, h)
         _, j = idx.nearest(mapped.astype(np.float32), facing=(n_m, nP, s.facing_cos))
@@ -182,13 +190,13 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
 
 def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: np.ndarray, target_ids: np.ndarray,
                     settings: TransferSettings | None = None, *, target_triangles: np.ndarray | None = None,
-                    what: str = "target") -> np.ndarray:
+                    what: str = "target", report=None) -> np.ndarray:
     """Transferred target points (T, V, 3) float32 for every source frame.
 
     source: ``warpface.usd.read_tracked`` output (points (T, N, 3), keypoints (T, M, 3), keypoint_ids, keypoint_origin,
     times, reference_time, optional topology (counts, indices) or triangles (F, 3)). target_points (V, 3);
     target_landmarks (L, 3) with target_ids (L,); target_triangles (F, 3) when the target is a mesh (its normals
-    steer the 'surface' correspondence)."""
+    steer the 'surface' correspondence). report: a :class:`warpface.progress.Reporter` for a progress bar."""
     from .device import resolve_device
     s = settings or TransferSettings()
     dev = resolve_device(s.device)
@@ -214,7 +222,7 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
     if s.correspondence == "surface":
         nP = _oriented_normals(S[ref], _source_triangles(source), device=dev)
         nQ = _oriented_normals(T0, target_triangles, device=dev)
-        i0 = _surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev)
+        i0 = _surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev, report=report)
     elif s.correspondence == "tracked":
         from .template import fit_to_scan
         S_on_T = fit_to_scan(S[ref], Ks[ref], T0, Kt, device=dev, seed=s.seed, head_motion=True)
