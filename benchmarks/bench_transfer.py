@@ -1,6 +1,6 @@
 """Motion transfer measured against ground truth on the ICT face model (../shared/data/ict-face).
 
-    python benchmarks/bench_transfer.py [--pairs 3] [--frames 12] [--holdout]
+    python benchmarks/bench_transfer.py [--pairs 3] [--frames 12] [--holdout] [--seed S]
 
 Source: identity A with an expression sequence, perfectly tracked (its own vertices); target: identity B,
 neutral; truth: identity B with the same expression weights. Relative error = sum |pred - true| / sum |true - rest|
@@ -27,8 +27,8 @@ SEQUENCES = [
     {"jawOpen": 0.7, "browInnerUp_L": 0.8, "browInnerUp_R": 0.8},
     {"mouthFunnel": 0.8, "eyeBlink_L": 1.0, "mouthLeft": 0.5},
 ]
-# a second set, built after the method and used only to pick the ICP's round count: other identities (seeds
-# 300+) and other expressions
+# a second set, built after the method (and then used to pick the ICP's rounds and its two-way pull): other
+# identities (seeds 300+) and other expressions
 HOLDOUT = [
     {"mouthPucker": 0.9, "browDown_L": 0.7, "browDown_R": 0.7},
     {"jawOpen": 0.5, "mouthSmile_L": 0.8},
@@ -45,6 +45,7 @@ def main():
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--npz", default=NPZ)
     ap.add_argument("--holdout", action="store_true", help="the held-out set (6 pairs, seeds 300+) instead")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the surface correspondence's ICP steering points")
     a = ap.parse_args()
     d = np.load(a.npz)
     names = [str(s) for s in d["expression_names"]]
@@ -71,7 +72,7 @@ def main():
         T0 = B[:fe]
         denom = np.linalg.norm(truth - T0[None], axis=2).sum()
         res = {}
-        for label, st in (("displacement", TransferSettings(device="cpu")),
+        for label, st in (("displacement", TransferSettings(device="cpu", seed=a.seed)),
                           ("displacement, tracked correspondence", TransferSettings(correspondence="tracked", device="cpu")),
                           ("displacement, landmark correspondence", TransferSettings(correspondence="landmarks", device="cpu")),
                           ("paper", TransferSettings(method="paper", device="cpu"))):

@@ -26,16 +26,21 @@ def _save(fig, plt, path):
     os.replace(tmp, path)
 
 
+def _error_axes(ax, xlabel: str):
+    """The axes both error plots share: error to the nearest scan point in mm, from 0, with a light grid."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("error to nearest scan point (mm)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+
+
 def frame_error_plot(times, stats: list, path: str) -> None:
     """Mean and p95 error (mm) per frame (``stats`` from warpface.report.frame_statistics), saved as a PNG."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
     ax.plot(times, [s["mean"] for s in stats], "o-", label="mean")
     ax.plot(times, [s["p95"] for s in stats], "s--", label="p95")
-    ax.set_xlabel("time code")
-    ax.set_ylabel("error to nearest scan point (mm)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
+    _error_axes(ax, "time code")
     ax.legend()
     _save(fig, plt, path)
 
@@ -48,10 +53,7 @@ def convergence_plot(iterations: list, path: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
     ax.plot(it, [r["mean_mm"] for r in rows], "o-", label="mean error")
     ax.plot(it, [r["rmse_mm"] for r in rows], "s--", label="RMSE")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("error to nearest scan point (mm)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
+    _error_axes(ax, "iteration")
     ax2 = ax.twinx()
     ax2.bar(it, [r["keypoints"] for r in rows], alpha=0.15, color="k", label="key points")
     ax2.set_ylabel("key points")

@@ -72,8 +72,8 @@ def default_width(keypoints: np.ndarray, factor: float) -> float:
 
 def local_scales(X: np.ndarray, width: float, factor: float, k: int = 3) -> np.ndarray:
     """(M,) multipliers of the shape parameter 1/width for centres X (M, 3): each centre's own width is ``factor``
-    times its mean distance to its k nearest other centres, kept within [0.5, 2] x ``width``. Dense key points
-    (the lips) then keep a narrow reach and isolated ones (forehead, neck) a wide one."""
+    times its mean distance to its k nearest other centres, kept within [0.5, 1] x ``width``: dense key points
+    (the lips) get a narrower reach, none a wider one (wider ones broke the forehead: RESULTS.md)."""
     M = len(X)
     if M <= k:
         return np.ones(M)

@@ -39,8 +39,8 @@ class TransferSettings:
     with key-point insertion) or 'landmarks' (thin-plate landmark map and plain nearest point: the reference).
     refine: ICP rounds of the 'surface' correspondence; refine_points: target points that steer each round (drawn
     afresh every round); refine_reverse: source points that steer it the other way (each pulls the mapped target
-    point nearest it; 0: one-way); refine_smoothing: their smoothing in the last round (at a face scale of ~38 units across:
-    unit-free), ``refine_anneal`` times larger each round before (stiff to soft); facing_cos: the least
+    point nearest it; 0: one-way); refine_smoothing: their smoothing in the last round (at a face scale of ~38
+    units across: unit-free), ``refine_anneal`` times larger each round before (stiff to soft); facing_cos: the least
     cosine between a target point's mapped normal and its match's (keeps lips from matching the facing lip).
     remove_head_motion: take displacements in the source head's frame (the tracker's /Tracked/head when present,
     else a trimmed Kabsch of the tracked points); off
@@ -66,10 +66,9 @@ class TransferSettings:
         if self.correspondence not in ("surface", "tracked", "landmarks"):
             raise ValueError(f"correspondence must be 'surface', 'tracked' or 'landmarks', got {self.correspondence!r}")
         if (self.refine < 0 or self.refine_points < 1 or self.refine_reverse < 0 or self.refine_smoothing < 0
-                or self.refine_anneal < 1
-                or not -1.0 <= self.facing_cos <= 1.0):
-            raise ValueError("refine >= 0, refine_points >= 1, refine_smoothing >= 0, refine_anneal >= 1 and "
-                             "-1 <= facing_cos <= 1 expected")
+                or self.refine_anneal < 1 or not -1.0 <= self.facing_cos <= 1.0):
+            raise ValueError("refine >= 0, refine_points >= 1, refine_reverse >= 0, refine_smoothing >= 0, "
+                             "refine_anneal >= 1 and -1 <= facing_cos <= 1 expected")
         if self.method not in ("displacement", "paper"):
             raise ValueError(f"transfer method must be 'displacement' or 'paper', got {self.method!r}")
 
@@ -135,8 +134,8 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
     A thin-plate map Q -> P through the landmarks, then each mapped point's nearest source point among those facing
     the same way (``facing_cos``); then ``refine`` rounds of non-rigid ICP: the map is refitted through the
     landmarks (exact), ``refine_points`` random target points pulled to their matches and ``refine_reverse``
-    random source points pulling the mapped target point nearest them (smoothed, stiff to soft), so the surface shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of
-    ~38 units."""
+    random source points pulling the mapped target point nearest them (smoothed, stiff to soft), so the surface
+    shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of ~38 units."""
     s = settings
     k = 38.0 / max(float(np.linalg.norm(np.ptp(Q, axis=0))), 1e-12)
     P, Q, Kp, Kq = P * k, Q * k, Kp * k, Kq * k
@@ -144,47 +143,42 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
     tps = RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0)
     rng = np.random.default_rng(s.seed)
     h = 0.5 * _spacing(Q) + 1e-6
+    src, dst, smooth = Kq, Kp, np.zeros(len(Kq))
     from .progress import Reporter
     with (report or Reporter(True)).bar(s.refine + 1, "matching the faces") as bar:
-        return _icp_rounds(P, nP, Q, nQ, Kp, Kq, s, idx, tps, rng, h, device, bar)
-
-
-def _icp_rounds(P, nP, Q, nQ, Kp, Kq, s, idx, tps, rng, h, device, bar):
-    """The rounds of :func:`_surface_correspondence` (face-scaled inputs); ``bar`` advances once a round."""
-    src, dst, smooth = Kq, Kp, np.zeros(len(Kq))
-    for it in range(s.refine + 1):
-        bar.update()
-        m = fit_rbf(src, dst[None], np.ones((1, len(src)), bool), tps, mm_per_unit=10.0, point_smoothing=smooth)
-        mapped, n_m = _mapped_normals(Q, nQ, m, device, h)
-        _, j = idx.nearest(mapped.astype(np.float32), facing=(n_m, nP, s.facing_cos))
-        nn = j.numpy().astype(np.int64)
-        miss = nn < 0
-        if miss.any():     # nothing faces that way anywhere: fall back to the plain nearest point
-            nn[miss] = idx.nearest(mapped[miss].astype(np.float32))[1].numpy()
-        if it == s.refine:
-            return nn
-        # fresh steering points every round (no round's sampling biases the map), and a stiff-to-soft schedule:
-        # the first rounds fix the faces' overall proportions, the last ones local shape
-        sub = np.sort(rng.choice(len(Q), size=min(s.refine_points, len(Q)), replace=False))
-        src = np.concatenate([Kq, Q[sub]])
-        dst = np.concatenate([Kp, P[nn[sub]]])
-        lam = s.refine_smoothing * s.refine_anneal ** (s.refine - 1 - it)
-        smooth = np.concatenate([np.zeros(len(Kq)), np.full(len(sub), lam)])
-        if s.refine_reverse:
-            # the reverse direction too: random source points pull the mapped target point nearest them (facing the
-            # same way), so the map cannot leave parts of the source unmatched while squeezing others
-            ps = rng.choice(len(P), size=min(s.refine_reverse, len(P)), replace=False)
-            _, jj = PointIndex(mapped.astype(np.float32), device=device).nearest(
-                P[ps].astype(np.float32), facing=(nP[ps], n_m, s.facing_cos))
-            jj = jj.numpy().astype(np.int64)
-            ps, jj = ps[jj >= 0], jj[jj >= 0]
-            jj, first = np.unique(jj, return_index=True)        # one constraint per centre
-            ps = ps[first]
-            keep = ~np.isin(jj, sub)
-            jj, ps = jj[keep], ps[keep]
-            src = np.concatenate([src, Q[jj]])
-            dst = np.concatenate([dst, P[ps]])
-            smooth = np.concatenate([smooth, np.full(len(jj), lam)])
+        for it in range(s.refine + 1):
+            m = fit_rbf(src, dst[None], np.ones((1, len(src)), bool), tps, mm_per_unit=10.0, point_smoothing=smooth)
+            mapped, n_m = _mapped_normals(Q, nQ, m, device, h)
+            _, j = idx.nearest(mapped.astype(np.float32), facing=(n_m, nP, s.facing_cos))
+            nn = j.numpy().astype(np.int64)
+            miss = nn < 0
+            if miss.any():     # nothing faces that way anywhere: fall back to the plain nearest point
+                nn[miss] = idx.nearest(mapped[miss].astype(np.float32))[1].numpy()
+            bar.update()
+            if it == s.refine:
+                break
+            # fresh steering points every round (no round's sampling biases the map), and a stiff-to-soft schedule:
+            # the first rounds fix the faces' overall proportions, the last ones local shape
+            sub = np.sort(rng.choice(len(Q), size=min(s.refine_points, len(Q)), replace=False))
+            src = np.concatenate([Kq, Q[sub]])
+            dst = np.concatenate([Kp, P[nn[sub]]])
+            lam = s.refine_smoothing * s.refine_anneal ** (s.refine - 1 - it)
+            smooth = np.concatenate([np.zeros(len(Kq)), np.full(len(sub), lam)])
+            if s.refine_reverse:
+                # the reverse direction too: random source points pull the mapped target point nearest them
+                # (facing the same way), so the map cannot leave parts of the source unmatched, squeezing others
+                ps = rng.choice(len(P), size=min(s.refine_reverse, len(P)), replace=False)
+                _, jj = PointIndex(mapped.astype(np.float32), device=device).nearest(
+                    P[ps].astype(np.float32), facing=(nP[ps], n_m, s.facing_cos))
+                jj = jj.numpy().astype(np.int64)
+                ps, jj = ps[jj >= 0], jj[jj >= 0]
+                jj, first = np.unique(jj, return_index=True)        # one constraint per centre
+                ps = ps[first]
+                keep = ~np.isin(jj, sub)
+                jj, ps = jj[keep], ps[keep]
+                src = np.concatenate([src, Q[jj]])
+                dst = np.concatenate([dst, P[ps]])
+                smooth = np.concatenate([smooth, np.full(len(jj), lam)])
     return nn
 
 
