@@ -60,6 +60,10 @@ def test_help_teaches():
     (["usd", "a.usdc"], 2),
     (["usd", "x.usdc", "y.usdc", "--kernel", "bogus"], 2),
     (["usd", "x.usdc", "y.usdc", "--frames", "9:1"], 2),
+    (["usd", "x.usdc", "y.usdc", "--patch-points", "many"], 2),
+    (["usd", "x.usdc", "y.usdc", "--patch-points", "4"], 2),
+    (["usd", "x.usdc", "y.usdc", "--gmm-sigmas", "0.1,-1"], 2),
+    (["usd", "x.usdc", "y.usdc", "--gmm-stiffness", "-1"], 2),
     ([], 2),
 ])
 def test_usage_errors_exit_2(args, code):
@@ -114,3 +118,19 @@ def test_missing_gpu_is_a_clean_error(small_capture, tmp_path):
 def test_check_fails_on_a_capture(small_capture):
     rc, _, err = run_cli("check", small_capture[0])
     assert rc == 1 and "/Tracked" in err or "face" in err
+
+
+def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_path):
+    from pxr import Sdf
+    src, _ = small_capture
+    outs = {}
+    for name, extra in (("default", []), ("small", ["--patch-points", "16", "--gmm-stiffness", "0.2",
+                                                   "--gmm-sigmas", "0.2,0.1", "--gmm-iterations", "2"])):
+        out = str(tmp_path / f"{name}.usdc")
+        rc, _, err = run_cli("usd", src, out, *FAST, *extra)
+        assert rc == 0, err
+        outs[name] = json.loads(Sdf.Layer.FindOrOpen(out).customLayerData["warpface"]["parameters"])["insertion"]["gmm"]
+    assert outs["default"]["source_cap"] is None and outs["default"]["stiffness"] == 0.05
+    assert outs["small"] == dict(sigmas=[0.2, 0.1], iterations=2, accel=[1.0, 3.0], source_cap=16, target_cap=64,
+                                 min_inliers=0.6, stiffness=0.2)
+

@@ -124,3 +124,37 @@ def test_keypoint_low_pass_in_the_head_frame_does_not_lag_a_turning_head():
     err = lambda k: np.linalg.norm(k.frames[1:] - truth[1:], axis=-1).mean()   # noqa: E731
     assert err(head) < 0.6 * err(kp)           # the noise is smoothed away...
     assert err(head) < 0.5 * err(world)        # ...without the lag that world-frame smoothing has on a turn
+
+
+def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypatch):
+    import warpface.insertion as ins
+    from warpface.insertion import refine_candidates
+    from warpface.nearest import FrameIndex
+    from warpface.settings import RefineSettings
+    cap = warpface.read_capture(small_capture[0])
+    F0 = np.asarray(cap.scans[0], np.float32)
+    ref, scans = PointIndex(F0, device=device), FrameIndex(cap.scans, device=device)
+    picked = np.arange(5) * (len(F0) // 5)
+    seen = {}
+    make = ins.make_patch_pairs
+
+    def spy(sources, targets, *, device):
+        seen["m"], seen["n"] = max(len(a) for a in sources), max(len(b) for b in targets)
+        return make(sources, targets, device=device)
+
+    monkeypatch.setattr(ins, "make_patch_pairs", spy)
+    s = InsertionSettings(gmm=RefineSettings(source_cap=10, target_cap=20))
+    pos, valid = refine_candidates(picked, ref, scans, np.stack([F0] * cap.frames), 0, s,
+                                   0.3 * float(np.ptp(F0, 0).max()))
+    assert 8 <= seen["m"] <= 10 and 8 <= seen["n"] <= 20
+    assert pos.shape == (cap.frames, 5, 3) and np.isfinite(pos).all()
+    np.testing.assert_array_equal(pos[0], F0[picked])
+
+
+def test_refine_settings_reject_bad_values():
+    from warpface.settings import RefineSettings
+    for bad in (dict(sigmas=()), dict(sigmas=(0.1, 0.0)), dict(iterations=0), dict(source_cap=3),
+                dict(min_inliers=1.5), dict(stiffness=-0.1)):
+        with pytest.raises(ValueError):
+            RefineSettings(**bad)
+    assert RefineSettings(sigmas=[0.2, 0.1]).sigmas == (0.2, 0.1)

@@ -19,7 +19,7 @@ if not _os.environ.get("WARPFACE_VERBOSE"):
 
 from .capture import Capture, Topology, TrackResult
 from .errors import WarpfaceError
-from .settings import InsertionSettings, RBFSettings, TrackSettings
+from .settings import InsertionSettings, RBFSettings, RefineSettings, TrackSettings
 from .track import track
 from .retarget import TransferSettings
 from .landmarks import LandmarkSettings, detect_keypoints
@@ -31,7 +31,7 @@ try:
 except PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+src"
 
-__all__ = ["Capture", "Topology", "TrackResult", "WarpfaceError", "RBFSettings", "InsertionSettings", "TrackSettings",
+__all__ = ["Capture", "Topology", "TrackResult", "WarpfaceError", "RBFSettings", "RefineSettings", "InsertionSettings", "TrackSettings",
            "track", "read_capture", "write_tracked", "transfer", "TransferSettings", "LandmarkSettings", "LiftSettings",
            "detect_keypoints", "ScannerSettings", "synthesize", "__version__"]
 

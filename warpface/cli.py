@@ -38,6 +38,7 @@ class _Parser(argparse.ArgumentParser):
 def _parser() -> argparse.ArgumentParser:
     from .settings import RBF_KERNELS, RBF_MODES, InsertionSettings, RBFSettings
     r, i = RBFSettings(), InsertionSettings()
+    gm = i.gmm
     p = _Parser(prog="warpface", description="Track 4D face captures and transfer their motion (NVIDIA Warp + OpenUSD).")
     p.add_argument("--version", action="store_true", help="print the version and exit")
     sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
@@ -104,6 +105,20 @@ def _parser() -> argparse.ArgumentParser:
                    "in the paper; pruned ones stay in the output with confidence 0)")
     g.add_argument("--error-metric", choices=("point", "plane"), default=i.error_metric, help="error field (default point)")
     g.add_argument("--seed", type=int, default=i.seed, help="random seed (default 0)")
+    g = u.add_argument_group("GMM L2 placement of new key points (paper section 5.4)")
+    g.add_argument("--patch-points", metavar="SRC[,TGT]", default=None,
+                   help="points per registered patch at most: reference patch SRC, scan patch TGT (default TGT = 4 SRC; "
+                        "default SRC 96 on the CPU, 256 on CUDA). More place key points better and cost time")
+    g.add_argument("--gmm-sigmas", metavar="S,S,...", default=",".join(f"{x:g}" for x in gm.sigmas),
+                   help=f"coarse-to-fine Gaussian scales, as fractions of R (default {','.join(f'{x:g}' for x in gm.sigmas)})")
+    g.add_argument("--gmm-iterations", type=int, default=gm.iterations, metavar="N",
+                   help=f"majorise-minimise steps per scale (default {gm.iterations})")
+    g.add_argument("--gmm-stiffness", type=float, default=gm.stiffness, metavar="MU",
+                   help=f"prior that keeps sliding the geometry cannot see at its initial estimate; 0 = plain GMM L2 "
+                        f"(default {gm.stiffness:g})")
+    g.add_argument("--min-inliers", type=float, default=gm.min_inliers, metavar="F",
+                   help=f"reject a frame's placement when fewer than this share of the patch finds the scan "
+                        f"(default {gm.min_inliers:g})")
     g = u.add_argument_group("output")
     g.add_argument("--layout", choices=("single", "per-frame-prims", "clips"), default="single",
                    help="single: one animated prim (default); per-frame-prims: a static prim per frame with animated "
@@ -235,16 +250,42 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def _floats(text: str, flag: str) -> tuple:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"{flag} takes comma-separated numbers, got {text!r}") from None
+
+
+def _patch_points(text: str | None):
+    """--patch-points SRC[,TGT] -> (source_cap, target_cap); None leaves the device defaults."""
+    if text is None:
+        return None, None
+    parts = text.split(",")
+    try:
+        if len(parts) > 2:
+            raise ValueError
+        src = int(parts[0])
+        tgt = int(parts[1]) if len(parts) == 2 else 4 * src
+    except ValueError:
+        raise ValueError(f"--patch-points takes SRC or SRC,TGT (whole numbers), got {text!r}") from None
+    return src, tgt
+
+
 def _cmd_usd(args, argv) -> int:
     from . import __version__
     from .progress import Reporter
-    from .settings import InsertionSettings, RBFSettings, TrackSettings
+    from .settings import InsertionSettings, RBFSettings, RefineSettings, TrackSettings
     from .track import track, vertex_normals
     from .usd import read_capture, write_tracked
     from .usd.stage import check_output_path
 
     report = Reporter(args.quiet)
     try:
+        src_cap, tgt_cap = _patch_points(args.patch_points)
+        gmm = RefineSettings(sigmas=_floats(args.gmm_sigmas, "--gmm-sigmas"), iterations=args.gmm_iterations,
+                             stiffness=args.gmm_stiffness, min_inliers=args.min_inliers,
+                             source_cap=src_cap, target_cap=tgt_cap)
         settings = TrackSettings(
             device=args.device, frames=args.frames, reference_frame=args.reference_frame,
             rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,
@@ -256,7 +297,7 @@ def _cmd_usd(args, argv) -> int:
                                         radius_mm=args.radius_mm, max_new=args.max_new, selection=args.selection,
                                         temporal_filter=not args.no_temporal_filter, refine=args.refine,
                                         prune=not args.no_prune, keep_landmarks=args.keep_landmarks,
-                                        error_metric=args.error_metric, seed=args.seed),
+                                        error_metric=args.error_metric, gmm=gmm, seed=args.seed),
             heatmap_max_mm=args.heatmap_max_mm, frames_per_chunk=args.frames_per_chunk)
     except ValueError as e:
         print(f"warpface: usage error: {e}", file=sys.stderr)

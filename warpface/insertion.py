@@ -4,8 +4,6 @@ Shapes: T frames, N reference points, C candidates, K selected candidates. Lengt
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import warp as wp
 
@@ -13,22 +11,9 @@ from .kernels import gmm as _g
 from .kernels import nearest as _n
 from .nearest import PointIndex
 from .registration import make_patch_pairs, register_rigid
-from .settings import InsertionSettings
+from .settings import InsertionSettings, RefineSettings
 
-__all__ = ["select_candidates", "refine_candidates", "RefineSettings"]
-
-
-@dataclass(frozen=True, kw_only=True)
-class RefineSettings:
-    """Patch registration of section 5.4. sigmas are fractions of R, coarse to fine; caps bound patch sizes."""
-
-    sigmas: tuple = (0.15, 0.08, 0.04)
-    iterations: int = 4
-    accel: tuple = (1.0, 3.0)
-    source_cap: int | None = None      # None: 96 on the CPU, 256 on CUDA
-    target_cap: int | None = None      # None: 384 on the CPU, 1024 on CUDA
-    min_inliers: float = 0.6
-    stiffness: float = 0.05
+__all__ = ["select_candidates", "refine_candidates"]
 
 
 def _neighbourhood(index: PointIndex, values: np.ndarray, queries: np.ndarray, radius: float):
@@ -124,14 +109,14 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
 
 
 def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, deformed: np.ndarray,
-                      ref_frame: int, s: InsertionSettings, radius: float, rs: RefineSettings | None = None):
+                      ref_frame: int, s: InsertionSettings, radius: float):
     """Place each picked reference point in every frame (section 5.4).
 
     picked (K,) reference indices; scan_index: the FrameIndex of every frame's scan; deformed (T, N, 3) current
     D(F^0 -> F^t) of the reference points.
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
     overlap: occlusion, holes, parted lips)."""
-    rs = rs or RefineSettings()
+    rs: RefineSettings = s.gmm
     gpu = str(ref_index.device).startswith("cuda")
     src_cap = rs.source_cap or (256 if gpu else 96)
     tgt_cap = rs.target_cap or (1024 if gpu else 384)

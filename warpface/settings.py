@@ -6,7 +6,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 
-__all__ = ["RBFSettings", "InsertionSettings", "TrackSettings"]
+__all__ = ["RBFSettings", "RefineSettings", "InsertionSettings", "TrackSettings"]
 
 RBF_KERNELS = ("linear", "thin_plate", "cubic", "gaussian", "paper")
 RBF_MODES = ("displacement", "paper")
@@ -50,6 +50,48 @@ class RBFSettings:
 
 
 @dataclass(frozen=True, kw_only=True)
+class RefineSettings:
+    """The GMM L2 patch registration that places each new key point in every frame (paper section 5.4).
+
+    sigmas:      the coarse-to-fine Gaussian scale schedule, as fractions of the radius R.
+    iterations:  majorise-minimise steps per scale.
+    accel:       step multipliers tried at every step (1 is the plain MM step; larger ones over-relax along the
+                 weakly constrained sliding directions); per patch the best is kept.
+    source_cap:  reference points per patch at most (an even subsample); None: 96 on the CPU, 256 on CUDA.
+    target_cap:  scan points per patch at most; None: 384 on the CPU, 1024 on CUDA. Larger patches place key
+                 points better (public-jaw-brow 1.24 -> 1.19 mm with 256 / 1024 on the CPU) and cost time.
+    min_inliers: share of source points with a scan point within 2 sigma, below which a frame's placement is
+                 rejected (occlusion, holes, parted lips).
+    stiffness:   mu of the prior that keeps motion the geometry does not constrain (sliding) at its initial
+                 estimate; 0 is plain GMM L2 (worse on smooth skin: RESULTS.md).
+    """
+
+    sigmas: tuple = (0.15, 0.08, 0.04)
+    iterations: int = 4
+    accel: tuple = (1.0, 3.0)
+    source_cap: int | None = None
+    target_cap: int | None = None
+    min_inliers: float = 0.6
+    stiffness: float = 0.05
+
+    def __post_init__(self):
+        object.__setattr__(self, "sigmas", tuple(float(x) for x in self.sigmas))
+        object.__setattr__(self, "accel", tuple(float(x) for x in self.accel))
+        if not self.sigmas or any(x <= 0 for x in self.sigmas):
+            raise ValueError(f"gmm sigmas must be positive fractions of R, got {self.sigmas}")
+        if self.iterations < 1:
+            raise ValueError(f"gmm iterations must be at least 1, got {self.iterations}")
+        for name in ("source_cap", "target_cap"):
+            v = getattr(self, name)
+            if v is not None and v < 8:
+                raise ValueError(f"patch points ({name}) must be at least 8, got {v}")
+        if not 0 <= self.min_inliers <= 1:
+            raise ValueError(f"min_inliers must be within 0..1, got {self.min_inliers}")
+        if self.stiffness < 0:
+            raise ValueError(f"gmm stiffness must be >= 0, got {self.stiffness}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class InsertionSettings:
     """Automatic key-point insertion (paper section 5). Defaults are the paper's values where it gives them.
 
@@ -65,6 +107,7 @@ class InsertionSettings:
     keep_landmarks:  never prune the input landmarks (the paper prunes them too; pruned landmarks stay in the
                      output with confidence 0, positioned by the deformation).
     error_metric:    'point' (paper: distance to the nearest point) or 'plane' (point-to-plane).
+    gmm:             the patch registration of 5.4 (:class:`RefineSettings`).
     seed:            random seed; output is deterministic for a given seed.
     """
 
@@ -79,6 +122,7 @@ class InsertionSettings:
     prune: bool = True
     keep_landmarks: bool = False
     error_metric: str = "point"
+    gmm: RefineSettings = field(default_factory=RefineSettings)
     seed: int = 0
 
     def __post_init__(self):
