@@ -47,13 +47,15 @@ def measure(a):
     rows = [dict(method="none", device="-", seconds="-", err_mm=f"{np.linalg.norm(src - truth, axis=1).mean() * 10:.3f}")]
     for dev in (getattr(a, "devices", None) or devices()):
         pp = make_patch_pairs([src / 1.0], [tgt / 1.0], device=dev)
-        register_rigid(pp, (0.3,), iterations=1)          # compile / warm up
-        t0 = time.perf_counter()
-        Rw, tw, _ = register_rigid(pp, (0.15, 0.08, 0.04), iterations=12, accel=(1.0, 3.0))
-        dt = time.perf_counter() - t0
-        est = src @ Rw[0].T + tw[0]
-        rows.append(dict(method="warpface rigid GMM L2", device=dev, seconds=f"{dt:.3f}",
-                         err_mm=f"{np.linalg.norm(est - truth, axis=1).mean() * 10:.3f}"))
+        # the default sums only pairs within 3 x 2 sigma (hash grid); reach None is the exact double sum
+        for label, reach in (("", 3.0), (", exact sums", None)):
+            register_rigid(pp, (0.3,), iterations=1, reach=reach)          # compile / warm up
+            t0 = time.perf_counter()
+            Rw, tw, _ = register_rigid(pp, (0.15, 0.08, 0.04), iterations=12, accel=(1.0, 3.0), reach=reach)
+            dt = time.perf_counter() - t0
+            est = src @ Rw[0].T + tw[0]
+            rows.append(dict(method="warpface rigid GMM L2" + label, device=dev, seconds=f"{dt:.3f}",
+                             err_mm=f"{np.linalg.norm(est - truth, axis=1).mean() * 10:.3f}"))
     try:
         from pycpd import RigidRegistration
         t0 = time.perf_counter()

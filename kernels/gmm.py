@@ -61,6 +61,56 @@ def rigid_stats(
 
 
 @wp.kernel
+def rigid_stats_cutoff(
+    grid: wp.uint64,
+    src: wp.array(dtype=wp.vec3),
+    src_patch: wp.array(dtype=wp.int32),
+    tgt: wp.array(dtype=wp.vec3),
+    rot: wp.array(dtype=wp.mat33),
+    trans: wp.array(dtype=wp.vec3),
+    sigma: wp.array(dtype=float),
+    reach: float,
+    out_w: wp.array(dtype=float),
+    out_sx: wp.array(dtype=wp.vec3),
+    out_sy: wp.array(dtype=wp.vec3),
+    out_sxy: wp.array(dtype=wp.mat33),
+    out_inliers: wp.array(dtype=float),
+):
+    """Launch dim (S,): the moments of :func:`rigid_stats`, summed only over targets within reach * 2 sigma.
+
+    grid: a HashGrid over ``tgt`` whose groups are the patch indices. Pairs beyond the reach weigh at most
+    exp(-reach^2) each (1.2e-4 at reach 3), so the fine scales, where almost every pair is negligible, cost a
+    small fraction of the full double sum. Outputs must be zeroed before the launch (atomic accumulation)."""
+    s = wp.tid()
+    p = src_patch[s]
+    x = src[s]
+    z = rot[p] * x + trans[p]
+    sg = sigma[p]
+    inv = 1.0 / (4.0 * sg * sg)
+    r = reach * 2.0 * sg
+    r2 = r * r
+    w_sum = float(0.0)
+    sy = wp.vec3(0.0)
+    best = float(1.0e30)
+    q = wp.hash_grid_query(grid, z, r, p)
+    j = int(0)
+    while wp.hash_grid_query_next(q, j):
+        y = tgt[j]
+        d2 = wp.length_sq(z - y)
+        if d2 <= r2:
+            w = wp.exp(-d2 * inv)
+            w_sum += w
+            sy += w * y
+            best = wp.min(best, d2)
+    wp.atomic_add(out_w, p, w_sum)
+    wp.atomic_add(out_sx, p, w_sum * x)
+    wp.atomic_add(out_sy, p, sy)
+    wp.atomic_add(out_sxy, p, wp.outer(x, sy))
+    if best <= 4.0 * sg * sg:
+        wp.atomic_add(out_inliers, p, 1.0)
+
+
+@wp.kernel
 def rigid_cost(
     src: wp.array(dtype=wp.vec3),
     src_patch: wp.array(dtype=wp.int32),

@@ -106,3 +106,26 @@ def test_stiffness_keeps_sliding_but_follows_the_normal(device):
     # along the normal (z) the data wins; tangentially the prior holds the patch nearer its start
     assert np.abs(t_stiff[:, 2] - tz).mean() < 0.5 * np.abs(tz).mean()
     assert np.linalg.norm(t_stiff[:, :2], axis=1).mean() < np.linalg.norm(t_free[:, :2], axis=1).mean()
+
+
+def test_cutoff_gauss_transform_matches_the_exact_sums(device):
+    from warpface.registration import _stats
+    rng = np.random.default_rng(4)
+    src, tgt, truth = _pairs(rng, P=5, noise=0.01, outliers=30)
+    pp = make_patch_pairs(src, tgt, device=device)
+    R = np.stack([tr[0] for tr in truth])
+    t = np.stack([tr[1] for tr in truth]) + rng.normal(scale=0.02, size=(5, 3))
+    for sigma in (0.2, 0.05):
+        sig = np.full(5, sigma)
+        exact = _stats(pp, R, t, sig)
+        cut = _stats(pp, R, t, sig, reach=3.0)
+        # dropped pairs weigh below exp(-9) each: the moments agree to well under a percent
+        for a, b in zip(exact[:4], cut[:4]):
+            np.testing.assert_allclose(b, a, rtol=2e-3, atol=2e-3 * np.abs(a).max())
+        np.testing.assert_array_equal(exact[4], cut[4])
+        # and with a short reach they do not: the test can tell
+        short = _stats(pp, R, t, sig, reach=0.5)
+        assert np.abs(short[0] - exact[0]).max() > 0.05 * exact[0].max()
+    R1, t1, _ = register_rigid(pp, (0.2, 0.1, 0.05), iterations=6, reach=None)
+    R2, t2, _ = register_rigid(pp, (0.2, 0.1, 0.05), iterations=6)
+    np.testing.assert_allclose(t2, t1, atol=2e-3)

@@ -30,6 +30,18 @@ class PatchPairs:
     n: np.ndarray
     src_sum: np.ndarray | None = None
     src_outer: np.ndarray | None = None
+    tgt_patch: wp.array | None = None
+    _grids: dict | None = None
+
+    def grid(self, cell: float) -> wp.HashGrid:
+        """A HashGrid over the targets, grouped by patch, with cells of ``cell`` (made once per cell size)."""
+        if self._grids is None:
+            self._grids = {}
+        if cell not in self._grids:
+            g = wp.HashGrid(64, 64, 64, device=self.tgt.device)
+            g.build(self.tgt, cell, groups=self.tgt_patch)
+            self._grids[cell] = g
+        return self._grids[cell]
 
     @property
     def count(self) -> int:
@@ -49,26 +61,35 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
     np.add.at(src_sum, sp, s64)
     src_outer = np.zeros((len(m), 3, 3))
     np.add.at(src_outer, sp, s64[:, :, None] * s64[:, None, :])
+    tp = np.repeat(np.arange(len(n), dtype=np.int32), n)
     return PatchPairs(wp.array(src, dtype=wp.vec3, device=device), wp.array(sp, dtype=wp.int32, device=device),
                       wp.array(tgt, dtype=wp.vec3, device=device), wp.array(ts, dtype=wp.int32, device=device), m, n,
-                      src_sum, src_outer)
+                      src_sum, src_outer, wp.array(tp, dtype=wp.int32, device=device))
 
 
-def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray):
+def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reach: float | None = None):
+    """Per-patch moments W, sx, sy, sxy, inliers; reach: sum only pairs within reach * 2 sigma (None: all)."""
     dev = str(pp.src.device)
     P = pp.count
     Rw = wp.array(R.astype(np.float32), dtype=wp.mat33, device=dev)
     tw = wp.array(t.astype(np.float32), dtype=wp.vec3, device=dev)
     sw = wp.array(np.asarray(sigma, np.float32), dtype=float, device=dev)
     parts = {}
+    grid = None
+    if reach is not None and pp.tgt_patch is not None:
+        grid = pp.grid(float(reach * 2.0 * np.max(sigma)))
 
     def chunk(a, b):
         # each slice of source points accumulates into its own moments; they are summed below
         outs = [wp.zeros(P, dtype=float, device=dev), wp.zeros(P, dtype=wp.vec3, device=dev),
                 wp.zeros(P, dtype=wp.vec3, device=dev), wp.zeros(P, dtype=wp.mat33, device=dev),
                 wp.zeros(P, dtype=float, device=dev)]
-        wp.launch(_k.rigid_stats, dim=b - a, inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw, tw, sw],
-                  outputs=outs, device=dev)
+        if grid is None:
+            wp.launch(_k.rigid_stats, dim=b - a, inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw, tw, sw],
+                      outputs=outs, device=dev)
+        else:
+            wp.launch(_k.rigid_stats_cutoff, dim=b - a, inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b], pp.tgt, Rw, tw,
+                                                              sw, float(reach)], outputs=outs, device=dev)
         parts[a] = [o.numpy().astype(np.float64) for o in outs]
 
     run_split(dev, pp.src.shape[0], chunk, min_chunk=1024, module=_k)
@@ -92,13 +113,15 @@ def _procrustes(W, sx, sy, sxy):
 
 
 def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2.0, 4.0), stiffness: float = 0.0,
-                   R0=None, t0=None):
+                   R0=None, t0=None, reach: float | None = 3.0):
     """Register every source patch onto its target over the sigma schedule ``sigmas`` (coarse to fine, in the
     patches' normalised units).
 
     stiffness mu >= 0 adds the prior mu * (W/m) * sum_i |R x_i + t - x_i|^2 / (4 sigma^2): motion that the
     geometry does not constrain (sliding along smooth skin) stays at the initial estimate, while motion it does
     constrain (along the normal, across features) follows the data.
+    reach: Gauss transforms sum only the pairs within reach * 2 sigma, found on a patch-grouped hash grid (their
+    weights are above exp(-reach^2)); None sums every pair.
     Returns R (P, 3, 3), t (P, 3) float64 (x -> R x + t), and the inlier fraction (P,): the share of source points
     with a target within 2 sigma of the finest scale after registration."""
     P = pp.count
@@ -117,7 +140,7 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
 
     for s in sigmas:
         sig = np.full(P, s)
-        W, sx, sy, sxy, _ = _stats(pp, R, t, sig)
+        W, sx, sy, sxy, _ = _stats(pp, R, t, sig, reach)
         a = stiffness * W / m if use_prior else np.zeros(P)
         J = objective(W, R, t, a, s)
         for _ in range(iterations):
@@ -136,7 +159,7 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
             for k in accel:
                 Rk = np.einsum("pij,pjk->pik", _exp_so3(k * dw), R)
                 tk = t + k * dt
-                st = _stats(pp, Rk, tk, sig)[:4]
+                st = _stats(pp, Rk, tk, sig, reach)[:4]
                 Jk = objective(st[0], Rk, tk, a, s)
                 better = ok & (Jk > bestJ)
                 bestJ = np.where(better, Jk, bestJ)
@@ -145,7 +168,7 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
                     dst[better] = src[better]
             R, t, J = bestR, bestt, bestJ
             W, sx, sy, sxy = best_stats
-    _, _, _, _, inl = _stats(pp, R, t, np.full(P, sigmas[-1]))
+    _, _, _, _, inl = _stats(pp, R, t, np.full(P, sigmas[-1]), reach)
     return R, t, inl / np.maximum(pp.m, 1)
 
 
