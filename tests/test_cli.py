@@ -130,7 +130,8 @@ def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_
         rc, _, err = run_cli("usd", src, out, *FAST, *extra)
         assert rc == 0, err
         outs[name] = json.loads(Sdf.Layer.FindOrOpen(out).customLayerData["warpface"]["parameters"])["insertion"]["gmm"]
-    assert outs["default"]["source_cap"] is None and outs["default"]["stiffness"] == 0.05
+    assert outs["default"]["source_cap"] == 256 and outs["default"]["target_cap"] == 1024
+    assert outs["default"]["stiffness"] == 0.05
     assert outs["small"] == dict(sigmas=[0.2, 0.1], iterations=2, accel=[1.0, 3.0], source_cap=16, target_cap=64,
                                  min_inliers=0.6, stiffness=0.2)
 

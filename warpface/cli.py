@@ -107,8 +107,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=i.seed, help="random seed (default 0)")
     g = u.add_argument_group("GMM L2 placement of new key points (paper section 5.4)")
     g.add_argument("--patch-points", metavar="SRC[,TGT]", default=None,
-                   help="points per registered patch at most: reference patch SRC, scan patch TGT (default TGT = 4 SRC; "
-                        "default SRC 96 on the CPU, 256 on CUDA). More place key points better and cost time")
+                   help=f"points per registered patch at most: reference patch SRC, scan patch TGT (TGT defaults to "
+                        f"4 x SRC; default {gm.source_cap},{gm.target_cap}). More place key points better and cost time")
     g.add_argument("--gmm-sigmas", metavar="S,S,...", default=",".join(f"{x:g}" for x in gm.sigmas),
                    help=f"coarse-to-fine Gaussian scales, as fractions of R (default {','.join(f'{x:g}' for x in gm.sigmas)})")
     g.add_argument("--gmm-iterations", type=int, default=gm.iterations, metavar="N",
@@ -258,9 +258,9 @@ def _floats(text: str, flag: str) -> tuple:
 
 
 def _patch_points(text: str | None):
-    """--patch-points SRC[,TGT] -> (source_cap, target_cap); None leaves the device defaults."""
+    """--patch-points SRC[,TGT] -> RefineSettings keywords (none: the defaults)."""
     if text is None:
-        return None, None
+        return {}
     parts = text.split(",")
     try:
         if len(parts) > 2:
@@ -269,7 +269,7 @@ def _patch_points(text: str | None):
         tgt = int(parts[1]) if len(parts) == 2 else 4 * src
     except ValueError:
         raise ValueError(f"--patch-points takes SRC or SRC,TGT (whole numbers), got {text!r}") from None
-    return src, tgt
+    return dict(source_cap=src, target_cap=tgt)
 
 
 def _cmd_usd(args, argv) -> int:
@@ -282,10 +282,9 @@ def _cmd_usd(args, argv) -> int:
 
     report = Reporter(args.quiet)
     try:
-        src_cap, tgt_cap = _patch_points(args.patch_points)
         gmm = RefineSettings(sigmas=_floats(args.gmm_sigmas, "--gmm-sigmas"), iterations=args.gmm_iterations,
                              stiffness=args.gmm_stiffness, min_inliers=args.min_inliers,
-                             source_cap=src_cap, target_cap=tgt_cap)
+                             **_patch_points(args.patch_points))
         settings = TrackSettings(
             device=args.device, frames=args.frames, reference_frame=args.reference_frame,
             rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,

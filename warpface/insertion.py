@@ -117,9 +117,7 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
     overlap: occlusion, holes, parted lips)."""
     rs: RefineSettings = s.gmm
-    gpu = str(ref_index.device).startswith("cuda")
-    src_cap = rs.source_cap or (256 if gpu else 96)
-    tgt_cap = rs.target_cap or (1024 if gpu else 384)
+    src_cap, tgt_cap = rs.source_cap, rs.target_cap
     T = deformed.shape[0]
     K = len(picked)
     frames = np.array([t for t in range(T) if t != ref_frame])

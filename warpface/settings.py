@@ -57,9 +57,10 @@ class RefineSettings:
     iterations:  majorise-minimise steps per scale.
     accel:       step multipliers tried at every step (1 is the plain MM step; larger ones over-relax along the
                  weakly constrained sliding directions); per patch the best is kept.
-    source_cap:  reference points per patch at most (an even subsample); None: 96 on the CPU, 256 on CUDA.
-    target_cap:  scan points per patch at most; None: 384 on the CPU, 1024 on CUDA. Larger patches place key
-                 points better (public-jaw-brow 1.24 -> 1.19 mm with 256 / 1024 on the CPU) and cost time.
+    source_cap:  reference points per patch at most (an even subsample).
+    target_cap:  scan points per patch at most. Larger patches place key points better and cost time (new key
+                 points on public-jaw-brow 1.92 / 1.73 / 1.66 mm off the truth with 96 / 256 / 512 source points,
+                 RESULTS.md); the same on every device, so CPU and CUDA runs agree.
     min_inliers: share of source points with a scan point within 2 sigma, below which a frame's placement is
                  rejected (occlusion, holes, parted lips).
     stiffness:   mu of the prior that keeps motion the geometry does not constrain (sliding) at its initial
@@ -69,8 +70,8 @@ class RefineSettings:
     sigmas: tuple = (0.15, 0.08, 0.04)
     iterations: int = 4
     accel: tuple = (1.0, 3.0)
-    source_cap: int | None = None
-    target_cap: int | None = None
+    source_cap: int = 256
+    target_cap: int = 1024
     min_inliers: float = 0.6
     stiffness: float = 0.05
 
@@ -83,7 +84,7 @@ class RefineSettings:
             raise ValueError(f"gmm iterations must be at least 1, got {self.iterations}")
         for name in ("source_cap", "target_cap"):
             v = getattr(self, name)
-            if v is not None and v < 8:
+            if v < 8:
                 raise ValueError(f"patch points ({name}) must be at least 8, got {v}")
         if not 0 <= self.min_inliers <= 1:
             raise ValueError(f"min_inliers must be within 0..1, got {self.min_inliers}")
