@@ -2,8 +2,11 @@
 template (same ICT topology, another shape).
 
     python benchmarks/bench_template.py [--pairs 2] [--frames 8] [--points 100000]
+    python benchmarks/bench_template.py --bench-cases ../shared/bench/public_cases.json [--only NAME]
 
-The capture comes from warpface's virtual scanner (the truth of every surface point is known). Scores, in mm over
+The capture comes from warpface's virtual scanner (the truth of every surface point is known), or with
+--bench-cases from the shared bench's simulator (../shared/bench/ictscan.py, imported at run time, never copied):
+each case's capture of identity A, tracked with the template of another ICT identity (identity_seed + 50). Scores, in mm over
 the non-reference frames and the template's narrow-face vertices (ICT's `narrow_face_vertex_end`: no scalp, ears
 or neck, which the frontal rig barely sees):
   template true:   distance from each template vertex to where its fitted surface point really went
@@ -23,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import table  # noqa: E402
-from bench_landmarks import SEQUENCES, ICTFace  # noqa: E402
+from bench_landmarks import NPZ, SEQUENCES, ICTFace  # noqa: E402
 
 from warpface.capture import Capture  # noqa: E402
 from warpface.nearest import nearest  # noqa: E402
@@ -33,6 +36,68 @@ from warpface.synth import ScannerSettings, barycentric_points, synthesize  # no
 from warpface.template import track_template  # noqa: E402
 
 
+def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_rows, device):
+    """Template and scan scores (mm): verts (T, V, 3) of identity A on triangles tris (F, 3); template_index (V',)
+    the ICT index of each template vertex; scan_truth (T, n, 3) where scan rows scan_rows (n,) really went."""
+    frames = len(verts)
+    mc = MeshCaster(verts[0], tris, device=device)
+    f0, b0 = mc.closest(res.points[0])
+    truth = np.stack([barycentric_points(verts[t], tris, f0, b0) for t in range(frames)])
+    normals = np.cross(*(verts[:, tris[f0, k]] - verts[:, tris[f0, 2]] for k in (0, 1)))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    inner = template_index < narrow
+    d = (res.points - truth)[1:, inner]
+    es = np.full(scan_res.points.shape[:2], np.nan)
+    es[:, scan_rows] = np.linalg.norm(scan_res.points[:, scan_rows] - scan_truth, axis=-1) * 10   # NaN at outliers
+    _, j = nearest(res.points[0], scan_res.points[0])
+    # ICT's vertices crowd the mouth and eyes, where tracking is hardest, so a per-vertex mean weighs those more
+    # than the scan's per-area one: the scan is also scored at the points nearest the template's vertices
+    return dict(template_vertices=int(inner.sum()),
+                template_true_mm=f"{np.linalg.norm(d, axis=-1).mean() * 10:.3f}",
+                template_normal_mm=f"{np.abs((d * normals[1:, inner]).sum(-1)).mean() * 10:.3f}",
+                scan_true_at_template_mm=f"{np.nanmean(es[1:, j][:, inner]):.3f}",
+                scan_true_mm=f"{np.nanmean(es[1:]):.3f}")
+
+
+def bench_cases(a):
+    """Template tracking on the shared bench's captures (its simulator and cases, used at run time)."""
+    import json
+    bench = os.path.join(os.path.dirname(os.path.abspath(a.bench_cases)))
+    sys.path.insert(0, bench)
+    import ictscan                                       # the shared bench's simulator, not part of warpface
+    model = ictscan.ICTFace(os.path.join(bench, "..", "data", "ict-face", "ict_face_light.npz"))
+    narrow = int(np.load(NPZ)["narrow_face_vertex_end"])
+    rows = []
+    for case in json.load(open(a.bench_cases)):
+        if a.only and case["name"] not in a.only:
+            continue
+        spec = ictscan.Spec(**case)
+        capd = ictscan.make_capture(model, spec)
+        tris = capd["tris"]
+        used = np.unique(tris)
+        remap = -np.ones(len(model.neutral), np.int64)
+        remap[used] = np.arange(len(used))
+        idB = np.random.default_rng(10_000 + spec.identity_seed + 50).normal(size=100) * spec.identity_scale
+        B = model.shape(idB, {})
+        template = dict(points=B[used].astype(np.float32), landmarks=B[model.landmarks].astype(np.float32),
+                        ids=np.arange(68), topology=(np.full(len(tris), 3, np.int32), remap[tris].ravel().astype(np.int32)),
+                        st=None)
+        T = len(capd["scans"])
+        cap = Capture(path=case["name"], scan_prim="/Capture/scan", keypoints_prim="/Capture/landmarks",
+                      times=np.arange(T, dtype=np.float64), scans=capd["scans"], keypoints=np.stack(capd["landmarks"]),
+                      keypoint_ids=np.arange(68), meters_per_unit=0.01)
+        t0 = time.perf_counter()
+        res, scan_res = track_template(cap, template, TrackSettings(device=a.device))
+        secs = time.perf_counter() - t0
+        row = dict(case=case["name"], **_score(res, scan_res, capd["verts"].astype(np.float64), tris, used, narrow,
+                                               capd["truth"], capd["ref_index"], a.device),
+                   semantic_fit_mm=f"{np.linalg.norm(res.points[0] - capd['verts'][0][used], axis=-1)[used < narrow].mean() * 10:.2f}",
+                   seconds=f"{secs:.0f}")
+        rows.append(row)
+        print(row, flush=True)
+    table(rows, list(rows[0].keys()))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=2)
@@ -40,7 +105,11 @@ def main():
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--landmark-noise-mm", type=float, default=1.0)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--bench-cases", metavar="CASES.json", help="captures from the shared bench's simulator instead")
+    ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
     a = ap.parse_args()
+    if a.bench_cases:
+        return bench_cases(a)
     face = ICTFace()
     nf = len(face.d["neutral"])
     narrow = int(face.d["narrow_face_vertex_end"])     # the face proper: no scalp, ears or neck
@@ -64,27 +133,12 @@ def main():
         t0 = time.perf_counter()
         res, scan_res = track_template(cap, template, TrackSettings(device=a.device))
         secs = time.perf_counter() - t0
-        # truth of the template: the closest point of A's reference mesh, carried by A's animation
-        mc = MeshCaster(V[0], face_tris, device=a.device)
-        f0, b0 = mc.closest(res.points[0])
-        truth = np.stack([barycentric_points(V[t], face_tris, f0, b0) for t in range(a.frames)])
-        normals = np.cross(*(V[:, face_tris[f0, k]] - V[:, face_tris[f0, 2]] for k in (0, 1)))
-        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-        inner = used < narrow
-        d = (res.points - truth)[1:, inner]
-        t_true = np.linalg.norm(d, axis=-1).mean() * 10
-        t_norm = np.abs((d * normals[1:, inner]).sum(-1)).mean() * 10
-        # the scan points of the same run: overall, and at the template's vertices (ICT's vertices crowd the mouth
-        # and eyes, where tracking is hardest, so a per-vertex mean weighs those more than a per-area one)
         st = np.stack([barycentric_points(V[t], face.triangles, syn.truth_face[0], syn.truth_bary[0]) for t in range(a.frames)])
-        es = np.linalg.norm(scan_res.points - st, axis=-1) * 10          # NaN at outliers
-        s_true = np.nanmean(es[1:])
-        _, j = nearest(res.points[0], syn.scans[0])
-        s_at = np.nanmean(es[1:, j][:, inner])
-        sem = np.linalg.norm(res.points[0] - V[0][used], axis=-1)[inner].mean() * 10
-        rows.append(dict(pair=p, expressions="+".join(SEQUENCES[p % len(SEQUENCES)]), template_vertices=int(inner.sum()),
-                         template_true_mm=f"{t_true:.3f}", template_normal_mm=f"{t_norm:.3f}", scan_true_at_template_mm=f"{s_at:.3f}",
-                         scan_true_mm=f"{s_true:.3f}",
+        rows_ok = np.flatnonzero(np.isfinite(st[0]).all(1))          # outliers have no truth
+        sem = np.linalg.norm(res.points[0] - V[0][used], axis=-1)[used < narrow].mean() * 10
+        rows.append(dict(pair=p, expressions="+".join(SEQUENCES[p % len(SEQUENCES)]),
+                         **_score(res, scan_res, V.astype(np.float64), face_tris, used, narrow, st[:, rows_ok], rows_ok,
+                                  a.device),
                          semantic_fit_mm=f"{sem:.2f}", seconds=f"{secs:.0f}"))
         print(rows[-1], flush=True)
     table(rows, list(rows[0].keys()))

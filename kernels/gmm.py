@@ -26,6 +26,29 @@ def gauss_row(z: wp.vec3, tgt: wp.array(dtype=wp.vec3), start: int, end: int, in
     return w_sum, sy, best
 
 
+@wp.func
+def add_moments(
+    p: int,
+    x: wp.vec3,
+    w_sum: float,
+    sy: wp.vec3,
+    best: float,
+    sigma: float,
+    out_w: wp.array(dtype=float),
+    out_sx: wp.array(dtype=wp.vec3),
+    out_sy: wp.array(dtype=wp.vec3),
+    out_sxy: wp.array(dtype=wp.mat33),
+    out_inliers: wp.array(dtype=float),
+):
+    """Add source point x's row sums to patch p's moments; count it an inlier with a target within 2 sigma."""
+    wp.atomic_add(out_w, p, w_sum)
+    wp.atomic_add(out_sx, p, w_sum * x)
+    wp.atomic_add(out_sy, p, sy)
+    wp.atomic_add(out_sxy, p, wp.outer(x, sy))
+    if best <= 4.0 * sigma * sigma:
+        wp.atomic_add(out_inliers, p, 1.0)
+
+
 @wp.kernel
 def rigid_stats(
     src: wp.array(dtype=wp.vec3),
@@ -52,12 +75,7 @@ def rigid_stats(
     z = rot[p] * x + trans[p]
     inv = 1.0 / (4.0 * sigma[p] * sigma[p])
     w_sum, sy, best = gauss_row(z, tgt, tgt_start[p], tgt_start[p + 1], inv)
-    wp.atomic_add(out_w, p, w_sum)
-    wp.atomic_add(out_sx, p, w_sum * x)
-    wp.atomic_add(out_sy, p, sy)
-    wp.atomic_add(out_sxy, p, wp.outer(x, sy))
-    if best <= 4.0 * sigma[p] * sigma[p]:
-        wp.atomic_add(out_inliers, p, 1.0)
+    add_moments(p, x, w_sum, sy, best, sigma[p], out_w, out_sx, out_sy, out_sxy, out_inliers)
 
 
 @wp.kernel
@@ -102,12 +120,7 @@ def rigid_stats_cutoff(
             w_sum += w
             sy += w * y
             best = wp.min(best, d2)
-    wp.atomic_add(out_w, p, w_sum)
-    wp.atomic_add(out_sx, p, w_sum * x)
-    wp.atomic_add(out_sy, p, sy)
-    wp.atomic_add(out_sxy, p, wp.outer(x, sy))
-    if best <= 4.0 * sg * sg:
-        wp.atomic_add(out_inliers, p, 1.0)
+    add_moments(p, x, w_sum, sy, best, sg, out_w, out_sx, out_sy, out_sxy, out_inliers)
 
 
 @wp.kernel
