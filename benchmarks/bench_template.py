@@ -31,7 +31,7 @@ from bench_landmarks import NPZ, SEQUENCES, ICTFace  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
 from warpface.nearest import nearest  # noqa: E402
 from warpface.render import MeshCaster  # noqa: E402
-from warpface.settings import TrackSettings  # noqa: E402
+from warpface.settings import RBFSettings, TrackSettings  # noqa: E402
 from warpface.synth import ScannerSettings, barycentric_points, synthesize  # noqa: E402
 from warpface.template import track_template  # noqa: E402
 
@@ -57,6 +57,12 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
                 template_normal_mm=f"{np.abs((d * normals[1:, inner]).sum(-1)).mean() * 10:.3f}",
                 scan_true_at_template_mm=f"{np.nanmean(es[1:, j][:, inner]):.3f}",
                 scan_true_mm=f"{np.nanmean(es[1:]):.3f}")
+
+
+def _settings(a) -> TrackSettings:
+    if a.lip_split_mm is None:
+        return TrackSettings(device=a.device)
+    return TrackSettings(device=a.device, rbf=RBFSettings(lip_split_mm=a.lip_split_mm))
 
 
 def bench_cases(a):
@@ -87,7 +93,7 @@ def bench_cases(a):
                       times=np.arange(T, dtype=np.float64), scans=capd["scans"], keypoints=np.stack(capd["landmarks"]),
                       keypoint_ids=np.arange(68), meters_per_unit=0.01)
         t0 = time.perf_counter()
-        res, scan_res = track_template(cap, template, TrackSettings(device=a.device))
+        res, scan_res = track_template(cap, template, _settings(a))
         secs = time.perf_counter() - t0
         row = dict(case=case["name"], **_score(res, scan_res, capd["verts"].astype(np.float64), tris, used, narrow,
                                                capd["truth"], capd["ref_index"], a.device),
@@ -105,6 +111,7 @@ def main():
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--landmark-noise-mm", type=float, default=1.0)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--lip-split-mm", type=float, default=None, help="RBFSettings.lip_split_mm (default: the default)")
     ap.add_argument("--bench-cases", metavar="CASES.json", help="captures from the shared bench's simulator instead")
     ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
     a = ap.parse_args()
@@ -131,7 +138,7 @@ def main():
                         topology=(np.full(len(face_tris), 3, np.int32), remap[face_tris].ravel().astype(np.int32)),
                         st=None)
         t0 = time.perf_counter()
-        res, scan_res = track_template(cap, template, TrackSettings(device=a.device))
+        res, scan_res = track_template(cap, template, _settings(a))
         secs = time.perf_counter() - t0
         st = np.stack([barycentric_points(V[t], face.triangles, syn.truth_face[0], syn.truth_bary[0]) for t in range(a.frames)])
         rows_ok = np.flatnonzero(np.isfinite(st[0]).all(1))          # outliers have no truth

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 import warpface
-from warpface.settings import InsertionSettings, TrackSettings
+from warpface.settings import InsertionSettings, RBFSettings, TrackSettings
 
 
-def _ict_capture(shared, tmp_path, frames=5, points=12000, seed=0):
+def _ict_capture(shared, tmp_path, frames=5, points=12000, seed=0, expressions=(("mouthSmile_L", 1.0), ("jawOpen", 0.5))):
     d = np.load(os.path.join(shared, "data", "ict-face", "ict_face_light.npz"))
     names = [str(s) for s in d["expression_names"]]
     quads = d["face_vertex_indices"].reshape(-1, 4)[: int(d["face_polygon_end"])]
@@ -16,8 +16,8 @@ def _ict_capture(shared, tmp_path, frames=5, points=12000, seed=0):
     rng = np.random.default_rng(seed)
     base = d["neutral"] + np.tensordot(rng.normal(size=10), d["identity_deltas"][:10], axes=1)
     amp = np.sin(np.linspace(0, np.pi, frames)) ** 2
-    verts = [base + a * (d["expression_deltas"][names.index("mouthSmile_L")] + 0.5 * d["expression_deltas"][names.index("jawOpen")])
-             for a in amp]
+    delta = sum(w * d["expression_deltas"][names.index(k)] for k, w in expressions)
+    verts = [base + a * delta for a in amp]
     area = np.linalg.norm(np.cross(base[tris[:, 1]] - base[tris[:, 0]], base[tris[:, 2]] - base[tris[:, 0]]), axis=1)
     scans, kps, truth = [], [], []
     for f, v in enumerate(verts):
@@ -48,3 +48,18 @@ def test_tracking_the_ict_face_beats_landmarks_alone(shared_dir, tmp_path):
     # the nearest-point error must fall; the true error (which it cannot see) must not get worse
     assert e2 < 1.05 * e0, (e0, e2)
     assert e2 < 2.0
+
+
+def test_lip_split_engages_on_68_landmarks_and_stays_at_the_mouth(shared_dir, tmp_path):
+    # the tracker wires the split in (tests/test_lips.py checks that touching lips part): with the iBUG 68
+    # landmarks it changes the motion at the mouth and leaves the face far from it as it was
+    path, truth = _ict_capture(shared_dir, tmp_path, frames=4, expressions=(("jawOpen", 1.0),))
+    cap = warpface.read_capture(path)
+    runs = {mm: warpface.track(cap, TrackSettings(device="cpu", rbf=RBFSettings(lip_split_mm=mm),
+                                                  insertion=InsertionSettings(iterations=0))).points
+            for mm in (0.0, 10.0)}
+    moved = np.linalg.norm(runs[10.0] - runs[0.0], axis=2).max(0) * 10           # mm, per point
+    dist = np.linalg.norm(truth[0] - cap.keypoints[0][60:68].mean(0), axis=1) * 10
+    assert moved[dist < 15].max() > 0.5
+    # far away the motion is the same up to the refit's global ripple (measured 0.25 mm at most, 0.0002 median)
+    assert moved[dist > 60].max() < 0.25 * moved[dist < 15].max() and np.median(moved[dist > 60]) < 0.01

@@ -82,6 +82,12 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--width", choices=("global", "local"), default=r.width,
                    help="one kernel width for every key point (global, default) or each its own from its local "
                         "spacing (local: narrow at the lips, wide on the forehead and neck)")
+    g.add_argument("--lip-split-mm", type=float, default=r.lip_split_mm, metavar="MM",
+                   help="let the lips part: distances across the mouth's slit (iBUG inner-lip landmarks 60-67) grow by "
+                        f"up to twice MM, so touching lips need not move together; 0 = off; displacement mode only "
+                        f"(default {r.lip_split_mm:g})")
+    g.add_argument("--lip-reach-mm", type=float, default=r.lip_reach_mm, metavar="MM",
+                   help=f"how far beyond the mouth corners the lip split fades out (default {r.lip_reach_mm:g})")
     g.add_argument("--affine", action="store_true", help="add an affine term to displacement mode (default: off; the rigid "
                    "head motion carries points far from key points)")
     g.add_argument("--no-head-motion", action="store_true", help="skip the per-frame rigid head-motion estimate")
@@ -288,7 +294,8 @@ def _cmd_usd(args, argv) -> int:
         settings = TrackSettings(
             device=args.device, frames=args.frames, reference_frame=args.reference_frame,
             rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,
-                            affine=args.affine, width=args.width),
+                            affine=args.affine, width=args.width, lip_split_mm=args.lip_split_mm,
+                            lip_reach_mm=args.lip_reach_mm),
             head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
             added_smoothing_frames=args.added_smoothing,
             surface_projection=not args.no_surface_projection,

@@ -28,6 +28,11 @@ class RBFSettings:
                nearest-neighbour spacing of the reference key points.
     width:     'global' (one width for every centre) or 'local' (each centre ``width_factor`` times its mean
                distance to its 3 nearest key points, within 0.5-2x the global width); ignored with width_mm.
+    lip_split_mm: let the lips part: distances across the mouth's slit (from the iBUG inner-lip landmarks 60-67)
+               grow by up to twice this, through a fourth coordinate (warpface.lips); 0 = plain 3-D distances.
+               Displacement mode only (the paper's variant has none); needs landmark ids 8, 27 and 60-67 in the
+               iBUG 68-point numbering, and is off without them.
+    lip_reach_mm: how far beyond the mouth corners, and away from the slit, the split fades out.
     """
 
     kernel: str = "gaussian"
@@ -37,8 +42,12 @@ class RBFSettings:
     width_mm: float | None = None
     width_factor: float = 3.0
     width: str = "global"
+    lip_split_mm: float = 10.0
+    lip_reach_mm: float = 10.0
 
     def __post_init__(self):
+        if self.lip_split_mm < 0 or self.lip_reach_mm <= 0:
+            raise ValueError(f"lip split must be >= 0 and its reach > 0, got {self.lip_split_mm}, {self.lip_reach_mm}")
         if self.kernel not in RBF_KERNELS:
             raise ValueError(f"rbf kernel must be one of {RBF_KERNELS}, got {self.kernel!r}")
         if self.mode not in RBF_MODES:

@@ -13,6 +13,7 @@ from .insertion import inlier_mask, refine_candidates, select_candidates
 from .kernels import geometry as _geo
 from .kernels import nearest as _nk
 from .keypoints import KeyPointSet
+from .lips import LipSplit
 from .nearest import FrameIndex, PointIndex, surface_spacing
 from .progress import Reporter
 from .rbf import compose_rigid, deform, evaluate_numpy, fit_rbf, frames_of
@@ -43,6 +44,23 @@ class _Tracker:
         self.head_R = np.tile(np.eye(3), (self.T, 1, 1))
         self.head_t = np.zeros((self.T, 3))
         self._group_cache: dict = {}
+        self.lips: LipSplit | None = None
+        self.F0_lift = None
+
+    def set_lip_split(self, kp: KeyPointSet):
+        """Let the lips part (RBFSettings.lip_split_mm), from the reference frame's inner-lip landmarks."""
+        r = self.s.rbf
+        if r.lip_split_mm <= 0 or r.mode != "displacement":
+            return
+        self.lips = LipSplit.from_keypoints(kp.ref, kp.ids, lift=r.lip_split_mm / self.mmu, reach=r.lip_reach_mm / self.mmu)
+        if self.lips is None:
+            self.report.info("lip split off: it needs the iBUG landmark ids 8, 27 and 60-67 at the reference frame")
+        else:
+            self.F0_lift = wp.array(self.lips.lifted(self.F0).astype(np.float32), dtype=float, device=self.device)
+
+    def lift(self, points: np.ndarray):
+        """(n,) fourth coordinates of reference-frame points (n, 3), or None without a lip split."""
+        return None if self.lips is None else self.lips.lifted(points)
 
     def _groups(self, frames: int, n: int) -> wp.array:
         """The frame (0..frames-1 within a chunk) of each of frames x n flattened queries, made once per shape."""
@@ -63,16 +81,18 @@ class _Tracker:
         """Fit, deform and measure: (deformed (T, N, 3) numpy, nearest distance (T, N), metric error (T, N))."""
         if self.use_head:
             local = np.einsum("tji,tmj->tmi", self.head_R, kp.frames - self.head_t[:, None])   # R^T (K - t)
-            model = fit_rbf(kp.ref, local, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times)
+            model = fit_rbf(kp.ref, local, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times,
+                            src_lift=self.lift(kp.ref))
             model = compose_rigid(model, self.head_R, self.head_t)
         else:
-            model = fit_rbf(kp.ref, kp.frames, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times)
+            model = fit_rbf(kp.ref, kp.frames, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times,
+                            src_lift=self.lift(kp.ref))
         P = np.empty((self.T, self.N, 3), np.float32)
         d = np.empty((self.T, self.N), np.float32)
         e = d if not self.plane_error else np.empty((self.T, self.N), np.float32)
         for a, b in self.scan_index.ranges():
             idx_c = self.scan_index.index(a)
-            Pc = deform(self.F0_wp, frames_of(model, a, b), device=self.device)
+            Pc = deform(self.F0_wp, frames_of(model, a, b), device=self.device, point_lift=self.F0_lift)
             flat = Pc.flatten()
             dist, idx = idx_c.nearest(flat, self._groups(b - a, self.N))
             d[a:b] = dist.numpy().reshape(b - a, self.N)
@@ -150,6 +170,7 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     ksig = s.keypoint_smoothing_frames
     # the head motion first (from the raw landmarks and the whole scans), then the landmarks' low-pass runs in the
     # head's frame, so a turning head does not lag behind (public-smile: 1.22 -> 0.79 mm true error)
+    tr.set_lip_split(kp)
     tr.estimate_head_motion(kp)
     head = (tr.head_R, tr.head_t) if tr.use_head else (None, None)
     kp = kp.smoothed_in_head(*head, ksig, capture.times, capture.reference)
@@ -233,7 +254,7 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     if carry is not None:
         C = np.ascontiguousarray(carry, np.float32).reshape(-1, 3)
         Cw = wp.array(C, dtype=wp.vec3, device=device)
-        Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=device).numpy()
+        Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=device, point_lift=tr.lift(C)).numpy()
                              for a, b in tr.scan_index.ranges()])
         if s.surface_projection:
             Pc, carried_err = tr.project(Pc, reference=C)
@@ -249,7 +270,8 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                          np.concatenate([kp.valid, np.zeros((tr.T, int(gone.sum())), bool)], axis=1),
                          np.concatenate([kp.ids, landmarks.ids[gone]]), kp.origin + ["landmark"] * int(gone.sum()))
     # positions of every key point in every frame: the fitted ones where valid, the deformation elsewhere
-    Kdef = np.stack([evaluate_numpy(model, kp.ref, t) for t in range(tr.T)])
+    k_lift = tr.lift(kp.ref)
+    Kdef = np.stack([evaluate_numpy(model, kp.ref, t, point_lift=k_lift) for t in range(tr.T)])
     kpos = np.where(kp.valid[..., None], kp.frames, Kdef).astype(np.float32)
     kconf = kp.valid.astype(np.float32)
     if capture.keypoint_confidence is not None:

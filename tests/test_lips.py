@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+
+from warpface.lips import LipSplit
+from warpface.rbf import deform, deform_framed, evaluate_numpy, fit_rbf
+from warpface.settings import RBFSettings
+
+
+def _mouth():
+    """iBUG ids 8 (chin), 27 (nose bridge) and the inner lips 60-67 of a closed mouth in the z = 0 plane, cm;
+    the upper inner lip (61-63) and the lower one (65-67) touch (0.02 cm apart)."""
+    pos = {8: (0.0, -4.0, 0.0), 27: (0.0, 4.0, 0.0), 60: (-2.5, 0.0, 0.0), 64: (2.5, 0.0, 0.0)}
+    for k, x in zip((61, 62, 63), (-1.2, 0.0, 1.2)):
+        pos[k] = (x, 0.01, 0.0)
+    for k, x in zip((67, 66, 65), (-1.2, 0.0, 1.2)):
+        pos[k] = (x, -0.01, 0.0)
+    ids = np.array(sorted(pos))
+    return np.array([pos[i] for i in ids], np.float64), ids
+
+
+def test_side_is_signed_across_the_slit_and_fades_away_from_the_mouth():
+    L, ids = _mouth()
+    lips = LipSplit(L, ids, lift=1.0, reach=1.0)
+    s = lips.side(np.array([[0.0, 0.5, 0.0], [0.0, -0.5, 0.0], [1.0, 0.3, 0.0], [0.0, 6.0, 0.0], [6.0, 0.3, 0.0],
+                            [-2.5, 0.0, 0.0]]))
+    assert s[0] > 0.75 and s[1] < -0.75 and s[2] > 0.75          # above, below, above near a corner
+    assert s[3] == 0.0 and s[4] == 0.0                            # far above the mouth, far beyond a corner
+    assert abs(s[5]) < 1e-9                                       # on the slit at a corner
+    np.testing.assert_allclose(lips.lifted(np.array([[0.0, 0.5, 0.0]])), s[:1])
+    assert LipSplit.from_keypoints(L[:-1], ids[:-1], lift=1.0, reach=1.0) is None   # lip_inner 67 missing
+    assert LipSplit.from_keypoints(L, ids, lift=0.0, reach=1.0) is None             # switched off
+
+
+def test_lifted_rbf_lets_touching_lips_part(device):
+    # key points on the upper lip move up, on the lower lip down; a point just above the slit should follow
+    # the upper lip. Plain 3-D distances average the two; the lifted ones keep them apart.
+    L, ids = _mouth()
+    rng = np.random.default_rng(0)
+    upper = np.c_[rng.uniform(-2, 2, 30), rng.uniform(0.05, 1.0, 30), np.zeros(30)]
+    lower = upper * np.array([1.0, -1.0, 1.0])
+    K0 = np.concatenate([upper, lower])
+    Kt = (K0 + np.where(K0[:, 1:2] > 0, 1.0, -1.0) * np.array([0.0, 0.4, 0.0]))[None]
+    q = np.array([[0.3, 0.3, 0.0], [-0.5, -0.3, 0.0]])            # 3 mm above / below the slit, between key points
+    lips = LipSplit(L, ids, lift=1.0, reach=1.0)
+    s = RBFSettings(kernel="gaussian", width_mm=15.0)
+    plain = fit_rbf(K0, Kt, np.ones((1, 60), bool), s, mm_per_unit=10.0)
+    split = fit_rbf(K0, Kt, np.ones((1, 60), bool), s, mm_per_unit=10.0, src_lift=lips.lifted(K0))
+    d_plain = evaluate_numpy(plain, q, 0) - q
+    d_split = evaluate_numpy(split, q, 0, point_lift=lips.lifted(q)) - q
+    want = np.array([0.4, -0.4])
+    e_plain, e_split = np.abs(d_plain[:, 1] - want), np.abs(d_split[:, 1] - want)
+    assert (e_plain > 0.1).all() and (e_split < 0.05).all() and (e_split < 0.3 * e_plain).all()
+    # the Warp kernels take the same fourth coordinate as the float64 reference
+    X = np.concatenate([q, rng.uniform(-3, 3, (500, 3))])
+    ref = evaluate_numpy(split, X, 0, point_lift=lips.lifted(X))
+    got = deform(X, split, device=device, point_lift=lips.lifted(X)).numpy()[0]
+    assert np.abs(got - ref).max() < 1e-4
+    got = deform_framed(X, np.zeros(len(X), np.int32), split, device=device, point_lift=lips.lifted(X)).numpy()
+    assert np.abs(got - ref).max() < 1e-4
+    with pytest.raises(ValueError):
+        RBFSettings(lip_split_mm=-1.0)
