@@ -33,6 +33,7 @@ def test_usd_end_to_end_with_report_and_plot(small_capture, tmp_path):
     assert open(cap, "rb").read() == before
     r = json.load(open(rep))
     assert r["frames"] == 6 and r["keypoints"] >= 30 and r["iterations"][0]["iteration"] == 0
+    assert r["iterations"][0]["lip_split"] is False        # the sample's 30 key points are not the iBUG 68
     if plot:
         assert os.path.getsize(png) > 5000 and open(png, "rb").read(4) == b"\x89PNG"
     rc, _, err = run_cli("check", out)

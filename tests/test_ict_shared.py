@@ -55,9 +55,11 @@ def test_lip_split_engages_on_68_landmarks_and_stays_at_the_mouth(shared_dir, tm
     # landmarks it changes the motion at the mouth and leaves the face far from it as it was
     path, truth = _ict_capture(shared_dir, tmp_path, frames=4, expressions=(("jawOpen", 1.0),))
     cap = warpface.read_capture(path)
-    runs = {mm: warpface.track(cap, TrackSettings(device="cpu", rbf=RBFSettings(lip_split_mm=mm),
-                                                  insertion=InsertionSettings(iterations=0))).points
-            for mm in (0.0, 10.0)}
+    res = {mm: warpface.track(cap, TrackSettings(device="cpu", rbf=RBFSettings(lip_split_mm=mm),
+                                                 insertion=InsertionSettings(iterations=0)))
+           for mm in (0.0, 10.0)}
+    assert res[10.0].iterations[0]["lip_split"] and not res[0.0].iterations[0]["lip_split"]
+    runs = {mm: r.points for mm, r in res.items()}
     moved = np.linalg.norm(runs[10.0] - runs[0.0], axis=2).max(0) * 10           # mm, per point
     dist = np.linalg.norm(truth[0] - cap.keypoints[0][60:68].mean(0), axis=1) * 10
     assert moved[dist < 15].max() > 0.5

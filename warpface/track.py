@@ -179,7 +179,7 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     model, P, dist, err = tr.evaluate(kp)
     mean, rmse = tr.stats(err)
     iterations = [dict(iteration=0, mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=kp.count, added=0,
-                       removed=0, seconds=round(time.perf_counter() - t_start, 3))]
+                       removed=0, seconds=round(time.perf_counter() - t_start, 3), lip_split=tr.lips is not None)]
     report.info(f"iteration 0: {kp.count} key points, mean {mean:.3f} mm, rmse {rmse:.3f} mm")
     eligible = inlier_mask(tr.ref_index, surface_spacing(tr.F0)) if ins.iterations else None
     with report.bar(ins.iterations, "inserting key points") as bar:
