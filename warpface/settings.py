@@ -27,7 +27,7 @@ class RBFSettings:
     width_mm:  width w of the gaussian/paper kernels; None takes ``width_factor`` times the median
                nearest-neighbour spacing of the reference key points.
     width:     'global' (one width for every centre) or 'local' (each centre ``width_factor`` times its mean
-               distance to its 3 nearest key points, within 0.5-2x the global width); ignored with width_mm.
+               distance to its 3 nearest key points, within 0.5-1x the global width); ignored with width_mm.
     lip_split_mm: let the lips part: distances across the mouth's slit (from the iBUG inner-lip landmarks 60-67)
                grow by up to twice this, through a fourth coordinate (warpface.lips); 0 = plain 3-D distances.
                Displacement mode only (the paper's variant has none); needs landmark ids 8, 27 and 60-67 in the

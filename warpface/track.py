@@ -254,7 +254,8 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     if carry is not None:
         C = np.ascontiguousarray(carry, np.float32).reshape(-1, 3)
         Cw = wp.array(C, dtype=wp.vec3, device=device)
-        Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=device, point_lift=tr.lift(C)).numpy()
+        c_lift = tr.lift(C)
+        Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=device, point_lift=c_lift).numpy()
                              for a, b in tr.scan_index.ranges()])
         if s.surface_projection:
             Pc, carried_err = tr.project(Pc, reference=C)
