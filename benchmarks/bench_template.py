@@ -9,9 +9,12 @@ The capture comes from warpface's virtual scanner (the truth of every surface po
 each case's capture of identity A, tracked with the template of another ICT identity (identity_seed + 50). Scores, in mm over
 the non-reference frames and the template's narrow-face vertices (ICT's `narrow_face_vertex_end`: no scalp, ears
 or neck, which the frontal rig barely sees):
-  template true:   distance from each template vertex to where its fitted surface point really went
-                   (the point of A's reference mesh closest to the fitted vertex, carried by A's animation);
+  template true:   distance from each template vertex to where its fitted surface point really went: the point of
+                   A's reference mesh closest to the fitted vertex among the faces that face its way (where the
+                   lips or eyelids touch, the plain closest point is as often on the other lip), carried by A's
+                   animation;
   template normal: that error's component along A's surface normal;
+  template closest true / normal: the same with the plain closest point (the score before session 5);
   scan true:       the same for the tracked scan points (the ordinary `warpface usd` output of the same run), over
                    all of them and at the scan points nearest the template's vertices;
   semantic fit:    distance from the fitted template vertex to A's vertex with the same index (how well the fit
@@ -23,6 +26,7 @@ import sys
 import time
 
 import numpy as np
+import trimesh
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import table  # noqa: E402
@@ -36,26 +40,48 @@ from warpface.synth import ScannerSettings, barycentric_points, synthesize  # no
 from warpface.template import track_template  # noqa: E402
 
 
+def _same_side_closest(verts, tris, queries, normals, k=48):
+    """Closest point of A's mesh (verts (V, 3), tris (F, 3)) to each query (Q, 3) among the faces whose normal
+    agrees with the query's normals (Q, 3): (face (Q,), bary (Q, 2) of the 2nd and 3rd corners). Where the lips or
+    eyelids touch, the plain closest point is as often on the facing surface as on the vertex's own; falls back to
+    the plain closest face where none of the k nearest agrees."""
+    from scipy.spatial import cKDTree
+    corners = verts[tris]
+    fn = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    _, cand = cKDTree(corners.mean(1)).query(queries, k=k)
+    q = np.repeat(queries, k, axis=0)
+    cp = trimesh.triangles.closest_point(corners[cand.ravel()], q)
+    dist = np.linalg.norm(cp - q, axis=1).reshape(-1, k)
+    agree = (fn[cand] * normals[:, None]).sum(-1) > 0
+    pick = np.where(agree.any(1), np.where(agree, dist, np.inf).argmin(1), dist.argmin(1))
+    face = cand[np.arange(len(queries)), pick]
+    bary = trimesh.triangles.points_to_barycentric(corners[face], cp.reshape(-1, k, 3)[np.arange(len(queries)), pick])
+    return face, bary[:, :2]
+
+
 def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_rows, device):
     """Template and scan scores (mm): verts (T, V, 3) of identity A on triangles tris (F, 3); template_index (V',)
     the ICT index of each template vertex; scan_truth (T, n, 3) where scan rows scan_rows (n,) really went."""
     frames = len(verts)
-    mc = MeshCaster(verts[0], tris, device=device)
-    f0, b0 = mc.closest(res.points[0])
-    truth = np.stack([barycentric_points(verts[t], tris, f0, b0) for t in range(frames)])
-    normals = np.cross(*(verts[:, tris[f0, k]] - verts[:, tris[f0, 2]] for k in (0, 1)))
-    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
     inner = template_index < narrow
-    d = (res.points - truth)[1:, inner]
+    vn = trimesh.Trimesh(res.points[0].astype(np.float64), res.topology.triangles(), process=False).vertex_normals
+    out = dict(template_vertices=int(inner.sum()))
+    mc = MeshCaster(verts[0], tris, device=device)
+    for name, (f0, b0) in (("", _same_side_closest(verts[0], tris, res.points[0].astype(np.float64), vn)),
+                           ("closest_", mc.closest(res.points[0]))):
+        truth = np.stack([barycentric_points(verts[t], tris, f0, b0) for t in range(frames)])
+        normals = np.cross(*(verts[:, tris[f0, k]] - verts[:, tris[f0, 2]] for k in (0, 1)))
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+        d = (res.points - truth)[1:, inner]
+        out[f"template_{name}true_mm"] = f"{np.linalg.norm(d, axis=-1).mean() * 10:.3f}"
+        out[f"template_{name}normal_mm"] = f"{np.abs((d * normals[1:, inner]).sum(-1)).mean() * 10:.3f}"
     es = np.full(scan_res.points.shape[:2], np.nan)
     es[:, scan_rows] = np.linalg.norm(scan_res.points[:, scan_rows] - scan_truth, axis=-1) * 10   # NaN at outliers
     _, j = nearest(res.points[0], scan_res.points[0])
     # ICT's vertices crowd the mouth and eyes, where tracking is hardest, so a per-vertex mean weighs those more
     # than the scan's per-area one: the scan is also scored at the points nearest the template's vertices
-    return dict(template_vertices=int(inner.sum()),
-                template_true_mm=f"{np.linalg.norm(d, axis=-1).mean() * 10:.3f}",
-                template_normal_mm=f"{np.abs((d * normals[1:, inner]).sum(-1)).mean() * 10:.3f}",
-                scan_true_at_template_mm=f"{np.nanmean(es[1:, j][:, inner]):.3f}",
+    return dict(**out, scan_true_at_template_mm=f"{np.nanmean(es[1:, j][:, inner]):.3f}",
                 scan_true_mm=f"{np.nanmean(es[1:]):.3f}")
 
 

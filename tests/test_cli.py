@@ -65,6 +65,10 @@ def test_help_teaches():
     (["usd", "x.usdc", "y.usdc", "--patch-points", "4"], 2),
     (["usd", "x.usdc", "y.usdc", "--gmm-sigmas", "0.1,-1"], 2),
     (["usd", "x.usdc", "y.usdc", "--gmm-stiffness", "-1"], 2),
+    (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing", "fast"], 2),
+    (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing", "-1"], 2),
+    (["usd", "x.usdc", "y.usdc", "--added-smoothing", "-1"], 2),
+    (["usd", "x.usdc", "y.usdc", "--template-conform-mm", "-1"], 2),
     ([], 2),
 ])
 def test_usage_errors_exit_2(args, code):

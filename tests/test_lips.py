@@ -31,6 +31,22 @@ def test_side_is_signed_across_the_slit_and_fades_away_from_the_mouth():
     assert LipSplit.from_keypoints(L, ids, lift=0.0, reach=1.0) is None             # switched off
 
 
+def test_normals_pick_the_lip_where_the_lips_touch():
+    # a template's inner lips cross at the contact: a vertex just below the slit may belong to the upper lip
+    # (whose inner surface faces down); away from the slit the position decides whatever the normal says
+    L, ids = _mouth()
+    lips = LipSplit(L, ids, lift=1.0, reach=1.0)
+    P = np.array([[0.0, -0.05, 0.0]] * 3 + [[0.0, -0.5, 0.0], [0.0, 0.05, 0.0]])
+    N = np.array([[0, -1.0, 0], [0, 1.0, 0], [0, 0, 1.0], [0, -1.0, 0], [0, 1.0, 0]])
+    s = lips.side(P, N)
+    plain = lips.side(P)
+    assert s[0] > 0.75 and s[1] < -0.75                 # upper inner lip below the slit, lower inner lip
+    assert abs(s[2] - plain[2]) < 1e-12                 # a forward-facing normal says nothing
+    assert s[3] < -0.75 and abs(s[3] - plain[3]) < 1e-12  # 5 mm below: the position decides
+    assert s[4] < -0.75 and plain[4] > 0                # lower inner lip above the slit
+    np.testing.assert_allclose(lips.lifted(P, N), s)
+
+
 def test_lifted_rbf_lets_touching_lips_part(device):
     # key points on the upper lip move up, on the lower lip down; a point just above the slit should follow
     # the upper lip. Plain 3-D distances average the two; the lifted ones keep them apart.

@@ -31,6 +31,26 @@ def _template_file(path, sample, n=28):
     return uv
 
 
+def _template_truth(sample, truth_cap, res, T):
+    """Where each fitted template vertex really went: the surface point it sits on at the reference (closest of a
+    dense (u, v) sampling of the reference face), followed through the frames. Returns (T, V, 3)."""
+    ts = np.linspace(0, 1, T)
+
+    def face(u, v, f):
+        R, t = sample._pose(ts[f])
+        return sample.surface(u, v, *truth_cap["weights"][f]) @ R.T + t
+
+    g = np.linspace(-1, 1, 500)
+    gu, gv = (a.ravel() for a in np.meshgrid(g, g))
+    from warpface.nearest import nearest
+    _, j = nearest(res.points[0], face(gu, gv, 0).astype(np.float32))
+    return np.stack([face(gu[j], gv[j], f) for f in range(T)]), face
+
+
+def _inner(uv):
+    return (uv[:, 0] ** 2 / 0.9 + uv[:, 1] ** 2) < 0.6     # away from the open border
+
+
 def test_template_follows_the_face(sample, tmp_path, device):
     import warpface
     from warpface.settings import InsertionSettings, TrackSettings
@@ -45,21 +65,8 @@ def test_template_follows_the_face(sample, tmp_path, device):
     res, scan_res = track_template(cap, tmpl, TrackSettings(device=device, insertion=InsertionSettings(iterations=2, candidates=1000)))
     T = cap.frames
     assert res.points.shape == (T, len(uv), 3) and res.topology.counts.shape[0] == len(tmpl["topology"][0])
-    # where the template's surface points really went: the same (u, v) of the capture's face in every frame
-    ts = np.linspace(0, 1, T)
-
-    def face(u, v, f):
-        R, t = sample._pose(ts[f])
-        return sample.surface(u, v, *truth_cap["weights"][f]) @ R.T + t
-
-    # the surface point each fitted vertex sits on (closest of a dense (u, v) sampling of the reference face)...
-    g = np.linspace(-1, 1, 500)
-    gu, gv = (a.ravel() for a in np.meshgrid(g, g))
-    from warpface.nearest import nearest
-    _, j = nearest(res.points[0], face(gu, gv, 0).astype(np.float32))
-    su, sv = gu[j], gv[j]
-    truth = np.stack([face(su, sv, f) for f in range(T)])
-    inner = (uv[:, 0] ** 2 / 0.9 + uv[:, 1] ** 2) < 0.6     # away from the open border
+    truth, face = _template_truth(sample, truth_cap, res, T)
+    inner = _inner(uv)
     true_err = np.linalg.norm(res.points - truth, axis=2)[1:, inner].mean() * 10
     n0 = truth_cap["truth"].shape[1]     # the scan's outliers come last and have no truth
     scan_err = np.linalg.norm(scan_res.points[:, :n0] - truth_cap["truth"], axis=2)[1:].mean() * 10
@@ -70,6 +77,31 @@ def test_template_follows_the_face(sample, tmp_path, device):
     assert fit_err < 4.0, fit_err                              # mm: fitted onto the reference scan near its (u, v)
     # and it lies on the scans as closely as the tracked scan points do
     assert res.error[1:, inner].mean() < 1.3 * scan_res.error[1:].mean()
+
+
+def test_template_conform_closes_the_gap_to_every_frame(sample, tmp_path, device):
+    import warpface
+    from warpface.settings import TrackSettings
+    from warpface.template import track_template
+    from warpface.usd import read_target
+    cap_path = str(tmp_path / "cap.usdc")
+    truth_cap = sample.build_capture(points=12000, frames=4, seed=5)
+    sample.write_capture(cap_path, truth_cap)
+    uv = _template_file(str(tmp_path / "head.usda"), sample)
+    cap = warpface.read_capture(cap_path)
+    tmpl = read_target(str(tmp_path / "head.usda"))
+    inner = _inner(uv)
+    out = {}
+    for mm in (0.0, 4.0):
+        # landmarks only: the carried template is then visibly off the scans between key points
+        res, _ = track_template(cap, tmpl, TrackSettings(device=device, template_conform_mm=mm,
+                                                         surface_projection=False,
+                                                         insertion=warpface.InsertionSettings(iterations=0)))
+        truth, _ = _template_truth(sample, truth_cap, res, cap.frames)
+        out[mm] = (res.error[1:, inner].mean(), np.linalg.norm(res.points - truth, axis=2)[1:, inner].mean())
+    # nearer every frame's scan (down to the samples' spacing) and nearer the truth: the moves are along the normals
+    assert out[4.0][0] < 0.95 * out[0.0][0], out
+    assert out[4.0][1] < 0.9 * out[0.0][1], out
 
 
 def test_template_cli_output_and_errors(sample, small_capture, tmp_path):

@@ -58,6 +58,10 @@ def test_insertion_lowers_the_error_and_stops(device, sample, mode):
         prev = loop[-2]
         assert (prev["mean_mm"] - last["mean_mm"]) / prev["mean_mm"] < 0.01 or last.get("selected", 1) == 0
     assert (np.array(r3.keypoint_origin) == "added").sum() > 0
+    # the low-pass widths chosen by cross-validation are in the table: the landmarks' and each new batch's
+    from warpface.keypoints import SIGMA_GRID
+    assert r0.iterations[0]["smoothing_frames"] in SIGMA_GRID
+    assert all(r["smoothing_frames"] in SIGMA_GRID for r in loop)
     if mode == "error":
         # this sample's 30 landmarks are nearly exact (0.5 mm noise), so landmarks alone track it to about 0.9 mm
         # once their low-pass runs in the head's frame; insertion may not buy much here, but must stay accurate
@@ -124,6 +128,7 @@ def test_keypoint_low_pass_in_the_head_frame_does_not_lag_a_turning_head():
     err = lambda k: np.linalg.norm(k.frames[1:] - truth[1:], axis=-1).mean()   # noqa: E731
     assert err(head) < 0.6 * err(kp)           # the noise is smoothed away...
     assert err(head) < 0.5 * err(world)        # ...without the lag that world-frame smoothing has on a turn
+    assert err(kp.smoothed_in_head(R, t, 2.0, times, 0, degree=2)) < 0.7 * err(kp)      # the local quadratic too
 
 
 def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypatch):

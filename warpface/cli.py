@@ -35,6 +35,19 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+
+def _smoothing_arg(text: str):
+    """'auto' or a number of frames >= 0 (argparse type of --keypoint-smoothing)."""
+    if text == "auto":
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number of frames, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number of frames >= 0, got {text!r}")
+    return v
+
 def _parser() -> argparse.ArgumentParser:
     from .settings import RBF_KERNELS, RBF_MODES, InsertionSettings, RBFSettings
     r, i = RBFSettings(), InsertionSettings()
@@ -93,10 +106,15 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--no-head-motion", action="store_true", help="skip the per-frame rigid head-motion estimate")
     g.add_argument("--no-surface-projection", action="store_true",
                    help="skip the final snap of tracked points onto the scan's tangent planes")
-    g.add_argument("--keypoint-smoothing", type=float, default=1.5, metavar="FRAMES",
-                   help="temporal Gaussian sigma over key-point trajectories, in frames; 0 = off (default 1.5)")
+    g.add_argument("--keypoint-smoothing", type=_smoothing_arg, default="auto", metavar="FRAMES|auto",
+                   help="sigma of the temporal low-pass over key-point trajectories, in frames; 0 = off (the paper); "
+                        "auto = chosen per capture by cross-validation of the landmark tracks (default auto)")
+    g.add_argument("--keypoint-filter", choices=("average", "quadratic"), default="average",
+                   help="the low-pass: a Gaussian moving average, or local quadratic fits, which keep fast motion's "
+                        "peaks but estimate the reference frame less well (default average)")
     g.add_argument("--added-smoothing", type=float, default=None, metavar="FRAMES",
-                   help="the same sigma for the key points added by section 5 (default: --keypoint-smoothing)")
+                   help="the same sigma for the key points added by section 5 (default: the landmarks', or with auto "
+                        "their own cross-validated one where that is larger, as on sparse scans)")
     g = u.add_argument_group("key-point insertion (paper section 5)")
     g.add_argument("--iterations", type=int, default=i.iterations, help=f"max insertion iterations; 0 = landmarks only (default {i.iterations})")
     g.add_argument("--tolerance", type=float, default=i.tolerance, help=f"stop below this relative improvement (default {i.tolerance:g})")
@@ -132,6 +150,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--template", metavar="HEAD.usd", help="track this mesh instead of the scan points: its default prim "
                    "holds 'face' (a Mesh, with UVs if you like) and 'landmarks' (Points whose ids match the capture's "
                    "key points); it is fitted to the reference frame first")
+    g.add_argument("--template-conform-mm", type=float, default=4.0, metavar="MM",
+                   help="with --template: after carrying it, close the template's gap to each frame's scan along the "
+                        "scan normals, from scan points within MM of a vertex, smoothed over the mesh; 0 = off "
+                        "(default 4)")
     g.add_argument("--include-scan", action="store_true", help="reference the input scan under /Tracked/scan, to "
                    "overlay it in a DCC")
     g.add_argument("--heatmap-max-mm", type=float, default=2.0, help="error at the red end of displayColor (default 2)")
@@ -297,7 +319,8 @@ def _cmd_usd(args, argv) -> int:
                             affine=args.affine, width=args.width, lip_split_mm=args.lip_split_mm,
                             lip_reach_mm=args.lip_reach_mm),
             head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
-            added_smoothing_frames=args.added_smoothing,
+            added_smoothing_frames=args.added_smoothing, keypoint_filter=args.keypoint_filter,
+            template_conform_mm=args.template_conform_mm,
             surface_projection=not args.no_surface_projection,
             insertion=InsertionSettings(iterations=args.iterations, tolerance=args.tolerance, candidates=args.candidates,
                                         radius_mm=args.radius_mm, max_new=args.max_new, selection=args.selection,

@@ -7,6 +7,17 @@ import numpy as np
 
 __all__ = ["KeyPointSet"]
 
+# the low-pass widths (frames) that automatic smoothing chooses from
+SIGMA_GRID = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+
+
+def _local_basis(times: np.ndarray, sigma_frames: float, degree: int):
+    """Weights W (T, T) and polynomial bases X (T, T, degree + 1) of a local fit at each frame (rows) over all
+    frames (columns); offsets in units of sigma, so the fits stay well conditioned."""
+    step = float(np.median(np.diff(times)))
+    u = (times[None, :] - times[:, None]) / (sigma_frames * step)
+    return np.exp(-0.5 * u * u), np.stack([u ** k for k in range(degree + 1)], axis=-1)
+
 
 @dataclass
 class KeyPointSet:
@@ -46,25 +57,32 @@ class KeyPointSet:
                            np.concatenate([self.ids, np.arange(start, start + n, dtype=np.int64)]),
                            self.origin + ["added"] * n)
 
-    def smoothed(self, sigma_frames: float, times: np.ndarray, reference: int, columns: np.ndarray | None = None) -> "KeyPointSet":
-        """Key-point trajectories low-passed over time with a Gaussian of ``sigma_frames`` (in median frame steps).
+    def smoothed(self, sigma_frames: float, times: np.ndarray, reference: int, columns: np.ndarray | None = None,
+                 degree: int = 0) -> "KeyPointSet":
+        """Key-point trajectories low-passed over time: at every frame, a Gaussian-weighted (``sigma_frames``, in
+        median frame steps) local polynomial fit of ``degree`` 0 (a moving average) or 2 (local quadratic).
 
         Missing samples get zero weight. Per-frame detector or registration noise averages out; smooth facial
-        motion passes. Landmarks take their smoothed reference-frame position as K^0; added key points keep their
-        exact reference position (a reference scan point)."""
+        motion passes, and a local quadratic keeps fast motion's peaks, which a moving average flattens.
+        Landmarks take their smoothed reference-frame position as K^0; added key points keep their exact
+        reference position (a reference scan point)."""
         if sigma_frames <= 0 or len(times) < 3:
             return self
-        step = float(np.median(np.diff(times)))
-        u = (times[:, None] - times[None, :]) / (sigma_frames * step)
-        w = np.exp(-0.5 * u * u)                                   # (T, T)
         cols = np.arange(self.count) if columns is None else np.flatnonzero(columns)
         f = self.frames.copy()
         x = np.where(self.valid[:, cols, None], f[:, cols], 0.0)
         v = self.valid[:, cols].astype(np.float64)
-        num = np.einsum("ts,skd->tkd", w, x)
-        den = np.einsum("ts,sk->tk", w, v)[..., None]
-        sm = np.where(den > 1e-9, num / np.maximum(den, 1e-9), np.nan)
-        f[:, cols] = np.where(self.valid[:, cols, None], sm, f[:, cols])
+        W, X = _local_basis(times, sigma_frames, degree)
+        sm = np.full(x.shape, np.nan)
+        # a small ridge on the slope and curvature: with few samples in the window the fit falls back to the average
+        ridge = np.diag([0.0] + [1e-6] * degree)
+        for t in range(len(times)):
+            wv = W[t][:, None] * v                                            # (T, K)
+            A = np.einsum("sk,sa,sb->kab", wv, X[t], X[t]) + ridge * wv.sum(0)[:, None, None]
+            b = np.einsum("sk,sa,skd->kad", wv, X[t], x)
+            ok = wv.sum(0) > 1e-9
+            sm[t, ok] = np.linalg.solve(A[ok], b[ok])[:, 0]
+        f[:, cols] = np.where(self.valid[:, cols, None] & np.isfinite(sm), sm, f[:, cols])
         ref = self.ref.copy()
         lm = self.is_landmark()
         ref[lm] = np.where(np.isfinite(f[reference, lm]), f[reference, lm], ref[lm])
@@ -73,16 +91,47 @@ class KeyPointSet:
         return KeyPointSet(ref, f, self.valid.copy(), self.ids.copy(), list(self.origin))
 
     def smoothed_in_head(self, R: np.ndarray | None, t: np.ndarray | None, sigma_frames: float, times: np.ndarray,
-                         reference: int, columns: np.ndarray | None = None) -> "KeyPointSet":
+                         reference: int, columns: np.ndarray | None = None, degree: int = 0) -> "KeyPointSet":
         """:meth:`smoothed`, in the head's frame: the rigid head motion x = R_t y + t_t (R (T, 3, 3), t (T, 3)) is
         taken out before the low-pass and put back after, so a turning head does not lag behind. R None: world."""
         if R is None or sigma_frames <= 0:
-            return self.smoothed(sigma_frames, times, reference, columns)
-        local = np.einsum("tji,tmj->tmi", R, self.frames - t[:, None])            # R^T (K - t)
-        sm = KeyPointSet(self.ref, local, self.valid, self.ids, list(self.origin)).smoothed(
-            sigma_frames, times, reference, columns)
+            return self.smoothed(sigma_frames, times, reference, columns, degree)
+        sm = self.in_head(R, t).smoothed(sigma_frames, times, reference, columns, degree)
         back = np.einsum("tij,tmj->tmi", R, sm.frames) + t[:, None]
         return KeyPointSet(sm.ref, np.where(np.isfinite(back), back, self.frames), sm.valid, sm.ids, sm.origin)
+
+    def in_head(self, R: np.ndarray | None, t: np.ndarray | None) -> "KeyPointSet":
+        """The trajectories in the head's frame, R_t^T (K^t - t_t); R None: unchanged."""
+        if R is None:
+            return self
+        local = np.einsum("tji,tmj->tmi", R, self.frames - t[:, None])
+        return KeyPointSet(self.ref, local, self.valid, self.ids, list(self.origin))
+
+    def choose_sigma(self, times: np.ndarray, degree: int = 0, grid=SIGMA_GRID,
+                     columns: np.ndarray | None = None) -> float | None:
+        """The low-pass width (frames) that minimises generalised cross-validation over the complete trajectories
+        (Craven & Wahba): GCV = T sum ||(I - S) x||^2 / (T - tr S)^2 for the smoother matrix S. It picks a narrow
+        filter for fast motion and a wide one for slow motion or noisy key points. None: too few frames or no
+        trajectory seen in every frame. columns: (M,) bool, the key points to judge (default all)."""
+        full = self.valid.all(0) if columns is None else self.valid.all(0) & np.asarray(columns, bool)
+        T = len(times)
+        if T < 5 or not full.any():
+            return None
+        x = self.frames[:, full].reshape(T, -1)
+        best, best_g = None, np.inf
+        for sig in grid:
+            W, X = _local_basis(times, sig, degree)
+            S = np.empty((T, T))
+            for t in range(T):
+                A = (X[t] * W[t][:, None]).T @ X[t] + np.diag([0.0] + [1e-6] * degree) * W[t].sum()
+                S[t] = np.linalg.solve(A, (X[t] * W[t][:, None]).T)[0]
+            dof = T - np.trace(S)
+            if dof < 1e-6:
+                continue
+            g = T * float(((x - S @ x) ** 2).sum()) / dof ** 2
+            if g < best_g:
+                best, best_g = float(sig), g
+        return best
 
     def subset(self, keep: np.ndarray) -> "KeyPointSet":
         keep = np.asarray(keep, bool)

@@ -47,14 +47,23 @@ class LipSplit:
             return None
         return cls(landmarks, ids, lift=lift, reach=reach)
 
-    def side(self, points: np.ndarray) -> np.ndarray:
-        """(N,) float64 in [-1, 1]: +1 above the slit, -1 below, 0 far from the mouth; points (N, 3)."""
+    def side(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """(N,) float64 in [-1, 1]: +1 above the slit, -1 below, 0 far from the mouth; points (N, 3).
+
+        normals: (N, 3) unit surface normals (a template mesh's), or None. Within about 3 mm of the slit the
+        position does not say which lip a point belongs to (a fitted template's inner lips touch and cross), so
+        there the normal decides: the upper lip's inner surface faces down, the lower lip's up."""
         d = np.asarray(points, np.float64) - self.centre
         u = d @ self.right
         h = d @ self.up - np.interp(u, self.xs, self.hs)
         fade = np.clip(1 - (np.abs(u) - self.half) / self.reach, 0, 1) * np.clip(1 - np.abs(h) / (2.5 * self.reach), 0, 1)
-        return np.tanh(h / self.soft) * fade
+        s = np.tanh(h / self.soft)
+        if normals is not None:
+            n_up = np.asarray(normals, np.float64) @ self.up
+            a = np.clip((2.4 * self.soft - np.abs(h)) / (0.7 * self.soft), 0, 1) * np.clip(np.abs(n_up) / 0.2, 0, 1)
+            s = (1 - a) * s - a * np.sign(n_up)
+        return s * fade
 
-    def lifted(self, points: np.ndarray) -> np.ndarray:
-        """(N,) float64: the fourth coordinate, lift * side."""
-        return self.lift * self.side(points)
+    def lifted(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """(N,) float64: the fourth coordinate, lift * side (normals as in :meth:`side`)."""
+        return self.lift * self.side(points, normals)

@@ -154,14 +154,22 @@ class TrackSettings:
     frames:          FrameSpec string ('0:40x2') selecting authored time codes, or None for all.
     reference_frame: time code whose points are tracked; None takes the first selected frame.
     heatmap_max_mm:  error mapped to the hot end of primvars:displayColor.
-    keypoint_smoothing_frames: sigma (in frames) of the Gaussian low-pass over key-point trajectories; 0 keeps
-                     the per-frame values, as the paper does.
-    added_smoothing_frames: the same for the key points added by section 5 (registered, not detected, so they
-                     may need less); None uses keypoint_smoothing_frames.
+    keypoint_smoothing_frames: sigma (in frames) of the Gaussian-weighted low-pass over key-point trajectories;
+                     0 keeps the per-frame values, as the paper does; 'auto' picks it per capture by generalised
+                     cross-validation of the landmark trajectories (narrow for fast motion, wide for slow).
+    keypoint_filter: 'average' (a Gaussian moving average) or 'quadratic' (Gaussian-weighted local quadratic
+                     fits: fast motion keeps its peaks, but the reference frame's estimate, at the end of the
+                     capture, is noisier; better on 2 of 6 bench captures, worse on 4: RESULTS.md).
+    added_smoothing_frames: the same for the key points added by section 5 (registered, not detected: their
+                     noise depends on the scan's density); None: the landmarks' sigma, and with 'auto' the larger
+                     of that and the new key points' own cross-validated one.
     surface_projection: finally move each tracked point along the scan normal onto the scan's tangent plane
                      (at most 2 mm): removes the off-surface residual the key-point RBF leaves between key points.
     head_motion:     estimate each frame's rigid head motion (robust point-to-plane ICP of the whole reference
                      scan) and fit the RBFs to the expression in the head's frame (displacement mode only).
+    template_conform_mm: with a template (warpface.template): after the carried template's surface projection,
+                     a smooth non-rigid ICP along the scan normals onto every frame's scan, using the scan points
+                     within this distance of each vertex; 0 = off.
     frames_per_chunk: stream long captures: index, deform and measure this many frames at a time, so only one
                      chunk of scans sits on the device (None: every frame at once, fastest for short captures).
     """
@@ -172,13 +180,24 @@ class TrackSettings:
     rbf: RBFSettings = field(default_factory=RBFSettings)
     insertion: InsertionSettings = field(default_factory=InsertionSettings)
     heatmap_max_mm: float = 2.0
-    keypoint_smoothing_frames: float = 1.5
+    keypoint_smoothing_frames: float | str = "auto"
+    keypoint_filter: str = "average"
     added_smoothing_frames: float | None = None
     head_motion: bool = True
     surface_projection: bool = True
     frames_per_chunk: int | None = None
+    template_conform_mm: float = 4.0
 
     def __post_init__(self):
+        k = self.keypoint_smoothing_frames
+        if not (k == "auto" or (isinstance(k, (int, float)) and not isinstance(k, bool) and k >= 0)):
+            raise ValueError(f"keypoint smoothing must be 'auto' or a number of frames >= 0, got {k!r}")
+        if self.added_smoothing_frames is not None and self.added_smoothing_frames < 0:
+            raise ValueError(f"added smoothing must be >= 0 frames, got {self.added_smoothing_frames}")
+        if self.keypoint_filter not in ("quadratic", "average"):
+            raise ValueError(f"keypoint filter must be 'quadratic' or 'average', got {self.keypoint_filter!r}")
+        if self.template_conform_mm < 0:
+            raise ValueError(f"template conform distance must be >= 0 mm, got {self.template_conform_mm}")
         if self.frames_per_chunk is not None and self.frames_per_chunk < 1:
             raise ValueError(f"frames_per_chunk must be at least 1, got {self.frames_per_chunk}")
 

@@ -2,17 +2,21 @@
 
 The template (a Mesh with its own landmarks, ids matching the capture's key points) is first fitted to the
 reference frame's scan: a landmark RBF, then the section 5 key-point insertion with the template as F^0 and the
-scan as the only other frame, then a smooth non-rigid ICP along the scan normals (:func:`conform`). The capture is then tracked as usual and the fitted template follows the same final
-deformation (``track(carry=...)``) and surface projection. The result has the template's topology and UVs.
+scan as the only other frame, then a smooth non-rigid ICP along the scan normals (:func:`conform`). The capture is
+then tracked as usual and the fitted template follows the same final deformation (``track(carry=...)``, its mesh
+normals choosing each vertex's lip where the lips touch) and surface projection, then the same ICP onto every
+frame's scan (``TrackSettings.template_conform_mm``). The result has the template's topology and UVs.
 """
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+import trimesh
 
 from .capture import Capture, Topology, TrackResult
 from .errors import WarpfaceError
+from .progress import Reporter
 from .settings import InsertionSettings, RBFSettings, TrackSettings
 
 __all__ = ["fit_to_scan", "conform", "track_template"]
@@ -102,11 +106,28 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
                          seed=s.insertion.seed, mm_per_unit=capture.mm_per_unit)
     topo = Topology(np.asarray(template["topology"][0], np.int32), np.asarray(template["topology"][1], np.int32))
     fitted = conform(fitted, topo.triangles(), capture.scans[capture.reference], device=dev)
-    scan_result = track(capture, s, quiet=quiet, carry=fitted)
+    normals = trimesh.Trimesh(fitted, topo.triangles(), process=False).vertex_normals
+    # the mesh's normals say which lip each vertex belongs to where the lips touch (warpface.lips)
+    scan_result = track(capture, s, quiet=quiet, carry=fitted, carry_normals=normals)
     uvs = None
     if template.get("st") is not None:
         vals, interp, idx = template["st"]
         uvs = dict(values=vals, interpolation=interp, indices=idx)
+    if s.template_conform_mm > 0:
+        # the carried template closes its remaining gap to every frame's scan along the scan normals, smoothed
+        # over the mesh (the per-point projection stops at 2 mm and cannot see the mesh); moves no vertex along
+        # the skin. Inner lips that the open mouth shows are where it matters (RESULTS.md)
+        from .nearest import nearest
+        tri = topo.triangles()
+        with Reporter(quiet).bar(capture.frames - 1, "conforming the template") as bar:
+            for t in range(capture.frames):
+                if t == capture.reference:
+                    continue
+                Pt = conform(scan_result.carried[t], tri, capture.scans[t], device=dev,
+                             max_step=s.template_conform_mm / capture.mm_per_unit)
+                scan_result.carried[t] = Pt.astype(np.float32)
+                scan_result.carried_error[t] = nearest(scan_result.carried[t], capture.scans[t], device=dev)[0]
+                bar.update()
     res = dataclasses.replace(scan_result, points=scan_result.carried, error=scan_result.carried_error,
                               topology=topo, uvs=uvs, carried=None, carried_error=None)
     return res, scan_result

@@ -58,9 +58,10 @@ class _Tracker:
         else:
             self.F0_lift = wp.array(self.lips.lifted(self.F0).astype(np.float32), dtype=float, device=self.device)
 
-    def lift(self, points: np.ndarray):
-        """(n,) fourth coordinates of reference-frame points (n, 3), or None without a lip split."""
-        return None if self.lips is None else self.lips.lifted(points)
+    def lift(self, points: np.ndarray, normals: np.ndarray | None = None):
+        """(n,) fourth coordinates of reference-frame points (n, 3) with optional normals (n, 3), or None without
+        a lip split."""
+        return None if self.lips is None else self.lips.lifted(points, normals)
 
     def _groups(self, frames: int, n: int) -> wp.array:
         """The frame (0..frames-1 within a chunk) of each of frames x n flattened queries, made once per shape."""
@@ -143,12 +144,13 @@ class _Tracker:
 
 
 def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: bool = True,
-          carry: np.ndarray | None = None) -> TrackResult:
+          carry: np.ndarray | None = None, carry_normals: np.ndarray | None = None) -> TrackResult:
     """Track ``capture``: deform its reference frame onto every frame with key-point RBFs, inserting key points
     where the error is high (paper section 5) until it stops improving.
 
     carry: other points (V, 3) on the reference frame's surface (a fitted template) that follow the same final
     deformation and surface projection; they come back as ``result.carried`` (T, V, 3) and ``carried_error``.
+    carry_normals: their unit normals (V, 3), which pick each one's lip where the lips touch (warpface.lips).
 
     Returns a :class:`TrackResult` with points (T, N, 3) and error (T, N) in stage units."""
     s = settings or TrackSettings()
@@ -167,19 +169,26 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     kp = KeyPointSet.from_landmarks(capture.keypoints, capture.keypoint_ids, capture.reference)
     if kp.count == 0:
         raise WarpfaceError(f"{capture.path}: no usable key points at the reference frame")
-    ksig = s.keypoint_smoothing_frames
+    deg = 2 if s.keypoint_filter == "quadratic" else 0
     # the head motion first (from the raw landmarks and the whole scans), then the landmarks' low-pass runs in the
     # head's frame, so a turning head does not lag behind (public-smile: 1.22 -> 0.79 mm true error)
     tr.set_lip_split(kp)
     tr.estimate_head_motion(kp)
     head = (tr.head_R, tr.head_t) if tr.use_head else (None, None)
-    kp = kp.smoothed_in_head(*head, ksig, capture.times, capture.reference)
+    ksig = s.keypoint_smoothing_frames
+    if ksig == "auto":
+        # fast motion wants a narrow filter, slow motion and noisy detections a wide one: let the landmarks say
+        ksig = kp.in_head(*head).choose_sigma(capture.times, deg)
+        ksig = 1.5 if ksig is None else ksig
+        report.info(f"key-point low-pass: sigma {ksig:g} frames (chosen by cross-validation)")
+    kp = kp.smoothed_in_head(*head, ksig, capture.times, capture.reference, degree=deg)
     landmarks = kp
 
     model, P, dist, err = tr.evaluate(kp)
     mean, rmse = tr.stats(err)
     iterations = [dict(iteration=0, mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=kp.count, added=0,
-                       removed=0, seconds=round(time.perf_counter() - t_start, 3), lip_split=tr.lips is not None)]
+                       removed=0, seconds=round(time.perf_counter() - t_start, 3), lip_split=tr.lips is not None,
+                       smoothing_frames=float(ksig))]
     report.info(f"iteration 0: {kp.count} key points, mean {mean:.3f} mm, rmse {rmse:.3f} mm")
     eligible = inlier_mask(tr.ref_index, surface_spacing(tr.F0)) if ins.iterations else None
     with report.bar(ins.iterations, "inserting key points") as bar:
@@ -205,8 +214,15 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                 break
             new = kp.extend(tr.F0[picked].astype(np.float64), pos, valid)
             is_added = np.arange(new.count) >= kp.count
-            asig = ksig if s.added_smoothing_frames is None else s.added_smoothing_frames
-            new = new.smoothed_in_head(*head, asig, capture.times, capture.reference, columns=is_added)
+            asig = s.added_smoothing_frames
+            if asig is None:
+                asig = ksig
+                if s.keypoint_smoothing_frames == "auto":
+                    # noisier registrations (sparse scans) get a wider low-pass than the landmarks', never a
+                    # narrower one: cross-validation undersmooths errors correlated over time, as registration lag is
+                    own = new.in_head(*head).choose_sigma(capture.times, deg, columns=is_added)
+                    asig = max(ksig, own) if own is not None else ksig
+            new = new.smoothed_in_head(*head, asig, capture.times, capture.reference, columns=is_added, degree=deg)
             removed = 0
             if ins.prune:
                 ke = tr.keypoint_error(new)
@@ -228,7 +244,8 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                                          evaluate=round(t_end - t_eval, 3))
             improvement = (mean - mean_n) / max(mean, 1e-12)
             row = dict(iteration=it, mean_mm=round(mean_n, 4), rmse_mm=round(rmse_n, 4), keypoints=new.count,
-                       added=int(len(picked)), removed=removed, seconds=round(time.perf_counter() - t0, 3), **info)
+                       added=int(len(picked)), removed=removed, seconds=round(time.perf_counter() - t0, 3),
+                       smoothing_frames=float(asig), **info)
             if mean_n >= mean:
                 row["rejected"] = True
                 iterations.append(row)
@@ -254,7 +271,7 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     if carry is not None:
         C = np.ascontiguousarray(carry, np.float32).reshape(-1, 3)
         Cw = wp.array(C, dtype=wp.vec3, device=device)
-        c_lift = tr.lift(C)
+        c_lift = tr.lift(C, carry_normals)
         Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=device, point_lift=c_lift).numpy()
                              for a, b in tr.scan_index.ranges()])
         if s.surface_projection:

@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+
+from warpface.keypoints import KeyPointSet
+from warpface.settings import TrackSettings
+
+
+def _set(frames: np.ndarray, valid: np.ndarray | None = None) -> KeyPointSet:
+    T, M, _ = frames.shape
+    return KeyPointSet(frames[0].copy(), frames.copy(), np.ones((T, M), bool) if valid is None else valid,
+                       np.arange(M), ["landmark"] * M)
+
+
+def _bump(T: int, width: float) -> np.ndarray:
+    """(T,) a mouth opening and closing over ``width`` frames, 10 units at the peak."""
+    t = np.arange(T, dtype=float)
+    return 10.0 * np.exp(-0.5 * ((t - T / 2) / width) ** 2)
+
+
+def test_local_quadratic_keeps_a_fast_peak_that_a_moving_average_flattens():
+    T, M = 14, 30
+    truth = np.zeros((T, M, 3))
+    truth[..., 1] = _bump(T, 2.0)[:, None]
+    noisy = truth + np.random.default_rng(0).normal(0, 0.8, truth.shape)
+    times = np.arange(T, dtype=float)
+    kp = _set(noisy)
+    peak = T // 2
+    avg = kp.smoothed(1.5, times, 0, degree=0)
+    quad = kp.smoothed(1.5, times, 0, degree=2)
+    loss = lambda k: truth[peak, :, 1].mean() - k.frames[peak, :, 1].mean()     # noqa: E731
+    assert loss(avg) > 1.5 and abs(loss(quad)) < 0.4 * loss(avg)                 # the average flattens the peak
+    err = lambda k: np.linalg.norm(k.frames - truth, axis=-1).mean()            # noqa: E731
+    assert err(quad) < 0.75 * err(kp)                                            # both remove noise
+    assert err(quad) < 0.9 * err(avg)
+
+
+def test_missing_samples_get_no_weight_and_stay_missing():
+    T, M = 10, 4
+    truth = np.zeros((T, M, 3))
+    truth[..., 0] = np.linspace(0, 9, T)[:, None]                                # a steady drift
+    valid = np.ones((T, M), bool)
+    valid[3:5, 1] = False
+    frames = truth.copy()
+    frames[~valid] = np.nan
+    sm = _set(frames, valid).smoothed(2.0, np.arange(T, dtype=float), 0, degree=2)
+    np.testing.assert_allclose(sm.frames[valid], truth[valid], atol=1e-4)       # a line passes a local quadratic
+    assert np.isnan(sm.frames[~valid]).all()
+
+
+def test_cross_validation_picks_narrow_filters_for_fast_motion_and_wide_ones_for_slow():
+    rng = np.random.default_rng(1)
+    picks = {}
+    for name, T, width in (("fast", 10, 1.0), ("slow", 40, 8.0)):
+        truth = np.zeros((T, 40, 3))
+        truth[..., 1] = _bump(T, width)[:, None] * rng.uniform(0.5, 1.5, 40)
+        kp = _set(truth + rng.normal(0, 0.5, truth.shape))
+        picks[name] = kp.choose_sigma(np.arange(T, dtype=float), degree=0)
+    assert picks["fast"] <= 1.0 and picks["slow"] >= 2.0
+    short = _set(np.zeros((3, 5, 3)))
+    assert short.choose_sigma(np.arange(3, dtype=float)) is None                # too few frames to say
+
+
+@pytest.mark.parametrize("bad", [-1.0, "fast", True])
+def test_smoothing_settings_are_validated(bad):
+    with pytest.raises(ValueError):
+        TrackSettings(keypoint_smoothing_frames=bad)
+    with pytest.raises(ValueError):
+        TrackSettings(keypoint_filter="median")
