@@ -51,17 +51,21 @@ def _inner(uv):
     return (uv[:, 0] ** 2 / 0.9 + uv[:, 1] ** 2) < 0.6     # away from the open border
 
 
-def test_template_follows_the_face(sample, tmp_path, device):
+def _case(sample, tmp_path, frames, seed):
+    """(capture, its truth dict, the template's grid uv (V, 2), the template as read_target gives it)."""
     import warpface
-    from warpface.settings import InsertionSettings, TrackSettings
-    from warpface.template import track_template
     from warpface.usd import read_target
     cap_path = str(tmp_path / "cap.usdc")
-    truth_cap = sample.build_capture(points=12000, frames=5, seed=4)
+    truth_cap = sample.build_capture(points=12000, frames=frames, seed=seed)
     sample.write_capture(cap_path, truth_cap)
     uv = _template_file(str(tmp_path / "head.usda"), sample)
-    cap = warpface.read_capture(cap_path)
-    tmpl = read_target(str(tmp_path / "head.usda"))
+    return warpface.read_capture(cap_path), truth_cap, uv, read_target(str(tmp_path / "head.usda"))
+
+
+def test_template_follows_the_face(sample, tmp_path, device):
+    from warpface.settings import InsertionSettings, TrackSettings
+    from warpface.template import track_template
+    cap, truth_cap, uv, tmpl = _case(sample, tmp_path, 5, 4)
     res, scan_res = track_template(cap, tmpl, TrackSettings(device=device, insertion=InsertionSettings(iterations=2, candidates=1000)))
     T = cap.frames
     assert res.points.shape == (T, len(uv), 3) and res.topology.counts.shape[0] == len(tmpl["topology"][0])
@@ -83,13 +87,7 @@ def test_template_conform_closes_the_gap_to_every_frame(sample, tmp_path, device
     import warpface
     from warpface.settings import TrackSettings
     from warpface.template import track_template
-    from warpface.usd import read_target
-    cap_path = str(tmp_path / "cap.usdc")
-    truth_cap = sample.build_capture(points=12000, frames=4, seed=5)
-    sample.write_capture(cap_path, truth_cap)
-    uv = _template_file(str(tmp_path / "head.usda"), sample)
-    cap = warpface.read_capture(cap_path)
-    tmpl = read_target(str(tmp_path / "head.usda"))
+    cap, truth_cap, uv, tmpl = _case(sample, tmp_path, 4, 5)
     inner = _inner(uv)
     out = {}
     for mm in (0.0, 4.0):
