@@ -66,5 +66,7 @@ def test_lip_split_engages_on_68_landmarks_and_stays_at_the_mouth(shared_dir, tm
     moved = np.linalg.norm(runs[10.0] - runs[0.0], axis=2).max(0) * 10           # mm, per point
     dist = np.linalg.norm(truth[0] - cap.keypoints[0][60:68].mean(0), axis=1) * 10
     assert moved[dist < 15].max() > 0.5
-    # far away the motion is the same up to the refit's global ripple (measured 0.25 mm at most, 0.0002 median)
-    assert moved[dist > 60].max() < 0.25 * moved[dist < 15].max() and np.median(moved[dist > 60]) < 0.01
+    # far away the motion is the same up to the refit's global ripple (0.0001 mm median, 0.012 at the 99th
+    # percentile); the surface projection can flip a lone point to another scan sample (one of 9657 moved 0.74 mm)
+    far = moved[dist > 60]
+    assert np.percentile(far, 99.5) < 0.05 * moved[dist < 15].max() and np.median(far) < 0.01

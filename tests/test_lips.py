@@ -26,6 +26,9 @@ def test_side_is_signed_across_the_slit_and_fades_away_from_the_mouth():
     assert s[0] > 0.75 and s[1] < -0.75 and s[2] > 0.75          # above, below, above near a corner
     assert s[3] == 0.0 and s[4] == 0.0                            # far above the mouth, far beyond a corner
     assert abs(s[5]) < 1e-9                                       # on the slit at a corner
+    # the lips part most at the middle and not at the corners, where they join
+    mid, corner = lips.side(np.array([[0.0, 0.5, 0.0], [2.3, 0.5, 0.0]]))
+    assert mid > 0.75 and 0 < corner < 0.5 * mid
     np.testing.assert_allclose(lips.lifted(np.array([[0.0, 0.5, 0.0]])), s[:1])
     assert LipSplit.from_keypoints(L[:-1], ids[:-1], lift=1.0, reach=1.0) is None   # lip_inner 67 missing
     assert LipSplit.from_keypoints(L, ids, lift=0.0, reach=1.0) is None             # switched off

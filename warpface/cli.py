@@ -100,7 +100,8 @@ def _parser() -> argparse.ArgumentParser:
                         f"up to twice MM, so touching lips need not move together; 0 = off; displacement mode only "
                         f"(default {r.lip_split_mm:g})")
     g.add_argument("--lip-reach-mm", type=float, default=r.lip_reach_mm, metavar="MM",
-                   help=f"how far beyond the mouth corners the lip split fades out (default {r.lip_reach_mm:g})")
+                   help=f"the lip split fades out over 2.5 x MM above and below the slit; along it, it tapers to 0 "
+                        f"at the mouth corners (default {r.lip_reach_mm:g})")
     g.add_argument("--affine", action="store_true", help="add an affine term to displacement mode (default: off; the rigid "
                    "head motion carries points far from key points)")
     g.add_argument("--no-head-motion", action="store_true", help="skip the per-frame rigid head-motion estimate")

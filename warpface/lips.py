@@ -2,7 +2,7 @@
 
 At rest the upper and lower lips touch, so a Euclidean RBF gives both the same motion and leaves the inner lips
 in the gap when the mouth opens. :class:`LipSplit` lifts every point into a fourth coordinate, ``lift`` times its
-signed side of the slit (+1 above, -1 below, fading to 0 beyond the mouth corners and away from the mouth):
+signed side of the slit (+1 above, -1 below, tapering to 0 at the mouth corners and away from the mouth):
 distances across the slit grow by up to 2 ``lift`` while a Gaussian in four dimensions stays positive definite.
 
 Landmark ids are the iBUG 68-point indices (chin 8, nose bridge 27, inner lip 60-67). Lengths in stage units.
@@ -19,8 +19,8 @@ _NEEDED = (8, 27, 60, 61, 62, 63, 64, 65, 66, 67)
 class LipSplit:
     """The slit of the reference frame's inner-lip landmarks.
 
-    landmarks: (K, 3) reference-frame key points with ids (K,). lift: the fourth-coordinate scale; reach: how far
-    beyond the corners and away from the slit the split fades out."""
+    landmarks: (K, 3) reference-frame key points with ids (K,). lift: the fourth-coordinate scale; reach: the split
+    fades out over 2.5 reach above and below the slit (along it, it tapers to 0 at the corners)."""
 
     def __init__(self, landmarks: np.ndarray, ids: np.ndarray, *, lift: float, reach: float):
         pos = {int(i): np.asarray(p, np.float64) for i, p in zip(ids, landmarks) if np.isfinite(p).all()}
@@ -56,7 +56,9 @@ class LipSplit:
         d = np.asarray(points, np.float64) - self.centre
         u = d @ self.right
         h = d @ self.up - np.interp(u, self.xs, self.hs)
-        fade = np.clip(1 - (np.abs(u) - self.half) / self.reach, 0, 1) * np.clip(1 - np.abs(h) / (2.5 * self.reach), 0, 1)
+        # the lips part most at the middle and not at all at the corners, where they join: the split tapers like
+        # the opening of an elliptical mouth, and fades away from the slit
+        fade = np.sqrt(np.clip(1 - (u / self.half) ** 2, 0, 1)) * np.clip(1 - np.abs(h) / (2.5 * self.reach), 0, 1)
         s = np.tanh(h / self.soft)
         if normals is not None:
             n_up = np.asarray(normals, np.float64) @ self.up

@@ -32,7 +32,8 @@ class RBFSettings:
                grow by up to twice this, through a fourth coordinate (warpface.lips); 0 = plain 3-D distances.
                Displacement mode only (the paper's variant has none); needs landmark ids 8, 27 and 60-67 in the
                iBUG 68-point numbering, and is off without them.
-    lip_reach_mm: how far beyond the mouth corners, and away from the slit, the split fades out.
+    lip_reach_mm: the split fades out over 2.5 times this above and below the slit (along the mouth it tapers
+               like an elliptical opening, to 0 at the corners, where the lips join).
     """
 
     kernel: str = "gaussian"
