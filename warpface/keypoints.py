@@ -19,6 +19,12 @@ def _local_basis(times: np.ndarray, sigma_frames: float, degree: int):
     return np.exp(-0.5 * u * u), np.stack([u ** k for k in range(degree + 1)], axis=-1)
 
 
+def _ridge(degree: int) -> np.ndarray:
+    """(degree + 1, degree + 1) relative ridge on the slope and curvature of a local fit: with few samples in the
+    window the fit falls back to the weighted average instead of extrapolating."""
+    return np.diag([0.0] + [1e-6] * degree)
+
+
 @dataclass
 class KeyPointSet:
     """M key points over T frames.
@@ -74,8 +80,7 @@ class KeyPointSet:
         v = self.valid[:, cols].astype(np.float64)
         W, X = _local_basis(times, sigma_frames, degree)
         sm = np.full(x.shape, np.nan)
-        # a small ridge on the slope and curvature: with few samples in the window the fit falls back to the average
-        ridge = np.diag([0.0] + [1e-6] * degree)
+        ridge = _ridge(degree)
         for t in range(len(times)):
             wv = W[t][:, None] * v                                            # (T, K)
             A = np.einsum("sk,sa,sb->kab", wv, X[t], X[t]) + ridge * wv.sum(0)[:, None, None]
@@ -123,7 +128,7 @@ class KeyPointSet:
             W, X = _local_basis(times, sig, degree)
             S = np.empty((T, T))
             for t in range(T):
-                A = (X[t] * W[t][:, None]).T @ X[t] + np.diag([0.0] + [1e-6] * degree) * W[t].sum()
+                A = (X[t] * W[t][:, None]).T @ X[t] + _ridge(degree) * W[t].sum()
                 S[t] = np.linalg.solve(A, (X[t] * W[t][:, None]).T)[0]
             dof = T - np.trace(S)
             if dof < 1e-6:

@@ -105,8 +105,9 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
     fitted = fit_to_scan(template["points"], tl, capture.scans[capture.reference], ck, device=dev,
                          seed=s.insertion.seed, mm_per_unit=capture.mm_per_unit)
     topo = Topology(np.asarray(template["topology"][0], np.int32), np.asarray(template["topology"][1], np.int32))
-    fitted = conform(fitted, topo.triangles(), capture.scans[capture.reference], device=dev)
-    normals = trimesh.Trimesh(fitted, topo.triangles(), process=False).vertex_normals
+    tri = topo.triangles()
+    fitted = conform(fitted, tri, capture.scans[capture.reference], device=dev)
+    normals = trimesh.Trimesh(fitted, tri, process=False).vertex_normals
     # the mesh's normals say which lip each vertex belongs to where the lips touch (warpface.lips)
     scan_result = track(capture, s, quiet=quiet, carry=fitted, carry_normals=normals)
     uvs = None
@@ -118,7 +119,6 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
         # over the mesh (the per-point projection stops at 2 mm and cannot see the mesh); moves no vertex along
         # the skin. Inner lips that the open mouth shows are where it matters (RESULTS.md)
         from .nearest import nearest
-        tri = topo.triangles()
         with Reporter(quiet).bar(capture.frames - 1, "conforming the template") as bar:
             for t in range(capture.frames):
                 if t == capture.reference:
