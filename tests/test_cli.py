@@ -69,6 +69,10 @@ def test_help_teaches():
     (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing", "-1"], 2),
     (["usd", "x.usdc", "y.usdc", "--added-smoothing", "-1"], 2),
     (["usd", "x.usdc", "y.usdc", "--template-conform-mm", "-1"], 2),
+    (["usd", "x.usdc", "y.usdc", "--template-conform-mm", "nan"], 2),
+    (["usd", "x.usdc", "y.usdc", "--added-smoothing", "nan"], 2),
+    (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing", "nan"], 2),
+    (["usd", "x.usdc", "y.usdc", "--lip-split-mm", "nan"], 2),
     ([], 2),
 ])
 def test_usage_errors_exit_2(args, code):

@@ -35,7 +35,6 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-
 def _smoothing_arg(text: str):
     """'auto' or a number of frames >= 0 (argparse type of --keypoint-smoothing)."""
     if text == "auto":
@@ -47,6 +46,7 @@ def _smoothing_arg(text: str):
     if not v >= 0:
         raise argparse.ArgumentTypeError(f"expected a number of frames >= 0, got {text!r}")
     return v
+
 
 def _parser() -> argparse.ArgumentParser:
     from .settings import RBF_KERNELS, RBF_MODES, InsertionSettings, RBFSettings

@@ -47,7 +47,7 @@ class RBFSettings:
     lip_reach_mm: float = 10.0
 
     def __post_init__(self):
-        if self.lip_split_mm < 0 or self.lip_reach_mm <= 0:
+        if not (self.lip_split_mm >= 0 and self.lip_reach_mm > 0):
             raise ValueError(f"lip split must be >= 0 and its reach > 0, got {self.lip_split_mm}, {self.lip_reach_mm}")
         if self.kernel not in RBF_KERNELS:
             raise ValueError(f"rbf kernel must be one of {RBF_KERNELS}, got {self.kernel!r}")
@@ -193,11 +193,11 @@ class TrackSettings:
         k = self.keypoint_smoothing_frames
         if not (k == "auto" or (isinstance(k, (int, float)) and not isinstance(k, bool) and k >= 0)):
             raise ValueError(f"keypoint smoothing must be 'auto' or a number of frames >= 0, got {k!r}")
-        if self.added_smoothing_frames is not None and self.added_smoothing_frames < 0:
+        if self.added_smoothing_frames is not None and not self.added_smoothing_frames >= 0:
             raise ValueError(f"added smoothing must be >= 0 frames, got {self.added_smoothing_frames}")
         if self.keypoint_filter not in ("quadratic", "average"):
             raise ValueError(f"keypoint filter must be 'quadratic' or 'average', got {self.keypoint_filter!r}")
-        if self.template_conform_mm < 0:
+        if not self.template_conform_mm >= 0:
             raise ValueError(f"template conform distance must be >= 0 mm, got {self.template_conform_mm}")
         if self.frames_per_chunk is not None and self.frames_per_chunk < 1:
             raise ValueError(f"frames_per_chunk must be at least 1, got {self.frames_per_chunk}")

@@ -46,12 +46,13 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
 
 
 def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, device: str, rounds: int = 8,
-            smoothing: int = 10, max_step: float | None = None) -> np.ndarray:
+            smoothing: int = 10, max_step: float | None = None, return_distance: bool = False):
     """Close the remaining gap between a fitted mesh (V, 3) and a scan (N, 3): a few rounds of non-rigid ICP in which
     every vertex moves along its nearest scan point's normal onto that point's tangent plane, with the moves
     smoothed over the mesh (``smoothing`` umbrella passes) so neighbours travel together and nothing slides.
     Vertices whose nearest scan point is further than ``max_step`` (default: 8 scan spacings) are where the scan
-    has nothing (the back of the head) and only follow their neighbours. Returns (V, 3) float64."""
+    has nothing (the back of the head) and only follow their neighbours. Returns (V, 3) float64, and with
+    return_distance also each vertex's final distance to the scan (V,) float32 (from the same index)."""
     from .nearest import PointIndex
     P = np.asarray(points, np.float64).copy()
     tri = np.asarray(triangles, np.int64).reshape(-1, 3)
@@ -76,6 +77,8 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
             avg = acc / np.maximum(deg, 1)[:, None]
             move = np.where(w[:, None] > 0, 0.5 * (move + avg), avg)
         P += move
+    if return_distance:
+        return P, idx.nearest(P.astype(np.float32))[0].numpy()
     return P
 
 
@@ -118,15 +121,14 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
         # the carried template closes its remaining gap to every frame's scan along the scan normals, smoothed
         # over the mesh (the per-point projection stops at 2 mm and cannot see the mesh); moves no vertex along
         # the skin. Inner lips that the open mouth shows are where it matters (RESULTS.md)
-        from .nearest import nearest
         with Reporter(quiet).bar(capture.frames - 1, "conforming the template") as bar:
             for t in range(capture.frames):
                 if t == capture.reference:
                     continue
-                Pt = conform(scan_result.carried[t], tri, capture.scans[t], device=dev,
-                             max_step=s.template_conform_mm / capture.mm_per_unit)
+                Pt, dist = conform(scan_result.carried[t], tri, capture.scans[t], device=dev,
+                                   max_step=s.template_conform_mm / capture.mm_per_unit, return_distance=True)
                 scan_result.carried[t] = Pt.astype(np.float32)
-                scan_result.carried_error[t] = nearest(scan_result.carried[t], capture.scans[t], device=dev)[0]
+                scan_result.carried_error[t] = dist
                 bar.update()
     res = dataclasses.replace(scan_result, points=scan_result.carried, error=scan_result.carried_error,
                               topology=topo, uvs=uvs, carried=None, carried_error=None)
