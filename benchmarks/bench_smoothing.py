@@ -1,0 +1,61 @@
+"""The key-point low-pass on the landmarks alone: fixed widths against the width cross-validation picks.
+
+    python benchmarks/bench_smoothing.py --bench-cases ../shared/bench/public_cases.json [--only NAME]
+
+Each case's capture comes from the shared bench's simulator (../shared/bench/ictscan.py, imported at run time,
+never copied). Its noisy landmarks are low-passed in the world frame (``KeyPointSet.smoothed``, the moving
+average, or the local quadratic with --degree 2) at fixed widths and at the one ``KeyPointSet.choose_sigma``
+picks by generalised cross-validation; the score is the mean 3-D distance (mm) to the true landmark vertices over
+all frames. The last columns compare the cross-validated pick with the best fixed width of the same run.
+"""
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import table  # noqa: E402
+
+from warpface.keypoints import KeyPointSet  # noqa: E402
+
+WIDTHS = (0.75, 1.0, 1.5, 2.0, 3.0)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bench-cases", metavar="CASES.json", required=True)
+    ap.add_argument("--only", action="append", help="only this case (repeatable)")
+    ap.add_argument("--degree", type=int, choices=(0, 2), default=0, help="0: moving average (default); 2: quadratic")
+    a = ap.parse_args()
+    bench = os.path.dirname(os.path.abspath(a.bench_cases))
+    shared_bench = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "bench")
+    sys.path.insert(0, bench if os.path.exists(os.path.join(bench, "ictscan.py")) else shared_bench)
+    import ictscan                                       # the shared bench's simulator, not part of warpface
+    model = ictscan.ICTFace(os.path.join(os.path.dirname(ictscan.__file__), "..", "data", "ict-face", "ict_face_light.npz"))
+    rows = []
+    for case in json.load(open(a.bench_cases)):
+        if a.only and case["name"] not in a.only:
+            continue
+        cap = ictscan.make_capture(model, ictscan.Spec(**case))
+        L = np.stack(cap["landmarks"]).astype(np.float64) * 10.0                     # mm
+        truth = cap["verts"][:, model.landmarks] * 10.0
+        T, K = L.shape[:2]
+        times = np.arange(T, dtype=np.float64)
+        kp = KeyPointSet(L[0].copy(), L.copy(), np.ones((T, K), bool), np.arange(K), ["landmark"] * K)
+        err = lambda s: float(np.linalg.norm(kp.smoothed(s, times, 0, degree=a.degree).frames - truth, axis=2).mean())  # noqa: E731
+        row = dict(case=case["name"], frames=T, raw=f"{err(0.0):.2f}")
+        fixed = {s: err(s) for s in WIDTHS}
+        row.update({f"sigma {s:g}": f"{e:.2f}" for s, e in fixed.items()})
+        pick = kp.choose_sigma(times, a.degree)
+        best = min(fixed.values())
+        row.update(cross_validated=f"{err(pick):.2f} ({pick:g})", best_fixed=f"{best:.2f}",
+                   cv_over_best=f"{err(pick) / best:.3f}")
+        rows.append(row)
+        print(row, flush=True)
+    table(rows, list(rows[0].keys()))
+
+
+if __name__ == "__main__":
+    main()
