@@ -71,6 +71,8 @@ def test_help_teaches():
     (["usd", "x.usdc", "y.usdc", "--template-conform-mm", "-1"], 2),
     (["usd", "x.usdc", "y.usdc", "--template-conform-mm", "nan"], 2),
     (["usd", "x.usdc", "y.usdc", "--added-smoothing", "nan"], 2),
+    (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing-neighbours", "-1"], 2),
+    (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing-neighbours", "two"], 2),
     (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing", "nan"], 2),
     (["usd", "x.usdc", "y.usdc", "--lip-split-mm", "nan"], 2),
     ([], 2),

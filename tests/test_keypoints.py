@@ -60,9 +60,38 @@ def test_cross_validation_picks_narrow_filters_for_fast_motion_and_wide_ones_for
     assert short.choose_sigma(np.arange(3, dtype=float)) is None                # too few frames to say
 
 
+def test_per_key_point_widths_follow_the_local_motion():
+    """A still cluster (a nose bridge) beside a fast one (lips): pooled over neighbours, each gets its own width."""
+    rng = np.random.default_rng(2)
+    T, M = 24, 40
+    truth = np.zeros((T, M, 3))
+    truth[:, M // 2:, 1] = _bump(T, 1.2)[:, None]                                # the second half opens fast
+    kp = _set(truth + rng.normal(0, 0.6, truth.shape))
+    kp.ref[M // 2:, 0] += 100.0                                                  # two clusters, far apart
+    times = np.arange(T, dtype=float)
+    sig = kp.choose_sigmas(times, neighbours=4)
+    one = kp.choose_sigma(times)
+    assert sig.shape == (M,)
+    assert np.median(sig[: M // 2]) >= 3.0 and np.median(sig[M // 2:]) <= 1.0
+    err = lambda k, cols: np.linalg.norm(k.frames[:, cols] - truth[:, cols], axis=-1).mean()   # noqa: E731
+    per, glob = kp.smoothed(sig, times, 0), kp.smoothed(one, times, 0)
+    still = np.arange(M // 2)
+    assert err(per, still) < 0.8 * err(glob, still)                              # the still half: wider, quieter
+    assert err(per, np.arange(M)) < err(glob, np.arange(M))
+    # per-column widths are the same as smoothing each column with its own scalar
+    col = kp.smoothed(sig[0], times, 0, columns=np.arange(M) == 0)
+    np.testing.assert_allclose(per.frames[:, 0], col.frames[:, 0])
+    # key points that are not judged get 0 and stay as they are
+    part = kp.choose_sigmas(times, columns=np.arange(M) < 5)
+    assert (part[5:] == 0).all() and (part[:5] > 0).all()
+    np.testing.assert_array_equal(kp.smoothed(part, times, 0).frames[:, 5:], kp.frames[:, 5:])
+
+
 @pytest.mark.parametrize("bad", [-1.0, "fast", True])
 def test_smoothing_settings_are_validated(bad):
     with pytest.raises(ValueError):
         TrackSettings(keypoint_smoothing_frames=bad)
     with pytest.raises(ValueError):
         TrackSettings(keypoint_filter="median")
+    with pytest.raises(ValueError):
+        TrackSettings(keypoint_smoothing_neighbours=-1)

@@ -58,10 +58,10 @@ def test_insertion_lowers_the_error_and_stops(device, sample, mode):
         prev = loop[-2]
         assert (prev["mean_mm"] - last["mean_mm"]) / prev["mean_mm"] < 0.01 or last.get("selected", 1) == 0
     assert (np.array(r3.keypoint_origin) == "added").sum() > 0
-    # the low-pass widths chosen by cross-validation are in the table: the landmarks' and each new batch's
+    # the low-pass widths chosen by cross-validation are in the table (the median of the per-key-point ones):
+    # the landmarks' and each new batch's
     from warpface.keypoints import SIGMA_GRID
-    assert r0.iterations[0]["smoothing_frames"] in SIGMA_GRID
-    assert all(r["smoothing_frames"] in SIGMA_GRID for r in loop)
+    assert all(min(SIGMA_GRID) <= r["smoothing_frames"] <= max(SIGMA_GRID) for r in r0.iterations[:1] + loop)
     if mode == "error":
         # this sample's 30 landmarks are nearly exact (0.5 mm noise), so landmarks alone track it to about 0.9 mm
         # once their low-pass runs in the head's frame; insertion may not buy much here, but must stay accurate

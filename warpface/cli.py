@@ -110,12 +110,16 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--keypoint-smoothing", type=_smoothing_arg, default="auto", metavar="FRAMES|auto",
                    help="sigma of the temporal low-pass over key-point trajectories, in frames; 0 = off (the paper); "
                         "auto = chosen per capture by cross-validation of the landmark tracks (default auto)")
+    g.add_argument("--keypoint-smoothing-neighbours", type=int, default=4, metavar="N",
+                   help="with auto, each landmark gets its own sigma, cross-validated over itself and its nearest "
+                        "landmarks, N in all (still places wide, fast ones narrow); 0 = one sigma for all (default 4)")
     g.add_argument("--keypoint-filter", choices=("average", "quadratic"), default="average",
                    help="the low-pass: a Gaussian moving average, or local quadratic fits, which keep fast motion's "
                         "peaks but estimate the reference frame less well (default average)")
     g.add_argument("--added-smoothing", type=float, default=None, metavar="FRAMES",
                    help="the same sigma for the key points added by section 5 (default: the landmarks', or with auto "
-                        "their own cross-validated one where that is larger, as on sparse scans)")
+                        "their nearest landmark's, or their own cross-validated one where that is larger, as on "
+                        "sparse scans)")
     g = u.add_argument_group("key-point insertion (paper section 5)")
     g.add_argument("--iterations", type=int, default=i.iterations, help=f"max insertion iterations; 0 = landmarks only (default {i.iterations})")
     g.add_argument("--tolerance", type=float, default=i.tolerance, help=f"stop below this relative improvement (default {i.tolerance:g})")
@@ -320,6 +324,7 @@ def _cmd_usd(args, argv) -> int:
                             affine=args.affine, width=args.width, lip_split_mm=args.lip_split_mm,
                             lip_reach_mm=args.lip_reach_mm),
             head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
+            keypoint_smoothing_neighbours=args.keypoint_smoothing_neighbours,
             added_smoothing_frames=args.added_smoothing, keypoint_filter=args.keypoint_filter,
             template_conform_mm=args.template_conform_mm,
             surface_projection=not args.no_surface_projection,

@@ -63,19 +63,33 @@ class KeyPointSet:
                            np.concatenate([self.ids, np.arange(start, start + n, dtype=np.int64)]),
                            self.origin + ["added"] * n)
 
-    def smoothed(self, sigma_frames: float, times: np.ndarray, reference: int, columns: np.ndarray | None = None,
+    def smoothed(self, sigma_frames, times: np.ndarray, reference: int, columns: np.ndarray | None = None,
                  degree: int = 0) -> "KeyPointSet":
         """Key-point trajectories low-passed over time: at every frame, a Gaussian-weighted (``sigma_frames``, in
         median frame steps) local polynomial fit of ``degree`` 0 (a moving average) or 2 (local quadratic).
 
-        Missing samples get zero weight. Per-frame detector or registration noise averages out; smooth facial
-        motion passes, and a local quadratic keeps fast motion's peaks, which a moving average flattens.
-        Landmarks take their smoothed reference-frame position as K^0; added key points keep their exact
+        sigma_frames: one width for every smoothed key point, or (M,) widths, one per key point (0: unsmoothed;
+        :meth:`choose_sigmas`). Missing samples get zero weight. Per-frame detector or registration noise averages
+        out; smooth facial motion passes, and a local quadratic keeps fast motion's peaks, which a moving average
+        flattens. Landmarks take their smoothed reference-frame position as K^0; added key points keep their exact
         reference position (a reference scan point)."""
-        if sigma_frames <= 0 or len(times) < 3:
+        sig = np.broadcast_to(np.asarray(sigma_frames, np.float64), (self.count,))
+        sel = np.ones(self.count, bool) if columns is None else np.asarray(columns, bool).copy()
+        sel &= sig > 0
+        if not sel.any() or len(times) < 3:
             return self
-        cols = np.arange(self.count) if columns is None else np.flatnonzero(columns)
         f = self.frames.copy()
+        for value in np.unique(sig[sel]):
+            self._lowpass(f, np.flatnonzero(sel & (sig == value)), float(value), times, degree)
+        ref = self.ref.copy()
+        lm = self.is_landmark()
+        ref[lm] = np.where(np.isfinite(f[reference, lm]), f[reference, lm], ref[lm])
+        f[reference, ~lm] = ref[~lm]
+        f[reference, lm] = ref[lm]
+        return KeyPointSet(ref, f, self.valid.copy(), self.ids.copy(), list(self.origin))
+
+    def _lowpass(self, f: np.ndarray, cols: np.ndarray, sigma_frames: float, times: np.ndarray, degree: int):
+        """Smooth columns ``cols`` of frames f (T, M, 3) in place with one width."""
         x = np.where(self.valid[:, cols, None], f[:, cols], 0.0)
         v = self.valid[:, cols].astype(np.float64)
         W, X = _local_basis(times, sigma_frames, degree)
@@ -88,18 +102,12 @@ class KeyPointSet:
             ok = wv.sum(0) > 1e-9
             sm[t, ok] = np.linalg.solve(A[ok], b[ok])[:, 0]
         f[:, cols] = np.where(self.valid[:, cols, None] & np.isfinite(sm), sm, f[:, cols])
-        ref = self.ref.copy()
-        lm = self.is_landmark()
-        ref[lm] = np.where(np.isfinite(f[reference, lm]), f[reference, lm], ref[lm])
-        f[reference, ~lm] = ref[~lm]
-        f[reference, lm] = ref[lm]
-        return KeyPointSet(ref, f, self.valid.copy(), self.ids.copy(), list(self.origin))
 
-    def smoothed_in_head(self, R: np.ndarray | None, t: np.ndarray | None, sigma_frames: float, times: np.ndarray,
+    def smoothed_in_head(self, R: np.ndarray | None, t: np.ndarray | None, sigma_frames, times: np.ndarray,
                          reference: int, columns: np.ndarray | None = None, degree: int = 0) -> "KeyPointSet":
         """:meth:`smoothed`, in the head's frame: the rigid head motion x = R_t y + t_t (R (T, 3, 3), t (T, 3)) is
         taken out before the low-pass and put back after, so a turning head does not lag behind. R None: world."""
-        if R is None or sigma_frames <= 0:
+        if R is None or not np.any(np.asarray(sigma_frames) > 0):
             return self.smoothed(sigma_frames, times, reference, columns, degree)
         sm = self.in_head(R, t).smoothed(sigma_frames, times, reference, columns, degree)
         back = np.einsum("tij,tmj->tmi", R, sm.frames) + t[:, None]
@@ -118,13 +126,42 @@ class KeyPointSet:
         (Craven & Wahba): GCV = T sum ||(I - S) x||^2 / (T - tr S)^2 for the smoother matrix S. It picks a narrow
         filter for fast motion and a wide one for slow motion or noisy key points. None: too few frames or no
         trajectory seen in every frame. columns: (M,) bool, the key points to judge (default all)."""
+        scores, full = self._gcv(times, degree, grid, columns)
+        if scores is None:
+            return None
+        return float(grid[int(np.argmin(scores.sum(1)))])
+
+    def choose_sigmas(self, times: np.ndarray, degree: int = 0, grid=SIGMA_GRID, columns: np.ndarray | None = None,
+                      neighbours: int = 4) -> np.ndarray | None:
+        """(M,) low-pass widths (frames), one per key point: the GCV of :meth:`choose_sigma` summed over each key
+        point and its ``neighbours - 1`` nearest at the reference frame (among the judged, complete ones), so a
+        still nose bridge gets a wide filter while the lips beside a fast-opening mouth keep a narrow one. Key
+        points not judged get 0 (left alone by :meth:`smoothed`); judged ones with gaps take the pooled width of
+        the complete ones. None: as :meth:`choose_sigma`."""
+        scores, full = self._gcv(times, degree, grid, columns)
+        if scores is None:
+            return None
+        judged = np.ones(self.count, bool) if columns is None else np.asarray(columns, bool)
+        grid = np.asarray(grid, np.float64)
+        out = np.zeros(self.count)
+        out[judged] = grid[int(np.argmin(scores.sum(1)))]
+        idx = np.flatnonzero(full)
+        k = min(max(int(neighbours), 1), len(idx))
+        d = ((self.ref[idx][:, None] - self.ref[idx][None]) ** 2).sum(-1)
+        near = np.argsort(d, axis=1)[:, :k]                                    # itself first
+        out[idx] = grid[np.argmin(scores[:, near].sum(-1), axis=0)]
+        return out
+
+    def _gcv(self, times: np.ndarray, degree: int, grid, columns: np.ndarray | None):
+        """GCV scores (len(grid), F) of the F complete judged trajectories, and their (M,) mask; (None, mask) where
+        there are too few frames or none complete."""
         full = self.valid.all(0) if columns is None else self.valid.all(0) & np.asarray(columns, bool)
         T = len(times)
         if T < 5 or not full.any():
-            return None
-        x = self.frames[:, full].reshape(T, -1)
-        best, best_g = None, np.inf
-        for sig in grid:
+            return None, full
+        x = self.frames[:, full]                                               # (T, F, 3)
+        scores = np.full((len(grid), x.shape[1]), np.inf)
+        for i, sig in enumerate(grid):
             W, X = _local_basis(times, sig, degree)
             S = np.empty((T, T))
             for t in range(T):
@@ -133,10 +170,9 @@ class KeyPointSet:
             dof = T - np.trace(S)
             if dof < 1e-6:
                 continue
-            g = T * float(((x - S @ x) ** 2).sum()) / dof ** 2
-            if g < best_g:
-                best, best_g = float(sig), g
-        return best
+            r = x - np.einsum("ts,skd->tkd", S, x)
+            scores[i] = T * (r * r).sum((0, 2)) / dof ** 2
+        return scores, full
 
     def subset(self, keep: np.ndarray) -> "KeyPointSet":
         keep = np.asarray(keep, bool)

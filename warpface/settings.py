@@ -158,12 +158,16 @@ class TrackSettings:
     keypoint_smoothing_frames: sigma (in frames) of the Gaussian-weighted low-pass over key-point trajectories;
                      0 keeps the per-frame values, as the paper does; 'auto' picks it per capture by generalised
                      cross-validation of the landmark trajectories (narrow for fast motion, wide for slow).
+    keypoint_smoothing_neighbours: with 'auto', each landmark gets its own sigma, from the cross-validation
+                     summed over itself and its nearest landmarks at the reference frame, this many in all (a still
+                     nose bridge wide, the lips of a fast-opening mouth narrow); 0 = one sigma for every landmark.
     keypoint_filter: 'average' (a Gaussian moving average) or 'quadratic' (Gaussian-weighted local quadratic
                      fits: fast motion keeps its peaks, but the reference frame's estimate, at the end of the
                      capture, is noisier; better on 2 of 6 bench captures, worse on 4: RESULTS.md).
     added_smoothing_frames: the same for the key points added by section 5 (registered, not detected: their
-                     noise depends on the scan's density); None: the landmarks' sigma, and with 'auto' the larger
-                     of that and the new key points' own cross-validated one.
+                     noise depends on the scan's density); None: the landmarks' sigma (with per-landmark sigmas,
+                     the nearest landmark's), and with 'auto' the larger of that and the new key points' own
+                     cross-validated one.
     surface_projection: finally move each tracked point along the scan normal onto the scan's tangent plane
                      (at most 2 mm): removes the off-surface residual the key-point RBF leaves between key points.
     head_motion:     estimate each frame's rigid head motion (robust point-to-plane ICP of the whole reference
@@ -182,6 +186,7 @@ class TrackSettings:
     insertion: InsertionSettings = field(default_factory=InsertionSettings)
     heatmap_max_mm: float = 2.0
     keypoint_smoothing_frames: float | str = "auto"
+    keypoint_smoothing_neighbours: int = 4
     keypoint_filter: str = "average"
     added_smoothing_frames: float | None = None
     head_motion: bool = True
@@ -193,6 +198,9 @@ class TrackSettings:
         k = self.keypoint_smoothing_frames
         if not (k == "auto" or (isinstance(k, (int, float)) and not isinstance(k, bool) and k >= 0)):
             raise ValueError(f"keypoint smoothing must be 'auto' or a number of frames >= 0, got {k!r}")
+        n = self.keypoint_smoothing_neighbours
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"keypoint smoothing neighbours must be an integer >= 0, got {n!r}")
         if self.added_smoothing_frames is not None and not self.added_smoothing_frames >= 0:
             raise ValueError(f"added smoothing must be >= 0 frames, got {self.added_smoothing_frames}")
         if self.keypoint_filter not in ("quadratic", "average"):

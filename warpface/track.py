@@ -175,20 +175,27 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     tr.set_lip_split(kp)
     tr.estimate_head_motion(kp)
     head = (tr.head_R, tr.head_t) if tr.use_head else (None, None)
-    ksig = s.keypoint_smoothing_frames
+    ksig = lsig = s.keypoint_smoothing_frames
     if ksig == "auto":
         # fast motion wants a narrow filter, slow motion and noisy detections a wide one: let the landmarks say
         ksig = kp.in_head(*head).choose_sigma(capture.times, deg)
-        ksig = 1.5 if ksig is None else ksig
-        report.info(f"key-point low-pass: sigma {ksig:g} frames (chosen by cross-validation)")
-    kp = kp.smoothed_in_head(*head, ksig, capture.times, capture.reference, degree=deg)
+        ksig = lsig = 1.5 if ksig is None else ksig
+        msg = f"sigma {ksig:g} frames"
+        if s.keypoint_smoothing_neighbours > 0:
+            # and per landmark: the motion differs across the face (public-jaw-brow's nose bridge stays still)
+            per = kp.in_head(*head).choose_sigmas(capture.times, deg, neighbours=s.keypoint_smoothing_neighbours)
+            if per is not None:
+                lsig = per
+                msg = f"sigma {np.median(per):g} frames (per landmark {per.min():g}-{per.max():g})"
+        report.info(f"key-point low-pass: {msg}, chosen by cross-validation")
+    kp = kp.smoothed_in_head(*head, lsig, capture.times, capture.reference, degree=deg)
     landmarks = kp
 
     model, P, dist, err = tr.evaluate(kp)
     mean, rmse = tr.stats(err)
     iterations = [dict(iteration=0, mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=kp.count, added=0,
                        removed=0, seconds=round(time.perf_counter() - t_start, 3), lip_split=tr.lips is not None,
-                       smoothing_frames=float(ksig))]
+                       smoothing_frames=float(np.median(lsig)))]
     report.info(f"iteration 0: {kp.count} key points, mean {mean:.3f} mm, rmse {rmse:.3f} mm")
     eligible = inlier_mask(tr.ref_index, surface_spacing(tr.F0)) if ins.iterations else None
     with report.bar(ins.iterations, "inserting key points") as bar:
@@ -222,6 +229,10 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                     # narrower one: cross-validation undersmooths errors correlated over time, as registration lag is
                     own = new.in_head(*head).choose_sigma(capture.times, deg, columns=is_added)
                     asig = max(ksig, own) if own is not None else ksig
+                    if np.ndim(lsig):
+                        # with per-landmark widths, the floor is the width of the key point's nearest landmark
+                        near = ((new.ref[:, None] - landmarks.ref[None]) ** 2).sum(-1).argmin(1)
+                        asig = np.where(is_added, np.maximum(np.asarray(lsig)[near], own or 0.0), 0.0)
             new = new.smoothed_in_head(*head, asig, capture.times, capture.reference, columns=is_added, degree=deg)
             removed = 0
             if ins.prune:
@@ -245,7 +256,8 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
             improvement = (mean - mean_n) / max(mean, 1e-12)
             row = dict(iteration=it, mean_mm=round(mean_n, 4), rmse_mm=round(rmse_n, 4), keypoints=new.count,
                        added=int(len(picked)), removed=removed, seconds=round(time.perf_counter() - t0, 3),
-                       smoothing_frames=float(asig), **info)
+                       smoothing_frames=float(np.median(np.asarray(asig)[is_added] if np.ndim(asig) else asig)),
+                       **info)
             if mean_n >= mean:
                 row["rejected"] = True
                 iterations.append(row)
