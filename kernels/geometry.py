@@ -3,19 +3,23 @@ import warp as wp
 
 
 @wp.kernel
-def accumulate_vertex_normals(
+def vertex_normals(
     points: wp.array2d(dtype=wp.vec3),
     tris: wp.array(dtype=wp.vec3i),
+    inc_start: wp.array(dtype=wp.int32),
+    inc_tri: wp.array(dtype=wp.int32),
     out: wp.array2d(dtype=wp.vec3),
 ):
-    """Launch dim (T, F): add each triangle's area-weighted normal to its three vertices. points/out (T, N)."""
-    t, f = wp.tid()
-    tri = tris[f]
-    a = points[t, tri[0]]
-    n = wp.cross(points[t, tri[1]] - a, points[t, tri[2]] - a)
-    wp.atomic_add(out, t, tri[0], n)
-    wp.atomic_add(out, t, tri[1], n)
-    wp.atomic_add(out, t, tri[2], n)
+    """Launch dim (T, N): the sum of the area-weighted normals of the triangles around each vertex, in the fixed
+    order of its incidence list (inc_tri[inc_start[i]:inc_start[i + 1]]), not atomics, so every run and device
+    gives the same bits. points/out (T, N)."""
+    t, i = wp.tid()
+    n = wp.vec3(0.0)
+    for k in range(inc_start[i], inc_start[i + 1]):
+        tri = tris[inc_tri[k]]
+        a = points[t, tri[0]]
+        n += wp.cross(points[t, tri[1]] - a, points[t, tri[2]] - a)
+    out[t, i] = n
 
 
 @wp.kernel

@@ -27,26 +27,69 @@ def gauss_row(z: wp.vec3, tgt: wp.array(dtype=wp.vec3), start: int, end: int, in
 
 
 @wp.func
-def add_moments(
-    p: int,
+def store_moments(
+    r: int,
     x: wp.vec3,
     w_sum: float,
     sy: wp.vec3,
     best: float,
     sigma: float,
+    row_w: wp.array(dtype=float),
+    row_sx: wp.array(dtype=wp.vec3),
+    row_sy: wp.array(dtype=wp.vec3),
+    row_sxy: wp.array(dtype=wp.mat33),
+    row_inliers: wp.array(dtype=float),
+):
+    """Write source point x's row sums to row r; it counts as an inlier with a target within 2 sigma. Rows, not
+    atomic sums: the order of float atomics differs between CUDA runs, and tracking must repeat exactly."""
+    row_w[r] = w_sum
+    row_sx[r] = w_sum * x
+    row_sy[r] = sy
+    row_sxy[r] = wp.outer(x, sy)
+    if best <= 4.0 * sigma * sigma:
+        row_inliers[r] = 1.0
+    else:
+        row_inliers[r] = 0.0
+
+
+@wp.kernel
+def sum_rows(
+    src_start: wp.array(dtype=wp.int32),
+    first: int,
+    count: int,
+    row_w: wp.array(dtype=float),
+    row_sx: wp.array(dtype=wp.vec3),
+    row_sy: wp.array(dtype=wp.vec3),
+    row_sxy: wp.array(dtype=wp.mat33),
+    row_inliers: wp.array(dtype=float),
     out_w: wp.array(dtype=float),
     out_sx: wp.array(dtype=wp.vec3),
     out_sy: wp.array(dtype=wp.vec3),
     out_sxy: wp.array(dtype=wp.mat33),
     out_inliers: wp.array(dtype=float),
 ):
-    """Add source point x's row sums to patch p's moments; count it an inlier with a target within 2 sigma."""
-    wp.atomic_add(out_w, p, w_sum)
-    wp.atomic_add(out_sx, p, w_sum * x)
-    wp.atomic_add(out_sy, p, sy)
-    wp.atomic_add(out_sxy, p, wp.outer(x, sy))
-    if best <= 4.0 * sigma * sigma:
-        wp.atomic_add(out_inliers, p, 1.0)
+    """Launch dim (P,): patch p's moments, the rows of its source points in order (a fixed summation order on
+    every device). The rows hold source points first .. first + count - 1; src_start (P + 1,) the patch ranges."""
+    p = wp.tid()
+    lo = wp.max(src_start[p], first)
+    hi = wp.min(src_start[p + 1], first + count)
+    w = float(0.0)
+    sx = wp.vec3(0.0)
+    sy = wp.vec3(0.0)
+    sxy = wp.mat33(0.0)
+    inl = float(0.0)
+    for j in range(lo, hi):
+        r = j - first
+        w += row_w[r]
+        sx += row_sx[r]
+        sy += row_sy[r]
+        sxy += row_sxy[r]
+        inl += row_inliers[r]
+    out_w[p] = w
+    out_sx[p] = sx
+    out_sy[p] = sy
+    out_sxy[p] = sxy
+    out_inliers[p] = inl
 
 
 @wp.kernel
@@ -58,24 +101,24 @@ def rigid_stats(
     rot: wp.array(dtype=wp.mat33),
     trans: wp.array(dtype=wp.vec3),
     sigma: wp.array(dtype=float),
-    out_w: wp.array(dtype=float),
-    out_sx: wp.array(dtype=wp.vec3),
-    out_sy: wp.array(dtype=wp.vec3),
-    out_sxy: wp.array(dtype=wp.mat33),
-    out_inliers: wp.array(dtype=float),
+    row_w: wp.array(dtype=float),
+    row_sx: wp.array(dtype=wp.vec3),
+    row_sy: wp.array(dtype=wp.vec3),
+    row_sxy: wp.array(dtype=wp.mat33),
+    row_inliers: wp.array(dtype=float),
 ):
-    """Launch dim (S,): per patch, the Gauss-weighted moments of the current correspondence field.
+    """Launch dim (S,): each source point's row of the Gauss-weighted moments of the current correspondence
+    field (:func:`sum_rows` adds them up per patch).
 
     W = sum w_ij, sx = sum w_ij x_i, sy = sum w_ij y_j, sxy = sum w_ij x_i y_j^T with
-    w_ij = exp(-|R x_i + t - y_j|^2 / (4 sigma^2)); inliers counts source points with a target within 2 sigma.
-    Outputs must be zeroed before the launch (atomic accumulation)."""
+    w_ij = exp(-|R x_i + t - y_j|^2 / (4 sigma^2)); inliers counts source points with a target within 2 sigma."""
     s = wp.tid()
     p = src_patch[s]
     x = src[s]
     z = rot[p] * x + trans[p]
     inv = 1.0 / (4.0 * sigma[p] * sigma[p])
     w_sum, sy, best = gauss_row(z, tgt, tgt_start[p], tgt_start[p + 1], inv)
-    add_moments(p, x, w_sum, sy, best, sigma[p], out_w, out_sx, out_sy, out_sxy, out_inliers)
+    store_moments(s, x, w_sum, sy, best, sigma[p], row_w, row_sx, row_sy, row_sxy, row_inliers)
 
 
 @wp.kernel
@@ -88,17 +131,17 @@ def rigid_stats_cutoff(
     trans: wp.array(dtype=wp.vec3),
     sigma: wp.array(dtype=float),
     reach: float,
-    out_w: wp.array(dtype=float),
-    out_sx: wp.array(dtype=wp.vec3),
-    out_sy: wp.array(dtype=wp.vec3),
-    out_sxy: wp.array(dtype=wp.mat33),
-    out_inliers: wp.array(dtype=float),
+    row_w: wp.array(dtype=float),
+    row_sx: wp.array(dtype=wp.vec3),
+    row_sy: wp.array(dtype=wp.vec3),
+    row_sxy: wp.array(dtype=wp.mat33),
+    row_inliers: wp.array(dtype=float),
 ):
-    """Launch dim (S,): the moments of :func:`rigid_stats`, summed only over targets within reach * 2 sigma.
+    """Launch dim (S,): the rows of :func:`rigid_stats`, summed only over targets within reach * 2 sigma.
 
     grid: a HashGrid over ``tgt`` whose groups are the patch indices. Pairs beyond the reach weigh at most
     exp(-reach^2) each (1.2e-4 at reach 3), so the fine scales, where almost every pair is negligible, cost a
-    small fraction of the full double sum. Outputs must be zeroed before the launch (atomic accumulation)."""
+    small fraction of the full double sum."""
     s = wp.tid()
     p = src_patch[s]
     x = src[s]
@@ -120,7 +163,7 @@ def rigid_stats_cutoff(
             w_sum += w
             sy += w * y
             best = wp.min(best, d2)
-    add_moments(p, x, w_sum, sy, best, sg, out_w, out_sx, out_sy, out_sxy, out_inliers)
+    store_moments(s, x, w_sum, sy, best, sg, row_w, row_sx, row_sy, row_sxy, row_inliers)
 
 
 @wp.kernel

@@ -76,6 +76,25 @@ def test_deterministic_for_a_seed(device, small_capture):
     assert np.array_equal(a.points, b.points) and np.array_equal(a.keypoints, b.keypoints)
 
 
+def test_vertex_normals_match_an_area_weighted_reference_and_repeat_exactly(device):
+    import trimesh
+    from warpface.track import vertex_normals
+    m = trimesh.creation.icosphere(subdivisions=3)
+    rng = np.random.default_rng(3)
+    P = np.stack([m.vertices * s + rng.normal(0, 0.01, m.vertices.shape) for s in (1.0, 2.0)]).astype(np.float32)
+    got = vertex_normals(P, m.faces, device=device)
+    for t in range(2):
+        c = P[t][m.faces].astype(np.float64)
+        fn = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])                     # twice the area, along the normal
+        ref = np.zeros((len(P[t]), 3))
+        for k in range(3):
+            np.add.at(ref, m.faces[:, k], fn)
+        ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+        assert np.abs(got[t] - ref).max() < 1e-5
+        assert (np.einsum("ij,ij->i", got[t], m.vertices) > 0.9).all()          # outward on the sphere
+    assert np.array_equal(got, vertex_normals(P, m.faces, device=device))        # no atomics: the same bits
+
+
 def test_paper_variant_runs_and_differs(device, small_capture):
     cap = warpface.read_capture(small_capture[0])
     paper = TrackSettings(device=device, keypoint_smoothing_frames=0, head_motion=False,

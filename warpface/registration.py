@@ -31,6 +31,7 @@ class PatchPairs:
     src_sum: np.ndarray | None = None
     src_outer: np.ndarray | None = None
     tgt_patch: wp.array | None = None
+    src_start: wp.array | None = None
     _grids: dict | None = None
 
     def grid(self, cell: float) -> wp.HashGrid:
@@ -64,7 +65,8 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
     tp = np.repeat(np.arange(len(n), dtype=np.int32), n)
     return PatchPairs(wp.array(src, dtype=wp.vec3, device=device), wp.array(sp, dtype=wp.int32, device=device),
                       wp.array(tgt, dtype=wp.vec3, device=device), wp.array(ts, dtype=wp.int32, device=device), m, n,
-                      src_sum, src_outer, wp.array(tp, dtype=wp.int32, device=device))
+                      src_sum, src_outer, wp.array(tp, dtype=wp.int32, device=device),
+                      wp.array(np.concatenate([[0], np.cumsum(m)]).astype(np.int32), dtype=wp.int32, device=device))
 
 
 def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reach: float | None = None):
@@ -79,17 +81,25 @@ def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reac
     if reach is not None and pp.tgt_patch is not None:
         grid = pp.grid(float(reach * 2.0 * np.max(sigma)))
 
+    if pp.src_start is None:
+        pp.src_start = wp.array(np.concatenate([[0], np.cumsum(pp.m)]).astype(np.int32), dtype=wp.int32, device=dev)
+
     def chunk(a, b):
-        # each slice of source points accumulates into its own moments; they are summed below
-        outs = [wp.zeros(P, dtype=float, device=dev), wp.zeros(P, dtype=wp.vec3, device=dev),
-                wp.zeros(P, dtype=wp.vec3, device=dev), wp.zeros(P, dtype=wp.mat33, device=dev),
-                wp.zeros(P, dtype=float, device=dev)]
+        # one row per source point, then per patch the rows in order: the same sums on every device and run
+        n = b - a
+        rows = [wp.empty(n, dtype=float, device=dev), wp.empty(n, dtype=wp.vec3, device=dev),
+                wp.empty(n, dtype=wp.vec3, device=dev), wp.empty(n, dtype=wp.mat33, device=dev),
+                wp.empty(n, dtype=float, device=dev)]
         if grid is None:
-            wp.launch(_k.rigid_stats, dim=b - a, inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw, tw, sw],
-                      outputs=outs, device=dev)
+            wp.launch(_k.rigid_stats, dim=n, inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw, tw, sw],
+                      outputs=rows, device=dev)
         else:
-            wp.launch(_k.rigid_stats_cutoff, dim=b - a, inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b], pp.tgt, Rw, tw,
-                                                              sw, float(reach)], outputs=outs, device=dev)
+            wp.launch(_k.rigid_stats_cutoff, dim=n, inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b], pp.tgt, Rw, tw,
+                                                          sw, float(reach)], outputs=rows, device=dev)
+        outs = [wp.empty(P, dtype=float, device=dev), wp.empty(P, dtype=wp.vec3, device=dev),
+                wp.empty(P, dtype=wp.vec3, device=dev), wp.empty(P, dtype=wp.mat33, device=dev),
+                wp.empty(P, dtype=float, device=dev)]
+        wp.launch(_k.sum_rows, dim=P, inputs=[pp.src_start, int(a), int(n), *rows], outputs=outs, device=dev)
         parts[a] = [o.numpy().astype(np.float64) for o in outs]
 
     run_split(dev, pp.src.shape[0], chunk, min_chunk=1024, module=_k)

@@ -324,8 +324,12 @@ def vertex_normals(points: np.ndarray, triangles: np.ndarray, *, device: str) ->
     T, N, _ = points.shape
     p = wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     tri = wp.array(np.ascontiguousarray(triangles, np.int32), dtype=wp.vec3i, device=device)
-    out = wp.zeros((T, N), dtype=wp.vec3, device=device)
-    if len(triangles):
-        wp.launch(_geo.accumulate_vertex_normals, dim=(T, len(triangles)), inputs=[p, tri], outputs=[out], device=device)
+    flat = np.asarray(triangles, np.int64).reshape(-1)
+    order = np.argsort(flat, kind="stable")                     # each vertex's triangles, in triangle order
+    start = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=N)[:N])]).astype(np.int32)
+    inc = wp.array((order // 3).astype(np.int32), dtype=wp.int32, device=device)
+    out = wp.empty((T, N), dtype=wp.vec3, device=device)
+    wp.launch(_geo.vertex_normals, dim=(T, N), inputs=[p, tri, wp.array(start, dtype=wp.int32, device=device), inc],
+              outputs=[out], device=device)
     wp.launch(_geo.normalize_vec3, dim=(T, N), inputs=[out], device=device)
     return out.numpy()
