@@ -73,6 +73,7 @@ def test_help_teaches():
     (["usd", "x.usdc", "y.usdc", "--added-smoothing", "nan"], 2),
     (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing-neighbours", "-1"], 2),
     (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing-neighbours", "two"], 2),
+    (["usd", "x.usdc", "y.usdc", "--landmark-smoothing", "-1"], 2),
     (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing", "nan"], 2),
     (["usd", "x.usdc", "y.usdc", "--lip-split-mm", "nan"], 2),
     ([], 2),

@@ -95,6 +95,34 @@ def test_vertex_normals_match_an_area_weighted_reference_and_repeat_exactly(devi
     assert np.array_equal(got, vertex_normals(P, m.faces, device=device))        # no atomics: the same bits
 
 
+def test_landmark_smoothing_approximates_a_wrong_landmark_instead_of_passing_through_it(device, small_capture):
+    """One landmark displaced 4 mm in one frame (a detector's miss): the exact fit drags the skin around it along;
+    with landmark smoothing the deformation follows that landmark less, and the other frames stay accurate."""
+    from warpface.settings import RBFSettings
+    cap = warpface.read_capture(small_capture[0])
+    k, t = 5, 3
+    clean = cap.keypoints.copy()
+    d = np.linalg.norm(cap.scans[cap.reference] - clean[cap.reference, k], axis=1)
+    near = d <= np.sort(d)[20]                                                 # the skin around that landmark
+    miss = clean.copy()
+    miss[t, k] += np.array([4.0 / cap.mm_per_unit, 0.0, 0.0], np.float32)
+    pull, err = {}, {}
+    for lam in (0.0, 5.0):
+        s = TrackSettings(device=device, keypoint_smoothing_frames=0.0, surface_projection=False,
+                          rbf=RBFSettings(landmark_smoothing=lam), insertion=InsertionSettings(iterations=0))
+        runs = []
+        for k_frames in (clean, miss):
+            cap.keypoints = k_frames
+            runs.append(warpface.track(cap, s))
+        pull[lam] = (runs[1].points[t, near, 0] - runs[0].points[t, near, 0]).mean() * cap.mm_per_unit
+        err[lam] = _true_error(runs[0], small_capture[1], 0)
+    cap.keypoints = clean
+    assert pull[0.0] > 1.0 and pull[5.0] < 0.6 * pull[0.0], pull                # mm towards the miss
+    assert err[5.0] < 1.5 * err[0.0] + 0.05, err                                # clean landmarks: still tracks
+    with pytest.raises(ValueError):
+        RBFSettings(landmark_smoothing=-1.0)
+
+
 def test_paper_variant_runs_and_differs(device, small_capture):
     cap = warpface.read_capture(small_capture[0])
     paper = TrackSettings(device=device, keypoint_smoothing_frames=0, head_motion=False,

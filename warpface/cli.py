@@ -91,6 +91,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="displacement: interpolate K^t-K^0 with an affine term; paper: absolute positions, no polynomial "
                         f"(default {r.mode})")
     g.add_argument("--smoothing", type=float, default=r.smoothing, help=f"RBF smoothing lambda (default {r.smoothing:g})")
+    g.add_argument("--landmark-smoothing", type=float, default=r.landmark_smoothing, metavar="LAMBDA",
+                   help="extra smoothing lambda at the landmarks only: the deformation approximates them, and the key "
+                        f"points section 5 adds carry the detail (default {r.landmark_smoothing:g})")
     g.add_argument("--width-mm", type=float, default=None, help="gaussian/paper kernel width (default: 3x key-point spacing)")
     g.add_argument("--width", choices=("global", "local"), default=r.width,
                    help="one kernel width for every key point (global, default) or each its own from its local "
@@ -322,7 +325,7 @@ def _cmd_usd(args, argv) -> int:
             device=args.device, frames=args.frames, reference_frame=args.reference_frame,
             rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,
                             affine=args.affine, width=args.width, lip_split_mm=args.lip_split_mm,
-                            lip_reach_mm=args.lip_reach_mm),
+                            lip_reach_mm=args.lip_reach_mm, landmark_smoothing=args.landmark_smoothing),
             head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
             keypoint_smoothing_neighbours=args.keypoint_smoothing_neighbours,
             added_smoothing_frames=args.added_smoothing, keypoint_filter=args.keypoint_filter,

@@ -34,6 +34,8 @@ class RBFSettings:
                iBUG 68-point numbering, and is off without them.
     lip_reach_mm: the split fades out over 2.5 times this above and below the slit (along the mouth it tapers
                like an elliptical opening, to 0 at the corners, where the lips join).
+    landmark_smoothing: extra lambda at the landmarks only (the key points that section 5 adds keep
+               ``smoothing``): the deformation approximates them instead of passing through them.
     """
 
     kernel: str = "gaussian"
@@ -45,6 +47,7 @@ class RBFSettings:
     width: str = "global"
     lip_split_mm: float = 10.0
     lip_reach_mm: float = 10.0
+    landmark_smoothing: float = 0.0
 
     def __post_init__(self):
         if not (self.lip_split_mm >= 0 and self.lip_reach_mm > 0):
@@ -53,8 +56,8 @@ class RBFSettings:
             raise ValueError(f"rbf kernel must be one of {RBF_KERNELS}, got {self.kernel!r}")
         if self.mode not in RBF_MODES:
             raise ValueError(f"rbf mode must be one of {RBF_MODES}, got {self.mode!r}")
-        if self.smoothing < 0:
-            raise ValueError(f"rbf smoothing must be >= 0, got {self.smoothing}")
+        if not (self.smoothing >= 0 and self.landmark_smoothing >= 0):
+            raise ValueError(f"rbf smoothing must be >= 0, got {self.smoothing} and {self.landmark_smoothing}")
         if self.width not in ("global", "local"):
             raise ValueError(f"rbf width must be 'global' or 'local', got {self.width!r}")
 

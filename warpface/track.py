@@ -78,16 +78,21 @@ class _Tracker:
                                                        kp.frames, kp.valid, seed=self.s.insertion.seed)
                 bar.update()
 
+    def _point_smoothing(self, kp: KeyPointSet) -> np.ndarray | None:
+        """(M,) extra RBF smoothing per key point: RBFSettings.landmark_smoothing at the landmarks."""
+        lam = self.s.rbf.landmark_smoothing
+        return lam * kp.is_landmark().astype(np.float64) if lam > 0 else None
+
     def evaluate(self, kp: KeyPointSet):
         """Fit, deform and measure: (deformed (T, N, 3) numpy, nearest distance (T, N), metric error (T, N))."""
         if self.use_head:
             local = np.einsum("tji,tmj->tmi", self.head_R, kp.frames - self.head_t[:, None])   # R^T (K - t)
             model = fit_rbf(kp.ref, local, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times,
-                            src_lift=self.lift(kp.ref))
+                            src_lift=self.lift(kp.ref), point_smoothing=self._point_smoothing(kp))
             model = compose_rigid(model, self.head_R, self.head_t)
         else:
             model = fit_rbf(kp.ref, kp.frames, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times,
-                            src_lift=self.lift(kp.ref))
+                            src_lift=self.lift(kp.ref), point_smoothing=self._point_smoothing(kp))
         P = np.empty((self.T, self.N, 3), np.float32)
         d = np.empty((self.T, self.N), np.float32)
         e = d if not self.plane_error else np.empty((self.T, self.N), np.float32)
