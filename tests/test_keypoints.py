@@ -81,6 +81,11 @@ def test_per_key_point_widths_follow_the_local_motion():
     # per-column widths are the same as smoothing each column with its own scalar
     col = kp.smoothed(sig[0], times, 0, columns=np.arange(M) == 0)
     np.testing.assert_allclose(per.frames[:, 0], col.frames[:, 0])
+    # a track with a gap cannot be cross-validated on its own: it takes the width of the complete ones
+    gap = kp.valid.copy()
+    gap[5, 0] = False
+    holed = KeyPointSet(kp.ref, np.where(gap[..., None], kp.frames, np.nan), gap, kp.ids, kp.origin)
+    assert holed.choose_sigmas(times, neighbours=4)[0] == holed.choose_sigma(times)
     # key points that are not judged get 0 and stay as they are
     part = kp.choose_sigmas(times, columns=np.arange(M) < 5)
     assert (part[5:] == 0).all() and (part[:5] > 0).all()
