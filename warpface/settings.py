@@ -56,8 +56,10 @@ class RBFSettings:
             raise ValueError(f"rbf kernel must be one of {RBF_KERNELS}, got {self.kernel!r}")
         if self.mode not in RBF_MODES:
             raise ValueError(f"rbf mode must be one of {RBF_MODES}, got {self.mode!r}")
-        if not (self.smoothing >= 0 and self.landmark_smoothing >= 0):
-            raise ValueError(f"rbf smoothing must be >= 0, got {self.smoothing} and {self.landmark_smoothing}")
+        if not self.smoothing >= 0:
+            raise ValueError(f"rbf smoothing must be >= 0, got {self.smoothing}")
+        if not self.landmark_smoothing >= 0:
+            raise ValueError(f"landmark smoothing must be >= 0, got {self.landmark_smoothing}")
         if self.width not in ("global", "local"):
             raise ValueError(f"rbf width must be 'global' or 'local', got {self.width!r}")
 
