@@ -49,7 +49,7 @@ def _smoothing_arg(text: str):
 
 
 def _parser() -> argparse.ArgumentParser:
-    from .settings import RBF_KERNELS, RBF_MODES, InsertionSettings, RBFSettings
+    from .settings import RBF_KERNELS, RBF_MODES, InsertionSettings, RBFSettings, TrackSettings
     r, i = RBFSettings(), InsertionSettings()
     gm = i.gmm
     p = _Parser(prog="warpface", description="Track 4D face captures and transfer their motion (NVIDIA Warp + OpenUSD).")
@@ -113,9 +113,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--keypoint-smoothing", type=_smoothing_arg, default="auto", metavar="FRAMES|auto",
                    help="sigma of the temporal low-pass over key-point trajectories, in frames; 0 = off (the paper); "
                         "auto = chosen per capture by cross-validation of the landmark tracks (default auto)")
-    g.add_argument("--keypoint-smoothing-neighbours", type=int, default=4, metavar="N",
+    nb = TrackSettings().keypoint_smoothing_neighbours
+    g.add_argument("--keypoint-smoothing-neighbours", type=int, default=nb, metavar="N",
                    help="with auto, each landmark gets its own sigma, cross-validated over itself and its nearest "
-                        "landmarks, N in all (still places wide, fast ones narrow); 0 = one sigma for all (default 4)")
+                        f"landmarks, N in all (still places wide, fast ones narrow); 0 = one sigma for all (default {nb})")
     g.add_argument("--keypoint-filter", choices=("average", "quadratic"), default="average",
                    help="the low-pass: a Gaussian moving average, or local quadratic fits, which keep fast motion's "
                         "peaks but estimate the reference frame less well (default average)")

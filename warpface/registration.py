@@ -31,7 +31,7 @@ class PatchPairs:
     src_sum: np.ndarray | None = None
     src_outer: np.ndarray | None = None
     tgt_patch: wp.array | None = None
-    src_start: wp.array | None = None
+    src_start: wp.array | None = None       # (P + 1,) int32 patch ranges of src
     _grids: dict | None = None
 
     def grid(self, cell: float) -> wp.HashGrid:
@@ -85,9 +85,6 @@ def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reac
     grid = None
     if reach is not None and pp.tgt_patch is not None:
         grid = pp.grid(float(reach * 2.0 * np.max(sigma)))
-
-    if pp.src_start is None:
-        pp.src_start = wp.array(np.concatenate([[0], np.cumsum(pp.m)]).astype(np.int32), dtype=wp.int32, device=dev)
 
     def chunk(a, b):
         # one row per source point, then per patch the rows in order: the same sums on every device and run

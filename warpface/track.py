@@ -180,27 +180,24 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     tr.set_lip_split(kp)
     tr.estimate_head_motion(kp)
     head = (tr.head_R, tr.head_t) if tr.use_head else (None, None)
-    ksig = lsig = s.keypoint_smoothing_frames
+    ksig = s.keypoint_smoothing_frames
     if ksig == "auto":
-        # fast motion wants a narrow filter, slow motion and noisy detections a wide one: let the landmarks say
-        ksig = kp.in_head(*head).choose_sigma(capture.times, deg)
-        ksig = lsig = 1.5 if ksig is None else ksig
-        msg = f"sigma {ksig:g} frames"
-        if s.keypoint_smoothing_neighbours > 0:
-            # and per landmark: the motion differs across the face (public-jaw-brow's nose bridge stays still)
-            per = kp.in_head(*head).choose_sigmas(capture.times, deg, neighbours=s.keypoint_smoothing_neighbours)
-            if per is not None:
-                lsig = per
-                msg = f"sigma {np.median(per):g} frames (per landmark {per.min():g}-{per.max():g})"
+        # fast motion wants a narrow filter, slow motion and noisy detections a wide one: let the landmarks say,
+        # each its own where neighbours > 0 (the motion differs across the face: jaw-brow's nose bridge stays still)
+        local, nb = kp.in_head(*head), s.keypoint_smoothing_neighbours
+        pick = local.choose_sigmas(capture.times, deg, neighbours=nb) if nb > 0 else local.choose_sigma(capture.times, deg)
+        ksig = 1.5 if pick is None else pick
+        msg = f"sigma {ksig:g} frames" if np.ndim(ksig) == 0 else \
+            f"sigma {np.median(ksig):g} frames (per landmark {ksig.min():g}-{ksig.max():g})"
         report.info(f"key-point low-pass: {msg}, chosen by cross-validation")
-    kp = kp.smoothed_in_head(*head, lsig, capture.times, capture.reference, degree=deg)
+    kp = kp.smoothed_in_head(*head, ksig, capture.times, capture.reference, degree=deg)
     landmarks = kp
 
     model, P, dist, err = tr.evaluate(kp)
     mean, rmse = tr.stats(err)
     iterations = [dict(iteration=0, mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=kp.count, added=0,
                        removed=0, seconds=round(time.perf_counter() - t_start, 3), lip_split=tr.lips is not None,
-                       smoothing_frames=float(np.median(lsig)))]
+                       smoothing_frames=float(np.median(ksig)))]
     report.info(f"iteration 0: {kp.count} key points, mean {mean:.3f} mm, rmse {rmse:.3f} mm")
     eligible = inlier_mask(tr.ref_index, surface_spacing(tr.F0)) if ins.iterations else None
     with report.bar(ins.iterations, "inserting key points") as bar:
@@ -233,11 +230,12 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
                     # noisier registrations (sparse scans) get a wider low-pass than the landmarks', never a
                     # narrower one: cross-validation undersmooths errors correlated over time, as registration lag is
                     own = new.in_head(*head).choose_sigma(capture.times, deg, columns=is_added)
-                    asig = max(ksig, own) if own is not None else ksig
-                    if np.ndim(lsig):
+                    if np.ndim(ksig):
                         # with per-landmark widths, the floor is the width of the key point's nearest landmark
                         near = ((new.ref[:, None] - landmarks.ref[None]) ** 2).sum(-1).argmin(1)
-                        asig = np.where(is_added, np.maximum(np.asarray(lsig)[near], own or 0.0), 0.0)
+                        asig = np.where(is_added, np.maximum(ksig[near], own or 0.0), 0.0)
+                    else:
+                        asig = max(ksig, own) if own is not None else ksig
             new = new.smoothed_in_head(*head, asig, capture.times, capture.reference, columns=is_added, degree=deg)
             removed = 0
             if ins.prune:
