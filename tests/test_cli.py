@@ -76,6 +76,11 @@ def test_help_teaches():
     (["usd", "x.usdc", "y.usdc", "--landmark-smoothing", "-1"], 2),
     (["usd", "x.usdc", "y.usdc", "--keypoint-smoothing", "nan"], 2),
     (["usd", "x.usdc", "y.usdc", "--lip-split-mm", "nan"], 2),
+    (["usd", "x.usdc", "y.usdc", "--gmm-coarse", "0.5"], 2),
+    (["usd", "x.usdc", "y.usdc", "--width-factor", "0"], 2),
+    (["usd", "x.usdc", "y.usdc", "--contour-width", "-1"], 2),
+    (["usd", "x.usdc", "y.usdc", "--brow-width", "nan"], 2),
+    (["usd", "x.usdc", "y.usdc", "--head-motion-reach-mm", "-5"], 2),
     ([], 2),
 ])
 def test_usage_errors_exit_2(args, code):
@@ -137,7 +142,8 @@ def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_
     src, _ = small_capture
     outs = {}
     for name, extra in (("default", []), ("small", ["--patch-points", "16", "--gmm-stiffness", "0.2",
-                                                   "--gmm-sigmas", "0.2,0.1", "--gmm-iterations", "2"])):
+                                                   "--gmm-sigmas", "0.2,0.1", "--gmm-iterations", "2",
+                                                   "--gmm-coarse", "2.5"])):
         out = str(tmp_path / f"{name}.usdc")
         rc, _, err = run_cli("usd", src, out, *FAST, *extra)
         assert rc == 0, err
@@ -145,5 +151,5 @@ def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_
     assert outs["default"]["source_cap"] == 256 and outs["default"]["target_cap"] == 1024
     assert outs["default"]["stiffness"] == 0.05
     assert outs["small"] == dict(sigmas=[0.2, 0.1], iterations=2, accel=[1.0, 3.0], source_cap=16, target_cap=64,
-                                 min_inliers=0.6, stiffness=0.2)
+                                 min_inliers=0.6, stiffness=0.2, coarse=2.5)
 

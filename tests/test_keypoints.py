@@ -100,3 +100,16 @@ def test_smoothing_settings_are_validated(bad):
         TrackSettings(keypoint_filter="median")
     with pytest.raises(ValueError):
         TrackSettings(keypoint_smoothing_neighbours=-1)
+
+
+def test_contour_and_brow_widths_follow_the_ibug_ids_and_spare_added_key_points():
+    rng = np.random.default_rng(0)
+    ids = np.arange(68)
+    kp = KeyPointSet.from_landmarks(rng.normal(size=(3, 68, 3)), ids, 0)
+    kp = kp.extend(rng.normal(size=(2, 3)), rng.normal(size=(3, 2, 3)), np.ones((3, 2), bool))
+    w = kp.width_scale(1.5, 0.5)
+    assert w.shape == (70,)
+    assert (w[:17] == 1.5).all() and (w[17:27] == 0.5).all() and (w[27:] == 1.0).all()   # added ones too
+    assert kp.width_scale(1.0, 1.0) is None
+    other = KeyPointSet.from_landmarks(rng.normal(size=(3, 5, 3)), np.array([0, 3, 100, 101, 102]), 0)
+    assert other.width_scale(1.5, 0.5) is None              # not the iBUG numbering: one width for all

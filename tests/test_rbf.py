@@ -123,3 +123,27 @@ def test_local_widths_interpolate_and_match_a_float64_reference(device):
     assert glob.scales is None and not np.allclose(evaluate_numpy(glob, X, 1), ref)
     with pytest.raises(ValueError):
         RBFSettings(width="adaptive")
+
+
+def test_a_wider_centre_carries_its_motion_further_and_matches_the_host_reference(device):
+    # two key points 1 unit apart, one of them moving: doubling the moving one's width carries more of its motion
+    # to a point 3 units beyond it, while both key points stay interpolated
+    K0 = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 5, 0], [5.0, 5, 0]])
+    Kt = K0.copy()[None]
+    Kt[0, 0] += [0.0, 0.0, 1.0]
+    s = RBFSettings(kernel="gaussian", smoothing=0.0, width_mm=20.0)
+    valid = np.ones((1, 4), bool)
+    plain = fit_rbf(K0, Kt, valid, s, mm_per_unit=10.0)
+    wide = fit_rbf(K0, Kt, valid, s, mm_per_unit=10.0, width_scale=np.array([2.0, 1.0, 1.0, 1.0]))
+    X = np.array([[-3.0, 0, 0]])
+    assert evaluate_numpy(wide, X, 0)[0, 2] > 2.0 * evaluate_numpy(plain, X, 0)[0, 2] > 0
+    assert np.abs(deform(K0, wide, device=device).numpy()[0] - Kt[0]).max() < 1e-4
+    Y = np.random.default_rng(1).uniform(-4, 6, (500, 3))
+    ref = evaluate_numpy(wide, Y, 0)
+    assert np.abs(deform(Y, wide, device=device).numpy()[0] - ref).max() < 1e-4
+    assert fit_rbf(K0, Kt, valid, s, mm_per_unit=10.0, width_scale=np.ones(4)).scales is None
+    with pytest.raises(ValueError):
+        fit_rbf(K0, Kt, valid, s, mm_per_unit=10.0, width_scale=np.array([1.0, 0.0, 1.0, 1.0]))
+    for bad in (dict(contour_width=0.0), dict(brow_width=float("nan")), dict(width_factor=-1.0), dict(width_mm=0.0)):
+        with pytest.raises(ValueError):
+            RBFSettings(**bad)

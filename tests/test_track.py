@@ -206,7 +206,35 @@ def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypa
 def test_refine_settings_reject_bad_values():
     from warpface.settings import RefineSettings
     for bad in (dict(sigmas=()), dict(sigmas=(0.1, 0.0)), dict(iterations=0), dict(source_cap=3),
-                dict(min_inliers=1.5), dict(stiffness=-0.1)):
+                dict(min_inliers=1.5), dict(stiffness=-0.1), dict(coarse=0.5), dict(coarse=-1.0)):
         with pytest.raises(ValueError):
             RefineSettings(**bad)
     assert RefineSettings(sigmas=[0.2, 0.1]).sigmas == (0.2, 0.1)
+
+
+def _bumped_plane(rng, n, shift):
+    """(n, 3) samples of a flat patch with two ridges along y, 1.8 units either side of the origin, moved by ``shift`` (3,)."""
+    u = rng.uniform(-4.0, 4.0, (n, 2))
+    z = 0.5 * (np.exp(-((u[:, 0] - 1.8) ** 2) / 0.25) + np.exp(-((u[:, 0] + 1.8) ** 2) / 0.25))
+    return (np.c_[u, z] + shift).astype(np.float32)
+
+
+@pytest.mark.parametrize("coarse", [0.0, 2.5])
+def test_coarse_patch_sees_the_shape_that_a_sliding_patch_cannot(device, coarse):
+    from warpface.insertion import refine_candidates
+    from warpface.nearest import FrameIndex
+    from warpface.settings import RefineSettings
+    rng = np.random.default_rng(5)
+    shift = np.array([0.3, 0.0, 0.0])
+    F0 = _bumped_plane(rng, 20000, np.zeros(3))
+    scans = [F0, _bumped_plane(rng, 20000, shift)]      # the skin slid along itself; the bump moved with it
+    picked = np.array([int(np.argmin(np.linalg.norm(F0[:, :2], axis=1)))])
+    s = InsertionSettings(gmm=RefineSettings(coarse=coarse))
+    pos, valid = refine_candidates(picked, PointIndex(F0, device=device), FrameIndex(scans, device=device),
+                                   np.stack([F0, F0]), 0, s, 1.0)
+    err = np.linalg.norm(pos[1, 0] - (F0[picked[0]] + shift))
+    assert valid.all()
+    if coarse:
+        assert err < 0.1              # the wide patch holds the bump and follows it
+    else:
+        assert err > 0.2              # flat within R: nothing tells the patch it slid (why coarse exists)

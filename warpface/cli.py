@@ -94,7 +94,17 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--landmark-smoothing", type=float, default=r.landmark_smoothing, metavar="LAMBDA",
                    help="extra smoothing lambda at the landmarks only: the deformation approximates them, and the key "
                         f"points section 5 adds carry the detail (default {r.landmark_smoothing:g})")
-    g.add_argument("--width-mm", type=float, default=None, help="gaussian/paper kernel width (default: 3x key-point spacing)")
+    g.add_argument("--width-mm", type=float, default=None,
+                   help=f"gaussian/paper kernel width (default: --width-factor x key-point spacing)")
+    g.add_argument("--width-factor", type=float, default=r.width_factor, metavar="F",
+                   help=f"gaussian/paper kernel width as a multiple of the median spacing of the key points at the "
+                        f"reference frame; wider carries motion further from them (default {r.width_factor:g})")
+    g.add_argument("--contour-width", type=float, default=r.contour_width, metavar="F",
+                   help="kernel width at the jaw-contour landmarks (iBUG 0-16) as a multiple of the others': the "
+                        f"jawbone carries the chin's underside and the neck; 1 = one width (default {r.contour_width:g})")
+    g.add_argument("--brow-width", type=float, default=r.brow_width, metavar="F",
+                   help="the same at the brows (iBUG 17-26), whose motion fades up the forehead "
+                        f"(default {r.brow_width:g})")
     g.add_argument("--width", choices=("global", "local"), default=r.width,
                    help="one kernel width for every key point (global, default) or each its own from its local "
                         "spacing (local: narrow at the lips, wide on the forehead and neck)")
@@ -108,6 +118,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--affine", action="store_true", help="add an affine term to displacement mode (default: off; the rigid "
                    "head motion carries points far from key points)")
     g.add_argument("--no-head-motion", action="store_true", help="skip the per-frame rigid head-motion estimate")
+    g.add_argument("--head-motion-reach-mm", type=float, default=TrackSettings.head_motion_reach_mm, metavar="MM",
+                   help="the head-motion fit weighs skin far from the landmarks most (1 - exp(-(d/MM)^2)): that is "
+                        "the skin it moves, and a raised brow or an open jaw biases it less; 0 = equal weights "
+                        f"(default {TrackSettings.head_motion_reach_mm:g})")
     g.add_argument("--no-surface-projection", action="store_true",
                    help="skip the final snap of tracked points onto the scan's tangent planes")
     g.add_argument("--keypoint-smoothing", type=_smoothing_arg, default="auto", metavar="FRAMES|auto",
@@ -149,6 +163,9 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--gmm-stiffness", type=float, default=gm.stiffness, metavar="MU",
                    help=f"prior that keeps sliding the geometry cannot see at its initial estimate; 0 = plain GMM L2 "
                         f"(default {gm.stiffness:g})")
+    g.add_argument("--gmm-coarse", type=float, default=gm.coarse, metavar="F",
+                   help="first register a patch F times R and start the R patch where it lands: a wider patch sees "
+                        f"the shape under skin that slides, but bends less; 0 = one scale (default {gm.coarse:g})")
     g.add_argument("--min-inliers", type=float, default=gm.min_inliers, metavar="F",
                    help=f"reject a frame's placement when fewer than this share of the patch finds the scan "
                         f"(default {gm.min_inliers:g})")
@@ -320,14 +337,17 @@ def _cmd_usd(args, argv) -> int:
     report = Reporter(args.quiet)
     try:
         gmm = RefineSettings(sigmas=_floats(args.gmm_sigmas, "--gmm-sigmas"), iterations=args.gmm_iterations,
-                             stiffness=args.gmm_stiffness, min_inliers=args.min_inliers,
+                             stiffness=args.gmm_stiffness, min_inliers=args.min_inliers, coarse=args.gmm_coarse,
                              **_patch_points(args.patch_points))
         settings = TrackSettings(
             device=args.device, frames=args.frames, reference_frame=args.reference_frame,
             rbf=RBFSettings(kernel=args.kernel, mode=args.mode, smoothing=args.smoothing, width_mm=args.width_mm,
+                            width_factor=args.width_factor, contour_width=args.contour_width,
+                            brow_width=args.brow_width,
                             affine=args.affine, width=args.width, lip_split_mm=args.lip_split_mm,
                             lip_reach_mm=args.lip_reach_mm, landmark_smoothing=args.landmark_smoothing),
-            head_motion=not args.no_head_motion, keypoint_smoothing_frames=args.keypoint_smoothing,
+            head_motion=not args.no_head_motion, head_motion_reach_mm=args.head_motion_reach_mm,
+            keypoint_smoothing_frames=args.keypoint_smoothing,
             keypoint_smoothing_neighbours=args.keypoint_smoothing_neighbours,
             added_smoothing_frames=args.added_smoothing, keypoint_filter=args.keypoint_filter,
             template_conform_mm=args.template_conform_mm,

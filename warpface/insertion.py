@@ -117,7 +117,6 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
     overlap: occlusion, holes, parted lips)."""
     rs: RefineSettings = s.gmm
-    src_cap, tgt_cap = rs.source_cap, rs.target_cap
     T = deformed.shape[0]
     K = len(picked)
     frames = np.array([t for t in range(T) if t != ref_frame])
@@ -133,6 +132,27 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
         d, idx = scan_index.nearest(flat_c, flat_g)
         pos[frames] = scan_index.points_np[idx].reshape(len(frames), K, 3)
         return pos, valid
+    rot = np.tile(np.eye(3), (len(frames) * K, 1, 1))
+    if rs.coarse > 0:
+        # a wider patch sees more of the face's shape (the chin's curve under skin that slides), and starts the
+        # R patch where it lands
+        shift_c, rot_c, good_c = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot,
+                                                 rs.coarse * radius, rs, iterations=2 * rs.iterations)
+        # a coarse patch that found too little overlap leaves its key point's estimate as it was
+        flat_c = flat_c + np.where(good_c[:, None], shift_c, 0.0)
+        rot = np.where(good_c[:, None, None], rot_c, rot)
+    shift, _, good = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs)
+    pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)
+    valid[frames] = good.reshape(len(frames), K)
+    return pos, valid
+
+
+def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs, iterations=None):
+    """One patch scale of section 5.4: (shift (P, 3), rotation (P, 3, 3), good (P,)) of every frame x pick pair,
+    P = frames x picks, centred at flat_c (P, 3) with the deformed source patch turned by rot (P, 3, 3)."""
+    K = len(picked)
+    src_cap, tgt_cap = rs.source_cap, rs.target_cap
+    flat_g = np.repeat(frames, K)
     # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
     src_idx, src_start, src_take = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
     # target: the scan of that frame within 2R of the current estimate
@@ -142,18 +162,17 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
         t = frames[f]
         for k in range(K):
             p = f * K + k
-            sources.append((deformed[t, src_idx[src_start[k]:src_start[k + 1]]] - centres[f, k]) / radius)
+            centre = deformed[t, picked[k]]
+            src = (deformed[t, src_idx[src_start[k]:src_start[k + 1]]] - centre) @ rot[p].T
+            sources.append(src / radius)
             tt = tgt_idx[tgt_start[p]:tgt_start[p + 1]]
-            targets.append((scan_index.points_np[tt] - centres[f, k]) / radius if len(tt) else np.zeros((0, 3)))
+            targets.append((scan_index.points_np[tt] - flat_c[p]) / radius if len(tt) else np.zeros((0, 3)))
     ok = np.array([len(a) >= 8 and len(b) >= 8 for a, b in zip(sources, targets)])
     pp = make_patch_pairs([a if o else np.zeros((1, 3)) for a, o in zip(sources, ok)],
                           [b if o else np.full((1, 3), 1e3) for b, o in zip(targets, ok)], device=ref_index.device)
     # sigma never drops below the spacing of the subsampled patches (in units of R), where the mixture breaks up
     spacing = max(scan_index.cell / 3.0 / radius, np.sqrt(np.pi * 4.0 / tgt_cap), np.sqrt(np.pi / src_cap))
     sig = tuple(max(x, 0.5 * spacing) for x in rs.sigmas)
-    R, tr, inl = register_rigid(pp, sig, iterations=rs.iterations, accel=rs.accel, stiffness=rs.stiffness)
-    shift = tr * radius                                       # the patch centre maps to t (centre at the origin)
+    R, tr, inl = register_rigid(pp, sig, iterations=iterations or rs.iterations, accel=rs.accel, stiffness=rs.stiffness)
     good = ok & (inl >= rs.min_inliers) & (np.linalg.norm(tr, axis=1) <= 0.5)
-    pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)
-    valid[frames] = good.reshape(len(frames), K)
-    return pos, valid
+    return tr * radius, np.einsum("pij,pjk->pik", R, rot), good

@@ -54,6 +54,19 @@ class KeyPointSet:
     def is_landmark(self) -> np.ndarray:
         return np.array([o == "landmark" for o in self.origin], bool)
 
+    def width_scale(self, contour: float, brow: float) -> np.ndarray | None:
+        """(M,) kernel-width multipliers: ``contour`` at the jaw-contour landmarks (iBUG ids 0-16), ``brow`` at the
+        brows (17-26), 1 elsewhere and at added key points. None when both are 1, or when some landmark id lies
+        outside 0-67 (not the iBUG 68-point numbering)."""
+        lm = self.is_landmark()
+        ids = self.ids
+        if (contour == 1.0 and brow == 1.0) or not lm.any() or ((ids[lm] < 0) | (ids[lm] > 67)).any():
+            return None
+        out = np.ones(self.count)
+        out[lm & (ids <= 16)] = contour
+        out[lm & (ids >= 17) & (ids <= 26)] = brow
+        return out
+
     def extend(self, ref: np.ndarray, frames: np.ndarray, valid: np.ndarray) -> "KeyPointSet":
         """A new set with key points appended (origin 'added', fresh ids above the current maximum)."""
         n = len(ref)

@@ -89,13 +89,15 @@ def local_scales(X: np.ndarray, width: float, factor: float, k: int = 3) -> np.n
 
 
 def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSettings, *, mm_per_unit: float,
-            frame_labels=None, point_smoothing: np.ndarray | None = None, src_lift: np.ndarray | None = None) -> RBFModel:
+            frame_labels=None, point_smoothing: np.ndarray | None = None, src_lift: np.ndarray | None = None,
+            width_scale: np.ndarray | None = None) -> RBFModel:
     """Fit one map per frame taking src[t] onto dst[t].
 
     src: (M, 3) shared centres (the forward direction) or (T, M, 3) per-frame centres.
     src_lift: optional (M,) fourth coordinate of the shared centres (warpface.lips), shared by every frame.
     dst: (T, M, 3). valid: (T, M) bool, key points used in each frame's fit (others get zero weight).
     point_smoothing: optional (M,) extra smoothing per centre, added to settings.smoothing (exact where 0).
+    width_scale: optional (M,) positive multipliers of each centre's kernel width (gaussian and paper kernels).
     Frames with equal masks and shared centres share one factorisation."""
     dst = np.asarray(dst, np.float64)
     T, M, _ = dst.shape
@@ -111,6 +113,16 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
     else:
         eps = 1.0
     scales = np.ones((T, M))
+    per_centre = local
+    if width_scale is not None and kernel in ("gaussian", "paper"):
+        ws = np.asarray(width_scale, np.float64).reshape(M)
+        if not (np.isfinite(ws).all() and (ws > 0).all()):
+            raise ValueError("fit_rbf: width_scale must be finite and positive")
+        base = 1.0 / ws
+        per_centre = per_centre or bool((ws != 1.0).any())
+    else:
+        base = np.ones(M)
+    scales = scales * base[None, :]
     if src_lift is not None and not shared:
         raise ValueError("fit_rbf: src_lift needs shared centres")
     lift = None if src_lift is None else np.asarray(src_lift, np.float64).reshape(M)
@@ -128,7 +140,7 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
             X = srcT[t, idx]
             Y = dst[t, idx] - X if displacement else dst[t, idx]
             if local:
-                scales[t, idx] = local_scales(X, w, settings.width_factor)
+                scales[t, idx] = local_scales(X, w, settings.width_factor) * base[idx]
             key = valid[t].tobytes() if shared else None
             if key is not None and key in cache:
                 lu = cache[key]
@@ -151,7 +163,7 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
                 lin = p[1:] / scale[:, None]
                 affine[t, 0] = p[0] - (shift / scale) @ p[1:]
                 affine[t, 1:] = lin
-    return RBFModel(centres, coeffs, affine, kernel, eps, displacement, scales if local else None,
+    return RBFModel(centres, coeffs, affine, kernel, eps, displacement, scales if per_centre else None,
                     None if lift is None else np.where(valid, lift[None, :], 0.0))
 
 

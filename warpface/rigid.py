@@ -35,16 +35,26 @@ def _rotvec(w):
 
 
 def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
-                valid: np.ndarray, *, samples: int = 4000, iterations: int = 12, seed: int = 0):
+                valid: np.ndarray, *, samples: int = 4000, iterations: int = 12, seed: int = 0,
+                keypoint_reach: float = 0.0):
     """Rigid motion of the reference scan onto each frame.
 
     scan_index: the :class:`warpface.nearest.FrameIndex` of every frame's scan (its normals are used).
     ref_points (N, 3); keypoints (T, K, 3) and valid (T, K) seed each frame with a landmark Kabsch fit.
+    keypoint_reach > 0 (stage units): weight each sample by 1 - exp(-(d / reach)^2), d its distance to the nearest
+    reference key point, so the fit describes the skin beyond the key points, which follows nothing else; near
+    them the RBF takes up any rigid error, and their expression (a raised brow, an open jaw) would bias the fit.
     Returns R (T, 3, 3), t (T, 3) float64; the reference frame gets the identity."""
     T = keypoints.shape[0]
     rng = np.random.default_rng(seed)
     src = ref_points[rng.choice(len(ref_points), size=min(samples, len(ref_points)), replace=False)].astype(np.float64)
     n = len(src)
+    far = np.ones(n)
+    if keypoint_reach > 0:
+        k0 = keypoints[ref][valid[ref]].astype(np.float64)
+        if len(k0):
+            d = np.sqrt(((src[:, None, :] - k0[None]) ** 2).sum(-1).min(1))
+            far = 1.0 - np.exp(-((d / keypoint_reach) ** 2))
     normals = scan_index.normals_np().astype(np.float64)
     R = np.tile(np.eye(3), (T, 1, 1))
     t = np.zeros((T, 3))
@@ -65,7 +75,7 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
         for k, f in enumerate(frames):
             med = np.median(np.abs(r[k])) + 1e-9
             gate = dist[k] <= 4.0 * (np.median(dist[k]) + 1e-9)
-            w = gate / (1.0 + (r[k] / (2.0 * med)) ** 2) ** 2               # Geman-McClure: expression is an outlier
+            w = far * gate / (1.0 + (r[k] / (2.0 * med)) ** 2) ** 2         # Geman-McClure: expression is an outlier
             J = np.concatenate([np.cross(z[k], nn[k]), nn[k]], 1)           # d r / d (omega, tau)
             A = (J * w[:, None]).T @ J + 1e-9 * np.eye(6)
             b = -(J * w[:, None]).T @ r[k]

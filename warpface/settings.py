@@ -36,6 +36,11 @@ class RBFSettings:
                like an elliptical opening, to 0 at the corners, where the lips join).
     landmark_smoothing: extra lambda at the landmarks only (the key points that section 5 adds keep
                ``smoothing``): the deformation approximates them instead of passing through them.
+    contour_width: the kernel width at the jaw-contour landmarks (iBUG ids 0-16), times the others': the jawbone
+               carries the skin below and behind it (the chin's underside, the upper neck) far from any landmark.
+    brow_width: the same at the brows (ids 17-26): their motion fades within a few centimetres up the forehead.
+               Both apply in displacement mode with the gaussian or paper kernel, and only when every landmark id
+               lies within 0-67 (the iBUG 68-point numbering); 1 = one width for all (RESULTS.md).
     """
 
     kernel: str = "gaussian"
@@ -48,6 +53,8 @@ class RBFSettings:
     lip_split_mm: float = 10.0
     lip_reach_mm: float = 10.0
     landmark_smoothing: float = 0.0
+    contour_width: float = 1.5
+    brow_width: float = 0.67
 
     def __post_init__(self):
         if not (self.lip_split_mm >= 0 and self.lip_reach_mm > 0):
@@ -58,6 +65,12 @@ class RBFSettings:
             raise ValueError(f"rbf mode must be one of {RBF_MODES}, got {self.mode!r}")
         if not self.smoothing >= 0:
             raise ValueError(f"rbf smoothing must be >= 0, got {self.smoothing}")
+        if not self.width_factor > 0:
+            raise ValueError(f"rbf width factor must be > 0, got {self.width_factor}")
+        if not (self.contour_width > 0 and self.brow_width > 0):
+            raise ValueError(f"contour and brow widths must be > 0, got {self.contour_width}, {self.brow_width}")
+        if self.width_mm is not None and not self.width_mm > 0:
+            raise ValueError(f"rbf width must be > 0 mm, got {self.width_mm}")
         if not self.landmark_smoothing >= 0:
             raise ValueError(f"landmark smoothing must be >= 0, got {self.landmark_smoothing}")
         if self.width not in ("global", "local"):
@@ -80,6 +93,9 @@ class RefineSettings:
                  rejected (occlusion, holes, parted lips).
     stiffness:   mu of the prior that keeps motion the geometry does not constrain (sliding) at its initial
                  estimate; 0 is plain GMM L2 (worse on smooth skin: RESULTS.md).
+    coarse:      > 0: first register a patch this many times R (same point caps, so sparser), and start the R
+                 patch from where it lands; 0 = one scale, as the paper (RESULTS.md: better on the chin of an
+                 opening jaw, worse where little moves).
     """
 
     sigmas: tuple = (0.15, 0.08, 0.04)
@@ -89,6 +105,7 @@ class RefineSettings:
     target_cap: int = 1024
     min_inliers: float = 0.6
     stiffness: float = 0.05
+    coarse: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "sigmas", tuple(float(x) for x in self.sigmas))
@@ -105,6 +122,8 @@ class RefineSettings:
             raise ValueError(f"min_inliers must be within 0..1, got {self.min_inliers}")
         if self.stiffness < 0:
             raise ValueError(f"gmm stiffness must be >= 0, got {self.stiffness}")
+        if not (self.coarse == 0 or self.coarse > 1):
+            raise ValueError(f"gmm coarse scale must be 0 (off) or above 1 (times R), got {self.coarse}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -177,6 +196,9 @@ class TrackSettings:
                      (at most 2 mm): removes the off-surface residual the key-point RBF leaves between key points.
     head_motion:     estimate each frame's rigid head motion (robust point-to-plane ICP of the whole reference
                      scan) and fit the RBFs to the expression in the head's frame (displacement mode only).
+    head_motion_reach_mm: the head-motion fit weighs each sample by 1 - exp(-(d / this)^2), d its distance to
+                     the nearest landmark: it describes the skin the landmarks' RBF does not reach (the scalp, the
+                     neck), and their expression biases it less; 0 = equal weights.
     template_conform_mm: with a template (warpface.template): after the carried template's surface projection,
                      a smooth non-rigid ICP along the scan normals onto every frame's scan, using the scan points
                      within this distance of each vertex; 0 = off.
@@ -195,6 +217,7 @@ class TrackSettings:
     keypoint_filter: str = "average"
     added_smoothing_frames: float | None = None
     head_motion: bool = True
+    head_motion_reach_mm: float = 20.0
     surface_projection: bool = True
     frames_per_chunk: int | None = None
     template_conform_mm: float = 4.0
@@ -210,6 +233,8 @@ class TrackSettings:
             raise ValueError(f"added smoothing must be >= 0 frames, got {self.added_smoothing_frames}")
         if self.keypoint_filter not in ("quadratic", "average"):
             raise ValueError(f"keypoint filter must be 'quadratic' or 'average', got {self.keypoint_filter!r}")
+        if not self.head_motion_reach_mm >= 0:
+            raise ValueError(f"head-motion reach must be >= 0 mm, got {self.head_motion_reach_mm}")
         if not self.template_conform_mm >= 0:
             raise ValueError(f"template conform distance must be >= 0 mm, got {self.template_conform_mm}")
         if self.frames_per_chunk is not None and self.frames_per_chunk < 1:

@@ -75,7 +75,8 @@ class _Tracker:
         if self.use_head:
             with self.report.bar(1, "head motion") as bar:
                 self.head_R, self.head_t = head_motion(self.scan_index, self.F0, self.ref,
-                                                       kp.frames, kp.valid, seed=self.s.insertion.seed)
+                                                       kp.frames, kp.valid, seed=self.s.insertion.seed,
+                                                       keypoint_reach=self.s.head_motion_reach_mm / self.mmu)
                 bar.update()
 
     def _point_smoothing(self, kp: KeyPointSet) -> np.ndarray | None:
@@ -83,16 +84,24 @@ class _Tracker:
         lam = self.s.rbf.landmark_smoothing
         return lam * kp.is_landmark().astype(np.float64) if lam > 0 else None
 
+    def _width_scale(self, kp: KeyPointSet) -> np.ndarray | None:
+        """(M,) kernel-width multipliers at the jaw-contour and brow landmarks (RBFSettings.contour_width, brow_width);
+        displacement mode only (the paper's variant has one width)."""
+        r = self.s.rbf
+        return kp.width_scale(r.contour_width, r.brow_width) if r.mode == "displacement" else None
+
     def evaluate(self, kp: KeyPointSet):
         """Fit, deform and measure: (deformed (T, N, 3) numpy, nearest distance (T, N), metric error (T, N))."""
         if self.use_head:
             local = np.einsum("tji,tmj->tmi", self.head_R, kp.frames - self.head_t[:, None])   # R^T (K - t)
             model = fit_rbf(kp.ref, local, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times,
-                            src_lift=self.lift(kp.ref), point_smoothing=self._point_smoothing(kp))
+                            src_lift=self.lift(kp.ref), point_smoothing=self._point_smoothing(kp),
+                            width_scale=self._width_scale(kp))
             model = compose_rigid(model, self.head_R, self.head_t)
         else:
             model = fit_rbf(kp.ref, kp.frames, kp.valid, self.s.rbf, mm_per_unit=self.mmu, frame_labels=self.cap.times,
-                            src_lift=self.lift(kp.ref), point_smoothing=self._point_smoothing(kp))
+                            src_lift=self.lift(kp.ref), point_smoothing=self._point_smoothing(kp),
+                            width_scale=self._width_scale(kp))
         P = np.empty((self.T, self.N, 3), np.float32)
         d = np.empty((self.T, self.N), np.float32)
         e = d if not self.plane_error else np.empty((self.T, self.N), np.float32)
