@@ -38,3 +38,18 @@ def face_like(n, rng):
     u = rng.uniform(-1, 1, (n, 2))
     return np.c_[8 * u[:, 0], 10 * u[:, 1], 5 * (1 - 0.4 * u[:, 0] ** 2 - 0.25 * u[:, 1] ** 2)
                  + 2 * np.exp(-(u[:, 0] ** 2 + u[:, 1] ** 2) / 0.05)].astype(np.float32)
+
+
+def bench_simulator(cases_path, only=None):
+    """The shared bench's simulator module (ictscan, imported at run time from beside CASES.json or from
+    ../shared/bench, never copied), its ICT face model, and the cases of CASES.json (only: names to keep)."""
+    import json
+    import os
+    import sys
+    bench = os.path.dirname(os.path.abspath(cases_path))
+    shared_bench = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "bench")
+    sys.path.insert(0, bench if os.path.exists(os.path.join(bench, "ictscan.py")) else shared_bench)
+    import ictscan
+    face = ictscan.ICTFace(os.path.join(os.path.dirname(ictscan.__file__), "..", "data", "ict-face", "ict_face_light.npz"))
+    cases = [c for c in json.load(open(cases_path)) if not only or c["name"] in only]
+    return ictscan, face, cases

@@ -15,14 +15,13 @@ the per-landmark widths of ``KeyPointSet.choose_sigmas`` (each landmark's GCV po
 (disp_*), with the per-landmark / one-width ratio of the same run.
 """
 import argparse
-import json
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import table  # noqa: E402
+from _common import bench_simulator, table  # noqa: E402
 
 from warpface.keypoints import KeyPointSet  # noqa: E402
 
@@ -37,15 +36,9 @@ def main():
     ap.add_argument("--head-frame", action="store_true", help="smooth in the head's frame; add per-landmark widths")
     ap.add_argument("--neighbours", type=int, default=4, help="per-landmark widths: landmarks pooled (default 4)")
     a = ap.parse_args()
-    bench = os.path.dirname(os.path.abspath(a.bench_cases))
-    shared_bench = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "bench")
-    sys.path.insert(0, bench if os.path.exists(os.path.join(bench, "ictscan.py")) else shared_bench)
-    import ictscan                                       # the shared bench's simulator, not part of warpface
-    model = ictscan.ICTFace(os.path.join(os.path.dirname(ictscan.__file__), "..", "data", "ict-face", "ict_face_light.npz"))
+    ictscan, model, cases = bench_simulator(a.bench_cases, a.only)
     rows = []
-    for case in json.load(open(a.bench_cases)):
-        if a.only and case["name"] not in a.only:
-            continue
+    for case in cases:
         cap = ictscan.make_capture(model, ictscan.Spec(**case))
         L = np.stack(cap["landmarks"]).astype(np.float64) * 10.0                     # mm
         truth = cap["verts"][:, model.landmarks] * 10.0

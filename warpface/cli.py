@@ -95,7 +95,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="extra smoothing lambda at the landmarks only: the deformation approximates them, and the key "
                         f"points section 5 adds carry the detail (default {r.landmark_smoothing:g})")
     g.add_argument("--width-mm", type=float, default=None,
-                   help=f"gaussian/paper kernel width (default: --width-factor x key-point spacing)")
+                   help="gaussian/paper kernel width (default: --width-factor x key-point spacing)")
     g.add_argument("--width-factor", type=float, default=r.width_factor, metavar="F",
                    help=f"gaussian/paper kernel width as a multiple of the median spacing of the key points at the "
                         f"reference frame; wider carries motion further from them (default {r.width_factor:g})")
