@@ -113,3 +113,11 @@ def test_contour_and_brow_widths_follow_the_ibug_ids_and_spare_added_key_points(
     assert kp.width_scale(1.0, 1.0) is None
     other = KeyPointSet.from_landmarks(rng.normal(size=(3, 5, 3)), np.array([0, 3, 100, 101, 102]), 0)
     assert other.width_scale(1.5, 0.5) is None              # not the iBUG numbering: one width for all
+
+
+def test_the_contour_is_there_only_with_enough_ibug_jaw_landmarks():
+    rng = np.random.default_rng(1)
+    full = KeyPointSet.from_landmarks(rng.normal(size=(2, 68, 3)), np.arange(68), 0)
+    inner = KeyPointSet.from_landmarks(rng.normal(size=(2, 51, 3)), np.arange(17, 68), 0)     # a detector's default
+    other = KeyPointSet.from_landmarks(rng.normal(size=(2, 20, 3)), np.arange(100, 120), 0)
+    assert full.has_contour() and not inner.has_contour() and not other.has_contour()

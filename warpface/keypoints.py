@@ -54,6 +54,13 @@ class KeyPointSet:
     def is_landmark(self) -> np.ndarray:
         return np.array([o == "landmark" for o in self.origin], bool)
 
+    def has_contour(self, least: int = 9) -> bool:
+        """Whether at least ``least`` of the iBUG jaw-contour landmarks (ids 0-16) are here, in a set numbered
+        as iBUG's (every landmark id within 0-67). Detected landmarks leave the contour out by default."""
+        lm = self.is_landmark()
+        ids = self.ids[lm]
+        return bool(len(ids)) and not ((ids < 0) | (ids > 67)).any() and int((ids <= 16).sum()) >= least
+
     def width_scale(self, contour: float, brow: float) -> np.ndarray | None:
         """(M,) kernel-width multipliers: ``contour`` at the jaw-contour landmarks (iBUG ids 0-16), ``brow`` at the
         brows (17-26), 1 elsewhere and at added key points. None when both are 1, or when some landmark id lies

@@ -198,7 +198,8 @@ class TrackSettings:
                      scan) and fit the RBFs to the expression in the head's frame (displacement mode only).
     head_motion_reach_mm: the head-motion fit weighs each sample by 1 - exp(-(d / this)^2), d its distance to
                      the nearest landmark: it describes the skin the landmarks' RBF does not reach (the scalp, the
-                     neck), and their expression biases it less; 0 = equal weights.
+                     neck), and their expression biases it less; 0 = equal weights. Used only with the jaw-contour
+                     landmarks (at least 9 of iBUG 0-16): without them the open jaw is far from every landmark too.
     template_conform_mm: with a template (warpface.template): after the carried template's surface projection,
                      a smooth non-rigid ICP along the scan normals onto every frame's scan, using the scan points
                      within this distance of each vertex; 0 = off.

@@ -73,10 +73,17 @@ class _Tracker:
 
     def estimate_head_motion(self, kp: KeyPointSet):
         if self.use_head:
+            reach = self.s.head_motion_reach_mm / self.mmu
+            if reach > 0 and not kp.has_contour():
+                # without the jaw contour the open jaw is 'far from every landmark' too: the weights would fit it
+                # (detected jaw-brow 1.88 -> 2.21 mm)
+                self.report.info("head motion: equal sample weights (weighting by the distance to the landmarks "
+                                 "needs the jaw-contour landmarks, iBUG 0-16)")
+                reach = 0.0
             with self.report.bar(1, "head motion") as bar:
                 self.head_R, self.head_t = head_motion(self.scan_index, self.F0, self.ref,
                                                        kp.frames, kp.valid, seed=self.s.insertion.seed,
-                                                       keypoint_reach=self.s.head_motion_reach_mm / self.mmu)
+                                                       keypoint_reach=reach)
                 bar.update()
 
     def _point_smoothing(self, kp: KeyPointSet) -> np.ndarray | None:
