@@ -132,7 +132,7 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
         d, idx = scan_index.nearest(flat_c, flat_g)
         pos[frames] = scan_index.points_np[idx].reshape(len(frames), K, 3)
         return pos, valid
-    rot = np.tile(np.eye(3), (len(frames) * K, 1, 1))
+    rot = None
     if rs.coarse > 0:
         # a wider patch sees more of the face's shape (the chin's curve under skin that slides), and starts the
         # R patch where it lands
@@ -140,7 +140,7 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
                                                  rs.coarse * radius, rs, iterations=2 * rs.iterations)
         # a coarse patch that found too little overlap leaves its key point's estimate as it was
         flat_c = flat_c + np.where(good_c[:, None], shift_c, 0.0)
-        rot = np.where(good_c[:, None, None], rot_c, rot)
+        rot = np.where(good_c[:, None, None], rot_c, np.eye(3))
     shift, _, good = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs)
     pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)
     valid[frames] = good.reshape(len(frames), K)
@@ -149,22 +149,23 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
 
 def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs, iterations=None):
     """One patch scale of section 5.4: (shift (P, 3), rotation (P, 3, 3), good (P,)) of every frame x pick pair,
-    P = frames x picks, centred at flat_c (P, 3) with the deformed source patch turned by rot (P, 3, 3)."""
+    P = frames x picks, centred at flat_c (P, 3) with the deformed source patch turned by rot (P, 3, 3), or not
+    turned where rot is None."""
     K = len(picked)
     src_cap, tgt_cap = rs.source_cap, rs.target_cap
     flat_g = np.repeat(frames, K)
     # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
-    src_idx, src_start, src_take = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
+    src_idx, src_start, _ = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
     # target: the scan of that frame within 2R of the current estimate
-    tgt_idx, tgt_start, tgt_take = scan_index.gather(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
+    tgt_idx, tgt_start, _ = scan_index.gather(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
     sources, targets = [], []
     for f in range(len(frames)):
         t = frames[f]
         for k in range(K):
             p = f * K + k
             centre = deformed[t, picked[k]]
-            src = (deformed[t, src_idx[src_start[k]:src_start[k + 1]]] - centre) @ rot[p].T
-            sources.append(src / radius)
+            src = deformed[t, src_idx[src_start[k]:src_start[k + 1]]] - centre
+            sources.append((src if rot is None else src @ rot[p].T) / radius)
             tt = tgt_idx[tgt_start[p]:tgt_start[p + 1]]
             targets.append((scan_index.points_np[tt] - flat_c[p]) / radius if len(tt) else np.zeros((0, 3)))
     ok = np.array([len(a) >= 8 and len(b) >= 8 for a, b in zip(sources, targets)])
@@ -175,4 +176,4 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     sig = tuple(max(x, 0.5 * spacing) for x in rs.sigmas)
     R, tr, inl = register_rigid(pp, sig, iterations=iterations or rs.iterations, accel=rs.accel, stiffness=rs.stiffness)
     good = ok & (inl >= rs.min_inliers) & (np.linalg.norm(tr, axis=1) <= 0.5)
-    return tr * radius, np.einsum("pij,pjk->pik", R, rot), good
+    return tr * radius, R if rot is None else np.einsum("pij,pjk->pik", R, rot), good

@@ -54,21 +54,26 @@ class KeyPointSet:
     def is_landmark(self) -> np.ndarray:
         return np.array([o == "landmark" for o in self.origin], bool)
 
-    def has_contour(self, least: int = 9) -> bool:
-        """Whether at least ``least`` of the iBUG jaw-contour landmarks (ids 0-16) are here, in a set numbered
-        as iBUG's (every landmark id within 0-67). Detected landmarks leave the contour out by default."""
+    def _ibug_landmarks(self) -> np.ndarray | None:
+        """(M,) bool of the landmarks when they are numbered as iBUG's 68 points (every id within 0-67), else None."""
         lm = self.is_landmark()
         ids = self.ids[lm]
-        return bool(len(ids)) and not ((ids < 0) | (ids > 67)).any() and int((ids <= 16).sum()) >= least
+        return lm if len(ids) and not ((ids < 0) | (ids > 67)).any() else None
+
+    def has_contour(self, least: int = 9) -> bool:
+        """Whether at least ``least`` of the iBUG jaw-contour landmarks (ids 0-16) are here, in a set numbered
+        as iBUG's. Detected landmarks leave the contour out by default."""
+        lm = self._ibug_landmarks()
+        return lm is not None and int((lm & (self.ids <= 16)).sum()) >= least
 
     def width_scale(self, contour: float, brow: float) -> np.ndarray | None:
         """(M,) kernel-width multipliers: ``contour`` at the jaw-contour landmarks (iBUG ids 0-16), ``brow`` at the
         brows (17-26), 1 elsewhere and at added key points. None when both are 1, or when some landmark id lies
         outside 0-67 (not the iBUG 68-point numbering)."""
-        lm = self.is_landmark()
-        ids = self.ids
-        if (contour == 1.0 and brow == 1.0) or not lm.any() or ((ids[lm] < 0) | (ids[lm] > 67)).any():
+        lm = self._ibug_landmarks()
+        if (contour == 1.0 and brow == 1.0) or lm is None:
             return None
+        ids = self.ids
         out = np.ones(self.count)
         out[lm & (ids <= 16)] = contour
         out[lm & (ids >= 17) & (ids <= 26)] = brow
