@@ -14,6 +14,14 @@ or neck, which the frontal rig barely sees):
                    lips or eyelids touch, the plain closest point is as often on the other lip), carried by A's
                    animation;
   template normal: that error's component along A's surface normal;
+  template area true / normal: the same, each vertex weighted by its share of the fitted face's area. ICT's
+                   vertices crowd the lips and eyes, 370x denser than the cheeks; the scan's points sample the
+                   skin uniformly, so this, not the per-vertex mean, is what the key-points issue's goals measure;
+  fit offset:      the fitted template's distance to A's reference surface (per vertex, and per area): the fit's
+                   residual, which the tracked frames inherit where nothing is seen;
+  template seen / unseen true / normal: the per-vertex score split by whether the vertex's truth lies within
+                   SEEN_MM of that frame's scan (inside the mouth, under an eyelid and beyond the rig's view, only
+                   the deformation's prior moves a vertex);
   template closest true / normal: the same with the plain closest point (the score before session 5);
   scan true:       the same for the tracked scan points (the ordinary `warpface usd` output of the same run), over
                    all of them and at the scan points nearest the template's vertices;
@@ -60,12 +68,22 @@ def _same_side_closest(verts, tris, queries, normals, k=48):
     return face, bary[:, :2]
 
 
-def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_rows, device):
+SEEN_MM = 1.0
+
+
+def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_rows, device, scans=None):
     """Template and scan scores (mm): verts (T, V, 3) of identity A on triangles tris (F, 3); template_index (V',)
-    the ICT index of each template vertex; scan_truth (T, n, 3) where scan rows scan_rows (n,) really went."""
+    the ICT index of each template vertex; scan_truth (T, n, 3) where scan rows scan_rows (n,) really went.
+    scans: T arrays (n_t, 3), the capture; with them the template is also scored where the capture saw it: at
+    (frame, vertex) pairs whose same-side truth lies within SEEN_MM of that frame's scan."""
     frames = len(verts)
     inner = template_index < narrow
-    vn = trimesh.Trimesh(res.points[0].astype(np.float64), res.topology.triangles(), process=False).vertex_normals
+    mesh = trimesh.Trimesh(res.points[0].astype(np.float64), res.topology.triangles(), process=False)
+    vn = mesh.vertex_normals
+    # each vertex's share of the fitted face's area: the per-area mean is what the scan's uniform samples measure
+    area = np.zeros(len(vn))
+    np.add.at(area, mesh.faces.ravel(), np.repeat(mesh.area_faces / 3.0, 3))
+    area = area[inner] / area[inner].sum()
     out = dict(template_vertices=int(inner.sum()))
     mc = MeshCaster(verts[0], tris, device=device)
     for name, (f0, b0) in (("", _same_side_closest(verts[0], tris, res.points[0].astype(np.float64), vn)),
@@ -76,6 +94,25 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
         d = (res.points - truth)[1:, inner]
         out[f"template_{name}true_mm"] = f"{np.linalg.norm(d, axis=-1).mean() * 10:.3f}"
         out[f"template_{name}normal_mm"] = f"{np.abs((d * normals[1:, inner]).sum(-1)).mean() * 10:.3f}"
+        if name == "":
+            # the fitted template's own distance to A's reference surface: the fit's residual, which every frame
+            # inherits where the capture cannot see the template's surface (nostrils, eye corners, inner lips)
+            off = np.linalg.norm(res.points[0, inner] - truth[0, inner], axis=-1) * 10
+            out["fit_offset_mm"] = f"{off.mean():.3f}"
+            out["fit_offset_area_mm"] = f"{(off * area).sum():.3f}"
+            out["template_area_true_mm"] = f"{(np.linalg.norm(d, axis=-1) * area).sum(1).mean() * 10:.3f}"
+            out["template_area_normal_mm"] = f"{(np.abs((d * normals[1:, inner]).sum(-1)) * area).sum(1).mean() * 10:.3f}"
+        if name == "" and scans is not None:
+            # an unseen vertex (inside the closed mouth, under the eyelid, beyond the rig's view) moves by the
+            # prior alone; the scan points, which the key-points issue's goals score, are all seen by definition
+            seen = np.stack([nearest(truth[t][inner], scans[t], device=device)[0] * 10 <= SEEN_MM
+                             for t in range(1, frames)])
+            dn = np.abs((d * normals[1:, inner]).sum(-1))
+            out["seen_share"] = f"{seen.mean():.3f}"
+            out["template_seen_true_mm"] = f"{np.linalg.norm(d, axis=-1)[seen].mean() * 10:.3f}"
+            out["template_seen_normal_mm"] = f"{dn[seen].mean() * 10:.3f}"
+            out["template_unseen_true_mm"] = f"{np.linalg.norm(d, axis=-1)[~seen].mean() * 10:.3f}"
+            out["template_unseen_normal_mm"] = f"{dn[~seen].mean() * 10:.3f}"
     es = np.full(scan_res.points.shape[:2], np.nan)
     es[:, scan_rows] = np.linalg.norm(scan_res.points[:, scan_rows] - scan_truth, axis=-1) * 10   # NaN at outliers
     _, j = nearest(res.points[0], scan_res.points[0])
@@ -122,7 +159,7 @@ def bench_cases(a):
         res, scan_res = track_template(cap, template, _settings(a))
         secs = time.perf_counter() - t0
         row = dict(case=case["name"], **_score(res, scan_res, capd["verts"].astype(np.float64), tris, used, narrow,
-                                               capd["truth"], capd["ref_index"], a.device),
+                                               capd["truth"], capd["ref_index"], a.device, scans=capd["scans"]),
                    semantic_fit_mm=f"{np.linalg.norm(res.points[0] - capd['verts'][0][used], axis=-1)[used < narrow].mean() * 10:.2f}",
                    seconds=f"{secs:.0f}")
         rows.append(row)
@@ -171,7 +208,7 @@ def main():
         sem = np.linalg.norm(res.points[0] - V[0][used], axis=-1)[used < narrow].mean() * 10
         rows.append(dict(pair=p, expressions="+".join(SEQUENCES[p % len(SEQUENCES)]),
                          **_score(res, scan_res, V.astype(np.float64), face_tris, used, narrow, st[:, rows_ok], rows_ok,
-                                  a.device),
+                                  a.device, scans=syn.scans),
                          semantic_fit_mm=f"{sem:.2f}", seconds=f"{secs:.0f}"))
         print(rows[-1], flush=True)
     table(rows, list(rows[0].keys()))

@@ -11,7 +11,8 @@ surface projection remove) and across it (tangential: what only the prior decide
 landmark noise and no key-point insertion: a measure of the interpolant, not of the tracker.
 
 head: 'true' takes the simulator's head motion; 'plain' and 'far' estimate it from the scans as the tracker
-does (``warpface.rigid.head_motion``), with equal sample weights and with TrackSettings.head_motion_reach_mm.
+does (``warpface.rigid.head_motion``), with equal sample weights and with TrackSettings.head_motion_reach_mm
+(both with the default shared robust weights; ``benchmarks/bench_head.py`` scores the estimates themselves).
 """
 import argparse
 import dataclasses

@@ -37,3 +37,33 @@ def test_weighting_the_skin_beyond_the_landmarks_keeps_an_expression_out_of_the_
     plain, far = err(0.0), err(6.0)
     assert far < 0.25 * plain           # the back of the head follows the skull, not the raised brow
     assert far < 0.01
+
+
+def _scalp(p, amp):
+    """The test's scalp: the top of the head (y > 5) bulges up and slides back by amp units, fading in over 3."""
+    w = np.clip((p[:, 1] - 5.0) / 3.0, 0.0, 1.0)[:, None]
+    return p + amp * w * np.array([0.0, 0.5, -0.3])
+
+
+def test_shared_weights_keep_skin_that_moves_in_some_frames_out_of_every_frame():
+    rng = np.random.default_rng(7)
+    F0 = _head(rng, 20000)
+    amps = [0.0, 0.1, 0.2, 0.4, 1.0]
+    poses = [(_rotvec(np.radians([0.5 * k, -1.0 * k, 0.3 * k])), np.array([0.05, -0.02, 0.03]) * k) for k in range(5)]
+    frames = [F0] + [_scalp(_head(rng, 20000), a) @ R.T + t + rng.normal(0, 0.03, (20000, 3))
+                     for a, (R, t) in zip(amps[1:], poses[1:])]
+    lm = F0[np.argsort(-F0[:, 2])[:400:10]]
+    K = np.stack([lm @ R.T + t for R, t in poses])
+    index = FrameIndex([f.astype(np.float32) for f in frames], device="cpu")
+    skull = F0[F0[:, 1] < 4.0]
+
+    def err(shared_after):
+        Rh, th = head_motion(index, F0.astype(np.float32), 0, K, np.ones(K.shape[:2], bool), shared_after=shared_after)
+        return np.array([np.linalg.norm(skull @ Rh[f].T + th[f] - (skull @ R.T + t), axis=1).mean()
+                         for f, (R, t) in enumerate(poses)][1:])
+
+    per_frame, shared = err(None), err(4)
+    # where the scalp moves little, its residuals pass the per-frame robust weights and bias the fit; the frames
+    # where it moves most flag it for all (without any scalp motion both give 0.009, the sampling floor)
+    assert shared[:2].mean() < 0.7 * per_frame[:2].mean()
+    assert shared.mean() < 0.75 * per_frame.mean()

@@ -122,6 +122,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="the head-motion fit weighs skin far from the landmarks most (1 - exp(-(d/MM)^2)): that is "
                         "the skin it moves, and a raised brow or an open jaw biases it less; 0 = equal weights "
                         f"(default {TrackSettings.head_motion_reach_mm:g})")
+    g.add_argument("--head-motion-per-frame", action="store_true",
+                   help="weigh the head-motion fit's samples frame by frame only (default: skin that moves with the "
+                        "expression in any frame counts less in every frame)")
     g.add_argument("--no-surface-projection", action="store_true",
                    help="skip the final snap of tracked points onto the scan's tangent planes")
     g.add_argument("--keypoint-smoothing", type=_smoothing_arg, default="auto", metavar="FRAMES|auto",
@@ -347,6 +350,7 @@ def _cmd_usd(args, argv) -> int:
                             affine=args.affine, width=args.width, lip_split_mm=args.lip_split_mm,
                             lip_reach_mm=args.lip_reach_mm, landmark_smoothing=args.landmark_smoothing),
             head_motion=not args.no_head_motion, head_motion_reach_mm=args.head_motion_reach_mm,
+            head_motion_shared=not args.head_motion_per_frame,
             keypoint_smoothing_frames=args.keypoint_smoothing,
             keypoint_smoothing_neighbours=args.keypoint_smoothing_neighbours,
             added_smoothing_frames=args.added_smoothing, keypoint_filter=args.keypoint_filter,

@@ -36,7 +36,7 @@ def _rotvec(w):
 
 def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
                 valid: np.ndarray, *, samples: int = 4000, iterations: int = 12, seed: int = 0,
-                keypoint_reach: float = 0.0):
+                keypoint_reach: float = 0.0, shared_after: int | None = 4):
     """Rigid motion of the reference scan onto each frame.
 
     scan_index: the :class:`warpface.nearest.FrameIndex` of every frame's scan (its normals are used).
@@ -44,6 +44,10 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
     keypoint_reach > 0 (stage units): weight each sample by 1 - exp(-(d / reach)^2), d its distance to the nearest
     reference key point, so the fit describes the skin beyond the key points, which follows nothing else; near
     them the RBF takes up any rigid error, and their expression (a raised brow, an open jaw) would bias the fit.
+    shared_after: after this many per-frame iterations, each sample's robust weight in every frame is also scaled
+    by its mean robust weight over all frames: skin that moves with the expression in some frames (a scalp the
+    brows pull, a neck the jaw stretches) is not the skull in any, and in the frames where it moves little it
+    would otherwise pull the fit by its small, expression-correlated residuals. None: per-frame weights only.
     Returns R (T, 3, 3), t (T, 3) float64; the reference frame gets the identity."""
     T = keypoints.shape[0]
     rng = np.random.default_rng(seed)
@@ -64,18 +68,22 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
             R[f], t[f] = kabsch(keypoints[ref, ok].astype(np.float64), keypoints[f, ok].astype(np.float64))
     frames = np.array([f for f in range(T) if f != ref])
     groups = np.repeat(frames.astype(np.int32), n)
-    for _ in range(iterations):
+    shared = np.ones(n)
+    for it in range(iterations):
         z = np.einsum("fij,nj->fni", R[frames], src) + t[frames][:, None]          # (F, n, 3)
         _, idx = scan_index.nearest(z.reshape(-1, 3), groups)
         y = scan_index.points_np[idx].reshape(len(frames), n, 3).astype(np.float64)
         nn = normals[idx].reshape(len(frames), n, 3)
         r = np.einsum("fni,fni->fn", z - y, nn)
         dist = np.linalg.norm(z - y, axis=2)
+        # Geman-McClure: expression is an outlier
+        robust = 1.0 / (1.0 + (r / (2.0 * (np.median(np.abs(r), axis=1, keepdims=True) + 1e-9))) ** 2) ** 2
+        if shared_after is not None and it >= shared_after:
+            shared = robust.mean(0)
         done = True
         for k, f in enumerate(frames):
-            med = np.median(np.abs(r[k])) + 1e-9
             gate = dist[k] <= 4.0 * (np.median(dist[k]) + 1e-9)
-            w = far * gate / (1.0 + (r[k] / (2.0 * med)) ** 2) ** 2         # Geman-McClure: expression is an outlier
+            w = far * gate * shared * robust[k]
             J = np.concatenate([np.cross(z[k], nn[k]), nn[k]], 1)           # d r / d (omega, tau)
             A = (J * w[:, None]).T @ J + 1e-9 * np.eye(6)
             b = -(J * w[:, None]).T @ r[k]
@@ -86,6 +94,8 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
             if np.linalg.norm(x[:3]) > 1e-6 or np.linalg.norm(x[3:]) > 1e-6 * (1 + np.abs(t[f]).max()):
                 done = False
         if done:
-            break
+            if shared_after is None or it >= shared_after:
+                break
+            shared_after = it + 1       # converged per frame: go on with the shared weights
     return R, t
 

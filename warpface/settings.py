@@ -200,6 +200,9 @@ class TrackSettings:
                      the nearest landmark: it describes the skin the landmarks' RBF does not reach (the scalp, the
                      neck), and their expression biases it less; 0 = equal weights. Used only with the jaw-contour
                      landmarks (at least 9 of iBUG 0-16): without them the open jaw is far from every landmark too.
+    head_motion_shared: after four per-frame iterations, scale each sample's robust weight by its mean robust
+                     weight over all frames: skin that moves with the expression in some frames is not the skull in
+                     any (RESULTS.md "Session 8"); False = per-frame weights only (session 7).
     template_conform_mm: with a template (warpface.template): after the carried template's surface projection,
                      a smooth non-rigid ICP along the scan normals onto every frame's scan, using the scan points
                      within this distance of each vertex; 0 = off.
@@ -219,6 +222,7 @@ class TrackSettings:
     added_smoothing_frames: float | None = None
     head_motion: bool = True
     head_motion_reach_mm: float = 20.0
+    head_motion_shared: bool = True
     surface_projection: bool = True
     frames_per_chunk: int | None = None
     template_conform_mm: float = 4.0

@@ -83,7 +83,8 @@ class _Tracker:
             with self.report.bar(1, "head motion") as bar:
                 self.head_R, self.head_t = head_motion(self.scan_index, self.F0, self.ref,
                                                        kp.frames, kp.valid, seed=self.s.insertion.seed,
-                                                       keypoint_reach=reach)
+                                                       keypoint_reach=reach,
+                                                       shared_after=4 if self.s.head_motion_shared else None)
                 bar.update()
 
     def _point_smoothing(self, kp: KeyPointSet) -> np.ndarray | None:

@@ -1,0 +1,82 @@
+"""The rigid head-motion estimate against the simulator's true head pose.
+
+    python benchmarks/bench_head.py --bench-cases ../shared/bench/public_cases.json [--only NAME]
+    python benchmarks/bench_head.py --bench-cases benchmarks/extra_cases.json
+
+Each case's capture comes from the shared bench's simulator (../shared/bench/ictscan.py, imported at run time,
+never copied), which keeps every frame's true pose. ``warpface.rigid.head_motion`` estimates it from the scans and
+the noisy landmarks, as the tracker does; the score is the distance (mm) between where the estimated and the true
+pose put 5000 reference scan points, as a mean over the non-reference frames and at the worst frame. Variants:
+
+  landmarks:       the landmark Kabsch fit that seeds the ICP (no ICP);
+  equal:           equal sample weights, per-frame robust weights (session 6);
+  reach:           TrackSettings.head_motion_reach_mm weights, per-frame robust weights (session 7);
+  reach + shared:  the same, then each sample's robust weight scaled by its mean over all frames (the default);
+  equal + shared:  equal sample weights with the shared robust weights.
+
+The ratio column is each variant's mean error over session 7's (reach).
+"""
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import bench_simulator, table  # noqa: E402
+
+from warpface.nearest import FrameIndex  # noqa: E402
+from warpface.rigid import head_motion  # noqa: E402
+from warpface.settings import TrackSettings  # noqa: E402
+
+MMU = 10.0          # the simulator's stage unit is the centimetre
+REACH = TrackSettings().head_motion_reach_mm / MMU
+VARIANTS = {
+    "landmarks": dict(iterations=0),
+    "equal": dict(shared_after=None),
+    "reach": dict(keypoint_reach=REACH, shared_after=None),
+    "reach + shared (default)": dict(keypoint_reach=REACH),
+    "equal + shared": dict(),
+}
+
+
+def pose_error(R, t, poses, X):
+    """(T - 1,) mean distance (mm) between the estimated (R (T, 3, 3), t (T, 3)) and the true relative poses at
+    points X (n, 3) of the reference frame 0."""
+    R0, t0 = poses[0]
+    out = []
+    for f in range(1, len(poses)):
+        Rt = poses[f][0] @ R0.T
+        tt = poses[f][1] - Rt @ t0
+        out.append(np.linalg.norm(X @ R[f].T + t[f] - (X @ Rt.T + tt), axis=1).mean() * MMU)
+    return np.array(out)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bench-cases", metavar="CASES.json", required=True)
+    ap.add_argument("--only", action="append", help="only this case (repeatable)")
+    a = ap.parse_args()
+    ictscan, face, cases = bench_simulator(a.bench_cases, a.only)
+    rows = []
+    for case in cases:
+        cap = ictscan.make_capture(face, ictscan.Spec(**case))
+        L = np.stack(cap["landmarks"]).astype(np.float64)
+        index = FrameIndex(cap["scans"], device="cpu")
+        X = cap["scans"][0][np.random.default_rng(1).choice(len(cap["scans"][0]), 5000, replace=False)]
+        base = None
+        for name, kw in VARIANTS.items():
+            R, t = head_motion(index, cap["scans"][0], 0, L, np.isfinite(L).all(2), **kw)
+            e = pose_error(R, t, cap["poses"], X.astype(np.float64))
+            base = e.mean() if name == "reach" else base
+            rows.append(dict(case=case["name"], variant=name, mean_mm=f"{e.mean():.3f}", worst_frame_mm=f"{e.max():.3f}",
+                             _mean=e.mean()))
+        for r in rows[-len(VARIANTS):]:
+            r["ratio"] = f"{r.pop('_mean') / base:.2f}"
+        for r in rows[-len(VARIANTS):]:
+            print(r, flush=True)
+    table(rows, ["case", "variant", "mean_mm", "worst_frame_mm", "ratio"])
+
+
+if __name__ == "__main__":
+    main()
