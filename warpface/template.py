@@ -109,7 +109,9 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
                          seed=s.insertion.seed, mm_per_unit=capture.mm_per_unit)
     topo = Topology(np.asarray(template["topology"][0], np.int32), np.asarray(template["topology"][1], np.int32))
     tri = topo.triangles()
-    fitted = conform(fitted, tri, capture.scans[capture.reference], device=dev)
+    # at the reference the scan is the template's only data: lighter smoothing and more rounds take the fit's
+    # distance to the true surface from 0.29-0.36 mm to 0.24-0.26 per vertex (RESULTS.md "Session 8")
+    fitted = conform(fitted, tri, capture.scans[capture.reference], device=dev, rounds=16, smoothing=3)
     normals = trimesh.Trimesh(fitted, tri, process=False).vertex_normals
     # the mesh's normals say which lip each vertex belongs to where the lips touch (warpface.lips)
     scan_result = track(capture, s, quiet=quiet, carry=fitted, carry_normals=normals)
