@@ -40,6 +40,24 @@ def face_like(n, rng):
                  + 2 * np.exp(-(u[:, 0] ** 2 + u[:, 1] ** 2) / 0.05)].astype(np.float32)
 
 
+def simulator_parser():
+    """An argument parser with the simulator benchmarks' shared options, --bench-cases and --only."""
+    import argparse
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bench-cases", metavar="CASES.json", required=True)
+    ap.add_argument("--only", action="append", help="only this case (repeatable)")
+    return ap
+
+
+def simulated_captures(a):
+    """(case, capture, face) for each case of the parsed arguments a (from :func:`simulator_parser`), made by the
+    shared bench's simulator: the capture dict is ictscan.make_capture's (scans, landmarks, truth, poses, ...),
+    face its ICT model (``face.landmarks``: the 68 landmark vertices)."""
+    ictscan, face, cases = bench_simulator(a.bench_cases, a.only)
+    for case in cases:
+        yield case, ictscan.make_capture(face, ictscan.Spec(**case)), face
+
+
 def bench_simulator(cases_path, only=None):
     """The shared bench's simulator module (ictscan, imported at run time from beside CASES.json or from
     ../shared/bench, never copied), its ICT face model, and the cases of CASES.json (only: names to keep)."""

@@ -16,14 +16,13 @@ pose put 5000 reference scan points, as a mean over the non-reference frames and
 
 The ratio column is each variant's mean error over session 7's (reach).
 """
-import argparse
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import bench_simulator, table  # noqa: E402
+from _common import simulated_captures, simulator_parser, table  # noqa: E402
 
 from warpface.nearest import FrameIndex  # noqa: E402
 from warpface.rigid import head_motion  # noqa: E402
@@ -53,14 +52,10 @@ def pose_error(R, t, poses, X):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--bench-cases", metavar="CASES.json", required=True)
-    ap.add_argument("--only", action="append", help="only this case (repeatable)")
+    ap = simulator_parser()
     a = ap.parse_args()
-    ictscan, face, cases = bench_simulator(a.bench_cases, a.only)
     rows = []
-    for case in cases:
-        cap = ictscan.make_capture(face, ictscan.Spec(**case))
+    for case, cap, _ in simulated_captures(a):
         L = np.stack(cap["landmarks"]).astype(np.float64)
         index = FrameIndex(cap["scans"], device="cpu")
         X = cap["scans"][0][np.random.default_rng(1).choice(len(cap["scans"][0]), 5000, replace=False)]

@@ -14,14 +14,13 @@ the per-landmark widths of ``KeyPointSet.choose_sigmas`` (each landmark's GCV po
 --neighbours in all); scores are then also given for the displacements K^t - K^0 that the RBF interpolates
 (disp_*), with the per-landmark / one-width ratio of the same run.
 """
-import argparse
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import bench_simulator, table  # noqa: E402
+from _common import simulated_captures, simulator_parser, table  # noqa: E402
 
 from warpface.keypoints import KeyPointSet  # noqa: E402
 
@@ -29,17 +28,13 @@ WIDTHS = (0.75, 1.0, 1.5, 2.0, 3.0)
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--bench-cases", metavar="CASES.json", required=True)
-    ap.add_argument("--only", action="append", help="only this case (repeatable)")
+    ap = simulator_parser()
     ap.add_argument("--degree", type=int, choices=(0, 2), default=0, help="0: moving average (default); 2: quadratic")
     ap.add_argument("--head-frame", action="store_true", help="smooth in the head's frame; add per-landmark widths")
     ap.add_argument("--neighbours", type=int, default=4, help="per-landmark widths: landmarks pooled (default 4)")
     a = ap.parse_args()
-    ictscan, model, cases = bench_simulator(a.bench_cases, a.only)
     rows = []
-    for case in cases:
-        cap = ictscan.make_capture(model, ictscan.Spec(**case))
+    for case, cap, model in simulated_captures(a):
         L = np.stack(cap["landmarks"]).astype(np.float64) * 10.0                     # mm
         truth = cap["verts"][:, model.landmarks] * 10.0
         if a.head_frame:

@@ -14,7 +14,6 @@ head: 'true' takes the simulator's head motion; 'plain' and 'far' estimate it fr
 does (``warpface.rigid.head_motion``), with equal sample weights and with TrackSettings.head_motion_reach_mm
 (both with the default shared robust weights; ``benchmarks/bench_head.py`` scores the estimates themselves).
 """
-import argparse
 import dataclasses
 import os
 import sys
@@ -22,7 +21,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import bench_simulator, table  # noqa: E402
+from _common import simulated_captures, simulator_parser, table  # noqa: E402
 
 from warpface.keypoints import KeyPointSet  # noqa: E402
 from warpface.lips import LipSplit  # noqa: E402
@@ -61,15 +60,11 @@ def score(K0, Kt, ids, R, t, P0, Pt, Nt, rs, frames):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--bench-cases", metavar="CASES.json", required=True)
-    ap.add_argument("--only", action="append", help="only this case (repeatable)")
+    ap = simulator_parser()
     ap.add_argument("--heads", default="true,plain,far", help="head-motion sources to score (default all three)")
     a = ap.parse_args()
-    ictscan, face, cases = bench_simulator(a.bench_cases, a.only)
     rows = []
-    for case in cases:
-        cap = ictscan.make_capture(face, ictscan.Spec(**case))
+    for case, cap, face in simulated_captures(a):
         T = len(cap["scans"])
         ids = np.arange(68)
         Kt = cap["verts"][:, face.landmarks].astype(np.float64)
