@@ -21,6 +21,8 @@ from .settings import InsertionSettings, RBFSettings, TrackSettings
 
 __all__ = ["fit_to_scan", "conform", "track_template"]
 
+FIT_REACH_MM = 10.0
+
 
 def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, scan_keypoints: np.ndarray, *,
                 device: str, seed: int = 0, iterations: int = 4, mm_per_unit: float = 10.0,
@@ -46,12 +48,14 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
 
 
 def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, device: str, rounds: int = 8,
-            smoothing: int = 10, max_step: float | None = None, return_distance: bool = False):
+            smoothing: int = 10, max_step: float | None = None, min_reach: float = 0.0,
+            return_distance: bool = False):
     """Close the remaining gap between a fitted mesh (V, 3) and a scan (N, 3): a few rounds of non-rigid ICP in which
     every vertex moves along its nearest scan point's normal onto that point's tangent plane, with the moves
     smoothed over the mesh (``smoothing`` umbrella passes) so neighbours travel together and nothing slides.
     Vertices whose nearest scan point is further than ``max_step`` (default: 8 scan spacings) are where the scan
-    has nothing (the back of the head) and only follow their neighbours. Returns (V, 3) float64, and with
+    has nothing (the back of the head) and only follow their neighbours; min_reach (stage units) raises that
+    default limit to at least this. Returns (V, 3) float64, and with
     return_distance also each vertex's final distance to the scan (V,) float32 (from the same index)."""
     from .nearest import PointIndex
     P = np.asarray(points, np.float64).copy()
@@ -62,7 +66,7 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
     idx = PointIndex(np.asarray(scan, np.float32), device=device)
     normals = idx.normals().numpy().astype(np.float64)
     S = np.asarray(scan, np.float64)
-    limit = float(max_step) if max_step else 8.0 * idx.cell / 3.0
+    limit = float(max_step) if max_step else max(8.0 * idx.cell / 3.0, float(min_reach))
     for _ in range(rounds):
         d, j = idx.nearest(P.astype(np.float32))
         d, j = d.numpy(), j.numpy()
@@ -109,9 +113,11 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
                          seed=s.insertion.seed, mm_per_unit=capture.mm_per_unit)
     topo = Topology(np.asarray(template["topology"][0], np.int32), np.asarray(template["topology"][1], np.int32))
     tri = topo.triangles()
-    # at the reference the scan is the template's only data: lighter smoothing and more rounds take the fit's
-    # distance to the true surface from 0.29-0.36 mm to 0.24-0.26 per vertex (RESULTS.md "Session 8")
-    fitted = conform(fitted, tri, capture.scans[capture.reference], device=dev, rounds=16, smoothing=3)
+    # at the reference the scan is the template's only data: lighter smoothing, more rounds, and a reach of at
+    # least FIT_REACH_MM (a dense scan's 8 spacings left the top of public-smile's forehead 8 mm off) take the
+    # fit's distance to the true surface from 0.29-0.36 mm to 0.22-0.26 per vertex (RESULTS.md "Session 8")
+    fitted = conform(fitted, tri, capture.scans[capture.reference], device=dev, rounds=16, smoothing=3,
+                     min_reach=FIT_REACH_MM / capture.mm_per_unit)
     normals = trimesh.Trimesh(fitted, tri, process=False).vertex_normals
     # the mesh's normals say which lip each vertex belongs to where the lips touch (warpface.lips)
     scan_result = track(capture, s, quiet=quiet, carry=fitted, carry_normals=normals)
