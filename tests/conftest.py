@@ -7,7 +7,30 @@ import pytest
 import warp as wp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHARED = os.path.abspath(os.path.join(ROOT, "..", "shared"))
+
+
+def _shared_dir() -> str:
+    """The shared data: $WARPFACE_SHARED, else ../shared beside the checkout, else ../shared beside the local
+    repository this checkout was cloned from (a scratch clone in /tmp has no ../shared of its own)."""
+    if os.environ.get("WARPFACE_SHARED"):
+        return os.path.abspath(os.environ["WARPFACE_SHARED"])
+    here = os.path.abspath(os.path.join(ROOT, "..", "shared"))
+    if os.path.isdir(here):
+        return here
+    import subprocess
+    try:
+        origin = subprocess.run(["git", "-C", ROOT, "remote", "get-url", "origin"], capture_output=True, text=True,
+                                timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        origin = ""
+    if origin and os.path.isdir(origin):
+        there = os.path.abspath(os.path.join(origin, "..", "shared"))
+        if os.path.isdir(there):
+            return there
+    return here
+
+
+SHARED = _shared_dir()
 
 wp.config.quiet = True
 wp.config.log_level = 30
@@ -49,7 +72,7 @@ def small_capture(tmp_path_factory, sample):
 
 @pytest.fixture(scope="session")
 def shared_dir():
-    """../shared, or a skip (a failure when WARPFACE_REQUIRE_SHARED=1)."""
+    """The shared data (see _shared_dir), or a skip (a failure when WARPFACE_REQUIRE_SHARED=1)."""
     if not os.path.isdir(os.path.join(SHARED, "data", "ict-face")):
         if os.environ.get("WARPFACE_REQUIRE_SHARED") == "1":
             pytest.fail(f"WARPFACE_REQUIRE_SHARED=1 but {SHARED}/data/ict-face is missing")
