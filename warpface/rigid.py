@@ -12,6 +12,8 @@ from .nearest import PointIndex
 
 __all__ = ["kabsch", "head_motion"]
 
+SHARED_AFTER = 4        # per-frame iterations before the robust weights are shared over frames
+
 
 def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None):
     """Least-squares rigid R (3, 3), t (3,) with R a + t ~ b for points a, b (n, 3) and optional weights (n,)."""
@@ -36,7 +38,7 @@ def _rotvec(w):
 
 def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
                 valid: np.ndarray, *, samples: int = 4000, iterations: int = 12, seed: int = 0,
-                keypoint_reach: float = 0.0, shared_after: int | None = 4):
+                keypoint_reach: float = 0.0, shared_after: int | None = SHARED_AFTER):
     """Rigid motion of the reference scan onto each frame.
 
     scan_index: the :class:`warpface.nearest.FrameIndex` of every frame's scan (its normals are used).

@@ -17,7 +17,7 @@ from .lips import LipSplit
 from .nearest import FrameIndex, PointIndex, surface_spacing
 from .progress import Reporter
 from .rbf import compose_rigid, deform, evaluate_numpy, fit_rbf, frames_of
-from .rigid import head_motion
+from .rigid import SHARED_AFTER, head_motion
 from .settings import TrackSettings
 
 __all__ = ["track", "vertex_normals"]
@@ -84,7 +84,7 @@ class _Tracker:
                 self.head_R, self.head_t = head_motion(self.scan_index, self.F0, self.ref,
                                                        kp.frames, kp.valid, seed=self.s.insertion.seed,
                                                        keypoint_reach=reach,
-                                                       shared_after=4 if self.s.head_motion_shared else None)
+                                                       shared_after=SHARED_AFTER if self.s.head_motion_shared else None)
                 bar.update()
 
     def _point_smoothing(self, kp: KeyPointSet) -> np.ndarray | None:
