@@ -35,9 +35,13 @@ class RBFSettings:
     lip_reach_mm: the split fades out over 2.5 times this above and below the slit (along the mouth it tapers
                like an elliptical opening, to 0 at the corners, where the lips join).
     landmark_smoothing: extra lambda at the landmarks only (the key points that section 5 adds keep
-               ``smoothing``): the deformation approximates them instead of passing through them.
+               ``smoothing``): the deformation approximates them instead of passing through them, so a landmark's
+               noise is shared with its neighbours and the added key points. 0.1 (session 9; 0 before) lowered the
+               true error on all six bench captures together with contour_width 1.75 (RESULTS.md).
     contour_width: the kernel width at the jaw-contour landmarks (iBUG ids 0-16), times the others': the jawbone
                carries the skin below and behind it (the chin's underside, the upper neck) far from any landmark.
+               1.75 rather than session 7's 1.5: alone it trades public-quick's fast mouth (0.55 -> 0.59 mm, seed
+               means) for public-jaw-brow's open jaw (0.81 -> 0.77); with landmark_smoothing 0.1 both gain.
     brow_width: the same at the brows (ids 17-26): their motion fades within a few centimetres up the forehead.
                Both apply in displacement mode with the gaussian or paper kernel, and only when every landmark id
                lies within 0-67 (the iBUG 68-point numbering); 1 = one width for all (RESULTS.md).
@@ -52,8 +56,8 @@ class RBFSettings:
     width: str = "global"
     lip_split_mm: float = 10.0
     lip_reach_mm: float = 10.0
-    landmark_smoothing: float = 0.0
-    contour_width: float = 1.5
+    landmark_smoothing: float = 0.1
+    contour_width: float = 1.75
     brow_width: float = 0.67
 
     def __post_init__(self):

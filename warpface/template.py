@@ -41,8 +41,10 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
                   keypoints=np.stack([landmarks[ok], scan_keypoints[ok]]).astype(np.float32),
                   keypoint_ids=np.flatnonzero(ok).astype(np.int64), reference=0, meters_per_unit=mm_per_unit / 1000.0)
     st = TrackSettings(device=device, keypoint_smoothing_frames=0.0, surface_projection=True, head_motion=head_motion,
-                       # two identities with closed lips: no lip split, which is for a mouth that opens over time
-                       rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0, lip_split_mm=0.0),
+                       # two identities with closed lips: no lip split, which is for a mouth that opens over time;
+                       # the landmarks interpolated exactly (the tracker's landmark smoothing is for noise over time)
+                       rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0, lip_split_mm=0.0,
+                                       landmark_smoothing=0.0),
                        insertion=InsertionSettings(iterations=iterations, seed=seed, temporal_filter=False))
     return track(cap, st).points[1].astype(np.float64)
 
