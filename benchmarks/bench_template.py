@@ -92,26 +92,27 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
         normals = np.cross(*(verts[:, tris[f0, k]] - verts[:, tris[f0, 2]] for k in (0, 1)))
         normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
         d = (res.points - truth)[1:, inner]
-        out[f"template_{name}true_mm"] = f"{np.linalg.norm(d, axis=-1).mean() * 10:.3f}"
-        out[f"template_{name}normal_mm"] = f"{np.abs((d * normals[1:, inner]).sum(-1)).mean() * 10:.3f}"
+        dt = np.linalg.norm(d, axis=-1)                          # (T - 1, V') true error, stage units
+        dn = np.abs((d * normals[1:, inner]).sum(-1))            # its component along A's normal
+        out[f"template_{name}true_mm"] = f"{dt.mean() * 10:.3f}"
+        out[f"template_{name}normal_mm"] = f"{dn.mean() * 10:.3f}"
         if name == "":
             # the fitted template's own distance to A's reference surface: the fit's residual, which every frame
             # inherits where the capture cannot see the template's surface (nostrils, eye corners, inner lips)
             off = np.linalg.norm(res.points[0, inner] - truth[0, inner], axis=-1) * 10
             out["fit_offset_mm"] = f"{off.mean():.3f}"
             out["fit_offset_area_mm"] = f"{(off * area).sum():.3f}"
-            out["template_area_true_mm"] = f"{(np.linalg.norm(d, axis=-1) * area).sum(1).mean() * 10:.3f}"
-            out["template_area_normal_mm"] = f"{(np.abs((d * normals[1:, inner]).sum(-1)) * area).sum(1).mean() * 10:.3f}"
+            out["template_area_true_mm"] = f"{(dt * area).sum(1).mean() * 10:.3f}"
+            out["template_area_normal_mm"] = f"{(dn * area).sum(1).mean() * 10:.3f}"
         if name == "" and scans is not None:
             # an unseen vertex (inside the closed mouth, under the eyelid, beyond the rig's view) moves by the
             # prior alone; the scan points, which the key-points issue's goals score, are all seen by definition
             seen = np.stack([nearest(truth[t][inner], scans[t], device=device)[0] * 10 <= SEEN_MM
                              for t in range(1, frames)])
-            dn = np.abs((d * normals[1:, inner]).sum(-1))
             out["seen_share"] = f"{seen.mean():.3f}"
-            out["template_seen_true_mm"] = f"{np.linalg.norm(d, axis=-1)[seen].mean() * 10:.3f}"
+            out["template_seen_true_mm"] = f"{dt[seen].mean() * 10:.3f}"
             out["template_seen_normal_mm"] = f"{dn[seen].mean() * 10:.3f}"
-            out["template_unseen_true_mm"] = f"{np.linalg.norm(d, axis=-1)[~seen].mean() * 10:.3f}"
+            out["template_unseen_true_mm"] = f"{dt[~seen].mean() * 10:.3f}"
             out["template_unseen_normal_mm"] = f"{dn[~seen].mean() * 10:.3f}"
     es = np.full(scan_res.points.shape[:2], np.nan)
     es[:, scan_rows] = np.linalg.norm(scan_res.points[:, scan_rows] - scan_truth, axis=-1) * 10   # NaN at outliers

@@ -134,12 +134,12 @@ def test_conform_reach_floor_pulls_in_a_patch_beyond_the_default(device):
     # a grid sheet 1.5 units above a densely sampled plane: beyond the default 8 spacings, within min_reach
     from warpface.template import conform
     g = np.stack(np.meshgrid(np.linspace(-2, 2, 9), np.linspace(-2, 2, 9)), -1).reshape(-1, 2)
-    quads = np.array([[i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)] +
+    tris = np.array([[i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)] +
                      [[i * 9 + j + 1, (i + 1) * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)])
     sheet = np.c_[g, np.full(len(g), 1.5)]
     rng = np.random.default_rng(0)
     scan = np.c_[rng.uniform(-3, 3, (40000, 2)), np.zeros(40000)].astype(np.float32)
-    stays = conform(sheet, quads, scan, device=device)
-    pulled = conform(sheet, quads, scan, device=device, min_reach=2.0)
+    stays = conform(sheet, tris, scan, device=device)
+    pulled = conform(sheet, tris, scan, device=device, min_reach=2.0)
     assert np.allclose(stays[:, 2], 1.5)
     assert np.abs(pulled[:, 2]).max() < 0.05
