@@ -143,3 +143,20 @@ def test_conform_reach_floor_pulls_in_a_patch_beyond_the_default(device):
     pulled = conform(sheet, tris, scan, device=device, min_reach=2.0)
     assert np.allclose(stays[:, 2], 1.5)
     assert np.abs(pulled[:, 2]).max() < 0.05
+
+
+def test_conform_ignores_stray_scan_points(device):
+    # a sheet over a plane that the scan covers on its left half only, with a few stray points floating above the
+    # right half: the strays must not decide where the right half goes (they have no surface, so no real normal)
+    from warpface.template import conform
+    g = np.stack(np.meshgrid(np.linspace(-2, 2, 9), np.linspace(-2, 2, 9)), -1).reshape(-1, 2)
+    tris = np.array([[i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)] +
+                    [[i * 9 + j + 1, (i + 1) * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)])
+    sheet = np.c_[g, np.full(len(g), 0.3)]
+    rng = np.random.default_rng(1)
+    plane = np.c_[rng.uniform(-3, 0, (20000, 2)), np.zeros(20000)].astype(np.float32)
+    strays = np.c_[g[g[:, 0] > 0.4] + 0.1, np.full((g[:, 0] > 0.4).sum(), 0.5)].astype(np.float32)
+    clean = conform(sheet, tris, plane, device=device, min_reach=2.0)
+    noisy = conform(sheet, tris, np.concatenate([plane, strays]), device=device, min_reach=2.0)
+    assert np.abs(clean[g[:, 0] < -0.1, 2]).max() < 0.05          # the covered half lands on the plane
+    assert np.abs(noisy - clean).max() < 1e-4

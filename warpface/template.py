@@ -56,18 +56,27 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
     every vertex moves along its nearest scan point's normal onto that point's tangent plane, with the moves
     smoothed over the mesh (``smoothing`` umbrella passes) so neighbours travel together and nothing slides.
     Vertices whose nearest scan point is further than ``max_step`` (default: 8 scan spacings) are where the scan
-    has nothing (the back of the head) and only follow their neighbours; min_reach (stage units) raises that
+    has nothing (the back of the head) and only follow their neighbours; stray scan points (5 or fewer others
+    within 3 spacings) are left out; min_reach (stage units) raises that
     default limit to at least this. Returns (V, 3) float64, and with
     return_distance also each vertex's final distance to the scan (V,) float32 (from the same index)."""
+    from .insertion import inlier_mask
     from .nearest import PointIndex
     P = np.asarray(points, np.float64).copy()
     tri = np.asarray(triangles, np.int64).reshape(-1, 3)
     edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     edges = np.concatenate([edges, edges[:, ::-1]])
     deg = np.bincount(edges[:, 0], minlength=len(P)).astype(np.float64)
-    idx = PointIndex(np.asarray(scan, np.float32), device=device)
+    S = np.asarray(scan, np.float32)
+    idx = PointIndex(S, device=device)
+    # a stray point (a capture's outliers) has no skin around it and a meaningless normal: a vertex where the
+    # scan has nothing, under the chin, snapped onto one's plane 13-15 mm off the face (RESULTS.md "Session 10")
+    keep = inlier_mask(idx, idx.cell / 3.0)
+    if 0 < keep.sum() < len(S):
+        S = S[keep]
+        idx = PointIndex(S, device=device)
     normals = idx.normals().numpy().astype(np.float64)
-    S = np.asarray(scan, np.float64)
+    S = S.astype(np.float64)
     limit = float(max_step) if max_step else max(8.0 * idx.cell / 3.0, float(min_reach))
     for _ in range(rounds):
         d, j = idx.nearest(P.astype(np.float32))
