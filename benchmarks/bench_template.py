@@ -2,13 +2,15 @@
 template (same ICT topology, another shape).
 
     python benchmarks/bench_template.py [--pairs 2] [--frames 8] [--points 100000]
-    python benchmarks/bench_template.py --bench-cases ../shared/bench/public_cases.json [--only NAME]
+    python benchmarks/bench_template.py --bench-cases ../shared/bench/public_cases.json [--only NAME] [--seed N]
 
 The capture comes from warpface's virtual scanner (the truth of every surface point is known), or with
 --bench-cases from the shared bench's simulator (../shared/bench/ictscan.py, imported at run time, never copied):
 each case's capture of identity A, tracked with the template of another ICT identity (identity_seed + 50). Scores, in mm over
-the non-reference frames and the template's narrow-face vertices (ICT's `narrow_face_vertex_end`: no scalp, ears
-or neck, which the frontal rig barely sees):
+the non-reference frames and, unless named otherwise, the template's narrow-face vertices (ICT's
+`narrow_face_vertex_end`: the face proper; the ring around it, the upper forehead, the temples, under the chin
+and the front of the neck, is in the face area). The truth lies on A's whole
+surface (a fitted vertex just past the scanned patch's border has its truth there, not clamped to the border):
   template true:   distance from each template vertex to where its fitted surface point really went: the point of
                    A's reference mesh closest to the fitted vertex among the faces that face its way (where the
                    lips or eyelids touch, the plain closest point is as often on the other lip), carried by A's
@@ -23,6 +25,13 @@ or neck, which the frontal rig barely sees):
                    SEEN_MM of that frame's scan (inside the mouth, under an eyelid and beyond the rig's view, only
                    the deformation's prior moves a vertex);
   template closest true / normal: the same with the plain closest point (the score before session 5);
+  face area true / normal, and face seen0 area true / normal: the per-area scores over ICT's whole face area
+                   (`face_vertex_end`, the region the bench's scanner samples), and over the part of it whose
+                   truth lies within SEEN_MM of the reference frame's scan. The second is the key-points issue's
+                   goals measured like for like: the bench scores the reference scan's points, which sample that
+                   part uniformly per area. With it: the landmark-tps reference (the fitted template carried by
+                   scipy's thin-plate RBF of the key points, as run_cases's landmark-tps) and its ratio, and the
+                   nearest-point figure (template vertex to scan) beside its sampling floor (truth to scan);
   scan true:       the same for the tracked scan points (the ordinary `warpface usd` output of the same run), over
                    all of them and at the scan points nearest the template's vertices;
   semantic fit:    distance from the fitted template vertex to A's vertex with the same index (how well the fit
@@ -43,57 +52,79 @@ from bench_landmarks import NPZ, SEQUENCES, ICTFace  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
 from warpface.nearest import nearest  # noqa: E402
 from warpface.render import MeshCaster  # noqa: E402
-from warpface.settings import RBFSettings, TrackSettings  # noqa: E402
+from warpface.settings import InsertionSettings, RBFSettings, TrackSettings  # noqa: E402
 from warpface.synth import ScannerSettings, barycentric_points, synthesize  # noqa: E402
 from warpface.template import track_template  # noqa: E402
 
 
-def _same_side_closest(verts, tris, queries, normals, k=48):
+def _same_side_closest(verts, tris, queries, normals, k=48, reach=None, closest_face=None):
     """Closest point of A's mesh (verts (V, 3), tris (F, 3)) to each query (Q, 3) among the faces whose normal
-    agrees with the query's normals (Q, 3): (face (Q,), bary (Q, 2) of the 2nd and 3rd corners). Where the lips or
-    eyelids touch, the plain closest point is as often on the facing surface as on the vertex's own; falls back to
-    the plain closest face where none of the k nearest agrees."""
+    agrees with the query's normals (Q, 3): (face (Q,), bary (Q, 2) of the first two corners, Warp's convention).
+    Where the lips or eyelids touch, the plain closest point is as often on the facing surface as on the vertex's
+    own. Falls back to the plain closest face where none of the k nearest agrees, or (with reach, in the queries'
+    units) where the nearest agreeing one is further than reach beyond it: a surface that close is not a contact's
+    other side, and the vertex's normal is what is off (at the template's border, its fan of long triangles).
+    closest_face: (Q,) each query's exact closest face (a BVH query), added to the candidates: the k nearest
+    centroids miss it where A's triangles are long (under the chin, 10 mm across)."""
     from scipy.spatial import cKDTree
     corners = verts[tris]
     fn = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
     _, cand = cKDTree(corners.mean(1)).query(queries, k=k)
+    if closest_face is not None:
+        exact = np.asarray(closest_face, np.int64)
+        cand = np.concatenate([cand, np.where(exact >= 0, exact, cand[:, 0])[:, None]], axis=1)
+        k += 1
     q = np.repeat(queries, k, axis=0)
     cp = trimesh.triangles.closest_point(corners[cand.ravel()], q)
     dist = np.linalg.norm(cp - q, axis=1).reshape(-1, k)
     agree = (fn[cand] * normals[:, None]).sum(-1) > 0
-    pick = np.where(agree.any(1), np.where(agree, dist, np.inf).argmin(1), dist.argmin(1))
+    same = np.where(agree, dist, np.inf).argmin(1)
+    ok = agree.any(1)
+    if reach is not None:
+        ok &= dist[np.arange(len(queries)), same] <= dist.min(1) + reach
+    pick = np.where(ok, same, dist.argmin(1))
     face = cand[np.arange(len(queries)), pick]
     bary = trimesh.triangles.points_to_barycentric(corners[face], cp.reshape(-1, k, 3)[np.arange(len(queries)), pick])
     return face, bary[:, :2]
 
 
 SEEN_MM = 1.0
+SAME_SIDE_REACH_MM = 2.0
 
 
-def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_rows, device, scans=None):
-    """Template and scan scores (mm): verts (T, V, 3) of identity A on triangles tris (F, 3); template_index (V',)
-    the ICT index of each template vertex; scan_truth (T, n, 3) where scan rows scan_rows (n,) really went.
+def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_rows, device, scans=None,
+           face_end=None, tps=None):
+    """Template and scan scores (mm): verts (T, V, 3) of identity A on triangles tris (F, 3), its whole surface (a
+    fitted vertex just past the scanned patch's border has its truth on the neck, not clamped to the border);
+    template_index (V',) the ICT index of each template vertex; scan_truth (T, n, 3) where scan rows scan_rows (n,) really went.
+    The template is scored on the narrow face (template_index < narrow) and, with face_end, also on ICT's whole
+    face area (template_index < face_end, the region the bench's scanner samples), there per area over all of it
+    and over the part the reference frame's scan sees (the domain of the scan points' own score).
     scans: T arrays (n_t, 3), the capture; with them the template is also scored where the capture saw it: at
-    (frame, vertex) pairs whose same-side truth lies within SEEN_MM of that frame's scan."""
+    (frame, vertex) pairs whose same-side truth lies within SEEN_MM of that frame's scan.
+    tps: (T, V', 3) the landmark-only reference (the fitted template carried by a thin-plate RBF of the key
+    points), scored per area on the same regions against the same truth."""
     frames = len(verts)
-    inner = template_index < narrow
     mesh = trimesh.Trimesh(res.points[0].astype(np.float64), res.topology.triangles(), process=False)
     vn = mesh.vertex_normals
     # each vertex's share of the fitted face's area: the per-area mean is what the scan's uniform samples measure
-    area = np.zeros(len(vn))
-    np.add.at(area, mesh.faces.ravel(), np.repeat(mesh.area_faces / 3.0, 3))
-    area = area[inner] / area[inner].sum()
+    vertex_area = np.zeros(len(vn))
+    np.add.at(vertex_area, mesh.faces.ravel(), np.repeat(mesh.area_faces / 3.0, 3))
+    inner = template_index < narrow
+    area = vertex_area[inner] / vertex_area[inner].sum()
     out = dict(template_vertices=int(inner.sum()))
-    mc = MeshCaster(verts[0], tris, device=device)
-    for name, (f0, b0) in (("", _same_side_closest(verts[0], tris, res.points[0].astype(np.float64), vn)),
-                           ("closest_", mc.closest(res.points[0]))):
+    plain = MeshCaster(verts[0], tris, device=device).closest(res.points[0])
+    for name, (f0, b0) in (("", _same_side_closest(verts[0], tris, res.points[0].astype(np.float64), vn,
+                                                        reach=SAME_SIDE_REACH_MM / 10.0, closest_face=plain[0])),
+                           ("closest_", plain)):
         truth = np.stack([barycentric_points(verts[t], tris, f0, b0) for t in range(frames)])
         normals = np.cross(*(verts[:, tris[f0, k]] - verts[:, tris[f0, 2]] for k in (0, 1)))
         normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-        d = (res.points - truth)[1:, inner]
-        dt = np.linalg.norm(d, axis=-1)                          # (T - 1, V') true error, stage units
-        dn = np.abs((d * normals[1:, inner]).sum(-1))            # its component along A's normal
+        d_all = res.points[1:] - truth[1:]
+        dt_all = np.linalg.norm(d_all, axis=-1)                  # (T - 1, V) true error, stage units
+        dn_all = np.abs((d_all * normals[1:]).sum(-1))           # its component along A's normal
+        dt, dn = dt_all[:, inner], dn_all[:, inner]
         out[f"template_{name}true_mm"] = f"{dt.mean() * 10:.3f}"
         out[f"template_{name}normal_mm"] = f"{dn.mean() * 10:.3f}"
         if name == "":
@@ -104,6 +135,30 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
             out["fit_offset_area_mm"] = f"{(off * area).sum():.3f}"
             out["template_area_true_mm"] = f"{(dt * area).sum(1).mean() * 10:.3f}"
             out["template_area_normal_mm"] = f"{(dn * area).sum(1).mean() * 10:.3f}"
+        if name == "" and face_end is not None:
+            # the bench scores the scan points, sampled per area over the face area where the reference frame's
+            # scan sees it; the template over the same region and weighting is its like-for-like score
+            regions = [("face", template_index < face_end)]
+            if scans is not None:
+                seen0 = nearest(truth[0], scans[0], device=device)[0] * 10 <= SEEN_MM
+                regions.append(("face_seen0", (template_index < face_end) & seen0))
+            for rname, m in regions:
+                w = vertex_area[m] / vertex_area[m].sum()
+                out[f"{rname}_vertices"] = int(m.sum())
+                true_mm = (dt_all[:, m] * w).sum(1).mean() * 10
+                out[f"{rname}_area_true_mm"] = f"{true_mm:.3f}"
+                out[f"{rname}_area_normal_mm"] = f"{(dn_all[:, m] * w).sum(1).mean() * 10:.3f}"
+                if rname == "face_seen0":
+                    # the nearest-point figure and its sampling floor (the true surface point's distance to the
+                    # same scan), as the key-points issue's third goal measures them on the scan points
+                    near, floor = (np.stack([nearest(P[t][m], scans[t], device=device)[0] for t in range(1, frames)])
+                                   for P in (res.points, truth))
+                    out["face_seen0_nearest_mm"] = f"{(near * w).sum(1).mean() * 10:.3f}"
+                    out["face_seen0_nearest_floor_mm"] = f"{(floor * w).sum(1).mean() * 10:.3f}"
+                if tps is not None:
+                    tps_mm = (np.linalg.norm(tps[1:, m] - truth[1:, m], axis=-1) * w).sum(1).mean() * 10
+                    out[f"{rname}_tps_area_true_mm"] = f"{tps_mm:.3f}"
+                    out[f"{rname}_tps_ratio"] = f"{tps_mm / true_mm:.1f}"
         if name == "" and scans is not None:
             # an unseen vertex (inside the closed mouth, under the eyelid, beyond the rig's view) moves by the
             # prior alone; the scan points, which the key-points issue's goals score, are all seen by definition
@@ -123,10 +178,19 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
                 scan_true_mm=f"{np.nanmean(es[1:]):.3f}")
 
 
+def _landmark_tps(points, keypoints):
+    """The run_cases landmark-tps reference applied to the fitted template: points (V, 3) at the reference frame
+    (frame 0), keypoints (T, K, 3); scipy's thin-plate RBF with an affine term per frame. Returns (T, V, 3)."""
+    from scipy.interpolate import RBFInterpolator
+    k0 = keypoints[0].astype(np.float64)
+    p0 = points.astype(np.float64)
+    return np.stack([p0 + RBFInterpolator(k0, k.astype(np.float64) - k0, kernel="thin_plate_spline", degree=1)(p0)
+                     for k in keypoints])
+
+
 def _settings(a) -> TrackSettings:
-    if a.lip_split_mm is None:
-        return TrackSettings(device=a.device)
-    return TrackSettings(device=a.device, rbf=RBFSettings(lip_split_mm=a.lip_split_mm))
+    rbf = RBFSettings() if a.lip_split_mm is None else RBFSettings(lip_split_mm=a.lip_split_mm)
+    return TrackSettings(device=a.device, rbf=rbf, insertion=InsertionSettings(seed=a.seed))
 
 
 def bench_cases(a):
@@ -137,6 +201,7 @@ def bench_cases(a):
     import ictscan                                       # the shared bench's simulator, not part of warpface
     model = ictscan.ICTFace(os.path.join(bench, "..", "data", "ict-face", "ict_face_light.npz"))
     narrow = int(np.load(NPZ)["narrow_face_vertex_end"])
+    face_end = int(np.load(NPZ)["face_vertex_end"])
     rows = []
     for case in json.load(open(a.bench_cases)):
         if a.only and case["name"] not in a.only:
@@ -159,8 +224,10 @@ def bench_cases(a):
         t0 = time.perf_counter()
         res, scan_res = track_template(cap, template, _settings(a))
         secs = time.perf_counter() - t0
-        row = dict(case=case["name"], **_score(res, scan_res, capd["verts"].astype(np.float64), tris, used, narrow,
-                                               capd["truth"], capd["ref_index"], a.device, scans=capd["scans"]),
+        # the truth lies on A's whole surface: the template's border may sit past the scanned patch's
+        row = dict(case=case["name"], **_score(res, scan_res, capd["verts"].astype(np.float64), model.tris, used, narrow,
+                                               capd["truth"], capd["ref_index"], a.device, scans=capd["scans"],
+                                               face_end=face_end, tps=_landmark_tps(res.points[0], cap.keypoints)),
                    semantic_fit_mm=f"{np.linalg.norm(res.points[0] - capd['verts'][0][used], axis=-1)[used < narrow].mean() * 10:.2f}",
                    seconds=f"{secs:.0f}")
         rows.append(row)
@@ -176,6 +243,7 @@ def main():
     ap.add_argument("--landmark-noise-mm", type=float, default=1.0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--lip-split-mm", type=float, default=None, help="RBFSettings.lip_split_mm (default: the default)")
+    ap.add_argument("--seed", type=int, default=0, help="InsertionSettings.seed (the candidates' draw)")
     ap.add_argument("--bench-cases", metavar="CASES.json", help="captures from the shared bench's simulator instead")
     ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
     a = ap.parse_args()
@@ -208,8 +276,8 @@ def main():
         rows_ok = np.flatnonzero(np.isfinite(st[0]).all(1))          # outliers have no truth
         sem = np.linalg.norm(res.points[0] - V[0][used], axis=-1)[used < narrow].mean() * 10
         rows.append(dict(pair=p, expressions="+".join(SEQUENCES[p % len(SEQUENCES)]),
-                         **_score(res, scan_res, V.astype(np.float64), face_tris, used, narrow, st[:, rows_ok], rows_ok,
-                                  a.device, scans=syn.scans),
+                         **_score(res, scan_res, V.astype(np.float64), face.triangles, used, narrow, st[:, rows_ok], rows_ok,
+                                  a.device, scans=syn.scans, face_end=int(face.d["face_vertex_end"])),
                          semantic_fit_mm=f"{sem:.2f}", seconds=f"{secs:.0f}"))
         print(rows[-1], flush=True)
     table(rows, list(rows[0].keys()))
