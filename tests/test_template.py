@@ -130,13 +130,18 @@ def test_template_cli_output_and_errors(sample, small_capture, tmp_path):
     assert p.returncode == 1 and "ids match only 0" in p.stderr and "Traceback" not in p.stderr
 
 
+def _grid_sheet(height):
+    """A 9 x 9 vertex sheet over [-2, 2]^2 at z = height: (xy (81, 2), vertices (81, 3), triangles (128, 3))."""
+    g = np.stack(np.meshgrid(np.linspace(-2, 2, 9), np.linspace(-2, 2, 9)), -1).reshape(-1, 2)
+    tris = np.array([[i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)] +
+                    [[i * 9 + j + 1, (i + 1) * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)])
+    return g, np.c_[g, np.full(len(g), height)], tris
+
+
 def test_conform_reach_floor_pulls_in_a_patch_beyond_the_default(device):
     # a grid sheet 1.5 units above a densely sampled plane: beyond the default 8 spacings, within min_reach
     from warpface.template import conform
-    g = np.stack(np.meshgrid(np.linspace(-2, 2, 9), np.linspace(-2, 2, 9)), -1).reshape(-1, 2)
-    tris = np.array([[i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)] +
-                     [[i * 9 + j + 1, (i + 1) * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)])
-    sheet = np.c_[g, np.full(len(g), 1.5)]
+    _, sheet, tris = _grid_sheet(1.5)
     rng = np.random.default_rng(0)
     scan = np.c_[rng.uniform(-3, 3, (40000, 2)), np.zeros(40000)].astype(np.float32)
     stays = conform(sheet, tris, scan, device=device)
@@ -149,10 +154,7 @@ def test_conform_ignores_stray_scan_points(device):
     # a sheet over a plane that the scan covers on its left half only, with a few stray points floating above the
     # right half: the strays must not decide where the right half goes (they have no surface, so no real normal)
     from warpface.template import conform
-    g = np.stack(np.meshgrid(np.linspace(-2, 2, 9), np.linspace(-2, 2, 9)), -1).reshape(-1, 2)
-    tris = np.array([[i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)] +
-                    [[i * 9 + j + 1, (i + 1) * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)])
-    sheet = np.c_[g, np.full(len(g), 0.3)]
+    g, sheet, tris = _grid_sheet(0.3)
     rng = np.random.default_rng(1)
     plane = np.c_[rng.uniform(-3, 0, (20000, 2)), np.zeros(20000)].astype(np.float32)
     strays = np.c_[g[g[:, 0] > 0.4] + 0.1, np.full((g[:, 0] > 0.4).sum(), 0.5)].astype(np.float32)
