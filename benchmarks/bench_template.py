@@ -3,6 +3,7 @@ template (same ICT topology, another shape).
 
     python benchmarks/bench_template.py [--pairs 2] [--frames 8] [--points 100000]
     python benchmarks/bench_template.py --bench-cases ../shared/bench/public_cases.json [--only NAME] [--seed N]
+                                        [--template-lips mesh|normals]
 
 The capture comes from warpface's virtual scanner (the truth of every surface point is known), or with
 --bench-cases from the shared bench's simulator (../shared/bench/ictscan.py, imported at run time, never copied):
@@ -34,6 +35,9 @@ surface (a fitted vertex just past the scanned patch's border has its truth ther
                    nearest-point figure (template vertex to scan) beside its sampling floor (truth to scan);
   scan true:       the same for the tracked scan points (the ordinary `warpface usd` output of the same run), over
                    all of them and at the scan points nearest the template's vertices;
+  stretched edges: the face area's template edges longer than STRETCH (3) times their reference length, in the
+                   frame with the most (a web across the opening mouth where a vertex went with the other lip),
+                   beside the same count on A's own mesh (truth stretched edges: the lips' real stretch);
   semantic fit:    distance from the fitted template vertex to A's vertex with the same index (how well the fit
                    put each vertex on its anatomical counterpart; not a tracking error).
 """
@@ -91,6 +95,7 @@ def _same_side_closest(verts, tris, queries, normals, k=48, reach=None, closest_
 
 SEEN_MM = 1.0
 SAME_SIDE_REACH_MM = 2.0
+STRETCH = 3.0
 
 
 def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_rows, device, scans=None,
@@ -169,6 +174,15 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
             out["template_seen_normal_mm"] = f"{dn[seen].mean() * 10:.3f}"
             out["template_unseen_true_mm"] = f"{dt[~seen].mean() * 10:.3f}"
             out["template_unseen_normal_mm"] = f"{dn[~seen].mean() * 10:.3f}"
+    if face_end is not None:
+        # a web across the opening mouth: template edges stretched past STRETCH x their reference length, in the
+        # frame with the most, beside the same edges of A's own mesh (ICT's vertices of the same index)
+        tri_t = np.asarray(res.topology.triangles(), np.int64)
+        e = np.unique(np.sort(np.concatenate([tri_t[:, [0, 1]], tri_t[:, [1, 2]], tri_t[:, [2, 0]]]), axis=1), axis=0)
+        e = e[(template_index[e] < face_end).all(1)]
+        for key, X in (("stretched_edges", res.points), ("truth_stretched_edges", verts[:, template_index])):
+            length = np.linalg.norm(X[:, e[:, 0]] - X[:, e[:, 1]], axis=-1)
+            out[key] = int((length[1:] > STRETCH * np.maximum(length[:1], 1e-12)).sum(1).max())
     es = np.full(scan_res.points.shape[:2], np.nan)
     es[:, scan_rows] = np.linalg.norm(scan_res.points[:, scan_rows] - scan_truth, axis=-1) * 10   # NaN at outliers
     _, j = nearest(res.points[0], scan_res.points[0])
@@ -190,7 +204,7 @@ def _landmark_tps(points, keypoints):
 
 def _settings(a) -> TrackSettings:
     rbf = RBFSettings() if a.lip_split_mm is None else RBFSettings(lip_split_mm=a.lip_split_mm)
-    return TrackSettings(device=a.device, rbf=rbf, insertion=InsertionSettings(seed=a.seed))
+    return TrackSettings(device=a.device, rbf=rbf, insertion=InsertionSettings(seed=a.seed), template_lips=a.template_lips)
 
 
 def bench_cases(a):
@@ -244,6 +258,7 @@ def main():
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--lip-split-mm", type=float, default=None, help="RBFSettings.lip_split_mm (default: the default)")
     ap.add_argument("--seed", type=int, default=0, help="InsertionSettings.seed (the candidates' draw)")
+    ap.add_argument("--template-lips", choices=("mesh", "normals"), default="mesh", help="TrackSettings.template_lips")
     ap.add_argument("--bench-cases", metavar="CASES.json", help="captures from the shared bench's simulator instead")
     ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
     a = ap.parse_args()

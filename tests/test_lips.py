@@ -78,3 +78,54 @@ def test_lifted_rbf_lets_touching_lips_part(device):
     assert np.abs(got - ref).max() < 1e-4
     with pytest.raises(ValueError):
         RBFSettings(lip_split_mm=-1.0)
+
+
+def _crossed_lips():
+    """Two lip sheets (cm) that meet only at the mouth corners (|x| >= 2) and cross at the slit: the upper lip's
+    free edge sits 1 mm below the lower's. Returns points (V, 3), triangles (F, 3), iBUG outer-lip landmarks
+    (49-53 upper, 55-59 lower) and their ids, and each vertex's true lip (+1 upper, -1 lower)."""
+    xs = np.linspace(-2.5, 2.5, 11)
+    rows = np.linspace(0.0, 1.0, 6)
+    pts, lip, index = [], [], {}
+    for side in (1, -1):
+        for j, v in enumerate(rows):
+            for i, x in enumerate(xs):
+                if j == 0 and abs(x) >= 2.0 and side == -1:
+                    index[(side, j, i)] = index[(1, 0, i)]          # the corners: one vertex for both lips
+                    continue
+                y = side * v if j else (-0.1 if side == 1 else 0.1)
+                if j == 0 and abs(x) >= 2.0:
+                    y = 0.0
+                index[(side, j, i)] = len(pts)
+                pts.append((x, y, 0.0))
+                lip.append(side)
+    tris = []
+    for side in (1, -1):
+        for j in range(5):
+            for i in range(10):
+                a, b = index[(side, j, i)], index[(side, j, i + 1)]
+                c, d = index[(side, j + 1, i)], index[(side, j + 1, i + 1)]
+                tris += [(a, b, c), (b, d, c)]
+    pts = np.array(pts)
+    ids = np.array([49, 50, 51, 52, 53, 55, 56, 57, 58, 59])
+    lm = np.array([(x, 0.8, 0.0) for x in (-1.6, -0.8, 0.0, 0.8, 1.6)] + [(x, -0.8, 0.0) for x in (1.6, 0.8, 0.0, -0.8, -1.6)])
+    return pts, np.array(tris), lm, ids, np.array(lip)
+
+
+def test_lip_labels_follow_the_surface_where_the_lips_cross():
+    from warpface.lips import lip_labels
+    P, tris, lm, ids, truth = _crossed_lips()
+    lab = lip_labels(P, tris, lm, ids)
+    inner = np.abs(P[:, 0]) < 1.9                          # away from the shared corners
+    assert (lab[inner] == truth[inner]).all()
+    # at the slit the position alone puts each free edge on the other lip; the labels keep it on its own
+    L, mids = _mouth()
+    lips = LipSplit(L, mids, lift=1.0, reach=1.0)
+    edge = inner & (np.abs(P[:, 1]) < 0.2)
+    by_pos, by_lab = lips.side(P[edge]), lips.side(P[edge], labels=lab[edge])
+    assert (np.sign(by_pos) == -truth[edge]).all() and (np.sign(by_lab) == truth[edge]).all()
+    # the labels outrank the normals; without labels (0) the normals still decide
+    flipped = np.tile([0.0, 1.0, 0.0], (int(edge.sum()), 1)) * truth[edge][:, None]   # normals facing the wrong way
+    assert (np.sign(lips.side(P[edge], flipped, lab[edge])) == truth[edge]).all()
+    assert (np.sign(lips.side(P[edge], flipped, np.zeros(int(edge.sum())))) == -truth[edge]).all()
+    assert lip_labels(P, tris, lm[:-1], ids[:-1]) is None   # lower outer lip 59 missing

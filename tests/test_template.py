@@ -162,3 +162,35 @@ def test_conform_ignores_stray_scan_points(device):
     noisy = conform(sheet, tris, np.concatenate([plane, strays]), device=device, min_reach=2.0)
     assert np.abs(clean[g[:, 0] < -0.1, 2]).max() < 0.05          # the covered half lands on the plane
     assert np.abs(noisy - clean).max() < 1e-4
+
+
+def test_template_lips_setting_chooses_the_mesh_rule(monkeypatch):
+    # track_template hands the tracker each vertex's lip along the template's mesh unless told to use normals
+    import types
+    import warpface.template as tm
+    from test_lips import _crossed_lips
+    from warpface.settings import TrackSettings
+    track_mod = sys.modules["warpface.track"]           # the module (the package's `track` is the function)
+    P, tris, lm, ids, truth = _crossed_lips()
+    seen = {}
+
+    def spy(capture, settings, *, quiet, carry, carry_normals, carry_lips):
+        seen["lips"] = carry_lips
+        raise StopIteration
+
+    monkeypatch.setattr(tm, "fit_to_scan", lambda points, *a, **k: np.asarray(points, np.float64))
+    monkeypatch.setattr(tm, "conform", lambda points, *a, **k: np.asarray(points, np.float64))
+    monkeypatch.setattr(track_mod, "track", spy)
+    cap = types.SimpleNamespace(keypoints=lm[None].astype(np.float32), keypoint_ids=ids, reference=0,
+                                scans=[P.astype(np.float32)], mm_per_unit=10.0, frames=1)
+    template = dict(points=P, landmarks=lm, ids=ids, topology=(np.full(len(tris), 3, np.int32), tris.ravel()), st=None)
+    for rule in ("mesh", "normals"):
+        with pytest.raises(StopIteration):
+            tm.track_template(cap, template, TrackSettings(device="cpu", template_lips=rule))
+        if rule == "mesh":
+            inner = np.abs(P[:, 0]) < 1.9
+            assert (seen["lips"][inner] == truth[inner]).all()
+        else:
+            assert seen["lips"] is None
+    with pytest.raises(ValueError):
+        TrackSettings(template_lips="position")

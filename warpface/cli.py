@@ -183,6 +183,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --template: after carrying it, close the template's gap to each frame's scan along the "
                         "scan normals, from scan points within MM of a vertex, smoothed over the mesh; 0 = off "
                         "(default 4)")
+    g.add_argument("--template-lips", choices=("mesh", "normals"), default="mesh",
+                   help="with --template: which lip a vertex goes with where the lips touch. mesh: the nearer lip "
+                        "along the template's surface (needs its iBUG landmarks 49-53 and 55-59), so no triangle "
+                        "spans the opening mouth (default); normals: its fitted normal, the earlier rule")
     g.add_argument("--include-scan", action="store_true", help="reference the input scan under /Tracked/scan, to "
                    "overlay it in a DCC")
     g.add_argument("--heatmap-max-mm", type=float, default=2.0, help="error at the red end of displayColor (default 2)")
@@ -354,7 +358,7 @@ def _cmd_usd(args, argv) -> int:
             keypoint_smoothing_frames=args.keypoint_smoothing,
             keypoint_smoothing_neighbours=args.keypoint_smoothing_neighbours,
             added_smoothing_frames=args.added_smoothing, keypoint_filter=args.keypoint_filter,
-            template_conform_mm=args.template_conform_mm,
+            template_conform_mm=args.template_conform_mm, template_lips=args.template_lips,
             surface_projection=not args.no_surface_projection,
             insertion=InsertionSettings(iterations=args.iterations, tolerance=args.tolerance, candidates=args.candidates,
                                         radius_mm=args.radius_mm, max_new=args.max_new, selection=args.selection,

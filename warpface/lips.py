@@ -9,11 +9,16 @@ Landmark ids are the iBUG 68-point indices (chin 8, nose bridge 27, inner lip 60
 """
 from __future__ import annotations
 
+import heapq
+
 import numpy as np
 
-__all__ = ["LipSplit"]
+__all__ = ["LipSplit", "lip_labels"]
 
 _NEEDED = (8, 27, 60, 61, 62, 63, 64, 65, 66, 67)
+# the outer lip's upper and lower vermilion borders (iBUG 49-53, 55-59): apart even where the inner lips touch
+_UPPER_OUTER = (49, 50, 51, 52, 53)
+_LOWER_OUTER = (55, 56, 57, 58, 59)
 
 
 class LipSplit:
@@ -47,12 +52,16 @@ class LipSplit:
             return None
         return cls(landmarks, ids, lift=lift, reach=reach)
 
-    def side(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    def side(self, points: np.ndarray, normals: np.ndarray | None = None,
+             labels: np.ndarray | None = None) -> np.ndarray:
         """(N,) float64 in [-1, 1]: +1 above the slit, -1 below, 0 far from the mouth; points (N, 3).
 
-        normals: (N, 3) unit surface normals (a template mesh's), or None. Within about 3 mm of the slit the
-        position does not say which lip a point belongs to (a fitted template's inner lips touch and cross), so
-        there the normal decides: the upper lip's inner surface faces down, the lower lip's up."""
+        Within about 3 mm of the slit the position does not say which lip a point belongs to (a fitted template's
+        inner lips touch and cross), so there, where given, something else decides:
+        labels: (N,) +1 upper lip, -1 lower, 0 unknown: the lip a mesh vertex belongs to along its surface
+        (:func:`lip_labels`); it decides wherever it is not 0;
+        normals: (N, 3) unit surface normals (a template mesh's), for the points without a label: the upper
+        lip's inner surface faces down, the lower lip's up."""
         d = np.asarray(points, np.float64) - self.centre
         u = d @ self.right
         h = d @ self.up - np.interp(u, self.xs, self.hs)
@@ -60,12 +69,67 @@ class LipSplit:
         # the opening of an elliptical mouth, and fades away from the slit
         fade = np.sqrt(np.clip(1 - (u / self.half) ** 2, 0, 1)) * np.clip(1 - np.abs(h) / (2.5 * self.reach), 0, 1)
         s = np.tanh(h / self.soft)
+        band = np.clip((2.4 * self.soft - np.abs(h)) / (0.7 * self.soft), 0, 1)
+        known = np.zeros(len(s), bool) if labels is None else np.asarray(labels) != 0
         if normals is not None:
             n_up = np.asarray(normals, np.float64) @ self.up
-            a = np.clip((2.4 * self.soft - np.abs(h)) / (0.7 * self.soft), 0, 1) * np.clip(np.abs(n_up) / 0.2, 0, 1)
+            a = band * np.clip(np.abs(n_up) / 0.2, 0, 1) * ~known
             s = (1 - a) * s - a * np.sign(n_up)
+        if labels is not None:
+            a = band * known
+            s = (1 - a) * s + a * np.sign(np.asarray(labels, np.float64))
         return s * fade
 
-    def lifted(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
-        """(N,) float64: the fourth coordinate, lift * side (normals as in :meth:`side`)."""
-        return self.lift * self.side(points, normals)
+    def lifted(self, points: np.ndarray, normals: np.ndarray | None = None,
+               labels: np.ndarray | None = None) -> np.ndarray:
+        """(N,) float64: the fourth coordinate, lift * side (normals and labels as in :meth:`side`)."""
+        return self.lift * self.side(points, normals, labels)
+
+
+def lip_labels(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray, ids: np.ndarray) -> np.ndarray | None:
+    """Which lip each vertex of a mesh belongs to, along its surface: (V,) int8, +1 upper, -1 lower, 0 neither
+    reached; or None when the landmarks lack iBUG ids 49-53 or 55-59.
+
+    points (V, 3), triangles (F, 3), landmarks (L, 3) on the mesh with iBUG ids (L,). Each vertex takes the lip of
+    the nearer vermilion border, nearer by edge-path length over the mesh. The upper and lower lips meet only at
+    the mouth corners (or deep inside the mouth), so the path from one lip's inner surface to the other lip goes
+    round a corner: the label holds where the lips touch and cross in space and a fitted template's normals are
+    folded (public-jaw-brow: 100 upper-lip vertices there faced up and went down with the jaw)."""
+    pos = {int(i): np.asarray(p, np.float64) for i, p in zip(ids, landmarks) if np.isfinite(p).all()}
+    if not all(k in pos for k in _UPPER_OUTER + _LOWER_OUTER):
+        return None
+    P = np.asarray(points, np.float64)
+    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
+    edges = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1), axis=0)
+    length = np.linalg.norm(P[edges[:, 0]] - P[edges[:, 1]], axis=1)
+    # adjacency in CSR form: both directions of every edge, sorted by source vertex
+    src = np.concatenate([edges[:, 0], edges[:, 1]])
+    dst = np.concatenate([edges[:, 1], edges[:, 0]])
+    w = np.concatenate([length, length])
+    order = np.argsort(src, kind="stable")
+    dst, w = dst[order], w[order]
+    start = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=len(P)))])
+
+    def seeds(lm):
+        return {int(((P - pos[k]) ** 2).sum(1).argmin()) for k in lm}
+
+    def dijkstra(sources):
+        d = np.full(len(P), np.inf)
+        heap = [(0.0, v) for v in sources]
+        for _, v in heap:
+            d[v] = 0.0
+        while heap:
+            dv, v = heapq.heappop(heap)
+            if dv > d[v]:
+                continue
+            for e in range(start[v], start[v + 1]):
+                nd = dv + w[e]
+                if nd < d[dst[e]]:
+                    d[dst[e]] = nd
+                    heapq.heappush(heap, (nd, int(dst[e])))
+        return d
+
+    up, low = dijkstra(seeds(_UPPER_OUTER)), dijkstra(seeds(_LOWER_OUTER))
+    out = np.where(up < low, 1, -1).astype(np.int8)
+    out[~np.isfinite(np.minimum(up, low))] = 0
+    return out

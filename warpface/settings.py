@@ -207,6 +207,11 @@ class TrackSettings:
     head_motion_shared: after four per-frame iterations, scale each sample's robust weight by its mean robust
                      weight over all frames: skin that moves with the expression in some frames is not the skull in
                      any (RESULTS.md "Session 8"); False = per-frame weights only (session 7).
+    template_lips:   with a template: what says which lip a template vertex belongs to where the lips touch.
+                     'mesh' (default): its mesh, by the nearer vermilion border along the surface (iBUG landmarks
+                     49-53 and 55-59 on the template; else the normals), so no triangle spans the opening mouth;
+                     'normals': its fitted normal (the upper lip's inner surface faces down), session 5's rule,
+                     which a fit that folds the lips defeats (RESULTS.md "Sessions 10-11").
     template_conform_mm: with a template (warpface.template): after the carried template's surface projection,
                      a smooth non-rigid ICP along the scan normals onto every frame's scan, using the scan points
                      within this distance of each vertex; 0 = off.
@@ -230,6 +235,7 @@ class TrackSettings:
     surface_projection: bool = True
     frames_per_chunk: int | None = None
     template_conform_mm: float = 4.0
+    template_lips: str = "mesh"
 
     def __post_init__(self):
         k = self.keypoint_smoothing_frames
@@ -244,6 +250,8 @@ class TrackSettings:
             raise ValueError(f"keypoint filter must be 'quadratic' or 'average', got {self.keypoint_filter!r}")
         if not self.head_motion_reach_mm >= 0:
             raise ValueError(f"head-motion reach must be >= 0 mm, got {self.head_motion_reach_mm}")
+        if self.template_lips not in ("mesh", "normals"):
+            raise ValueError(f"template lips must be 'mesh' or 'normals', got {self.template_lips!r}")
         if not self.template_conform_mm >= 0:
             raise ValueError(f"template conform distance must be >= 0 mm, got {self.template_conform_mm}")
         if self.frames_per_chunk is not None and self.frames_per_chunk < 1:

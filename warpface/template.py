@@ -3,9 +3,10 @@
 The template (a Mesh with its own landmarks, ids matching the capture's key points) is first fitted to the
 reference frame's scan: a landmark RBF, then the section 5 key-point insertion with the template as F^0 and the
 scan as the only other frame, then a smooth non-rigid ICP along the scan normals (:func:`conform`). The capture is
-then tracked as usual and the fitted template follows the same final deformation (``track(carry=...)``, its mesh
-normals choosing each vertex's lip where the lips touch) and surface projection, then the same ICP onto every
-frame's scan (``TrackSettings.template_conform_mm``). The result has the template's topology and UVs.
+then tracked as usual and the fitted template follows the same final deformation (``track(carry=...)``; where the
+lips touch, each vertex goes with its lip along the mesh, ``TrackSettings.template_lips``) and surface projection,
+then the same ICP onto every frame's scan (``TrackSettings.template_conform_mm``). The result has the template's
+topology and UVs.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import trimesh
 
 from .capture import Capture, Topology, TrackResult
 from .errors import WarpfaceError
+from .lips import lip_labels
 from .progress import Reporter
 from .settings import InsertionSettings, RBFSettings, TrackSettings
 
@@ -130,8 +132,13 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
     fitted = conform(fitted, tri, capture.scans[capture.reference], device=dev, rounds=16, smoothing=3,
                      min_reach=FIT_REACH_MM / capture.mm_per_unit)
     normals = trimesh.Trimesh(fitted, tri, process=False).vertex_normals
-    # the mesh's normals say which lip each vertex belongs to where the lips touch (warpface.lips)
-    scan_result = track(capture, s, quiet=quiet, carry=fitted, carry_normals=normals)
+    # where the lips touch, the mesh says which lip each vertex belongs to: its surface paths (the lips meet only
+    # at the corners), and where the landmarks cannot say, its normals (warpface.lips). The fit can fold B's lips
+    # over A's, flipping normals: by normals, 370-430 mouth edges spanned the open mouth (RESULTS.md)
+    ids = np.asarray(template["ids"])[shared]
+    labels = lip_labels(template["points"], tri, template["landmarks"][shared], ids) \
+        if s.template_lips == "mesh" else None
+    scan_result = track(capture, s, quiet=quiet, carry=fitted, carry_normals=normals, carry_lips=labels)
     uvs = None
     if template.get("st") is not None:
         vals, interp, idx = template["st"]

@@ -58,10 +58,10 @@ class _Tracker:
         else:
             self.F0_lift = wp.array(self.lips.lifted(self.F0).astype(np.float32), dtype=float, device=self.device)
 
-    def lift(self, points: np.ndarray, normals: np.ndarray | None = None):
-        """(n,) fourth coordinates of reference-frame points (n, 3) with optional normals (n, 3), or None without
-        a lip split."""
-        return None if self.lips is None else self.lips.lifted(points, normals)
+    def lift(self, points: np.ndarray, normals: np.ndarray | None = None, labels: np.ndarray | None = None):
+        """(n,) fourth coordinates of reference-frame points (n, 3) with optional normals (n, 3) and lip labels
+        (n,) (LipSplit.side), or None without a lip split."""
+        return None if self.lips is None else self.lips.lifted(points, normals, labels)
 
     def _groups(self, frames: int, n: int) -> wp.array:
         """The frame (0..frames-1 within a chunk) of each of frames x n flattened queries, made once per shape."""
@@ -166,13 +166,16 @@ class _Tracker:
 
 
 def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: bool = True,
-          carry: np.ndarray | None = None, carry_normals: np.ndarray | None = None) -> TrackResult:
+          carry: np.ndarray | None = None, carry_normals: np.ndarray | None = None,
+          carry_lips: np.ndarray | None = None) -> TrackResult:
     """Track ``capture``: deform its reference frame onto every frame with key-point RBFs, inserting key points
     where the error is high (paper section 5) until it stops improving.
 
     carry: other points (V, 3) on the reference frame's surface (a fitted template) that follow the same final
     deformation and surface projection; they come back as ``result.carried`` (T, V, 3) and ``carried_error``.
     carry_normals: their unit normals (V, 3), which pick each one's lip where the lips touch (warpface.lips).
+    carry_lips: (V,) the lip each belongs to along its mesh (warpface.lips.lip_labels: +1 upper, -1 lower, 0
+    unknown), which decides before the normals do.
 
     Returns a :class:`TrackResult` with points (T, N, 3) and error (T, N) in stage units."""
     s = settings or TrackSettings()
@@ -303,7 +306,7 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     if carry is not None:
         C = np.ascontiguousarray(carry, np.float32).reshape(-1, 3)
         Cw = wp.array(C, dtype=wp.vec3, device=device)
-        c_lift = tr.lift(C, carry_normals)
+        c_lift = tr.lift(C, carry_normals, carry_lips)
         Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=device, point_lift=c_lift).numpy()
                              for a, b in tr.scan_index.ranges()])
         if s.surface_projection:
