@@ -133,8 +133,9 @@ def track_template(capture: Capture, template: dict, settings: TrackSettings | N
                      min_reach=FIT_REACH_MM / capture.mm_per_unit)
     normals = trimesh.Trimesh(fitted, tri, process=False).vertex_normals
     # where the lips touch, the mesh says which lip each vertex belongs to: its surface paths (the lips meet only
-    # at the corners), and where the landmarks cannot say, its normals (warpface.lips). The fit can fold B's lips
-    # over A's, flipping normals: by normals, 370-430 mouth edges spanned the open mouth (RESULTS.md)
+    # at the corners), and where the landmarks cannot say, its normals (warpface.lips). The fit can fold one lip
+    # over the other, flipping normals: by normals alone 524-554 edges spanned the bench's open mouths, stretched
+    # past 3x, against 61-92 by mesh and 23-90 on the true face (RESULTS.md "Sessions 10-11")
     ids = np.asarray(template["ids"])[shared]
     labels = lip_labels(template["points"], tri, template["landmarks"][shared], ids) \
         if s.template_lips == "mesh" else None
