@@ -185,8 +185,8 @@ def _parser() -> argparse.ArgumentParser:
                         "(default 4)")
     g.add_argument("--template-lips", choices=("mesh", "normals"), default="mesh",
                    help="with --template: which lip a vertex goes with where the lips touch. mesh: the nearer lip "
-                        "along the template's surface (needs its iBUG landmarks 49-53 and 55-59), so no triangle "
-                        "spans the opening mouth (default); normals: its fitted normal, the earlier rule")
+                        "along the template's surface (needs its iBUG landmarks 49-53 and 55-59), so the mesh does not "
+                        "web across the open mouth (default); normals: its fitted normal, the earlier rule")
     g.add_argument("--include-scan", action="store_true", help="reference the input scan under /Tracked/scan, to "
                    "overlay it in a DCC")
     g.add_argument("--heatmap-max-mm", type=float, default=2.0, help="error at the red end of displayColor (default 2)")

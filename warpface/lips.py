@@ -110,26 +110,23 @@ def lip_labels(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray,
     dst, w = dst[order], w[order]
     start = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=len(P)))])
 
-    def seeds(lm):
-        return {int(((P - pos[k]) ** 2).sum(1).argmin()) for k in lm}
-
-    def dijkstra(sources):
-        d = np.full(len(P), np.inf)
-        heap = [(0.0, v) for v in sources]
-        for _, v in heap:
-            d[v] = 0.0
-        while heap:
-            dv, v = heapq.heappop(heap)
-            if dv > d[v]:
-                continue
-            for e in range(start[v], start[v + 1]):
-                nd = dv + w[e]
-                if nd < d[dst[e]]:
-                    d[dst[e]] = nd
-                    heapq.heappush(heap, (nd, int(dst[e])))
-        return d
-
-    up, low = dijkstra(seeds(_UPPER_OUTER)), dijkstra(seeds(_LOWER_OUTER))
-    out = np.where(up < low, 1, -1).astype(np.int8)
-    out[~np.isfinite(np.minimum(up, low))] = 0
+    # one Dijkstra from both borders at once: each vertex takes the label of the border that reaches it first
+    d = np.full(len(P), np.inf)
+    out = np.zeros(len(P), np.int8)
+    heap = []
+    for label, lm in ((1, _UPPER_OUTER), (-1, _LOWER_OUTER)):
+        for k in lm:
+            v = int(((P - pos[k]) ** 2).sum(1).argmin())
+            d[v], out[v] = 0.0, label
+            heap.append((0.0, v, label))
+    heapq.heapify(heap)
+    while heap:
+        dv, v, label = heapq.heappop(heap)
+        if dv > d[v]:
+            continue
+        for e in range(start[v], start[v + 1]):
+            nd = dv + w[e]
+            if nd < d[dst[e]]:
+                d[dst[e]], out[dst[e]] = nd, label
+                heapq.heappush(heap, (nd, int(dst[e]), label))
     return out

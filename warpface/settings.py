@@ -209,7 +209,7 @@ class TrackSettings:
                      any (RESULTS.md "Session 8"); False = per-frame weights only (session 7).
     template_lips:   with a template: what says which lip a template vertex belongs to where the lips touch.
                      'mesh' (default): its mesh, by the nearer vermilion border along the surface (iBUG landmarks
-                     49-53 and 55-59 on the template; else the normals), so no triangle spans the opening mouth;
+                     49-53 and 55-59 on the template; else the normals), so the mesh does not web across the open mouth;
                      'normals': its fitted normal (the upper lip's inner surface faces down), session 5's rule,
                      which a fit that folds the lips defeats (RESULTS.md "Sessions 10-11").
     template_conform_mm: with a template (warpface.template): after the carried template's surface projection,
