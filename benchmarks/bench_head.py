@@ -10,7 +10,7 @@ pose put 5000 reference scan points, as a mean over the non-reference frames and
 
   landmarks:       the landmark Kabsch fit that seeds the ICP (no ICP);
   equal:           equal sample weights, per-frame robust weights (session 6);
-  reach:           TrackSettings.head_motion_reach_mm weights, per-frame robust weights (session 7);
+  reach:           HeadMotionSettings.reach_mm weights, per-frame robust weights (session 7);
   reach + shared:  the same, then each sample's robust weight scaled by its mean over all frames (the default);
   equal + shared:  equal sample weights with the shared robust weights.
 
@@ -26,10 +26,10 @@ from _common import simulated_captures, simulator_parser, table  # noqa: E402
 
 from warpface.nearest import FrameIndex  # noqa: E402
 from warpface.rigid import head_motion  # noqa: E402
-from warpface.settings import TrackSettings  # noqa: E402
+from warpface.settings import HeadMotionSettings  # noqa: E402
 
 MMU = 10.0          # the simulator's stage unit is the centimetre
-REACH = TrackSettings().head_motion_reach_mm / MMU
+REACH = HeadMotionSettings().reach_mm / MMU
 VARIANTS = {
     "landmarks": dict(iterations=0),
     "equal": dict(shared_after=None),

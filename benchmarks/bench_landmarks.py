@@ -19,15 +19,15 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import table  # noqa: E402
 
-from warpface.capture import Topology  # noqa: E402
+from warpface.geometry import Topology  # noqa: E402
 from warpface.detectors import INNER_51, make_detector  # noqa: E402
 from warpface.cameras import View  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
-from warpface.landmarks import (LandmarkSettings, detect_keypoints, fit_calibration, save_calibration,  # noqa: E402
-                                scan_views)
-from warpface.landmarks import _jitter  # noqa: E402
-from warpface.lift import LiftSettings  # noqa: E402
-from warpface.synth import ScannerSettings, synthesize  # noqa: E402
+from warpface.calibration import fit_calibration, save_calibration  # noqa: E402
+from warpface.detection import _jitter, detect_keypoints  # noqa: E402
+from warpface.scanviews import scan_views  # noqa: E402
+from warpface.settings import LandmarkSettings, LiftSettings, ScannerSettings  # noqa: E402
+from warpface.synth import synthesize  # noqa: E402
 
 NPZ = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "ict-face", "ict_face_light.npz")
 SEQUENCES = [
@@ -110,20 +110,21 @@ def main():
     for f in range(a.train_faces):
         syn, views = scan_face(face, 300 + f, a.frames, SEQUENCES[f % len(SEQUENCES)], a.points, a.device, 50 + f)
         cap = capture_of(syn, views, f"train-{f}", a.views, a.device)
-        detect_keypoints(cap, LandmarkSettings(contour=True), device=a.device, detector=det)
+        cap, _ = detect_keypoints(cap, LandmarkSettings(contour=True), device=a.device, detector=det)
         lifted.append(cap.keypoints.astype(np.float64))
         wanted.append(syn.landmarks.astype(np.float64))
     calib = fit_calibration(np.concatenate(lifted), np.concatenate(wanted)) if lifted else None
-    if a.save_calibration and calib is not None:
-        save_calibration(a.save_calibration, calib, {"detector": det.name, "source": "ICT renders, bench_landmarks.py",
-                                                     "train_faces": a.train_faces})
+    calib_path = a.save_calibration or os.path.join(tempfile.mkdtemp(), "calibration.json")
+    if calib is not None:
+        save_calibration(calib_path, calib, {"detector": det.name, "source": "ICT renders, bench_landmarks.py",
+                                             "train_faces": a.train_faces})
     variants = [("triangulate, flow, despike", LandmarkSettings(contour=True)),
                 ("triangulate, flow, no despike", LandmarkSettings(contour=True, despike_mm=0.0)),
                 ("triangulate, no flow", LandmarkSettings(contour=True, optical_flow=False)),
                 ("mean of views, flow", LandmarkSettings(contour=True, lift=LiftSettings(combine="mean"))),
                 ("best view, flow", LandmarkSettings(contour=True, lift=LiftSettings(combine="best")))]
     if calib is not None:
-        variants.append(("triangulate, flow, despike, calibrated", LandmarkSettings(contour=True, calibration=calib)))
+        variants.append(("triangulate, flow, despike, calibrated", LandmarkSettings(contour=True, calibration=calib_path)))
     rows, pooled = [], {}
     for f in range(a.faces):
         t0 = time.perf_counter()
@@ -138,7 +139,7 @@ def main():
                 rendered = rendered or scan_views(cap, device=a.device)
                 cap.views = rendered
             t0 = time.perf_counter()
-            rep = detect_keypoints(cap, st, device=a.device, detector=det)
+            cap, rep = detect_keypoints(cap, st, device=a.device, detector=det)
             secs = time.perf_counter() - t0
             uv = np.stack([cap.views[front].cameras[t].project(truth[t])[0] for t in range(a.frames)])
             e2 = np.linalg.norm(rep.pixels[front] - uv, axis=-1)[:, INNER_51]

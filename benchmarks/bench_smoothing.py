@@ -4,13 +4,13 @@
     python benchmarks/bench_smoothing.py --bench-cases ... --head-frame --neighbours 4
 
 Each case's capture comes from the shared bench's simulator (../shared/bench/ictscan.py, imported at run time,
-never copied). Its noisy landmarks are low-passed (``KeyPointSet.smoothed``, the moving average, or the local
-quadratic with --degree 2) at fixed widths and at the one ``KeyPointSet.choose_sigma`` picks by generalised
+never copied). Its noisy landmarks are low-passed (``warpface.temporal.lowpass``, the moving average, or the local
+quadratic with --degree 2) at fixed widths and at the one ``warpface.temporal.choose_sigma`` picks by generalised
 cross-validation; the score is the mean 3-D distance (mm) to the true landmark vertices over all frames. The
 cv_over_best column compares the cross-validated pick with the best fixed width of the same run.
 
 --head-frame takes the simulator's true head motion out first (the tracker takes out its own estimate) and adds
-the per-landmark widths of ``KeyPointSet.choose_sigmas`` (each landmark's GCV pooled with its nearest,
+the per-landmark widths of ``warpface.temporal.choose_sigmas`` (each landmark's GCV pooled with its nearest,
 --neighbours in all); scores are then also given for the displacements K^t - K^0 that the RBF interpolates
 (disp_*), with the per-landmark / one-width ratio of the same run.
 """
@@ -23,6 +23,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import simulated_captures, simulator_parser, table  # noqa: E402
 
 from warpface.keypoints import KeyPointSet  # noqa: E402
+from warpface.temporal import choose_sigma, choose_sigmas, lowpass  # noqa: E402
 
 WIDTHS = (0.75, 1.0, 1.5, 2.0, 3.0)
 
@@ -44,17 +45,17 @@ def main():
         T, K = L.shape[:2]
         times = np.arange(T, dtype=np.float64)
         kp = KeyPointSet(L[0].copy(), L.copy(), np.ones((T, K), bool), np.arange(K), ["landmark"] * K)
-        smooth = lambda s: kp.smoothed(s, times, 0, degree=a.degree).frames                  # noqa: E731
+        smooth = lambda s: lowpass(kp, s, times, 0, degree=a.degree).frames                  # noqa: E731
         err = lambda s: float(np.linalg.norm(smooth(s) - truth, axis=2).mean())             # noqa: E731
         row = dict(case=case["name"], frames=T, raw=f"{err(0.0):.2f}")
         fixed = {s: err(s) for s in WIDTHS}
         row.update({f"sigma {s:g}": f"{e:.2f}" for s, e in fixed.items()})
-        pick = kp.choose_sigma(times, a.degree)
+        pick = choose_sigma(kp, times, a.degree)
         best = min(fixed.values())
         row.update(cross_validated=f"{err(pick):.2f} ({pick:g})", best_fixed=f"{best:.2f}",
                    cv_over_best=f"{err(pick) / best:.3f}")
         if a.head_frame:
-            per = kp.choose_sigmas(times, a.degree, neighbours=a.neighbours)
+            per = choose_sigmas(kp, times, a.degree, neighbours=a.neighbours)
             disp = lambda s: float(np.linalg.norm((smooth(s)[1:] - smooth(s)[0]) - (truth[1:] - truth[0]),  # noqa: E731
                                                   axis=2).mean())
             row.update(per_landmark=f"{err(per):.2f} ({per.min():g}-{per.max():g})",

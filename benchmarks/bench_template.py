@@ -53,11 +53,12 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import table  # noqa: E402
 from bench_landmarks import NPZ, SEQUENCES, ICTFace  # noqa: E402
 
+from warpface import FaceMesh, Topology  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
 from warpface.nearest import nearest  # noqa: E402
 from warpface.render import MeshCaster  # noqa: E402
-from warpface.settings import InsertionSettings, RBFSettings, TrackSettings  # noqa: E402
-from warpface.synth import ScannerSettings, barycentric_points, synthesize  # noqa: E402
+from warpface.settings import RBFSettings, ScannerSettings, TemplateSettings, TrackSettings  # noqa: E402
+from warpface.synth import barycentric_points, synthesize  # noqa: E402
 from warpface.template import track_template  # noqa: E402
 
 
@@ -204,7 +205,7 @@ def _landmark_tps(points, keypoints):
 
 def _settings(a) -> TrackSettings:
     rbf = RBFSettings() if a.lip_split_mm is None else RBFSettings(lip_split_mm=a.lip_split_mm)
-    return TrackSettings(device=a.device, rbf=rbf, insertion=InsertionSettings(seed=a.seed), template_lips=a.template_lips)
+    return TrackSettings(device=a.device, rbf=rbf, seed=a.seed)
 
 
 def bench_cases(a):
@@ -228,15 +229,15 @@ def bench_cases(a):
         remap[used] = np.arange(len(used))
         idB = np.random.default_rng(10_000 + spec.identity_seed + 50).normal(size=100) * spec.identity_scale
         B = model.shape(idB, {})
-        template = dict(points=B[used].astype(np.float32), landmarks=B[model.landmarks].astype(np.float32),
-                        ids=np.arange(68), topology=(np.full(len(tris), 3, np.int32), remap[tris].ravel().astype(np.int32)),
-                        st=None)
+        template = FaceMesh(points=B[used].astype(np.float32), landmarks=B[model.landmarks].astype(np.float32),
+                            ids=np.arange(68), topology=Topology(np.full(len(tris), 3, np.int32),
+                                                                 remap[tris].ravel().astype(np.int32)))
         T = len(capd["scans"])
         cap = Capture(path=case["name"], scan_prim="/Capture/scan", keypoints_prim="/Capture/landmarks",
                       times=np.arange(T, dtype=np.float64), scans=capd["scans"], keypoints=np.stack(capd["landmarks"]),
                       keypoint_ids=np.arange(68), meters_per_unit=0.01)
         t0 = time.perf_counter()
-        res, scan_res = track_template(cap, template, _settings(a))
+        res, scan_res = track_template(cap, template, _settings(a), TemplateSettings(lips=a.template_lips))
         secs = time.perf_counter() - t0
         # the truth lies on A's whole surface: the template's border may sit past the scanned patch's
         row = dict(case=case["name"], **_score(res, scan_res, capd["verts"].astype(np.float64), model.tris, used, narrow,
@@ -257,8 +258,8 @@ def main():
     ap.add_argument("--landmark-noise-mm", type=float, default=1.0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--lip-split-mm", type=float, default=None, help="RBFSettings.lip_split_mm (default: the default)")
-    ap.add_argument("--seed", type=int, default=0, help="InsertionSettings.seed (the candidates' draw)")
-    ap.add_argument("--template-lips", choices=("mesh", "normals"), default="mesh", help="TrackSettings.template_lips")
+    ap.add_argument("--seed", type=int, default=0, help="TrackSettings.seed (the candidates' draw)")
+    ap.add_argument("--template-lips", choices=("mesh", "normals"), default="mesh", help="TemplateSettings.lips")
     ap.add_argument("--bench-cases", metavar="CASES.json", help="captures from the shared bench's simulator instead")
     ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
     a = ap.parse_args()
@@ -281,11 +282,11 @@ def main():
         used = np.unique(face_tris)
         remap = -np.ones(nf, np.int64)
         remap[used] = np.arange(len(used))
-        template = dict(points=B[used], landmarks=B[face.landmarks], ids=np.arange(68),
-                        topology=(np.full(len(face_tris), 3, np.int32), remap[face_tris].ravel().astype(np.int32)),
-                        st=None)
+        template = FaceMesh(points=B[used], landmarks=B[face.landmarks], ids=np.arange(68),
+                            topology=Topology(np.full(len(face_tris), 3, np.int32),
+                                              remap[face_tris].ravel().astype(np.int32)))
         t0 = time.perf_counter()
-        res, scan_res = track_template(cap, template, _settings(a))
+        res, scan_res = track_template(cap, template, _settings(a), TemplateSettings(lips=a.template_lips))
         secs = time.perf_counter() - t0
         st = np.stack([barycentric_points(V[t], face.triangles, syn.truth_face[0], syn.truth_bary[0]) for t in range(a.frames)])
         rows_ok = np.flatnonzero(np.isfinite(st[0]).all(1))          # outliers have no truth

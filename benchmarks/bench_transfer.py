@@ -18,8 +18,10 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import table  # noqa: E402
 
-from warpface.capture import Topology  # noqa: E402
-from warpface.retarget import TransferSettings, transfer_motion  # noqa: E402
+from warpface import TrackedKeypoints, TrackedScene  # noqa: E402
+from warpface.geometry import Topology  # noqa: E402
+from warpface.settings import TransferSettings  # noqa: E402
+from warpface.transfer import transfer_motion  # noqa: E402
 
 NPZ = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "ict-face", "ict_face_light.npz")
 SEQUENCES = [
@@ -66,9 +68,12 @@ def main():
         E = [sum(w * amp[f] * d["expression_deltas"][names.index(k)] for k, w in seq.items()) for f in range(a.frames)]
         S = np.stack([A + e for e in E])[:, :fe]
         truth = np.stack([B + e for e in E])[:, :fe]
-        src = dict(points=S.astype(np.float32), keypoints=np.stack([A[lm] + e[lm] for e in E]).astype(np.float32),
-                   keypoint_ids=np.arange(68), keypoint_origin=["landmark"] * 68, times=np.arange(a.frames, dtype=float),
-                   reference_time=0.0, triangles=tris)
+        F = a.frames
+        kp = TrackedKeypoints(positions=np.stack([A[lm] + e[lm] for e in E]).astype(np.float32), ids=np.arange(68),
+                              origin=["landmark"] * 68, valid=np.ones((F, 68), bool), confidence=np.ones((F, 68)))
+        src = TrackedScene(times=np.arange(F, dtype=float), points=S.astype(np.float32), reference_time=0.0,
+                           topology=Topology(np.full(len(tris), 3, np.int32), tris.astype(np.int32).ravel()),
+                           keypoints=kp)
         T0 = B[:fe]
         denom = np.linalg.norm(truth - T0[None], axis=2).sum()
         res = {}

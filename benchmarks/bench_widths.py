@@ -11,7 +11,7 @@ surface projection remove) and across it (tangential: what only the prior decide
 landmark noise and no key-point insertion: a measure of the interpolant, not of the tracker.
 
 head: 'true' takes the simulator's head motion; 'plain' and 'far' estimate it from the scans as the tracker
-does (``warpface.rigid.head_motion``), with equal sample weights and with TrackSettings.head_motion_reach_mm
+does (``warpface.rigid.head_motion``), with equal sample weights and with HeadMotionSettings.reach_mm
 (both with the default shared robust weights; ``benchmarks/bench_head.py`` scores the estimates themselves).
 """
 import dataclasses
@@ -28,7 +28,7 @@ from warpface.lips import LipSplit  # noqa: E402
 from warpface.nearest import FrameIndex  # noqa: E402
 from warpface.rbf import evaluate_numpy, fit_rbf  # noqa: E402
 from warpface.rigid import head_motion  # noqa: E402
-from warpface.settings import RBFSettings, TrackSettings  # noqa: E402
+from warpface.settings import HeadMotionSettings, RBFSettings  # noqa: E402
 
 MMU = 10.0          # the simulator's stage unit is the centimetre
 VARIANTS = {
@@ -45,14 +45,14 @@ VARIANTS = {
 def score(K0, Kt, ids, R, t, P0, Pt, Nt, rs, frames):
     """Mean true / tangential / normal error (mm) of the RBF of landmark motion Kt (T, K, 3) at samples P0."""
     kp = KeyPointSet(K0, Kt, np.ones(Kt.shape[:2], bool), ids, ["landmark"] * len(ids))
-    lips = LipSplit.from_keypoints(K0, ids, lift=rs.lip_split_mm / MMU, reach=rs.lip_reach_mm / MMU)
+    lips = LipSplit.from_keypoints(K0, ids, depth=rs.lip_split_mm / MMU, reach=rs.lip_reach_mm / MMU)
     local = np.einsum("tji,tmj->tmi", R, Kt - t[:, None])
-    model = fit_rbf(K0, local, kp.valid, rs, mm_per_unit=MMU, src_lift=lips.lifted(K0),
+    model = fit_rbf(K0, local, kp.valid, rs, mm_per_unit=MMU, src_lip=lips.coordinate(K0),
                     width_scale=kp.width_scale(rs.contour_width, rs.brow_width))
-    pl = lips.lifted(P0)
+    pl = lips.coordinate(P0)
     tot, tan, nor = [], [], []
     for f in frames:
-        e = (evaluate_numpy(model, P0, f, point_lift=pl) @ R[f].T + t[f] - Pt[f]) * MMU
+        e = (evaluate_numpy(model, P0, f, point_lip=pl) @ R[f].T + t[f] - Pt[f]) * MMU
         en = (e * Nt[f]).sum(1)
         tot.append(np.linalg.norm(e, axis=1).mean())
         nor.append(np.abs(en).mean())
@@ -82,7 +82,7 @@ def main():
                 R = np.stack([p[0] @ R0.T for p in cap["poses"]])
                 heads[h] = (R, np.stack([p[1] for p in cap["poses"]]) - np.einsum("tij,j->ti", R, t0))
             else:
-                reach = TrackSettings().head_motion_reach_mm / MMU if h == "far" else 0.0
+                reach = HeadMotionSettings().reach_mm / MMU if h == "far" else 0.0
                 L = np.stack(cap["landmarks"]).astype(np.float64)
                 index = FrameIndex(cap["scans"], device="cpu")
                 heads[h] = head_motion(index, cap["scans"][0], 0, L, np.isfinite(L).all(2), keypoint_reach=reach)

@@ -48,14 +48,14 @@ def rbf_sum(
     kind: int,
     eps: float,
     scales: wp.array2d(dtype=float),
-    lift: float,
-    centre_lift: wp.array2d(dtype=float),
+    lip: float,
+    centre_lip: wp.array2d(dtype=float),
 ):
-    """The map of frame t at x, whose fourth coordinate is ``lift`` (centres': centre_lift[t, j]; all 0 in 3-D)."""
+    """The map of frame t at x, whose fourth coordinate (the lip coordinate) is ``lip`` (centres': centre_lip[t, j]; all 0 in 3-D)."""
     acc = affine[t, 0] + x[0] * affine[t, 1] + x[1] * affine[t, 2] + x[2] * affine[t, 3]
     m = centres.shape[1]
     for j in range(m):
-        dl = lift - centre_lift[t, j]
+        dl = lip - centre_lip[t, j]
         r = wp.sqrt(wp.length_sq(x - centres[t, j]) + dl * dl)
         acc += rbf_phi(r, kind, eps * scales[t, j]) * coeffs[t, j]
     return acc
@@ -70,19 +70,19 @@ def deform_shared_points(
     kind: int,
     eps: float,
     scales: wp.array2d(dtype=float),
-    point_lift: wp.array(dtype=float),
-    centre_lift: wp.array2d(dtype=float),
+    point_lip: wp.array(dtype=float),
+    centre_lip: wp.array2d(dtype=float),
     add_input: int,
     out: wp.array2d(dtype=wp.vec3),
 ):
     """Launch dim (T, N): out[t, i] = [points[i] +] rbf_t(points[i]).
 
-    points/point_lift (N,), centres/coeffs/scales/centre_lift (T, M), affine (T, 4), out (T, N). Centre j of frame
+    points/point_lip (N,), centres/coeffs/scales/centre_lip (T, M), affine (T, 4), out (T, N). Centre j of frame
     t has shape parameter eps * scales[t, j] (per-centre widths; all ones for one width); distances are taken
-    with the fourth coordinates point_lift / centre_lift (warpface.lips; zeros for plain 3-D distances)."""
+    with the fourth coordinates point_lip / centre_lip (warpface.lips; zeros for plain 3-D distances)."""
     t, i = wp.tid()
     x = points[i]
-    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales, point_lift[i], centre_lift)
+    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales, point_lip[i], centre_lip)
     if add_input != 0:
         y = y + x
     out[t, i] = y
@@ -98,18 +98,18 @@ def deform_framed_points(
     kind: int,
     eps: float,
     scales: wp.array2d(dtype=float),
-    point_lift: wp.array(dtype=float),
-    centre_lift: wp.array2d(dtype=float),
+    point_lip: wp.array(dtype=float),
+    centre_lip: wp.array2d(dtype=float),
     add_input: int,
     out: wp.array(dtype=wp.vec3),
 ):
     """Launch dim (P,): each point is deformed by the RBF of its own frame ``point_frame[p]``.
 
-    points, point_frame, point_lift, out (P,); centres/coeffs/scales/centre_lift (T, M); affine (T, 4)."""
+    points, point_frame, point_lip, out (P,); centres/coeffs/scales/centre_lip (T, M); affine (T, 4)."""
     p = wp.tid()
     x = points[p]
     t = point_frame[p]
-    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales, point_lift[p], centre_lift)
+    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales, point_lip[p], centre_lip)
     if add_input != 0:
         y = y + x
     out[p] = y

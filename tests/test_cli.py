@@ -6,14 +6,11 @@ import sys
 
 import pytest
 
+from support import run_cli
+
 from warpface.cli import main
 
 FAST = ["--iterations", "1", "--candidates", "400", "--device", "cpu", "--quiet"]
-
-
-def run_cli(*args):
-    p = subprocess.run([sys.executable, "-m", "warpface", *args], capture_output=True, text=True)
-    return p.returncode, p.stdout, p.stderr
 
 
 def test_usd_end_to_end_with_report_and_plot(small_capture, tmp_path):
@@ -147,9 +144,9 @@ def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_
         out = str(tmp_path / f"{name}.usdc")
         rc, _, err = run_cli("usd", src, out, *FAST, *extra)
         assert rc == 0, err
-        outs[name] = json.loads(Sdf.Layer.FindOrOpen(out).customLayerData["warpface"]["parameters"])["insertion"]["gmm"]
-    assert outs["default"]["source_cap"] == 256 and outs["default"]["target_cap"] == 1024
+        outs[name] = json.loads(Sdf.Layer.FindOrOpen(out).customLayerData["warpface"]["parameters"])["registration"]
+    assert outs["default"]["patch_points"] == [256, 1024]
     assert outs["default"]["stiffness"] == 0.05
-    assert outs["small"] == dict(sigmas=[0.2, 0.1], iterations=2, accel=[1.0, 3.0], source_cap=16, target_cap=64,
+    assert outs["small"] == dict(sigmas=[0.2, 0.1], iterations=2, accel=[1.0, 3.0], patch_points=[16, 64],
                                  min_inliers=0.6, stiffness=0.2, coarse=2.5)
 

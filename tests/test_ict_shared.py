@@ -32,7 +32,7 @@ def _ict_capture(shared, tmp_path, frames=5, points=12000, seed=0, expressions=(
         scans.append((p + rng.normal(scale=0.01, size=p.shape)).astype(np.float32))
         kps.append((v[d["landmarks68"]] + rng.normal(scale=landmark_noise, size=(68, 3))).astype(np.float32))
         truth.append(np.einsum("nk,nkd->nd", bary0, v[tris[tri0]]))
-    from tests_support_ict import write  # noqa: E402  (tiny writer below, kept apart for clarity)
+    from support import write_capture as write
     path = str(tmp_path / "ict.usdc")
     write(path, scans, np.stack(kps))
     return path, np.stack(truth)
@@ -47,7 +47,7 @@ def test_tracking_the_ict_face_beats_landmarks_alone(shared_dir, tmp_path):
     r2 = warpface.track(cap, TrackSettings(device="cpu", insertion=InsertionSettings(iterations=2, candidates=2000)))
     e0 = np.linalg.norm(r0.points[1:] - truth[1:], axis=2).mean() * 10
     e2 = np.linalg.norm(r2.points[1:] - truth[1:], axis=2).mean() * 10
-    assert r2.iterations[-1]["mean_mm"] < r0.iterations[0]["mean_mm"]
+    assert r2.iterations[-1].mean_mm < r0.iterations[0].mean_mm
     # the nearest-point error must fall; the true error (which it cannot see) must not get worse
     assert e2 < 1.05 * e0, (e0, e2)
     assert e2 < 2.0
@@ -61,7 +61,7 @@ def test_lip_split_engages_on_68_landmarks_and_stays_at_the_mouth(shared_dir, tm
     res = {mm: warpface.track(cap, TrackSettings(device="cpu", rbf=RBFSettings(lip_split_mm=mm),
                                                  insertion=InsertionSettings(iterations=0)))
            for mm in (0.0, 10.0)}
-    assert res[10.0].iterations[0]["lip_split"] and not res[0.0].iterations[0]["lip_split"]
+    assert res[10.0].iterations[0].lip_split and not res[0.0].iterations[0].lip_split
     runs = {mm: r.points for mm, r in res.items()}
     moved = np.linalg.norm(runs[10.0] - runs[0.0], axis=2).max(0) * 10           # mm, per point
     dist = np.linalg.norm(truth[0] - cap.keypoints[0][60:68].mean(0), axis=1) * 10

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from warpface.keypoints import KeyPointSet
-from warpface.settings import TrackSettings
+from warpface.settings import TemporalSettings
+from warpface.temporal import choose_sigma, choose_sigmas, lowpass
 
 
 def _set(frames: np.ndarray, valid: np.ndarray | None = None) -> KeyPointSet:
@@ -25,8 +26,8 @@ def test_local_quadratic_keeps_a_fast_peak_that_a_moving_average_flattens():
     times = np.arange(T, dtype=float)
     kp = _set(noisy)
     peak = T // 2
-    avg = kp.smoothed(1.5, times, 0, degree=0)
-    quad = kp.smoothed(1.5, times, 0, degree=2)
+    avg = lowpass(kp, 1.5, times, 0, degree=0)
+    quad = lowpass(kp, 1.5, times, 0, degree=2)
     loss = lambda k: truth[peak, :, 1].mean() - k.frames[peak, :, 1].mean()     # noqa: E731
     assert loss(avg) > 1.5 and abs(loss(quad)) < 0.4 * loss(avg)                 # the average flattens the peak
     err = lambda k: np.linalg.norm(k.frames - truth, axis=-1).mean()            # noqa: E731
@@ -42,7 +43,7 @@ def test_missing_samples_get_no_weight_and_stay_missing():
     valid[3:5, 1] = False
     frames = truth.copy()
     frames[~valid] = np.nan
-    sm = _set(frames, valid).smoothed(2.0, np.arange(T, dtype=float), 0, degree=2)
+    sm = lowpass(_set(frames, valid), 2.0, np.arange(T, dtype=float), 0, degree=2)
     np.testing.assert_allclose(sm.frames[valid], truth[valid], atol=1e-4)       # a line passes a local quadratic
     assert np.isnan(sm.frames[~valid]).all()
 
@@ -54,10 +55,10 @@ def test_cross_validation_picks_narrow_filters_for_fast_motion_and_wide_ones_for
         truth = np.zeros((T, 40, 3))
         truth[..., 1] = _bump(T, width)[:, None] * rng.uniform(0.5, 1.5, 40)
         kp = _set(truth + rng.normal(0, 0.5, truth.shape))
-        picks[name] = kp.choose_sigma(np.arange(T, dtype=float), degree=0)
+        picks[name] = choose_sigma(kp, np.arange(T, dtype=float), degree=0)
     assert picks["fast"] <= 1.0 and picks["slow"] >= 2.0
     short = _set(np.zeros((3, 5, 3)))
-    assert short.choose_sigma(np.arange(3, dtype=float)) is None                # too few frames to say
+    assert choose_sigma(short, np.arange(3, dtype=float)) is None                # too few frames to say
 
 
 def test_per_key_point_widths_follow_the_local_motion():
@@ -69,37 +70,37 @@ def test_per_key_point_widths_follow_the_local_motion():
     kp = _set(truth + rng.normal(0, 0.6, truth.shape))
     kp.ref[M // 2:, 0] += 100.0                                                  # two clusters, far apart
     times = np.arange(T, dtype=float)
-    sig = kp.choose_sigmas(times, neighbours=4)
-    one = kp.choose_sigma(times)
+    sig = choose_sigmas(kp, times, neighbours=4)
+    one = choose_sigma(kp, times)
     assert sig.shape == (M,)
     assert np.median(sig[: M // 2]) >= 3.0 and np.median(sig[M // 2:]) <= 1.0
     err = lambda k, cols: np.linalg.norm(k.frames[:, cols] - truth[:, cols], axis=-1).mean()   # noqa: E731
-    per, glob = kp.smoothed(sig, times, 0), kp.smoothed(one, times, 0)
+    per, glob = lowpass(kp, sig, times, 0), lowpass(kp, one, times, 0)
     still = np.arange(M // 2)
     assert err(per, still) < 0.8 * err(glob, still)                              # the still half: wider, quieter
     assert err(per, np.arange(M)) < err(glob, np.arange(M))
     # per-column widths are the same as smoothing each column with its own scalar
-    col = kp.smoothed(sig[0], times, 0, columns=np.arange(M) == 0)
+    col = lowpass(kp, sig[0], times, 0, columns=np.arange(M) == 0)
     np.testing.assert_allclose(per.frames[:, 0], col.frames[:, 0])
     # a track with a gap cannot be cross-validated on its own: it takes the width of the complete ones
     gap = kp.valid.copy()
     gap[5, 0] = False
     holed = KeyPointSet(kp.ref, np.where(gap[..., None], kp.frames, np.nan), gap, kp.ids, kp.origin)
-    assert holed.choose_sigmas(times, neighbours=4)[0] == holed.choose_sigma(times)
+    assert choose_sigmas(holed, times, neighbours=4)[0] == choose_sigma(holed, times)
     # key points that are not judged get 0 and stay as they are
-    part = kp.choose_sigmas(times, columns=np.arange(M) < 5)
+    part = choose_sigmas(kp, times, columns=np.arange(M) < 5)
     assert (part[5:] == 0).all() and (part[:5] > 0).all()
-    np.testing.assert_array_equal(kp.smoothed(part, times, 0).frames[:, 5:], kp.frames[:, 5:])
+    np.testing.assert_array_equal(lowpass(kp, part, times, 0).frames[:, 5:], kp.frames[:, 5:])
 
 
 @pytest.mark.parametrize("bad", [-1.0, "fast", True])
 def test_smoothing_settings_are_validated(bad):
     with pytest.raises(ValueError):
-        TrackSettings(keypoint_smoothing_frames=bad)
+        TemporalSettings(sigma_frames=bad)
     with pytest.raises(ValueError):
-        TrackSettings(keypoint_filter="median")
+        TemporalSettings(filter="median")
     with pytest.raises(ValueError):
-        TrackSettings(keypoint_smoothing_neighbours=-1)
+        TemporalSettings(neighbours=-1)
 
 
 def test_contour_and_brow_widths_follow_the_ibug_ids_and_spare_added_key_points():

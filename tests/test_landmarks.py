@@ -10,8 +10,9 @@ import pytest
 
 from warpface.detectors import INNER_51, make_detector
 from warpface.errors import WarpfaceError
-from warpface.landmarks import (LandmarkSettings, apply_calibration, detect_keypoints, face_frame, fit_calibration,
-                                load_calibration, save_calibration)
+from warpface.calibration import apply_calibration, face_frame, fit_calibration, load_calibration, save_calibration
+from warpface.detection import detect_keypoints
+from warpface.settings import LandmarkSettings
 
 HAVE_DLIB = bool(importlib.util.find_spec("dlib") and importlib.util.find_spec("face_recognition_models"))
 
@@ -73,9 +74,10 @@ def test_unknown_and_missing_backends_say_how_to_fix():
 # ---- with the ICT face model and the dlib extra --------------------------------------------------------------
 
 def _ict_scan(shared, frames=3, points=40000):
-    from warpface.capture import Topology
+    from warpface.geometry import Topology
     from warpface.cameras import camera_rig
-    from warpface.synth import ScannerSettings, synthesize
+    from warpface.settings import ScannerSettings
+    from warpface.synth import synthesize
     d = np.load(os.path.join(shared, "data", "ict-face", "ict_face_light.npz"))
     names = [str(s) for s in d["expression_names"]]
     nf = len(d["neutral"])
@@ -110,7 +112,9 @@ def test_dlib_finds_the_ict_face_and_lifts_it(ict_images):
     path, syn = ict_images
     cap = read_capture(path)
     assert cap.keypoints is None and len(cap.views) == 3
-    rep = detect_keypoints(cap, LandmarkSettings(backend="dlib"), device="cpu")
+    found, rep = detect_keypoints(cap, LandmarkSettings(backend="dlib"), device="cpu")
+    assert cap.keypoints is None                    # the capture it was given is left as it was
+    cap = found
     assert rep.detected.all()
     err = np.linalg.norm(cap.keypoints - syn.landmarks, axis=-1)[:, INNER_51] * 10.0
     assert np.nanmedian(err) < 7.0                  # mm, uncalibrated (bench: about 4.7)
@@ -161,7 +165,7 @@ def test_usd_detects_reports_bad_frames_and_goes_on(ict_images, tmp_path):
 
 
 def test_despike_finds_spikes_not_fast_motion():
-    from warpface.landmarks import despike
+    from warpface.detection import despike
     t = np.linspace(0, 1, 12)
     smooth = np.stack([np.c_[np.sin(3 * t) * 2.0, t ** 2, np.zeros_like(t)] for _ in range(4)], 1)   # cm, fast
     tracks = smooth.copy()
@@ -177,7 +181,7 @@ def test_scan_views_render_the_scan_for_the_detector(ict_images):
     """No images at all: grey renders of the scan points are enough for dlib."""
     from warpface.capture import Capture
     from warpface.detectors import make_detector
-    from warpface.landmarks import scan_views
+    from warpface.scanviews import scan_views
     _, syn = ict_images
     cap = Capture(path="scan-only", scan_prim="/Capture/scan", keypoints_prim="", times=syn.times, scans=syn.scans,
                   keypoints=None, keypoint_ids=None, meters_per_unit=0.01)
@@ -194,7 +198,6 @@ def test_calibrate_command_and_its_use(ict_images, tmp_path):
     """`warpface calibrate` on a capture with images and wanted landmarks, then `usd --landmark-calibration`."""
     import shutil
     from warpface.usd.synthetic import write_synthetic
-    from warpface.landmarks import load_calibration
     src, syn = ict_images
     # the same scan with its true landmarks written as the wanted ones
     cal_cap = str(tmp_path / "cal.usdc")

@@ -10,9 +10,10 @@ from pxr import Usd, UsdGeom, Vt
 
 from warpface.cameras import camera_rig
 from warpface.render import MeshCaster, shade, splat
-from warpface.synth import ScannerSettings, barycentric_points, synthesize
+from warpface.settings import ScannerSettings
+from warpface.synth import barycentric_points, synthesize
 
-from conftest import usd_validation_errors
+from support import usd_validation_errors
 
 
 def _ball(frames=3):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom, Vt
 
-from conftest import usd_validation_errors
+from support import usd_validation_errors
 
 
 def _template_file(path, sample, n=28):
@@ -68,7 +68,7 @@ def test_template_follows_the_face(sample, tmp_path, device):
     cap, truth_cap, uv, tmpl = _case(sample, tmp_path, 5, 4)
     res, scan_res = track_template(cap, tmpl, TrackSettings(device=device, insertion=InsertionSettings(iterations=2, candidates=1000)))
     T = cap.frames
-    assert res.points.shape == (T, len(uv), 3) and res.topology.counts.shape[0] == len(tmpl["topology"][0])
+    assert res.points.shape == (T, len(uv), 3) and res.topology.counts.shape[0] == len(tmpl.topology.counts)
     truth, face = _template_truth(sample, truth_cap, res, T)
     inner = _inner(uv)
     true_err = np.linalg.norm(res.points - truth, axis=2)[1:, inner].mean() * 10
@@ -92,9 +92,9 @@ def test_template_conform_closes_the_gap_to_every_frame(sample, tmp_path, device
     out = {}
     for mm in (0.0, 4.0):
         # landmarks only: the carried template is then visibly off the scans between key points
-        res, _ = track_template(cap, tmpl, TrackSettings(device=device, template_conform_mm=mm,
-                                                         surface_projection=False,
-                                                         insertion=warpface.InsertionSettings(iterations=0)))
+        res, _ = track_template(cap, tmpl, TrackSettings(device=device, surface_projection=False,
+                                                         insertion=warpface.InsertionSettings(iterations=0)),
+                                warpface.TemplateSettings(conform_mm=mm))
         truth, _ = _template_truth(sample, truth_cap, res, cap.frames)
         out[mm] = (res.error[1:, inner].mean(), np.linalg.norm(res.points - truth, axis=2)[1:, inner].mean())
     # nearer every frame's scan (down to the samples' spacing) and nearer the truth: the moves are along the normals
@@ -165,32 +165,27 @@ def test_conform_ignores_stray_scan_points(device):
 
 
 def test_template_lips_setting_chooses_the_mesh_rule(monkeypatch):
-    # track_template hands the tracker each vertex's lip along the template's mesh unless told to use normals
+    # the template fit labels each vertex's lip along the template's mesh unless told to use normals
     import types
+
     import warpface.template as tm
-    from test_lips import _crossed_lips
-    from warpface.settings import TrackSettings
-    track_mod = sys.modules["warpface.track"]           # the module (the package's `track` is the function)
-    P, tris, lm, ids, truth = _crossed_lips()
-    seen = {}
-
-    def spy(capture, settings, *, quiet, carry, carry_normals, carry_lips):
-        seen["lips"] = carry_lips
-        raise StopIteration
-
+    from support import crossed_lips
+    from warpface.geometry import Topology
+    from warpface.scene import FaceMesh
+    from warpface.settings import TemplateSettings
+    P, tris, lm, ids, truth = crossed_lips()
     monkeypatch.setattr(tm, "fit_to_scan", lambda points, *a, **k: np.asarray(points, np.float64))
     monkeypatch.setattr(tm, "conform", lambda points, *a, **k: np.asarray(points, np.float64))
-    monkeypatch.setattr(track_mod, "track", spy)
-    cap = types.SimpleNamespace(keypoints=lm[None].astype(np.float32), keypoint_ids=ids, reference=0,
+    cap = types.SimpleNamespace(keypoints=lm[None].astype(np.float32), keypoint_ids=ids, reference=0, path="c",
                                 scans=[P.astype(np.float32)], mm_per_unit=10.0, frames=1)
-    template = dict(points=P, landmarks=lm, ids=ids, topology=(np.full(len(tris), 3, np.int32), tris.ravel()), st=None)
+    template = FaceMesh(points=P, landmarks=lm, ids=ids, topology=Topology(np.full(len(tris), 3, np.int32),
+                                                                          tris.ravel().astype(np.int32)))
     for rule in ("mesh", "normals"):
-        with pytest.raises(StopIteration):
-            tm.track_template(cap, template, TrackSettings(device="cpu", template_lips=rule))
+        fitted = tm.fit_template(cap, template, TemplateSettings(lips=rule), device="cpu")
         if rule == "mesh":
             inner = np.abs(P[:, 0]) < 1.9
-            assert (seen["lips"][inner] == truth[inner]).all()
+            assert (fitted.lips[inner] == truth[inner]).all()
         else:
-            assert seen["lips"] is None
+            assert fitted.lips is None
     with pytest.raises(ValueError):
-        TrackSettings(template_lips="position")
+        TemplateSettings(lips="position")

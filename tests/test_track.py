@@ -4,7 +4,8 @@ import pytest
 import warpface
 from warpface.insertion import select_candidates
 from warpface.nearest import PointIndex
-from warpface.settings import InsertionSettings, RBFSettings, TrackSettings
+from warpface.settings import (HeadMotionSettings, InsertionSettings, RBFSettings, RegistrationSettings,
+                               TemporalSettings, TrackSettings)
 
 
 def _true_error(res, cap_dict, ref):
@@ -46,22 +47,22 @@ def test_insertion_lowers_the_error_and_stops(device, sample, mode):
                                                                   tolerance=0.01))
     r0 = warpface.track(cap, s0)
     r3 = warpface.track(cap, s3)
-    loop = [r for r in r3.iterations if "stage" not in r]
-    table = [r for r in loop if not r.get("rejected")]
-    assert table[-1]["mean_mm"] < r0.iterations[0]["mean_mm"]
+    loop = [r for r in r3.iterations if r.stage is None]
+    table = [r for r in loop if not r.rejected]
+    assert table[-1].mean_mm < r0.iterations[0].mean_mm
     assert len(loop) <= 5
-    assert r3.iterations[-1].get("stage") == "surface projection"
-    assert r3.iterations[-1]["mean_mm"] <= table[-1]["mean_mm"]
+    assert r3.iterations[-1].stage == "surface projection"
+    assert r3.iterations[-1].mean_mm <= table[-1].mean_mm
     # stopping rule: the loop ended because of the iteration cap, a rejected step, or < 1 % improvement
     last = loop[-1]
-    if len(loop) < 5 and not last.get("rejected"):
+    if len(loop) < 5 and not last.rejected:
         prev = loop[-2]
-        assert (prev["mean_mm"] - last["mean_mm"]) / prev["mean_mm"] < 0.01 or last.get("selected", 1) == 0
-    assert (np.array(r3.keypoint_origin) == "added").sum() > 0
+        assert (prev.mean_mm - last.mean_mm) / prev.mean_mm < 0.01 or last.selected == 0
+    assert (np.array(r3.keypoints.origin) == "added").sum() > 0
     # the low-pass widths chosen by cross-validation are in the table (the median of the per-key-point ones):
     # the landmarks' and each new batch's
-    from warpface.keypoints import SIGMA_GRID
-    assert all(min(SIGMA_GRID) <= r["smoothing_frames"] <= max(SIGMA_GRID) for r in r0.iterations[:1] + loop)
+    from warpface.temporal import SIGMA_GRID
+    assert all(min(SIGMA_GRID) <= r.smoothing_frames <= max(SIGMA_GRID) for r in r0.iterations[:1] + loop)
     if mode == "error":
         # this sample's 30 landmarks are nearly exact (0.5 mm noise), so landmarks alone track it to about 0.9 mm
         # once their low-pass runs in the head's frame; insertion may not buy much here, but must stay accurate
@@ -71,14 +72,14 @@ def test_insertion_lowers_the_error_and_stops(device, sample, mode):
 
 def test_deterministic_for_a_seed(device, small_capture):
     cap = warpface.read_capture(small_capture[0])
-    s = TrackSettings(device=device, insertion=InsertionSettings(iterations=1, candidates=500, seed=4))
+    s = TrackSettings(device=device, seed=4, insertion=InsertionSettings(iterations=1, candidates=500))
     a, b = warpface.track(cap, s), warpface.track(cap, s)
-    assert np.array_equal(a.points, b.points) and np.array_equal(a.keypoints, b.keypoints)
+    assert np.array_equal(a.points, b.points) and np.array_equal(a.keypoints.positions, b.keypoints.positions)
 
 
 def test_vertex_normals_match_an_area_weighted_reference_and_repeat_exactly(device):
     import trimesh
-    from warpface.track import vertex_normals
+    from warpface.geometry import vertex_normals
     m = trimesh.creation.icosphere(subdivisions=3)
     rng = np.random.default_rng(3)
     P = np.stack([m.vertices * s + rng.normal(0, 0.01, m.vertices.shape) for s in (1.0, 2.0)]).astype(np.float32)
@@ -108,7 +109,7 @@ def test_landmark_smoothing_approximates_a_wrong_landmark_instead_of_passing_thr
     miss[t, k] += np.array([4.0 / cap.mm_per_unit, 0.0, 0.0], np.float32)
     pull, err = {}, {}
     for lam in (0.0, 5.0):
-        s = TrackSettings(device=device, keypoint_smoothing_frames=0.0, surface_projection=False,
+        s = TrackSettings(device=device, temporal=TemporalSettings(sigma_frames=0.0), surface_projection=False,
                           rbf=RBFSettings(landmark_smoothing=lam), insertion=InsertionSettings(iterations=0))
         runs = []
         for k_frames in (clean, miss):
@@ -125,21 +126,22 @@ def test_landmark_smoothing_approximates_a_wrong_landmark_instead_of_passing_thr
 
 def test_paper_variant_runs_and_differs(device, small_capture):
     cap = warpface.read_capture(small_capture[0])
-    paper = TrackSettings(device=device, keypoint_smoothing_frames=0, head_motion=False,
+    paper = TrackSettings(device=device, temporal=TemporalSettings(sigma_frames=0),
+                          head_motion=HeadMotionSettings(enabled=False),
                           rbf=RBFSettings(kernel="paper", mode="paper", smoothing=0.0),
                           insertion=InsertionSettings(iterations=0))
     ours = TrackSettings(device=device, insertion=InsertionSettings(iterations=0))
     rp, ro = warpface.track(cap, paper), warpface.track(cap, ours)
-    assert ro.iterations[0]["mean_mm"] < rp.iterations[0]["mean_mm"]
+    assert ro.iterations[0].mean_mm < rp.iterations[0].mean_mm
 
 
 def test_pruned_landmarks_stay_in_the_output(device, small_capture):
     cap = warpface.read_capture(small_capture[0])
     r = warpface.track(cap, TrackSettings(device=device, insertion=InsertionSettings(iterations=2, candidates=800,
                                                                                      keep_landmarks=False)))
-    lm = [i for i, o in zip(r.keypoint_ids, r.keypoint_origin) if o == "landmark"]
+    lm = [i for i, o in zip(r.keypoints.ids, r.keypoints.origin) if o == "landmark"]
     assert sorted(lm) == list(cap.keypoint_ids)
-    assert np.isfinite(r.keypoints).all()
+    assert np.isfinite(r.keypoints.positions).all()
 
 
 @pytest.mark.parametrize("chunk", [1, 2, 4])
@@ -155,11 +157,12 @@ def test_streaming_in_chunks_of_frames_gives_the_same_result(small_capture, devi
     assert streamed.keypoints.shape == whole.keypoints.shape
     np.testing.assert_allclose(streamed.points, whole.points, atol=2e-5)
     np.testing.assert_allclose(streamed.error, whole.error, atol=2e-5)
-    assert [r["keypoints"] for r in streamed.iterations] == [r["keypoints"] for r in whole.iterations]
+    assert [r.keypoints for r in streamed.iterations] == [r.keypoints for r in whole.iterations]
 
 
 def test_keypoint_low_pass_in_the_head_frame_does_not_lag_a_turning_head():
     from warpface.keypoints import KeyPointSet
+    from warpface.temporal import lowpass, lowpass_in_head
     rng = np.random.default_rng(0)
     T, M = 15, 20
     times = np.arange(T, dtype=float)
@@ -170,19 +173,18 @@ def test_keypoint_low_pass_in_the_head_frame_does_not_lag_a_turning_head():
     truth = np.einsum("tij,mj->tmi", R, base) + t[:, None]
     noisy = truth + rng.normal(0, 0.05, truth.shape)
     kp = KeyPointSet(noisy[0].copy(), noisy.copy(), np.ones((T, M), bool), np.arange(M), ["landmark"] * M)
-    world = kp.smoothed(2.0, times, 0)
-    head = kp.smoothed_in_head(R, t, 2.0, times, 0)
+    world = lowpass(kp, 2.0, times, 0)
+    head = lowpass_in_head(kp, R, t, 2.0, times, 0)
     err = lambda k: np.linalg.norm(k.frames[1:] - truth[1:], axis=-1).mean()   # noqa: E731
     assert err(head) < 0.6 * err(kp)           # the noise is smoothed away...
     assert err(head) < 0.5 * err(world)        # ...without the lag that world-frame smoothing has on a turn
-    assert err(kp.smoothed_in_head(R, t, 2.0, times, 0, degree=2)) < 0.7 * err(kp)      # the local quadratic too
+    assert err(lowpass_in_head(kp, R, t, 2.0, times, 0, degree=2)) < 0.7 * err(kp)      # the local quadratic too
 
 
 def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypatch):
     import warpface.insertion as ins
     from warpface.insertion import refine_candidates
     from warpface.nearest import FrameIndex
-    from warpface.settings import RefineSettings
     cap = warpface.read_capture(small_capture[0])
     F0 = np.asarray(cap.scans[0], np.float32)
     ref, scans = PointIndex(F0, device=device), FrameIndex(cap.scans, device=device)
@@ -195,8 +197,8 @@ def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypa
         return make(sources, targets, device=device)
 
     monkeypatch.setattr(ins, "make_patch_pairs", spy)
-    s = InsertionSettings(gmm=RefineSettings(source_cap=10, target_cap=20))
-    pos, valid = refine_candidates(picked, ref, scans, np.stack([F0] * cap.frames), 0, s,
+    s = RegistrationSettings(patch_points=(10, 20))
+    pos, valid = refine_candidates(picked, ref, scans, np.stack([F0] * cap.frames), 0, InsertionSettings(), s,
                                    0.3 * float(np.ptp(F0, 0).max()))
     assert 8 <= seen["m"] <= 10 and 8 <= seen["n"] <= 20
     assert pos.shape == (cap.frames, 5, 3) and np.isfinite(pos).all()
@@ -204,12 +206,12 @@ def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypa
 
 
 def test_refine_settings_reject_bad_values():
-    from warpface.settings import RefineSettings
-    for bad in (dict(sigmas=()), dict(sigmas=(0.1, 0.0)), dict(iterations=0), dict(source_cap=3),
+    for bad in (dict(sigmas=()), dict(sigmas=(0.1, 0.0)), dict(iterations=0), dict(patch_points=(3, 12)),
                 dict(min_inliers=1.5), dict(stiffness=-0.1), dict(coarse=0.5), dict(coarse=-1.0)):
         with pytest.raises(ValueError):
-            RefineSettings(**bad)
-    assert RefineSettings(sigmas=[0.2, 0.1]).sigmas == (0.2, 0.1)
+            RegistrationSettings(**bad)
+    assert RegistrationSettings(sigmas=[0.2, 0.1]).sigmas == (0.2, 0.1)
+    assert RegistrationSettings(patch_points="100").patch_points == (100, 400)
 
 
 def _bumped_plane(rng, n, shift):
@@ -223,15 +225,14 @@ def _bumped_plane(rng, n, shift):
 def test_coarse_patch_sees_the_shape_that_a_sliding_patch_cannot(device, coarse):
     from warpface.insertion import refine_candidates
     from warpface.nearest import FrameIndex
-    from warpface.settings import RefineSettings
     rng = np.random.default_rng(5)
     shift = np.array([0.3, 0.0, 0.0])
     F0 = _bumped_plane(rng, 20000, np.zeros(3))
     scans = [F0, _bumped_plane(rng, 20000, shift)]      # the skin slid along itself; the bump moved with it
     picked = np.array([int(np.argmin(np.linalg.norm(F0[:, :2], axis=1)))])
-    s = InsertionSettings(gmm=RefineSettings(coarse=coarse))
+    s = RegistrationSettings(coarse=coarse)
     pos, valid = refine_candidates(picked, PointIndex(F0, device=device), FrameIndex(scans, device=device),
-                                   np.stack([F0, F0]), 0, s, 1.0)
+                                   np.stack([F0, F0]), 0, InsertionSettings(), s, 1.0)
     err = np.linalg.norm(pos[1, 0] - (F0[picked[0]] + shift))
     assert valid.all()
     if coarse:

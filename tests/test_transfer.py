@@ -2,8 +2,11 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, Vt
 
+from support import run_cli, tracked_scene
+
 import warpface
-from warpface.retarget import TransferSettings, transfer_motion
+from warpface.settings import TransferSettings
+from warpface.transfer import transfer_motion
 from warpface.usd.validate import usd_validation_errors
 
 
@@ -18,9 +21,7 @@ def _pair(sample, frames=4):
     scale = np.array([1.15, 1.05, 1.0])
     T0 = (S[0] * scale).astype(np.float32)
     truth = T0[None] + (S - S[0][None])
-    src = dict(points=S, keypoints=K, keypoint_ids=np.arange(len(lm_uv)), keypoint_origin=["landmark"] * len(lm_uv),
-               times=np.arange(frames, dtype=float), reference_time=0.0, meters_per_unit=0.01, up_axis="Y",
-               time_codes_per_second=24.0, frames_per_second=24.0)
+    src = tracked_scene(S, K)
     return src, T0, (K[0] * scale).astype(np.float32), truth, (counts, idx)
 
 
@@ -51,7 +52,6 @@ def _write_target(path, T0, lm, ids, topo=None):
 
 
 def test_cli_transfer_end_to_end_and_bad_inputs(sample, small_capture, tmp_path):
-    from test_cli import run_cli
     tracked = str(tmp_path / "tracked.usdc")
     rc, _, err = run_cli("usd", small_capture[0], tracked, "--iterations", "0", "--quiet", "--device", "cpu")
     assert rc == 0, err
@@ -66,8 +66,8 @@ def test_cli_transfer_end_to_end_and_bad_inputs(sample, small_capture, tmp_path)
     assert rc == 0, err
     st = Usd.Stage.Open(out)
     face = UsdGeom.Mesh(st.GetPrimAtPath("/Transferred/face"))
-    assert face.GetPointsAttr().GetTimeSamples() == list(src["times"])
-    assert face.GetExtentAttr().GetTimeSamples() == list(src["times"])
+    assert face.GetPointsAttr().GetTimeSamples() == list(src.times)
+    assert face.GetExtentAttr().GetTimeSamples() == list(src.times)
     assert face.GetSubdivisionSchemeAttr().Get() == "none"
     assert usd_validation_errors(st) == []
     # a raw capture is not a tracked result
@@ -89,7 +89,7 @@ def test_surface_correspondence_on_ict_beats_the_landmark_reference(shared_dir):
     # ICT identities A (source, smiling and opening the jaw) and B (target); the truth is B with the same
     # expression: the landmark-map nearest copy crosses the lips and goes wrong where the jaw opens
     import os
-    from warpface.capture import Topology
+    from warpface.geometry import Topology
     d = np.load(os.path.join(shared_dir, "data", "ict-face", "ict_face_light.npz"))
     names = [str(s) for s in d["expression_names"]]
     fe, lm = int(d["face_vertex_end"]), d["landmarks68"]
@@ -102,8 +102,7 @@ def test_surface_correspondence_on_ict_beats_the_landmark_reference(shared_dir):
          for w in (0.0, 0.5, 1.0)]
     S = np.stack([A + e for e in E])[:, :fe].astype(np.float32)
     truth = np.stack([B + e for e in E])[:, :fe]
-    src = dict(points=S, keypoints=np.stack([A[lm] + e[lm] for e in E]).astype(np.float32), keypoint_ids=np.arange(68),
-               keypoint_origin=["landmark"] * 68, times=np.arange(3.0), reference_time=0.0, triangles=tris)
+    src = tracked_scene(S, np.stack([A[lm] + e[lm] for e in E]).astype(np.float32), triangles=tris)
     T0 = B[:fe]
 
     def rel(st):

@@ -9,11 +9,12 @@ import warp as wp
 
 from .kernels import gmm as _g
 from .kernels import nearest as _n
+from .keypoints import KeyPointSet
 from .nearest import PointIndex
 from .registration import make_patch_pairs, register_rigid
-from .settings import InsertionSettings, RefineSettings
+from .settings import InsertionSettings, RegistrationSettings
 
-__all__ = ["select_candidates", "refine_candidates"]
+__all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune"]
 
 
 def _neighbourhood(index: PointIndex, values: np.ndarray, queries: np.ndarray, radius: float):
@@ -109,14 +110,13 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
 
 
 def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, deformed: np.ndarray,
-                      ref_frame: int, s: InsertionSettings, radius: float):
+                      ref_frame: int, s: InsertionSettings, rs: RegistrationSettings, radius: float):
     """Place each picked reference point in every frame (section 5.4).
 
     picked (K,) reference indices; scan_index: the FrameIndex of every frame's scan; deformed (T, N, 3) current
     D(F^0 -> F^t) of the reference points.
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
     overlap: occlusion, holes, parted lips)."""
-    rs: RefineSettings = s.gmm
     T = deformed.shape[0]
     K = len(picked)
     frames = np.array([t for t in range(T) if t != ref_frame])
@@ -152,7 +152,7 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     P = frames x picks, centred at flat_c (P, 3) with the deformed source patch turned by rot (P, 3, 3), or not
     turned where rot is None."""
     K = len(picked)
-    src_cap, tgt_cap = rs.source_cap, rs.target_cap
+    src_cap, tgt_cap = rs.patch_points
     flat_g = np.repeat(frames, K)
     # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
     src_idx, src_start, _ = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
@@ -177,3 +177,19 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     R, tr, inl = register_rigid(pp, sig, iterations=iterations or rs.iterations, accel=rs.accel, stiffness=rs.stiffness)
     good = ok & (inl >= rs.min_inliers) & (np.linalg.norm(tr, axis=1) <= 0.5)
     return tr * radius, R if rot is None else np.einsum("pij,pjk->pik", R, rot), good
+
+
+def prune(new: KeyPointSet, previous_count: int, error: np.ndarray, *, keep_landmarks: bool) -> tuple[KeyPointSet, int]:
+    """Section 5.5: drop the existing key points whose error exceeds the largest error of the new ones.
+
+    new: the key points after insertion, the first ``previous_count`` of them the existing ones; error (M,) each
+    key point's mean distance to the scans. Never drops a frame below a solvable fit (8 key points). Returns the
+    kept set and how many were dropped."""
+    is_new = np.arange(new.count) >= previous_count
+    thresh = error[is_new].max() if is_new.any() else np.inf
+    drop = (~is_new) & (error > thresh)
+    if keep_landmarks:
+        drop &= ~new.is_landmark()
+    if not (new.valid[:, ~drop].sum(1) >= 8).all():
+        return new, 0
+    return new.subset(~drop), int(drop.sum())

@@ -16,43 +16,9 @@ import warp as wp
 from .cameras import Camera
 from .kernels import lift as _k
 from .kernels import raycast as _rk
+from .settings import LiftSettings
 
-__all__ = ["LiftSettings", "ViewLift", "lift_view", "lift_landmarks"]
-
-COMBINE = ("triangulate", "mean", "best")
-
-
-@dataclass(frozen=True, kw_only=True)
-class LiftSettings:
-    """How image landmarks become 3-D key points.
-
-    radius_px:   image footprint of a ray; scan points projecting within it lie on the ray.
-    search_px:   how far to look for the surface when nothing lies on the ray; beyond it the landmark is missing.
-    tolerance_mm: depth band behind the nearest point that still counts as the front surface.
-    edge_px, jump_mm: a surface more than jump_mm in front of the ray's hit within edge_px of the landmark means
-                 the ray slipped past an edge (between parted lips, past the jaw line): the landmark is put on that
-                 edge instead, with lower confidence.
-    combine:     'triangulate' (least-squares ray intersection of the confident views, put back on the surface),
-                 'mean' (confidence-weighted mean of the per-view surface points) or 'best' (the most confident view).
-    max_disagreement_mm: views whose ray passes further than this from the combined point are dropped.
-    min_confidence: per-view confidence below which a view is not used.
-    """
-
-    radius_px: float = 2.0
-    search_px: float = 24.0
-    tolerance_mm: float = 4.0
-    edge_px: float = 8.0
-    jump_mm: float = 10.0
-    combine: str = "triangulate"
-    max_disagreement_mm: float = 5.0
-    min_confidence: float = 0.2
-
-    def __post_init__(self):
-        if self.combine not in COMBINE:
-            raise ValueError(f"lift combine must be one of {COMBINE}, got {self.combine!r}")
-        if self.radius_px <= 0 or self.search_px < self.radius_px:
-            raise ValueError("lift needs 0 < radius_px <= search_px")
-
+__all__ = ["ViewLift", "lift_view", "lift_landmarks"]
 
 @dataclass
 class ViewLift:

@@ -1,9 +1,10 @@
 """The mouth's slit, for deformations that let touching lips part.
 
 At rest the upper and lower lips touch, so a Euclidean RBF gives both the same motion and leaves the inner lips
-in the gap when the mouth opens. :class:`LipSplit` lifts every point into a fourth coordinate, ``lift`` times its
-signed side of the slit (+1 above, -1 below, tapering to 0 at the mouth corners and away from the mouth):
-distances across the slit grow by up to 2 ``lift`` while a Gaussian in four dimensions stays positive definite.
+in the gap when the mouth opens. :class:`LipSplit` gives every point a fourth coordinate, the lip coordinate:
+``depth`` times its signed side of the slit (+1 above, -1 below, tapering to 0 at the mouth corners and away from the mouth):
+distances across the slit grow by up to 2 ``depth`` while a Gaussian in four dimensions stays positive definite. The RBF distances
+(warpface.rbf) then run in (x, y, z, lip coordinate).
 
 Landmark ids are the iBUG 68-point indices (chin 8, nose bridge 27, inner lip 60-67). Lengths in stage units.
 """
@@ -13,23 +14,23 @@ import heapq
 
 import numpy as np
 
+from . import ibug
+
 __all__ = ["LipSplit", "lip_labels"]
 
-_NEEDED = (8, 27, 60, 61, 62, 63, 64, 65, 66, 67)
-# the outer lip's upper and lower vermilion borders (iBUG 49-53, 55-59): apart even where the inner lips touch
-_UPPER_OUTER = (49, 50, 51, 52, 53)
-_LOWER_OUTER = (55, 56, 57, 58, 59)
+_NEEDED = (ibug.CHIN, ibug.NOSE_BRIDGE) + ibug.INNER_LIP
+_UPPER_OUTER, _LOWER_OUTER = ibug.UPPER_OUTER_LIP, ibug.LOWER_OUTER_LIP
 
 
 class LipSplit:
     """The slit of the reference frame's inner-lip landmarks.
 
-    landmarks: (K, 3) reference-frame key points with ids (K,). lift: the fourth-coordinate scale; reach: the split
+    landmarks: (K, 3) reference-frame key points with ids (K,). depth: the lip coordinate's scale; reach: the split
     fades out over 2.5 reach above and below the slit (along it, it tapers to 0 at the corners)."""
 
-    def __init__(self, landmarks: np.ndarray, ids: np.ndarray, *, lift: float, reach: float):
+    def __init__(self, landmarks: np.ndarray, ids: np.ndarray, *, depth: float, reach: float):
         pos = {int(i): np.asarray(p, np.float64) for i, p in zip(ids, landmarks) if np.isfinite(p).all()}
-        self.lift, self.reach = float(lift), float(reach)
+        self.depth, self.reach = float(depth), float(reach)
         up = pos[27] - pos[8]
         self.up = up / np.linalg.norm(up)
         right = pos[64] - pos[60]
@@ -45,12 +46,13 @@ class LipSplit:
         self.soft = 0.03 * (2 * self.half)
 
     @classmethod
-    def from_keypoints(cls, landmarks: np.ndarray, ids: np.ndarray, *, lift: float, reach: float) -> "LipSplit | None":
+    def from_keypoints(cls, landmarks: np.ndarray, ids: np.ndarray, *, depth: float,
+                       reach: float) -> LipSplit | None:
         """The split, or None when the landmarks it needs (iBUG ids 8, 27, 60-67) are not all there."""
         have = {int(i) for i, p in zip(ids, landmarks) if np.isfinite(p).all()}
-        if lift <= 0 or not set(_NEEDED) <= have:
+        if depth <= 0 or not set(_NEEDED) <= have:
             return None
-        return cls(landmarks, ids, lift=lift, reach=reach)
+        return cls(landmarks, ids, depth=depth, reach=reach)
 
     def side(self, points: np.ndarray, normals: np.ndarray | None = None,
              labels: np.ndarray | None = None) -> np.ndarray:
@@ -80,10 +82,10 @@ class LipSplit:
             s = (1 - a) * s + a * np.sign(np.asarray(labels, np.float64))
         return s * fade
 
-    def lifted(self, points: np.ndarray, normals: np.ndarray | None = None,
-               labels: np.ndarray | None = None) -> np.ndarray:
-        """(N,) float64: the fourth coordinate, lift * side (normals and labels as in :meth:`side`)."""
-        return self.lift * self.side(points, normals, labels)
+    def coordinate(self, points: np.ndarray, normals: np.ndarray | None = None,
+                   labels: np.ndarray | None = None) -> np.ndarray:
+        """(N,) float64: the lip coordinate, depth * side (normals and labels as in :meth:`side`)."""
+        return self.depth * self.side(points, normals, labels)
 
 
 def lip_labels(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray, ids: np.ndarray) -> np.ndarray | None:

@@ -8,18 +8,10 @@ import numpy as np
 import warp as wp
 
 from .device import run_split
+from .geometry import surface_spacing
 from .kernels import nearest as _k
 
-__all__ = ["PointIndex", "FrameIndex", "nearest", "surface_spacing"]
-
-
-def surface_spacing(points: np.ndarray) -> float:
-    """Typical spacing of a surface sample (P, 3): sqrt(area / P), with the area from the two largest bbox extents."""
-    if len(points) < 2:
-        return 1.0
-    ext = np.sort(np.ptp(points, axis=0))[::-1]
-    area = max(ext[0] * max(ext[1], 1e-9), 1e-12)
-    return float(np.sqrt(area / len(points)))
+__all__ = ["PointIndex", "FrameIndex", "nearest"]
 
 
 class PointIndex:

@@ -46,20 +46,21 @@ def frame_error_plot(times, stats: list, path: str) -> None:
 
 
 def convergence_plot(iterations: list, path: str) -> None:
-    """Mean and RMSE error (mm) and key-point count per iteration, saved as a PNG at ``path``."""
+    """Mean and RMSE error (mm) and key-point count per iteration (IterationRecord rows), saved as a PNG at
+    ``path``."""
     plt = _pyplot()
-    rows = [r for r in iterations if not r.get("rejected")]
-    it = [r["iteration"] for r in rows]
+    rows = [r for r in iterations if not r.rejected]
+    it = [r.iteration for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    ax.plot(it, [r["mean_mm"] for r in rows], "o-", label="mean error")
-    ax.plot(it, [r["rmse_mm"] for r in rows], "s--", label="RMSE")
+    ax.plot(it, [r.mean_mm for r in rows], "o-", label="mean error")
+    ax.plot(it, [r.rmse_mm for r in rows], "s--", label="RMSE")
     _error_axes(ax, "iteration")
     ax2 = ax.twinx()
-    ax2.bar(it, [r["keypoints"] for r in rows], alpha=0.15, color="k", label="key points")
+    ax2.bar(it, [r.keypoints for r in rows], alpha=0.15, color="k", label="key points")
     ax2.set_ylabel("key points")
     for r in rows:
-        if r.get("stage"):
-            ax.annotate(r["stage"], (r["iteration"], r["mean_mm"]), textcoords="offset points", xytext=(-10, -14),
+        if r.stage:
+            ax.annotate(r.stage, (r.iteration, r.mean_mm), textcoords="offset points", xytext=(-10, -14),
                         ha="right", fontsize=8)
     ax.legend(loc="upper right")
     ax.set_title("warpface convergence")

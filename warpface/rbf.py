@@ -34,15 +34,15 @@ class RBFModel:
     eps: float
     add_input: bool
     scales: np.ndarray | None = None    # (T, M) per-centre multipliers of eps (local widths); None: all 1
-    lift: np.ndarray | None = None      # (T, M) centres' fourth coordinate (warpface.lips); None: all 0
+    lip: np.ndarray | None = None       # (T, M) centres' lip coordinate (warpface.lips); None: all 0
 
     def scale_array(self) -> np.ndarray:
         """(T, M) float64 shape-parameter multipliers of every centre."""
         return np.ones(self.centres.shape[:2]) if self.scales is None else self.scales
 
-    def lift_array(self) -> np.ndarray:
+    def lip_array(self) -> np.ndarray:
         """(T, M) float64 fourth coordinates of every centre."""
-        return np.zeros(self.centres.shape[:2]) if self.lift is None else self.lift
+        return np.zeros(self.centres.shape[:2]) if self.lip is None else self.lip
 
     @property
     def frames(self) -> int:
@@ -82,19 +82,19 @@ def local_scales(X: np.ndarray, width: float, factor: float, k: int = 3) -> np.n
     M = len(X)
     if M <= k:
         return np.ones(M)
-    d = _lifted_cdist(X, X)
+    d = _cdist4(X, X)
     np.fill_diagonal(d, np.inf)
     own = factor * np.sort(d, axis=1)[:, :k].mean(1)
     return width / np.clip(own, 0.5 * width, 1.0 * width)
 
 
 def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSettings, *, mm_per_unit: float,
-            frame_labels=None, point_smoothing: np.ndarray | None = None, src_lift: np.ndarray | None = None,
+            frame_labels=None, point_smoothing: np.ndarray | None = None, src_lip: np.ndarray | None = None,
             width_scale: np.ndarray | None = None) -> RBFModel:
     """Fit one map per frame taking src[t] onto dst[t].
 
     src: (M, 3) shared centres (the forward direction) or (T, M, 3) per-frame centres.
-    src_lift: optional (M,) fourth coordinate of the shared centres (warpface.lips), shared by every frame.
+    src_lip: optional (M,) fourth coordinate of the shared centres (warpface.lips), shared by every frame.
     dst: (T, M, 3). valid: (T, M) bool, key points used in each frame's fit (others get zero weight).
     point_smoothing: optional (M,) extra smoothing per centre, added to settings.smoothing (exact where 0).
     width_scale: optional (M,) positive multipliers of each centre's kernel width (gaussian and paper kernels).
@@ -123,9 +123,9 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
     else:
         base = np.ones(M)
     scales = scales * base[None, :]
-    if src_lift is not None and not shared:
-        raise ValueError("fit_rbf: src_lift needs shared centres")
-    lift = None if src_lift is None else np.asarray(src_lift, np.float64).reshape(M)
+    if src_lip is not None and not shared:
+        raise ValueError("fit_rbf: src_lip needs shared centres")
+    lip = None if src_lip is None else np.asarray(src_lip, np.float64).reshape(M)
     need = 4 if poly else 1
     centres = np.where(valid[..., None], srcT, 0.0)
     coeffs = np.zeros((T, M, 3))
@@ -147,7 +147,7 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
             else:
                 sm = settings.smoothing if point_smoothing is None else \
                     settings.smoothing + np.asarray(point_smoothing, np.float64)[idx]
-                lu = _system(X, kernel, eps * scales[t, idx][None, :], sm, poly, None if lift is None else lift[idx])
+                lu = _system(X, kernel, eps * scales[t, idx][None, :], sm, poly, None if lip is None else lip[idx])
                 if key is not None:
                     cache[key] = lu
             A, shift, scale = lu
@@ -164,10 +164,10 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
                 affine[t, 0] = p[0] - (shift / scale) @ p[1:]
                 affine[t, 1:] = lin
     return RBFModel(centres, coeffs, affine, kernel, eps, displacement, scales if per_centre else None,
-                    None if lift is None else np.where(valid, lift[None, :], 0.0))
+                    None if lip is None else np.where(valid, lip[None, :], 0.0))
 
 
-def _lifted_cdist(a, b, la=None, lb=None):
+def _cdist4(a, b, la=None, lb=None):
     """Distances (A, B) between a (A, 3) and b (B, 3), with fourth coordinates la (A,), lb (B,) when given."""
     d2 = np.maximum(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1), 0.0)
     if la is not None or lb is not None:
@@ -177,9 +177,9 @@ def _lifted_cdist(a, b, la=None, lb=None):
     return np.sqrt(d2)
 
 
-def _system(X, kernel, eps, smoothing, displacement, lift=None):
+def _system(X, kernel, eps, smoothing, displacement, lip=None):
     m = len(X)
-    Phi = phi_numpy(_lifted_cdist(X, X, lift, lift), kernel, eps) + np.diag(np.broadcast_to(np.asarray(smoothing, np.float64), (m,)))
+    Phi = phi_numpy(_cdist4(X, X, lip, lip), kernel, eps) + np.diag(np.broadcast_to(np.asarray(smoothing, np.float64), (m,)))
     if not displacement:
         return Phi, None, None
     lo, hi = X.min(0), X.max(0)
@@ -205,15 +205,15 @@ def compose_rigid(model: RBFModel, R: np.ndarray, t: np.ndarray) -> RBFModel:
     L = np.transpose(model.affine[:, 1:], (0, 2, 1))              # (T, 3, 3) columns a_k
     L2 = np.einsum("tij,tjk->tik", R, L) + R - np.eye(3)
     aff[:, 1:] = np.transpose(L2, (0, 2, 1))
-    return RBFModel(model.centres, coeffs, aff, model.kernel, model.eps, True, model.scales, model.lift)
+    return RBFModel(model.centres, coeffs, aff, model.kernel, model.eps, True, model.scales, model.lip)
 
 
-def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int, point_lift: np.ndarray | None = None) -> np.ndarray:
-    """Host float64 reference of frame t's map on points (N, 3) -> (N, 3); point_lift (N,): their fourth
-    coordinate when the model has lifted centres (default 0)."""
+def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int, point_lip: np.ndarray | None = None) -> np.ndarray:
+    """Host float64 reference of frame t's map on points (N, 3) -> (N, 3); point_lip (N,): their fourth
+    coordinate when the model has lip coordinates on its centres (default 0)."""
     x = np.asarray(points, np.float64)
     eps = model.eps * model.scale_array()[t][None, :]
-    r = _lifted_cdist(x, model.centres[t], point_lift, model.lift_array()[t])
+    r = _cdist4(x, model.centres[t], point_lip, model.lip_array()[t])
     y = model.affine[t, 0] + x @ model.affine[t, 1:] + phi_numpy(r, model.kernel, eps) @ model.coeffs[t]
     return y + x if model.add_input else y
 
@@ -221,30 +221,30 @@ def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int, point_lift: np.n
 def _device_model(model: RBFModel, device):
     f32 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=wp.vec3, device=device)  # noqa: E731
     f1 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=float, device=device)  # noqa: E731
-    return f32(model.centres), f32(model.coeffs), f32(model.affine), f1(model.scale_array()), f1(model.lift_array())
+    return f32(model.centres), f32(model.coeffs), f32(model.affine), f1(model.scale_array()), f1(model.lip_array())
 
 
-def _point_lift(point_lift, n: int, device) -> wp.array:
-    if isinstance(point_lift, wp.array):
-        return point_lift
-    v = np.zeros(n, np.float32) if point_lift is None else np.ascontiguousarray(point_lift, np.float32).reshape(n)
+def _point_lip(point_lip, n: int, device) -> wp.array:
+    if isinstance(point_lip, wp.array):
+        return point_lip
+    v = np.zeros(n, np.float32) if point_lip is None else np.ascontiguousarray(point_lip, np.float32).reshape(n)
     return wp.array(v, dtype=float, device=device)
 
 
 def frames_of(model: RBFModel, a: int, b: int) -> RBFModel:
     """The maps of frames a..b-1 only."""
     return RBFModel(model.centres[a:b], model.coeffs[a:b], model.affine[a:b], model.kernel, model.eps, model.add_input,
-                    None if model.scales is None else model.scales[a:b], None if model.lift is None else model.lift[a:b])
+                    None if model.scales is None else model.scales[a:b], None if model.lip is None else model.lip[a:b])
 
 
-def deform(points, model: RBFModel, *, device: str, out=None, point_lift=None) -> wp.array:
+def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) -> wp.array:
     """Deform one point set (N, 3) by every frame's map. Returns a Warp array (T, N) of vec3 on ``device``.
 
-    point_lift: (N,) fourth coordinates of the points (warpface.lips) for a model with lifted centres; None: 0."""
+    point_lip: (N,) fourth coordinates of the points (warpface.lips) for a model with lip coordinates on its centres; None: 0."""
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     c, w, a, sc, cl = _device_model(model, device)
     T, N = model.frames, pts.shape[0]
-    pl = _point_lift(point_lift, N, device)
+    pl = _point_lip(point_lip, N, device)
     if out is None:
         out = wp.empty((T, N), dtype=wp.vec3, device=device)
 
@@ -258,14 +258,14 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lift=None) -
     return out
 
 
-def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_lift=None) -> wp.array:
-    """Deform P points, each by the map of its frame. points (P, 3), point_frame (P,) int32, point_lift (P,) or
+def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_lip=None) -> wp.array:
+    """Deform P points, each by the map of its frame. points (P, 3), point_frame (P,) int32, point_lip (P,) or
     None. Returns (P,) vec3."""
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
     c, w, a, sc, cl = _device_model(model, device)
     out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
     wp.launch(_k.deform_framed_points, dim=pts.shape[0], inputs=[pts, pf, c, w, a, _KIND[model.kernel], float(model.eps),
-                                                               sc, _point_lift(point_lift, pts.shape[0], device), cl,
+                                                               sc, _point_lip(point_lip, pts.shape[0], device), cl,
                                                                int(model.add_input)], outputs=[out], device=device)
     return out

@@ -12,8 +12,9 @@ import shutil
 import numpy as np
 
 from .cameras import camera_rig, frame_points
-from .capture import Topology
+
 from .errors import WarpfaceError
+from .scene import TrackedScene
 from .heatmap import heat_colors
 from .render import MeshCaster, point_lighting, splat
 
@@ -76,26 +77,26 @@ def _keypoint_image(points, triangles, kp, origin, camera, device, vmax):
     return img
 
 
-def write_report(tracked: dict, html_path: str, *, frames: np.ndarray | None = None, size: int = 640,
+def write_report(tracked: TrackedScene, html_path: str, *, frames: np.ndarray | None = None, size: int = 640,
                  heatmap_max_mm: float = 2.0, forward=(0.0, 0.0, 1.0), device: str = "cpu", source: str = "") -> dict:
     """Write ``html_path`` and its PNGs (in ``<stem>_files/``) for a tracked result from
     ``warpface.usd.read_tracked``. frames: indices to render (default: reference, median and worst frame).
     Returns dict(images=[paths], stats=[per-frame dicts])."""
     import cv2
-    mmu = tracked["meters_per_unit"] * 1000.0
-    times, P = tracked["times"], tracked["points"]
+    mmu = tracked.meters_per_unit * 1000.0
+    times, P = tracked.times, tracked.points
     T = len(times)
-    if tracked.get("error") is None:
+    if tracked.error is None:
         raise WarpfaceError(f"{source}: /Tracked/face has no primvars:trackingError to report")
-    err_mm = tracked["error"].astype(np.float64) * mmu
+    err_mm = tracked.error.astype(np.float64) * mmu
     stats = frame_statistics(err_mm)
-    ref = int(np.argmin(np.abs(times - tracked["reference_time"])))
+    ref = tracked.reference
     others = [i for i in range(T) if i != ref] or [ref]
     means = np.array([stats[i]["mean"] for i in others])
     if frames is None:
         frames = sorted({ref, others[int(np.argsort(means)[len(means) // 2])], others[int(np.argmax(means))]})
-    tri = Topology(*tracked["topology"]).triangles() if tracked["topology"] is not None else None
-    up = (0.0, 0.0, 1.0) if tracked.get("up_axis", "Y").upper() == "Z" else (0.0, 1.0, 0.0)
+    tri = tracked.triangles()
+    up = (0.0, 0.0, 1.0) if tracked.up_axis.upper() == "Z" else (0.0, 1.0, 0.0)
     cam = _front_camera(P[ref], size, forward, up)
     stem = os.path.splitext(os.path.abspath(html_path))[0]
     final_dir = stem + "_files"
@@ -109,8 +110,8 @@ def write_report(tracked: dict, html_path: str, *, frames: np.ndarray | None = N
         try:     # the plots need the optional matplotlib; the renders do not
             frame_error_plot(times, stats, os.path.join(tmp_dir, "frame_error.png"))
             items.append(("Error per frame", "frame_error.png"))
-            if tracked.get("iterations"):
-                convergence_plot(tracked["iterations"], os.path.join(tmp_dir, "convergence.png"))
+            if tracked.iterations:
+                convergence_plot(tracked.iterations, os.path.join(tmp_dir, "convergence.png"))
                 items.insert(0, ("Convergence (paper Fig. 6)", "convergence.png"))
         except WarpfaceError:
             pass
@@ -120,7 +121,7 @@ def write_report(tracked: dict, html_path: str, *, frames: np.ndarray | None = N
             name = f"heat_{i:04d}.png"
             cv2.imwrite(os.path.join(tmp_dir, name), img)
             renders.append((f"time {times[i]:g}" + (" (reference)" if i == ref else ""), name))
-        kimg = _keypoint_image(P[ref], tri, tracked["keypoints"][ref], tracked["keypoint_origin"], cam, device,
+        kimg = _keypoint_image(P[ref], tri, tracked.keypoints.positions[ref], tracked.keypoints.origin, cam, device,
                                heatmap_max_mm)
         cv2.imwrite(os.path.join(tmp_dir, "keypoints.png"), kimg)
         bar = (heat_colors(np.linspace(0, heatmap_max_mm, 256)[None].repeat(16, 0), heatmap_max_mm)[..., ::-1] * 255)
@@ -141,8 +142,8 @@ def write_report(tracked: dict, html_path: str, *, frames: np.ndarray | None = N
 
 def _html(tr, stats, times, ref, items, renders, rel, vmax, source):
     e = html.escape
-    prov = tr.get("provenance", {})
-    n_lm = sum(o == "landmark" for o in tr["keypoint_origin"])
+    prov = tr.provenance
+    n_lm = sum(o == "landmark" for o in tr.keypoints.origin)
     rows = "".join(f"<tr{' class=ref' if i == ref else ''}><td>{times[i]:g}</td><td>{s['mean']:.3f}</td>"
                    f"<td>{s['rmse']:.3f}</td><td>{s['p95']:.3f}</td><td>{s['max']:.3f}</td></tr>"
                    for i, s in enumerate(stats))
@@ -154,8 +155,8 @@ def _html(tr, stats, times, ref, items, renders, rel, vmax, source):
 img{{max-width:640px;border:1px solid #ccc}}table{{border-collapse:collapse}}td,th{{padding:2px 10px;text-align:right;border-bottom:1px solid #eee}}
 tr.ref{{color:#888}}code{{background:#f4f4f4;padding:1px 4px}}</style></head><body>
 <h1>warpface report</h1>
-<p><code>{e(source)}</code><br>{len(times)} frames, {tr['points'].shape[1]} points, {len(tr['keypoint_origin'])} key points
-({n_lm} landmarks, {len(tr['keypoint_origin']) - n_lm} added). Mean error over the non-reference frames
+<p><code>{e(source)}</code><br>{len(times)} frames, {tr.points.shape[1]} points, {len(tr.keypoints.origin)} key points
+({n_lm} landmarks, {len(tr.keypoints.origin) - n_lm} added). Mean error over the non-reference frames
 <b>{np.mean([s['mean'] for s in others]):.3f} mm</b>, worst frame {max(s['mean'] for s in others):.3f} mm.</p>
 <p>warpface {e(prov.get('version', '?'))} on {e(prov.get('device', '?'))}: <code>{e(prov.get('command', ''))}</code></p>
 {figs}

@@ -1,261 +1,451 @@
-"""Every tunable of warpface, in keyword-only dataclasses. Lengths are in millimetres unless a name says otherwise,
-and are converted to stage units with the capture's metersPerUnit."""
+"""Every option of warpface, in frozen keyword-only dataclasses: the one place that states defaults, choices and
+limits, and validates them. The command line is generated from these fields (:mod:`warpface.cli`), so the two
+cannot drift.
+
+Lengths are in millimetres unless a name says otherwise; they are converted to stage units with the capture's
+metersPerUnit where they are used.
+
+Each field's metadata holds its help text and, where it has one, its command-line flag (``flag``), metavar,
+choices (one registry tuple per option list, below), bounds (``ge``, ``gt``, ``le``) and parser (``parse``, for
+values that are not a plain number or string). A field with ``cli=False`` is for the Python API only.
+"""
 from __future__ import annotations
 
 import dataclasses
 import json
 from dataclasses import dataclass, field
 
-__all__ = ["RBFSettings", "RefineSettings", "InsertionSettings", "TrackSettings"]
+__all__ = ["CaptureSettings", "HeadMotionSettings", "TemporalSettings", "RBFSettings", "InsertionSettings",
+           "RegistrationSettings", "TrackSettings", "LiftSettings", "LandmarkSettings", "TemplateSettings",
+           "OutputSettings", "PipelineSettings", "TransferSettings", "ScannerSettings", "settings_json"]
 
+# the option registries: every choice list, once
 RBF_KERNELS = ("linear", "thin_plate", "cubic", "gaussian", "paper")
 RBF_MODES = ("displacement", "paper")
+RBF_WIDTHS = ("global", "local")
+LOWPASS_FILTERS = ("average", "quadratic")
+SELECTIONS = ("error", "random")
+REFINERS = ("gmm", "nearest")
+ERROR_METRICS = ("point", "plane")
+LIFT_COMBINE = ("triangulate", "mean", "best")
+TEMPLATE_LIPS = ("mesh", "normals")
+LAYOUTS = ("single", "per-frame-prims", "clips")
+TRANSFER_METHODS = ("displacement", "paper")
+CORRESPONDENCES = ("surface", "tracked", "landmarks")
+
+
+def opt(default, help: str, **meta):
+    """A settings field with its help text and command-line metadata (see the module docstring)."""
+    return field(default=default, metadata={"help": help, **meta})
+
+
+def group(cls, title: str, **meta):
+    """A nested settings field: ``cls()`` by default, one argument group titled ``title`` on the command line."""
+    return field(default_factory=cls, metadata={"group": title, **meta})
+
+
+# parsers of the values that are not plain numbers or strings (command line and API alike)
+def parse_floats(text) -> tuple:
+    """'a,b,c' (or a sequence) -> a tuple of floats."""
+    if isinstance(text, str):
+        try:
+            return tuple(float(x) for x in text.split(","))
+        except ValueError:
+            raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
+    return tuple(float(x) for x in text)
+
+
+def parse_xyz(text) -> tuple:
+    """'X,Y,Z' (or a 3-sequence) -> a 3-tuple of floats."""
+    v = parse_floats(text)
+    if len(v) != 3:
+        raise ValueError(f"expected X,Y,Z, got {text!r}")
+    return v
+
+
+def parse_sigma(text):
+    """'auto' or a number of frames >= 0."""
+    if text == "auto":
+        return text
+    if isinstance(text, bool):
+        raise ValueError(f"expected 'auto' or a number of frames, got {text!r}")
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"expected 'auto' or a number of frames, got {text!r}") from None
+    if not v >= 0:
+        raise ValueError(f"expected 'auto' or a number of frames >= 0, got {text!r}")
+    return v if isinstance(text, str) else text
+
+
+def parse_patch_points(text) -> tuple:
+    """'SRC[,TGT]' (TGT defaults to 4 x SRC) or a pair -> (source points, target points)."""
+    try:
+        if isinstance(text, str):
+            parts = [int(x) for x in text.split(",")]
+        else:
+            parts = [int(x) for x in text]
+        if not 1 <= len(parts) <= 2:
+            raise ValueError
+    except (TypeError, ValueError):
+        raise ValueError(f"expected SRC or SRC,TGT (whole numbers), got {text!r}") from None
+    return (parts[0], parts[1] if len(parts) == 2 else 4 * parts[0])
+
+
+class _Validated:
+    """The one validator: choices and bounds from each field's metadata, then the class's own cross-field rules."""
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v, m = getattr(self, f.name), f.metadata
+            if "parse" in m and v is not None:
+                v = m["parse"](v)
+                object.__setattr__(self, f.name, v)
+            label = f"{type(self).__name__}.{f.name}"
+            if "choices" in m and v not in m["choices"]:
+                raise ValueError(f"{label} must be one of {m['choices']}, got {v!r}")
+            if v is None or isinstance(v, (str, tuple)) or dataclasses.is_dataclass(v):
+                continue
+            if isinstance(v, bool) and ("ge" in m or "gt" in m):
+                raise ValueError(f"{label} must be a number, got {v!r}")
+            if "ge" in m and not v >= m["ge"]:
+                raise ValueError(f"{label} must be >= {m['ge']}, got {v!r}")
+            if "gt" in m and not v > m["gt"]:
+                raise ValueError(f"{label} must be > {m['gt']}, got {v!r}")
+            if "le" in m and not v <= m["le"]:
+                raise ValueError(f"{label} must be <= {m['le']}, got {v!r}")
+        self._check()
+
+    def _check(self):
+        """Rules that involve more than one field (none by default)."""
 
 
 @dataclass(frozen=True, kw_only=True)
-class RBFSettings:
-    """The key-point deformation D(K^0 -> K^t) of paper section 4.
+class CaptureSettings(_Validated):
+    """What to read from a capture (warpface.read_capture): prims and frames."""
 
-    kernel:    'linear' (phi = -r, the 3-D biharmonic spline), 'thin_plate' (r^2 log r), 'cubic' (r^3),
-               'gaussian' (exp(-(r/w)^2)) or 'paper' (eq. 5, exp(-r/w) / (sqrt(2 pi) w)).
-    mode:      'displacement' interpolates K^t - K^0 with an affine term (points far from key points follow the
-               affine motion); 'paper' interpolates absolute positions with no polynomial, as in the paper.
-    affine:    include the affine term in displacement mode. Without it (and with head_motion) displacements
-               decay to the rigid head motion away from key points; use a decaying kernel (gaussian) then.
-    smoothing: lambda added to the kernel matrix diagonal (scipy RBFInterpolator's convention, in the kernel's
-               units); 0 interpolates the key points exactly.
-    width_mm:  width w of the gaussian/paper kernels; None takes ``width_factor`` times the median
-               nearest-neighbour spacing of the reference key points.
-    width:     'global' (one width for every centre) or 'local' (each centre ``width_factor`` times its mean
-               distance to its 3 nearest key points, within 0.5-1x the global width); ignored with width_mm.
-    lip_split_mm: let the lips part: distances across the mouth's slit (from the iBUG inner-lip landmarks 60-67)
-               grow by up to twice this, through a fourth coordinate (warpface.lips); 0 = plain 3-D distances.
-               Displacement mode only (the paper's variant has none); needs landmark ids 8, 27 and 60-67 in the
-               iBUG 68-point numbering, and is off without them.
-    lip_reach_mm: the split fades out over 2.5 times this above and below the slit (along the mouth it tapers
-               like an elliptical opening, to 0 at the corners, where the lips join).
-    landmark_smoothing: extra lambda at the landmarks only (the key points that section 5 adds keep
-               ``smoothing``): the deformation approximates them instead of passing through them, so a landmark's
-               noise is shared with its neighbours and the added key points. 0.1 (session 9; 0 before) lowered the
-               true error on all six bench captures together with contour_width 1.75 (RESULTS.md).
-    contour_width: the kernel width at the jaw-contour landmarks (iBUG ids 0-16), times the others': the jawbone
-               carries the skin below and behind it (the chin's underside, the upper neck) far from any landmark.
-               1.75 rather than session 7's 1.5: alone it trades public-quick's fast mouth (0.55 -> 0.59 mm, seed
-               means) for public-jaw-brow's open jaw (0.81 -> 0.77); with landmark_smoothing 0.1 both gain.
-    brow_width: the same at the brows (ids 17-26): their motion fades within a few centimetres up the forehead.
-               Both apply in displacement mode with the gaussian or paper kernel, and only when every landmark id
-               lies within 0-67 (the iBUG 68-point numbering); 1 = one width for all (RESULTS.md).
-    """
+    frames: str | None = opt(None, "time codes to track, e.g. 0:40x2 or 1,5,10:20 (default: all)",
+                             metavar="FRAMESPEC")
+    reference_frame: float | None = opt(None, "time code whose points are tracked (default: the first selected)",
+                                        metavar="T")
+    scan_prim: str | None = opt(None, "scan prim (default /Capture/scan, else the only animated PointBased prim)",
+                                metavar="PATH")
+    keypoints_prim: str | None = opt(None, "key-points prim (default /Capture/landmarks)", metavar="PATH")
 
-    kernel: str = "gaussian"
-    mode: str = "displacement"
-    affine: bool = False
-    smoothing: float = 0.1
-    width_mm: float | None = None
-    width_factor: float = 3.0
-    width: str = "global"
-    lip_split_mm: float = 10.0
-    lip_reach_mm: float = 10.0
-    landmark_smoothing: float = 0.1
-    contour_width: float = 1.75
-    brow_width: float = 0.67
-
-    def __post_init__(self):
-        if not (self.lip_split_mm >= 0 and self.lip_reach_mm > 0):
-            raise ValueError(f"lip split must be >= 0 and its reach > 0, got {self.lip_split_mm}, {self.lip_reach_mm}")
-        if self.kernel not in RBF_KERNELS:
-            raise ValueError(f"rbf kernel must be one of {RBF_KERNELS}, got {self.kernel!r}")
-        if self.mode not in RBF_MODES:
-            raise ValueError(f"rbf mode must be one of {RBF_MODES}, got {self.mode!r}")
-        if not self.smoothing >= 0:
-            raise ValueError(f"rbf smoothing must be >= 0, got {self.smoothing}")
-        if not self.width_factor > 0:
-            raise ValueError(f"rbf width factor must be > 0, got {self.width_factor}")
-        if not (self.contour_width > 0 and self.brow_width > 0):
-            raise ValueError(f"contour and brow widths must be > 0, got {self.contour_width}, {self.brow_width}")
-        if self.width_mm is not None and not self.width_mm > 0:
-            raise ValueError(f"rbf width must be > 0 mm, got {self.width_mm}")
-        if not self.landmark_smoothing >= 0:
-            raise ValueError(f"landmark smoothing must be >= 0, got {self.landmark_smoothing}")
-        if self.width not in ("global", "local"):
-            raise ValueError(f"rbf width must be 'global' or 'local', got {self.width!r}")
+    def _check(self):
+        if self.frames is not None:
+            from .frames import parse_frame_spec
+            parse_frame_spec(self.frames)
 
 
 @dataclass(frozen=True, kw_only=True)
-class RefineSettings:
-    """The GMM L2 patch registration that places each new key point in every frame (paper section 5.4).
+class HeadMotionSettings(_Validated):
+    """The per-frame rigid head motion (warpface.rigid): robust point-to-plane ICP of the whole reference scan onto
+    every frame; the RBFs then model the expression in the head's frame (displacement mode only)."""
 
-    sigmas:      the coarse-to-fine Gaussian scale schedule, as fractions of the radius R.
-    iterations:  majorise-minimise steps per scale.
-    accel:       step multipliers tried at every step (1 is the plain MM step; larger ones over-relax along the
-                 weakly constrained sliding directions); per patch the best is kept.
-    source_cap:  reference points per patch at most (an even subsample).
-    target_cap:  scan points per patch at most. Larger patches place key points better and cost time (new key
-                 points on public-jaw-brow 1.92 / 1.73 / 1.66 mm off the truth with 96 / 256 / 512 source points,
-                 RESULTS.md); the same on every device, so CPU and CUDA runs agree.
-    min_inliers: share of source points with a scan point within 2 sigma, below which a frame's placement is
-                 rejected (occlusion, holes, parted lips).
-    stiffness:   mu of the prior that keeps motion the geometry does not constrain (sliding) at its initial
-                 estimate; 0 is plain GMM L2 (worse on smooth skin: RESULTS.md).
-    coarse:      > 0: first register a patch this many times R (same point caps, so sparser), and start the R
-                 patch from where it lands; 0 = one scale, as the paper (RESULTS.md: better on the chin of an
-                 opening jaw, worse where little moves).
-    """
+    enabled: bool = opt(True, "skip the per-frame rigid head-motion estimate", flag="--no-head-motion")
+    reach_mm: float = opt(20.0, "the fit weighs each sample by 1 - exp(-(d/MM)^2), d its distance to the nearest "
+                          "landmark: the skin beyond the landmarks is what follows the skull, and a raised brow or an "
+                          "open jaw biases it less; 0 = equal weights. Needs the jaw-contour landmarks (iBUG 0-16)",
+                          flag="--head-motion-reach-mm", metavar="MM", ge=0.0)
+    shared: bool = opt(True, "weigh the fit's samples frame by frame only (default: after four per-frame "
+                       "iterations each sample's robust weight is scaled by its mean over all frames, so skin that "
+                       "moves with the expression in any frame counts less in every frame)",
+                       flag="--head-motion-per-frame")
 
-    sigmas: tuple = (0.15, 0.08, 0.04)
-    iterations: int = 4
-    accel: tuple = (1.0, 3.0)
-    source_cap: int = 256
-    target_cap: int = 1024
-    min_inliers: float = 0.6
-    stiffness: float = 0.05
-    coarse: float = 0.0
 
-    def __post_init__(self):
-        object.__setattr__(self, "sigmas", tuple(float(x) for x in self.sigmas))
-        object.__setattr__(self, "accel", tuple(float(x) for x in self.accel))
+@dataclass(frozen=True, kw_only=True)
+class TemporalSettings(_Validated):
+    """The low-pass over key-point trajectories (warpface.temporal), in the head's frame."""
+
+    sigma_frames: float | str = opt("auto", "Gaussian sigma over key-point trajectories, in frames; 0 = off (the "
+                                    "paper); auto = chosen per landmark by generalised cross-validation of the "
+                                    "landmark tracks", flag="--keypoint-smoothing", metavar="FRAMES|auto",
+                                    parse=parse_sigma)
+    neighbours: int = opt(4, "with auto: each landmark's sigma minimises the cross-validation score summed over "
+                          "it and its nearest landmarks, N in all; 0 = one sigma for every landmark",
+                          flag="--keypoint-smoothing-neighbours", metavar="N", ge=0)
+    filter: str = opt("average", "a Gaussian moving average, or Gaussian-weighted local quadratic fits, which keep "
+                      "fast motion's peaks but estimate the reference frame less well", flag="--keypoint-filter",
+                      choices=LOWPASS_FILTERS)
+    added_sigma_frames: float | None = opt(None, "sigma for the key points added by section 5 (default: the "
+                                           "nearest landmark's, or with auto their own cross-validated one where "
+                                           "that is larger, as on sparse scans)", flag="--added-smoothing",
+                                           metavar="FRAMES", ge=0.0)
+
+    def _check(self):
+        if isinstance(self.neighbours, bool) or not isinstance(self.neighbours, int):
+            raise ValueError(f"TemporalSettings.neighbours must be an integer >= 0, got {self.neighbours!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RBFSettings(_Validated):
+    """The key-point deformation D(K^0 -> K^t) of paper section 4 (warpface.rbf)."""
+
+    kernel: str = opt("gaussian", "RBF kernel: linear (-r, the 3-D biharmonic spline), thin_plate, cubic, gaussian "
+                      "(exp(-(r/w)^2)) or paper (eq. 5)", choices=RBF_KERNELS)
+    mode: str = opt("displacement", "displacement: interpolate K^t - K^0; paper: absolute positions, no polynomial",
+                    choices=RBF_MODES)
+    affine: bool = opt(False, "add an affine term to displacement mode (without it, displacements decay to the "
+                       "rigid head motion away from the key points)")
+    smoothing: float = opt(0.1, "RBF smoothing lambda, added to the kernel matrix diagonal (scipy's convention); "
+                           "0 interpolates the key points exactly", ge=0.0)
+    width_mm: float | None = opt(None, "gaussian/paper kernel width (default: --width-factor x the median "
+                                 "key-point spacing)", gt=0.0)
+    width_factor: float = opt(3.0, "that width as a multiple of the median nearest-neighbour spacing of the key "
+                              "points at the reference frame", metavar="F", gt=0.0)
+    width: str = opt("global", "one kernel width for every key point, or each its own from its local spacing "
+                     "(3 x its mean distance to its 3 nearest, within 0.5-1 x the global one)", choices=RBF_WIDTHS)
+    lip_split_mm: float = opt(10.0, "let touching lips part: RBF distances across the mouth's slit (iBUG inner-lip "
+                              "landmarks 60-67) grow by up to 2 x MM through a fourth coordinate; 0 = off; "
+                              "displacement mode only, needs ids 8, 27, 60-67", metavar="MM", ge=0.0)
+    lip_reach_mm: float = opt(10.0, "the lip split fades out over 2.5 x MM above and below the slit; along it, it "
+                              "tapers to 0 at the mouth corners", metavar="MM", gt=0.0)
+    landmark_smoothing: float = opt(0.1, "extra smoothing lambda at the landmarks only: the deformation "
+                                    "approximates them, and the key points section 5 adds carry the detail",
+                                    metavar="LAMBDA", ge=0.0)
+    contour_width: float = opt(1.75, "kernel width at the jaw-contour landmarks (iBUG 0-16) as a multiple of the "
+                               "others': the jawbone carries the chin's underside and the neck; 1 = one width",
+                               metavar="F", gt=0.0)
+    brow_width: float = opt(0.67, "the same at the brows (iBUG 17-26), whose motion fades up the forehead",
+                            metavar="F", gt=0.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class InsertionSettings(_Validated):
+    """Automatic key-point insertion (paper section 5, warpface.insertion); the paper's values where it gives
+    them."""
+
+    iterations: int = opt(8, "key-point insertion iterations at most; 0 = landmarks only", ge=0)
+    tolerance: float = opt(0.01, "stop when the mean error improves by less than this fraction (paper: 1 %)")
+    candidates: int = opt(4000, "reference points sampled as candidates per iteration (paper)", ge=1)
+    radius_mm: float = opt(10.0, "neighbourhood radius R of the candidate tests, the temporal filter and the "
+                           "registered patches", gt=0.0)
+    max_new: int = opt(40, "key points added per iteration at most (paper)", ge=1)
+    selection: str = opt("error", "candidate selection: error (5.2) or random (the paper's Table 2 ablation)",
+                         choices=SELECTIONS)
+    temporal_filter: bool = opt(True, "skip the temporal-consistency filter (5.3)", flag="--no-temporal-filter")
+    refine: str = opt("gmm", "placement of new key points: gmm (GMM L2 registration, 5.4) or nearest (the "
+                      "ablation)", choices=REFINERS)
+    prune: bool = opt(True, "never drop existing key points (5.5 drops those whose error exceeds the new ones')",
+                      flag="--no-prune")
+    keep_landmarks: bool = opt(False, "never prune the input landmarks (the paper prunes them too; pruned ones stay "
+                               "in the output with confidence 0)")
+    error_metric: str = opt("point", "error field: point (distance to the nearest scan point, the paper) or plane "
+                            "(point-to-plane)", choices=ERROR_METRICS)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RegistrationSettings(_Validated):
+    """The GMM L2 patch registration that places each new key point in every frame (paper section 5.4,
+    warpface.registration)."""
+
+    sigmas: tuple = opt((0.15, 0.08, 0.04), "coarse-to-fine Gaussian scales, as fractions of R",
+                        flag="--gmm-sigmas", metavar="S,S,...", parse=parse_floats)
+    iterations: int = opt(4, "majorise-minimise steps per scale", flag="--gmm-iterations", metavar="N", ge=1)
+    accel: tuple = opt((1.0, 3.0), "step multipliers tried at every step (1 is the plain MM step; larger ones "
+                       "over-relax along weakly constrained sliding directions); per patch the best is kept",
+                       parse=parse_floats, cli=False)
+    patch_points: tuple = opt((256, 1024), "points per registered patch at most: reference patch SRC, scan patch "
+                              "TGT (default TGT: 4 x SRC), the same on every device; more place key points better "
+                              "and cost time", metavar="SRC[,TGT]", parse=parse_patch_points)
+    min_inliers: float = opt(0.6, "reject a frame's placement when less of the patch than this finds the scan "
+                             "(occlusion, holes, parted lips)", metavar="F", ge=0.0, le=1.0)
+    stiffness: float = opt(0.05, "prior that keeps sliding the geometry cannot see at the current estimate; 0 = "
+                           "plain GMM L2", flag="--gmm-stiffness", metavar="MU", ge=0.0)
+    coarse: float = opt(0.0, "first register a patch F x R (same point caps, so sparser) and start the R patch "
+                        "where it lands: it sees the shape under skin that slides, but bends less; 0 = one scale",
+                        flag="--gmm-coarse", metavar="F", ge=0.0)
+
+    def _check(self):
         if not self.sigmas or any(x <= 0 for x in self.sigmas):
-            raise ValueError(f"gmm sigmas must be positive fractions of R, got {self.sigmas}")
-        if self.iterations < 1:
-            raise ValueError(f"gmm iterations must be at least 1, got {self.iterations}")
-        for name in ("source_cap", "target_cap"):
-            v = getattr(self, name)
-            if v < 8:
-                raise ValueError(f"patch points ({name}) must be at least 8, got {v}")
-        if not 0 <= self.min_inliers <= 1:
-            raise ValueError(f"min_inliers must be within 0..1, got {self.min_inliers}")
-        if self.stiffness < 0:
-            raise ValueError(f"gmm stiffness must be >= 0, got {self.stiffness}")
+            raise ValueError(f"RegistrationSettings.sigmas must be positive fractions of R, got {self.sigmas}")
+        if min(self.patch_points) < 8:
+            raise ValueError(f"RegistrationSettings.patch_points must be at least 8 each, got {self.patch_points}")
         if not (self.coarse == 0 or self.coarse > 1):
-            raise ValueError(f"gmm coarse scale must be 0 (off) or above 1 (times R), got {self.coarse}")
+            raise ValueError(f"RegistrationSettings.coarse must be 0 (off) or above 1 (times R), got {self.coarse}")
 
 
 @dataclass(frozen=True, kw_only=True)
-class InsertionSettings:
-    """Automatic key-point insertion (paper section 5). Defaults are the paper's values where it gives them.
+class TrackSettings(_Validated):
+    """Everything :func:`warpface.track` needs besides the capture."""
 
-    iterations:      maximum insertion iterations; 0 gives the landmark-only result.
-    tolerance:       stop when the mean error improves by less than this fraction (paper: 1 %).
-    candidates:      reference points sampled as candidates per iteration (paper: 4000).
-    radius_mm:       neighbourhood radius R for candidate tests, the temporal filter and refinement patches.
-    max_new:         key points added per iteration at most (paper: 40).
-    selection:       'error' (paper 5.2) or 'random' (the paper's Table 2 ablation).
-    temporal_filter: reject candidates whose error series correlates with their neighbours' below the mean (5.3).
-    refine:          'gmm' (GMM L2 registration, 5.4) or 'nearest' (nearest scan point, an ablation).
-    prune:           drop existing key points whose error exceeds that of the new ones (5.5).
-    keep_landmarks:  never prune the input landmarks (the paper prunes them too; pruned landmarks stay in the
-                     output with confidence 0, positioned by the deformation).
-    error_metric:    'point' (paper: distance to the nearest point) or 'plane' (point-to-plane).
-    gmm:             the patch registration of 5.4 (:class:`RefineSettings`).
-    seed:            random seed; output is deterministic for a given seed.
-    """
-
-    iterations: int = 8
-    tolerance: float = 0.01
-    candidates: int = 4000
-    radius_mm: float = 10.0
-    max_new: int = 40
-    selection: str = "error"
-    temporal_filter: bool = True
-    refine: str = "gmm"
-    prune: bool = True
-    keep_landmarks: bool = False
-    error_metric: str = "point"
-    gmm: RefineSettings = field(default_factory=RefineSettings)
-    seed: int = 0
-
-    def __post_init__(self):
-        if self.iterations < 0:
-            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
-        if self.selection not in ("error", "random"):
-            raise ValueError(f"selection must be 'error' or 'random', got {self.selection!r}")
-        if self.refine not in ("gmm", "nearest"):
-            raise ValueError(f"refine must be 'gmm' or 'nearest', got {self.refine!r}")
-        if self.error_metric not in ("point", "plane"):
-            raise ValueError(f"error_metric must be 'point' or 'plane', got {self.error_metric!r}")
-
-
-@dataclass(frozen=True, kw_only=True)
-class TrackSettings:
-    """Everything ``warpface.track`` needs besides the capture.
-
-    device:          'cpu', 'cuda', 'cuda:N' or None (CUDA when available).
-    frames:          FrameSpec string ('0:40x2') selecting authored time codes, or None for all.
-    reference_frame: time code whose points are tracked; None takes the first selected frame.
-    heatmap_max_mm:  error mapped to the hot end of primvars:displayColor.
-    keypoint_smoothing_frames: sigma (in frames) of the Gaussian-weighted low-pass over key-point trajectories;
-                     0 keeps the per-frame values, as the paper does; 'auto' picks it per capture by generalised
-                     cross-validation of the landmark trajectories (narrow for fast motion, wide for slow).
-    keypoint_smoothing_neighbours: with 'auto', each landmark gets its own sigma, from the cross-validation
-                     summed over itself and its nearest landmarks at the reference frame, this many in all (a still
-                     nose bridge wide, the lips of a fast-opening mouth narrow); 0 = one sigma for every landmark.
-    keypoint_filter: 'average' (a Gaussian moving average) or 'quadratic' (Gaussian-weighted local quadratic
-                     fits: fast motion keeps its peaks, but the reference frame's estimate, at the end of the
-                     capture, is noisier; better on 2 of 6 bench captures, worse on 4: RESULTS.md).
-    added_smoothing_frames: the same for the key points added by section 5 (registered, not detected: their
-                     noise depends on the scan's density); None: the landmarks' sigma (with per-landmark sigmas,
-                     the nearest landmark's), and with 'auto' the larger of that and the new key points' own
-                     cross-validated one.
-    surface_projection: finally move each tracked point along the scan normal onto the scan's tangent plane
-                     (at most 2 mm): removes the off-surface residual the key-point RBF leaves between key points.
-    head_motion:     estimate each frame's rigid head motion (robust point-to-plane ICP of the whole reference
-                     scan) and fit the RBFs to the expression in the head's frame (displacement mode only).
-    head_motion_reach_mm: the head-motion fit weighs each sample by 1 - exp(-(d / this)^2), d its distance to
-                     the nearest landmark: it describes the skin the landmarks' RBF does not reach (the scalp, the
-                     neck), and their expression biases it less; 0 = equal weights. Used only with the jaw-contour
-                     landmarks (at least 9 of iBUG 0-16): without them the open jaw is far from every landmark too.
-    head_motion_shared: after four per-frame iterations, scale each sample's robust weight by its mean robust
-                     weight over all frames: skin that moves with the expression in some frames is not the skull in
-                     any (RESULTS.md "Session 8"); False = per-frame weights only (session 7).
-    template_lips:   with a template: what says which lip a template vertex belongs to where the lips touch.
-                     'mesh' (default): its mesh, by the nearer vermilion border along the surface (iBUG landmarks
-                     49-53 and 55-59 on the template; else the normals), so the mesh does not web across the open mouth;
-                     'normals': its fitted normal (the upper lip's inner surface faces down), session 5's rule,
-                     which a fit that folds the lips defeats (RESULTS.md "Sessions 10-11").
-    template_conform_mm: with a template (warpface.template): after the carried template's surface projection,
-                     a smooth non-rigid ICP along the scan normals onto every frame's scan, using the scan points
-                     within this distance of each vertex; 0 = off.
-    frames_per_chunk: stream long captures: index, deform and measure this many frames at a time, so only one
-                     chunk of scans sits on the device (None: every frame at once, fastest for short captures).
-    """
-
-    device: str | None = None
-    frames: str | None = None
-    reference_frame: float | None = None
-    rbf: RBFSettings = field(default_factory=RBFSettings)
-    insertion: InsertionSettings = field(default_factory=InsertionSettings)
-    heatmap_max_mm: float = 2.0
-    keypoint_smoothing_frames: float | str = "auto"
-    keypoint_smoothing_neighbours: int = 4
-    keypoint_filter: str = "average"
-    added_smoothing_frames: float | None = None
-    head_motion: bool = True
-    head_motion_reach_mm: float = 20.0
-    head_motion_shared: bool = True
-    surface_projection: bool = True
-    frames_per_chunk: int | None = None
-    template_conform_mm: float = 4.0
-    template_lips: str = "mesh"
-
-    def __post_init__(self):
-        k = self.keypoint_smoothing_frames
-        if not (k == "auto" or (isinstance(k, (int, float)) and not isinstance(k, bool) and k >= 0)):
-            raise ValueError(f"keypoint smoothing must be 'auto' or a number of frames >= 0, got {k!r}")
-        n = self.keypoint_smoothing_neighbours
-        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-            raise ValueError(f"keypoint smoothing neighbours must be an integer >= 0, got {n!r}")
-        if self.added_smoothing_frames is not None and not self.added_smoothing_frames >= 0:
-            raise ValueError(f"added smoothing must be >= 0 frames, got {self.added_smoothing_frames}")
-        if self.keypoint_filter not in ("quadratic", "average"):
-            raise ValueError(f"keypoint filter must be 'quadratic' or 'average', got {self.keypoint_filter!r}")
-        if not self.head_motion_reach_mm >= 0:
-            raise ValueError(f"head-motion reach must be >= 0 mm, got {self.head_motion_reach_mm}")
-        if self.template_lips not in ("mesh", "normals"):
-            raise ValueError(f"template lips must be 'mesh' or 'normals', got {self.template_lips!r}")
-        if not self.template_conform_mm >= 0:
-            raise ValueError(f"template conform distance must be >= 0 mm, got {self.template_conform_mm}")
-        if self.frames_per_chunk is not None and self.frames_per_chunk < 1:
-            raise ValueError(f"frames_per_chunk must be at least 1, got {self.frames_per_chunk}")
+    device: str | None = opt(None, "cpu, cuda or cuda:N (default: cuda when available)")
+    seed: int = opt(0, "random seed: the output is deterministic for a given seed")
+    head_motion: HeadMotionSettings = group(HeadMotionSettings, "rigid head motion")
+    temporal: TemporalSettings = group(TemporalSettings, "key-point low-pass over time")
+    rbf: RBFSettings = group(RBFSettings, "RBF deformation (paper section 4)")
+    insertion: InsertionSettings = group(InsertionSettings, "key-point insertion (paper section 5)")
+    registration: RegistrationSettings = group(RegistrationSettings,
+                                               "GMM L2 placement of new key points (paper section 5.4)")
+    surface_projection: bool = opt(True, "skip the final snap of tracked points onto the scan's tangent planes "
+                                   "(at most 2 mm)", flag="--no-surface-projection")
+    frames_per_chunk: int | None = opt(None, "stream long captures: index, deform and measure N frames at a time, "
+                                       "so only one chunk of scans is on the device (same result)", metavar="N",
+                                       ge=1)
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        """The settings as sorted JSON (provenance)."""
+        return settings_json(self)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LiftSettings(_Validated):
+    """How image landmarks become 3-D key points on a frame's scan (warpface.lift)."""
+
+    radius_px: float = opt(2.0, "image footprint of a ray: scan points projecting within it lie on the ray",
+                           gt=0.0, cli=False)
+    search_px: float = opt(24.0, "how far to look for the surface when nothing lies on the ray; beyond it the "
+                           "landmark is missing", cli=False)
+    tolerance_mm: float = opt(4.0, "depth band behind the nearest point that still counts as the front surface",
+                              cli=False)
+    edge_px: float = opt(8.0, "a surface more than jump_mm in front of the ray's hit within edge_px of the landmark "
+                         "means the ray slipped past an edge; the landmark goes on that edge", cli=False)
+    jump_mm: float = opt(10.0, "see edge_px", cli=False)
+    combine: str = opt("triangulate", "how views combine: triangulate the rays (then back onto the scan), the mean "
+                       "of the per-view surface points, or the best view", flag="--lift", choices=LIFT_COMBINE)
+    max_disagreement_mm: float = opt(5.0, "views whose ray passes further than this from the combined point are "
+                                     "dropped", cli=False)
+    min_confidence: float = opt(0.2, "per-view confidence below which a view is not used", cli=False)
+
+    def _check(self):
+        if self.search_px < self.radius_px:
+            raise ValueError("LiftSettings needs radius_px <= search_px")
+
+
+@dataclass(frozen=True, kw_only=True)
+class LandmarkSettings(_Validated):
+    """Key points detected in a capture's images (warpface.detection), or in renders of its scan."""
+
+    backend: str | None = opt(None, "detect the key points in the images even when a key-points prim exists: "
+                              "dlib, mediapipe, opencv-lbf:PATH (default when needed: the first installed)",
+                              flag="--landmarks", metavar="BACKEND")
+    optical_flow: bool = opt(True, "skip the Lucas-Kanade refinement of 2-D landmarks between frames",
+                             flag="--no-flow")
+    flow_weight: float = opt(1.0, "weight of the flow-carried position against the new detection (0 = detection "
+                             "only)", ge=0.0, cli=False)
+    flow_max_error_px: float = opt(1.0, "forward-backward flow error above which the flow is not trusted",
+                                   gt=0.0, cli=False)
+    despike_mm: float = opt(5.0, "a lifted landmark further than this from what its trajectory predicts is a "
+                            "spike (a ray that found the wrong surface) and missing there; 0 = off", ge=0.0,
+                            cli=False)
+    contour: bool = opt(False, "also use the 17 jaw-contour landmarks (silhouette points that slide over the "
+                        "skin; left out by default)")
+    calibration: str | None = opt(None, "per-landmark offsets from `warpface calibrate`, mapping the detector's "
+                                  "landmark definitions onto your template's", flag="--landmark-calibration",
+                                  metavar="FILE.json")
+    scan_views: int = opt(0, "no images and no key points? detect the landmarks in N grey renders of the scan "
+                          "itself (an arc of cameras in front of the face; see --face-forward)", metavar="N", ge=0)
+    face_forward: tuple = opt((0.0, 0.0, 1.0), "the direction the face looks, for --scan-views", metavar="X,Y,Z",
+                              parse=parse_xyz)
+    lift: LiftSettings = group(LiftSettings, "")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TemplateSettings(_Validated):
+    """An artist's template mesh tracked instead of the scan points (warpface.template)."""
+
+    path: str | None = opt(None, "track this mesh instead of the scan points: its default prim holds 'face' (a "
+                           "Mesh, with UVs if you like) and 'landmarks' (Points whose ids match the capture's key "
+                           "points); it is fitted to the reference frame first", flag="--template",
+                           metavar="HEAD.usd")
+    conform_mm: float = opt(4.0, "after carrying it, close the template's gap to each frame's scan along the scan "
+                            "normals, from scan points within MM of a vertex, smoothed over the mesh; 0 = off",
+                            flag="--template-conform-mm", metavar="MM", ge=0.0)
+    lips: str = opt("mesh", "which lip a vertex goes with where the lips touch: mesh, the nearer lip along the "
+                    "template's surface (needs its iBUG landmarks 49-53 and 55-59), so the mesh does not web "
+                    "across the open mouth; normals, its fitted normal", flag="--template-lips",
+                    choices=TEMPLATE_LIPS)
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutputSettings(_Validated):
+    """What `warpface usd` writes besides the point cache's contents (warpface.usd.write_tracked)."""
+
+    layout: str = opt("single", "single: one animated prim; per-frame-prims: a static prim per frame with "
+                      "animated visibility (Maya's native importer); clips: per-frame layers in OUT_clips/ stitched "
+                      "with value clips (long captures)", choices=LAYOUTS)
+    include_scan: bool = opt(False, "reference the input scan under /Tracked/scan, to overlay it in a DCC")
+    heatmap_max_mm: float = opt(2.0, "error at the red end of displayColor", gt=0.0)
+    report: str | None = opt(None, "write the run summary and per-iteration table as JSON", metavar="FILE.json")
+    plot: str | None = opt(None, "draw the convergence curve (needs matplotlib: pip install 'warpface[plot]')",
+                           metavar="FILE.png")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PipelineSettings(_Validated):
+    """A whole `warpface usd` run (:func:`warpface.track_file`): read, detect, track, place a template, write."""
+
+    capture: CaptureSettings = group(CaptureSettings, "frames and prims")
+    landmarks: LandmarkSettings = group(LandmarkSettings,
+                                        "key points from images (when the capture has cameras instead of landmarks)")
+    track: TrackSettings = group(TrackSettings, "tracking")
+    template: TemplateSettings = group(TemplateSettings, "template mesh")
+    output: OutputSettings = group(OutputSettings, "output")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TransferSettings(_Validated):
+    """Motion transfer onto another face (paper section 6, warpface.transfer)."""
+
+    method: str = opt("displacement", "displacement (dense correspondence, copied displacements) or paper "
+                      "(section 6 as written)", choices=TRANSFER_METHODS)
+    alpha: float = opt(1.0, "strength of the transferred motion (paper eq. 8)")
+    head_motion: bool = opt(False, "separate the source's rigid head motion and apply it to the target",
+                            also=("remove_head_motion",))
+    remove_head_motion: bool = opt(False, "take displacements in the source head's frame (the tracker's "
+                                   "/Tracked/head, else a trimmed Kabsch fit of the tracked points)", cli=False)
+    keypoints: int = opt(500, "target key points sampled by the paper method", ge=1, cli=False)
+    scale: bool = opt(False, "carry displacements through the local Jacobian of the landmark map (the faces' "
+                      "proportions); expression displacements of ICT identities do not scale with face size",
+                      cli=False)
+    correspondence: str = opt("surface", "how target points find their source points: surface (landmark "
+                              "thin-plate map, then the nearest source point facing the same way, refined by "
+                              "smooth non-rigid ICP), tracked (the source face tracked onto the target) or "
+                              "landmarks (the map and the plain nearest point)", choices=CORRESPONDENCES)
+    refine: int = opt(16, "ICP rounds of the surface correspondence", ge=0, cli=False)
+    refine_points: int = opt(1500, "target points that steer each ICP round (drawn afresh every round)", ge=1,
+                             cli=False)
+    refine_reverse: int = opt(1500, "source points that steer it the other way (0: one-way)", ge=0, cli=False)
+    refine_smoothing: float = opt(2.0, "the steering points' smoothing in the last round (unit-free, at a face "
+                                  "scale of about 38 across)", ge=0.0, cli=False)
+    refine_anneal: float = opt(2.0, "the smoothing is this many times larger each round before (stiff to soft)",
+                               ge=1.0, cli=False)
+    facing_cos: float = opt(0.5, "least cosine between a target point's mapped normal and its match's (keeps a "
+                            "lip from matching the facing lip)", ge=-1.0, le=1.0, cli=False)
+    seed: int = opt(0, "seed of the ICP's steering points", cli=False)
+    device: str | None = opt(None, "cpu, cuda or cuda:N (default: cuda when available)")
+
+
+def parse_size(text) -> tuple:
+    """'WxH' (or a pair) -> (W, H) pixels, each at least 16."""
+    try:
+        w, h = (int(v) for v in (text.lower().split("x") if isinstance(text, str) else text))
+    except (TypeError, ValueError):
+        raise ValueError(f"expected WxH pixels, got {text!r}") from None
+    if w < 16 or h < 16:
+        raise ValueError(f"expected at least 16x16 pixels, got {text!r}")
+    return (w, h)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScannerSettings(_Validated):
+    """The virtual multi-view rig of `warpface synth` (warpface.synth)."""
+
+    cameras: int = opt(3, "cameras on an arc in front of the face", ge=1)
+    spread_deg: float = opt(35.0, "yaw of the outer cameras")
+    distance_mm: float = opt(600.0, "camera distance from the face centre", gt=0.0)
+    image_size: tuple = opt((512, 512), "image size in pixels", metavar="WxH", parse=parse_size)
+    points: int = opt(100_000, "scan points per frame (the union of all views, subsampled)", ge=1)
+    noise_mm: float = opt(0.1, "depth noise sigma along each ray", ge=0.0)
+    outliers: float = opt(0.002, "fraction of stray points in the face's box", ge=0.0, le=1.0)
+    forward: tuple = opt((0.0, 0.0, 1.0), "the direction the face looks, in stage axes", metavar="X,Y,Z",
+                         parse=parse_xyz)
+    up: tuple = opt((0.0, 1.0, 0.0), "the face's up direction, in stage axes", metavar="X,Y,Z", parse=parse_xyz,
+                    cli=False)
+    seed: int = opt(0, "seed of the noise, the outliers and the subsampling")
+
+
+def settings_json(settings) -> str:
+    """Any settings object as sorted JSON (provenance)."""
+    return json.dumps(dataclasses.asdict(settings), sort_keys=True)

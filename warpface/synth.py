@@ -14,29 +14,9 @@ import numpy as np
 from .cameras import Camera, camera_rig
 from .progress import Reporter
 from .render import MeshCaster, shade
+from .settings import ScannerSettings
 
-__all__ = ["ScannerSettings", "SyntheticCapture", "synthesize", "barycentric_points"]
-
-
-@dataclass(frozen=True, kw_only=True)
-class ScannerSettings:
-    """The virtual rig. Lengths in mm (converted with metersPerUnit).
-
-    cameras: count, on an arc of ``spread_deg`` either side of the face's forward direction; distance_mm from the
-    face centre; image_size (W, H) px; points: the per-frame budget (the union of all views, subsampled);
-    noise_mm: depth noise (sigma) along each ray; outliers: fraction of stray points in the face's box;
-    forward: the direction the face looks, in stage axes; seed: for noise, outliers and subsampling."""
-
-    cameras: int = 3
-    spread_deg: float = 35.0
-    distance_mm: float = 600.0
-    image_size: tuple = (512, 512)
-    points: int = 100_000
-    noise_mm: float = 0.1
-    outliers: float = 0.002
-    forward: tuple = (0.0, 0.0, 1.0)
-    up: tuple = (0.0, 1.0, 0.0)
-    seed: int = 0
+__all__ = ["SyntheticCapture", "synthesize", "barycentric_points"]
 
 
 @dataclass

@@ -1,29 +1,50 @@
-"""Tracking an artist's template mesh instead of the raw scan points.
+"""Tracking an artist's template mesh instead of the raw scan points: a stage before and one after tracking.
 
-The template (a Mesh with its own landmarks, ids matching the capture's key points) is first fitted to the
-reference frame's scan: a landmark RBF, then the section 5 key-point insertion with the template as F^0 and the
-scan as the only other frame, then a smooth non-rigid ICP along the scan normals (:func:`conform`). The capture is
-then tracked as usual and the fitted template follows the same final deformation (``track(carry=...)``; where the
-lips touch, each vertex goes with its lip along the mesh, ``TrackSettings.template_lips``) and surface projection,
-then the same ICP onto every frame's scan (``TrackSettings.template_conform_mm``). The result has the template's
-topology and UVs.
+Before (:func:`fit_template`): the template (a Mesh with its own landmarks, ids matching the capture's key
+points) is fitted to the reference frame's scan: a landmark RBF, then the section 5 key-point insertion with the
+template as F^0 and the scan as the only other frame, then a smooth non-rigid ICP along the scan normals
+(:func:`conform`). After (:func:`carry_template`): the fitted template follows the tracker's final deformation
+(where the lips touch, each vertex goes with its lip along the mesh, ``TemplateSettings.lips``) and surface
+projection, then the same ICP onto every frame's scan (``TemplateSettings.conform_mm``). The result has the
+template's topology and UVs.
 """
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 
-from .capture import Capture, Topology, TrackResult
+from .capture import Capture
 from .errors import WarpfaceError
+from .geometry import Topology, UVSet
 from .lips import lip_labels
 from .progress import Reporter
-from .settings import InsertionSettings, RBFSettings, TrackSettings
+from .scene import FaceMesh
+from .settings import (HeadMotionSettings, InsertionSettings, RBFSettings, TemplateSettings, TemporalSettings,
+                       TrackSettings)
+from .tracking import Tracker, TrackResult, track
 
-__all__ = ["fit_to_scan", "conform", "track_template"]
+__all__ = ["FittedTemplate", "fit_to_scan", "conform", "fit_template", "carry_template", "track_template"]
 
+# at the reference the scan is the template's only data: the fit's conform reaches at least this far (mm), with
+# lighter smoothing and more rounds than the per-frame one (a dense scan's 8 spacings left the top of a forehead
+# millimetres off)
 FIT_REACH_MM = 10.0
+
+
+@dataclass(frozen=True, eq=False)
+class FittedTemplate:
+    """A template fitted to a capture's reference frame: points (V, 3) float64 and unit normals (V, 3) in the
+    capture's units, the lip of each vertex along the mesh (V,) int8 (+1 upper, -1 lower, 0 unknown) or None, its
+    topology and UVs."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    lips: np.ndarray | None
+    topology: Topology
+    uvs: UVSet | None
 
 
 def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, scan_keypoints: np.ndarray, *,
@@ -34,7 +55,6 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
     against the scan, then a snap onto its tangent planes (a two-frame capture through :func:`warpface.track`).
     head_motion: estimate a rigid motion first (the transfer's source-onto-target fit uses it).
     Returns (V, 3) float64, stage units."""
-    from .track import track
     ok = np.isfinite(landmarks).all(1) & np.isfinite(scan_keypoints).all(1)
     if ok.sum() < 4:
         raise WarpfaceError(f"the template fit needs at least 4 landmarks seen in both, found {int(ok.sum())}")
@@ -42,26 +62,27 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
                   scans=[np.asarray(points, np.float32), np.asarray(scan, np.float32)],
                   keypoints=np.stack([landmarks[ok], scan_keypoints[ok]]).astype(np.float32),
                   keypoint_ids=np.flatnonzero(ok).astype(np.int64), reference=0, meters_per_unit=mm_per_unit / 1000.0)
-    st = TrackSettings(device=device, keypoint_smoothing_frames=0.0, surface_projection=True, head_motion=head_motion,
+    st = TrackSettings(device=device, seed=seed, temporal=TemporalSettings(sigma_frames=0.0), surface_projection=True,
+                       head_motion=HeadMotionSettings(enabled=head_motion),
                        # two identities with closed lips: no lip split, which is for a mouth that opens over time;
                        # the landmarks interpolated exactly (the tracker's landmark smoothing is for noise over time)
                        rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0, lip_split_mm=0.0,
                                        landmark_smoothing=0.0),
-                       insertion=InsertionSettings(iterations=iterations, seed=seed, temporal_filter=False))
+                       insertion=InsertionSettings(iterations=iterations, temporal_filter=False))
     return track(cap, st).points[1].astype(np.float64)
 
 
 def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, device: str, rounds: int = 8,
             smoothing: int = 10, max_step: float | None = None, min_reach: float = 0.0,
             return_distance: bool = False):
-    """Close the remaining gap between a fitted mesh (V, 3) and a scan (N, 3): a few rounds of non-rigid ICP in which
-    every vertex moves along its nearest scan point's normal onto that point's tangent plane, with the moves
-    smoothed over the mesh (``smoothing`` umbrella passes) so neighbours travel together and nothing slides.
-    Vertices whose nearest scan point is further than ``max_step`` (default: 8 scan spacings) are where the scan
-    has nothing (the back of the head) and only follow their neighbours; stray scan points (5 or fewer others
-    within 3 spacings) are left out; min_reach (stage units) raises that
-    default limit to at least this. Returns (V, 3) float64, and with
-    return_distance also each vertex's final distance to the scan (V,) float32 (from the same index)."""
+    """Close the remaining gap between a fitted mesh (V, 3) and a scan (N, 3).
+
+    A few rounds of non-rigid ICP in which every vertex moves along its nearest scan point's normal onto that
+    point's tangent plane, with the moves smoothed over the mesh (``smoothing`` umbrella passes) so neighbours
+    travel together and nothing slides. Vertices whose nearest scan point is further than ``max_step`` (default: 8
+    scan spacings, at least ``min_reach``, stage units) are where the scan has nothing (the back of the head) and
+    only follow their neighbours; stray scan points (5 or fewer others within 3 spacings) are left out.
+    Returns (V, 3) float64, and with return_distance also each vertex's final distance to the scan (V,) float32."""
     from .insertion import inlier_mask
     from .nearest import PointIndex
     P = np.asarray(points, np.float64).copy()
@@ -72,7 +93,7 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
     S = np.asarray(scan, np.float32)
     idx = PointIndex(S, device=device)
     # a stray point (a capture's outliers) has no skin around it and a meaningless normal: a vertex where the
-    # scan has nothing, under the chin, snapped onto one's plane 13-15 mm off the face (RESULTS.md "Session 10")
+    # scan has nothing would snap onto its plane, far off the face
     keep = inlier_mask(idx, idx.cell / 3.0)
     if 0 < keep.sum() < len(S):
         S = S[keep]
@@ -99,64 +120,69 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
     return P
 
 
-def track_template(capture: Capture, template: dict, settings: TrackSettings | None = None, *,
-                   quiet: bool = True) -> tuple[TrackResult, TrackResult]:
-    """Track ``capture`` and carry the fitted ``template`` through it.
-
-    template: dict(points (V, 3), landmarks (L, 3), ids (L,), topology (counts, indices) or None, st (values,
-    interpolation, indices) or None) in the capture's units (see warpface.usd.read_target).
-    Returns (template result: points (T, V, 3) with the template's topology and UVs, scan result)."""
-    from .device import resolve_device
-    from .track import track
-    s = settings or TrackSettings()
-    if capture.keypoints is None:
-        from .landmarks import detect_keypoints
-        detect_keypoints(capture, device=resolve_device(s.device))
-    if template["topology"] is None:
+def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSettings | None = None, *, device: str,
+                 seed: int = 0) -> FittedTemplate:
+    """The template (in the capture's units) fitted to the capture's reference frame, with its lip labels."""
+    s = settings or TemplateSettings()
+    if template.topology is None:
         raise WarpfaceError("the template must be a Mesh (its topology is what gets animated)")
+    if capture.keypoints is None:
+        raise WarpfaceError(f"{capture.path}: the template fit needs the capture's key points")
     pos = {int(i): k for k, i in enumerate(capture.keypoint_ids)}
-    shared = [k for k, i in enumerate(template["ids"]) if int(i) in pos]
+    shared = [k for k, i in enumerate(template.ids) if int(i) in pos]
     if len(shared) < 4:
         raise WarpfaceError(f"template landmark ids match only {len(shared)} of the capture's key-point ids "
                             f"({len(capture.keypoint_ids)}); expected at least 4")
-    tl = template["landmarks"][shared].astype(np.float64)
-    ck = capture.keypoints[capture.reference][[pos[int(template["ids"][k])] for k in shared]].astype(np.float64)
-    dev = resolve_device(s.device)
-    fitted = fit_to_scan(template["points"], tl, capture.scans[capture.reference], ck, device=dev,
-                         seed=s.insertion.seed, mm_per_unit=capture.mm_per_unit)
-    topo = Topology(np.asarray(template["topology"][0], np.int32), np.asarray(template["topology"][1], np.int32))
-    tri = topo.triangles()
-    # at the reference the scan is the template's only data: lighter smoothing, more rounds, and a reach of at
-    # least FIT_REACH_MM (a dense scan's 8 spacings left the top of public-smile's forehead 8 mm off) take the
-    # fit's distance to the true surface from 0.29-0.36 mm to 0.22-0.26 per vertex (RESULTS.md "Session 8")
-    fitted = conform(fitted, tri, capture.scans[capture.reference], device=dev, rounds=16, smoothing=3,
+    tl = template.landmarks[shared].astype(np.float64)
+    ck = capture.keypoints[capture.reference][[pos[int(template.ids[k])] for k in shared]].astype(np.float64)
+    fitted = fit_to_scan(template.points, tl, capture.scans[capture.reference], ck, device=device, seed=seed,
+                         mm_per_unit=capture.mm_per_unit)
+    tri = template.topology.triangles()
+    fitted = conform(fitted, tri, capture.scans[capture.reference], device=device, rounds=16, smoothing=3,
                      min_reach=FIT_REACH_MM / capture.mm_per_unit)
     normals = trimesh.Trimesh(fitted, tri, process=False).vertex_normals
     # where the lips touch, the mesh says which lip each vertex belongs to: its surface paths (the lips meet only
-    # at the corners), and where the landmarks cannot say, its normals (warpface.lips). The fit can fold one lip
-    # over the other, flipping normals: by normals alone 524-554 edges spanned the bench's open mouths, stretched
-    # past 3x, against 61-92 by mesh and 23-90 on the true face (RESULTS.md "Sessions 10-11")
-    ids = np.asarray(template["ids"])[shared]
-    labels = lip_labels(template["points"], tri, template["landmarks"][shared], ids) \
-        if s.template_lips == "mesh" else None
-    scan_result = track(capture, s, quiet=quiet, carry=fitted, carry_normals=normals, carry_lips=labels)
-    uvs = None
-    if template.get("st") is not None:
-        vals, interp, idx = template["st"]
-        uvs = dict(values=vals, interpolation=interp, indices=idx)
-    if s.template_conform_mm > 0:
+    # at the corners), and where the landmarks cannot say, its normals (warpface.lips). A fit can fold one lip
+    # over the other and flip its normals, so by normals alone the mesh would web across an open mouth
+    labels = lip_labels(template.points, tri, template.landmarks[shared], np.asarray(template.ids)[shared]) \
+        if s.lips == "mesh" else None
+    return FittedTemplate(points=fitted, normals=normals, lips=labels, topology=template.topology, uvs=template.uvs)
+
+
+def carry_template(tracker: Tracker, scan_result: TrackResult, fitted: FittedTemplate,
+                   settings: TemplateSettings | None = None, *, report: Reporter | None = None) -> TrackResult:
+    """The fitted template moved through every frame by the finished ``tracker``'s final deformation, then
+    conformed to each frame's scan: a result with the template's vertices (T, V, 3), topology and UVs, and the
+    scan result's key points, log and head motion."""
+    s = settings or TemplateSettings()
+    cap = tracker.capture
+    points, error = tracker.carry(fitted.points, fitted.normals, fitted.lips)
+    if s.conform_mm > 0:
         # the carried template closes its remaining gap to every frame's scan along the scan normals, smoothed
-        # over the mesh (the per-point projection stops at 2 mm and cannot see the mesh); moves no vertex along
-        # the skin. Inner lips that the open mouth shows are where it matters (RESULTS.md)
-        with Reporter(quiet).bar(capture.frames - 1, "conforming the template") as bar:
-            for t in range(capture.frames):
-                if t == capture.reference:
+        # over the mesh (the per-point projection stops at 2 mm and cannot see the mesh); it moves no vertex along
+        # the skin. Inner lips that the open mouth shows are where it matters
+        tri = fitted.topology.triangles()
+        with (report or Reporter(True)).bar(cap.frames - 1, "conforming the template") as bar:
+            for t in range(cap.frames):
+                if t == cap.reference:
                     continue
-                Pt, dist = conform(scan_result.carried[t], tri, capture.scans[t], device=dev,
-                                   max_step=s.template_conform_mm / capture.mm_per_unit, return_distance=True)
-                scan_result.carried[t] = Pt.astype(np.float32)
-                scan_result.carried_error[t] = dist
+                Pt, dist = conform(points[t], tri, cap.scans[t], device=tracker.device,
+                                   max_step=s.conform_mm / cap.mm_per_unit, return_distance=True)
+                points[t] = Pt.astype(np.float32)
+                error[t] = dist
                 bar.update()
-    res = dataclasses.replace(scan_result, points=scan_result.carried, error=scan_result.carried_error,
-                              topology=topo, uvs=uvs, carried=None, carried_error=None)
-    return res, scan_result
+    return dataclasses.replace(scan_result, points=points, error=error, topology=fitted.topology, uvs=fitted.uvs)
+
+
+def track_template(capture: Capture, template: FaceMesh, settings: TrackSettings | None = None,
+                   template_settings: TemplateSettings | None = None, *,
+                   quiet: bool = True) -> tuple[TrackResult, TrackResult]:
+    """Track ``capture`` and carry the fitted ``template`` (in the capture's units) through it.
+
+    Returns (template result: points (T, V, 3) with the template's topology and UVs, scan result)."""
+    s = settings or TrackSettings()
+    report = Reporter(quiet)
+    tracker = Tracker(capture, s, report=report)
+    fitted = fit_template(capture, template, template_settings, device=tracker.device, seed=s.seed)
+    scan_result = tracker.run()
+    return carry_template(tracker, scan_result, fitted, template_settings, report=report), scan_result

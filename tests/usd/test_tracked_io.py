@@ -63,8 +63,12 @@ def test_reference_frame_is_the_reference_scan(tracked):
 def test_read_tracked_round_trip(tracked):
     out, res, _ = tracked
     d = read_tracked(out)
-    assert np.allclose(d["points"], res.points)
-    assert list(d["keypoint_origin"]) == list(res.keypoint_origin)
+    assert np.allclose(d.points, res.points)
+    assert list(d.keypoints.origin) == list(res.keypoints.origin)
+    assert np.array_equal(d.keypoints.ids, res.keypoints.ids)
+    assert np.allclose(d.keypoints.confidence, res.keypoints.confidence)
+    assert [r.mean_mm for r in d.iterations] == [r.mean_mm for r in res.iterations]
+    assert d.reference == 0 and d.topology is None
 
 
 def test_mesh_output_keeps_static_topology_and_normals(tmp_path, sample):
@@ -104,7 +108,7 @@ def test_layouts_round_trip_clean(tmp_path, sample, layout):
     cap = warpface.read_capture(path)
     res = warpface.track(cap, TrackSettings(device="cpu", insertion=InsertionSettings(iterations=0)))
     out = str(tmp_path / f"tracked-{layout}.usdc")
-    warpface.write_tracked(out, res, cap, layout=layout)
+    warpface.write_tracked(out, res, cap, warpface.OutputSettings(layout=layout))
     st = Usd.Stage.Open(out)
     assert usd_validation_errors(st) == []
     assert check_file(out) == []
@@ -132,11 +136,11 @@ def test_layouts_round_trip_clean(tmp_path, sample, layout):
 def test_head_motion_round_trips(tracked):
     out, res, _ = tracked
     d = read_tracked(out)
-    assert d["head"] is not None
-    R, t = d["head"]
-    assert np.allclose(R, res.head_rotation, atol=1e-6) and np.allclose(t, res.head_translation, atol=1e-5)
+    assert d.head is not None
+    R, t = d.head.rotation, d.head.translation
+    assert np.allclose(R, res.head.rotation, atol=1e-6) and np.allclose(t, res.head.translation, atol=1e-5)
     x = np.array([1.0, 2.0, 3.0])
     st = Usd.Stage.Open(out)
     m = UsdGeom.Xformable(st.GetPrimAtPath("/Tracked/head")).GetLocalTransformation(res.times[2])
     got = np.array(m.Transform(tuple(x)))
-    assert np.allclose(got, res.head_rotation[2] @ x + res.head_translation[2], atol=1e-5)
+    assert np.allclose(got, res.head.rotation[2] @ x + res.head.translation[2], atol=1e-5)

@@ -4,7 +4,9 @@ from __future__ import annotations
 import numpy as np
 from pxr import Tf, Usd, UsdGeom
 
-from ..capture import Capture, Topology
+from ..capture import Capture
+from ..geometry import Topology
+from ..settings import CaptureSettings
 from ..errors import WarpfaceError
 from ..frames import select_times
 from .cameras import find_views
@@ -45,17 +47,18 @@ def find_scan_prim(stage, path: str, requested: str | None):
     raise WarpfaceError(f"{path}: several animated PointBased prims ({names}); choose one with --scan-prim")
 
 
-def read_capture(path: str, *, scan_prim: str | None = None, keypoints_prim: str | None = None,
-                 frames: str | None = None, reference_frame: float | None = None, detect: bool = False,
+def read_capture(path: str, settings: CaptureSettings | None = None, *, detect: bool = False,
                  scan_only: bool = False) -> Capture:
-    """Read a capture file into a :class:`Capture`. Raises WarpfaceError with a one-line message on bad input.
+    """Read a capture file into a :class:`Capture`: the prims and frames of ``settings``. Raises WarpfaceError
+    with a one-line message on bad input.
 
     Without a key-points prim, or with ``detect``, cameras carrying ``warpface:image`` are read into
     ``capture.views`` and ``capture.keypoints`` is None: detect them with ``warpface.detect_keypoints``.
     ``scan_only`` reads neither key points nor cameras (the caller renders the scan to detect in)."""
+    c = settings or CaptureSettings()
     stage = open_stage(path)
     try:
-        return _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect, scan_only)
+        return _read(stage, path, c.scan_prim, c.keypoints_prim, c.frames, c.reference_frame, detect, scan_only)
     except Tf.ErrorException as e:
         msg = str(e).strip().splitlines()[-1][:200] if str(e).strip() else "unreadable data"
         raise WarpfaceError(f"{path}: could not read the capture ({msg})") from None

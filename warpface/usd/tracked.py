@@ -8,8 +8,12 @@ import shutil
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from ..capture import Capture, TrackResult
+from ..capture import Capture
 from ..errors import WarpfaceError
+from ..geometry import Topology, UVSet, surface_spacing
+from ..scene import TrackedScene
+from ..settings import LAYOUTS, settings_json
+from ..tracking import HeadMotion, IterationRecord, TrackedKeypoints, TrackResult
 from ..heatmap import heat_colors
 from .stage import AtomicStage, check_output_path, float_array, int_array, open_stage, vec3f_array
 
@@ -31,15 +35,13 @@ def write_stage_metadata(stage, *, meters_per_unit, up_axis, tcps, fps, start, e
 
 
 def provenance(version: str, command: str, parameters: str, iterations: list, extra: dict | None = None) -> dict:
-    """customLayerData['warpface']: every value a string, so DCCs and validators take it as plain metadata."""
+    """customLayerData['warpface']: every value a string, so DCCs and validators take it as plain metadata.
+    iterations: IterationRecord rows."""
     d = {"version": version, "command": command, "parameters": parameters,
-         "iterations": json.dumps(iterations)}
+         "iterations": json.dumps([r.to_dict() for r in iterations])}
     for k, v in (extra or {}).items():
         d[k] = v if isinstance(v, str) else json.dumps(v)
     return d
-
-
-LAYOUTS = ("single", "per-frame-prims", "clips")
 
 
 def _define_face(stage, path, result):
@@ -51,16 +53,8 @@ def _define_face(stage, path, result):
         face.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
         face.CreateNormalsAttr()
         face.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-        uv = result.uvs
-        if uv is not None:
-            st = UsdGeom.PrimvarsAPI(face.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
-                                                                     uv["interpolation"])
-            vals = np.asarray(uv["values"], np.float32)
-            if vals.ndim != 2 or vals.shape[1] != 2:
-                raise ValueError(f"template st: expected shape (n, 2), got {vals.shape}")
-            st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(vals)))
-            if uv.get("indices") is not None:
-                st.SetIndices(int_array(uv["indices"], "st indices"))
+        if result.uvs is not None:
+            write_uvs(face, result.uvs)
     else:
         face = UsdGeom.Points.Define(stage, path)
         face.CreateWidthsAttr(Vt.FloatArray([float(_point_width(result.points[0]))]))
@@ -71,6 +65,18 @@ def _define_face(stage, path, result):
     face.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
     face.CreateExtentAttr()
     return face
+
+
+def write_uvs(face, uvs: UVSet) -> None:
+    """primvars:st of a Mesh from uvs (values (U, 2))."""
+    st = UsdGeom.PrimvarsAPI(face.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                             uvs.interpolation)
+    vals = np.asarray(uvs.values, np.float32)
+    if vals.ndim != 2 or vals.shape[1] != 2:
+        raise ValueError(f"st: expected shape (n, 2), got {vals.shape}")
+    st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(vals)))
+    if uvs.indices is not None:
+        st.SetIndices(int_array(uvs.indices, "st indices"))
 
 
 def _face_sample(face, result, ti, tc, heatmap_max, normals):
@@ -137,10 +143,11 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
                 scan.GetReferences().AddReference("./" + rel.replace(os.sep, "/") if not rel.startswith("..") else rel,
                                                   Sdf.Path(capture.scan_prim))
             _write_keypoints(stage, result)
-            if result.head_rotation is not None:
+            if result.head is not None:
                 _write_head(stage, result)
             stage.GetRootLayer().customLayerData = {"warpface": provenance(
-                version, command, result.settings_json, result.iterations, {**(extra or {}), "layout": layout})}
+                version, command, settings_json(result.settings), result.iterations,
+                {**(extra or {}), "layout": layout})}
             out.commit()
     except BaseException:
         if clip_dir and os.path.isdir(clip_dir):
@@ -183,7 +190,7 @@ def _write_head(stage, result):
     op = head.AddTransformOp()
     for ti, t in enumerate(result.times):
         m = Gf.Matrix4d(1.0)
-        R, tr = result.head_rotation[ti], result.head_translation[ti]
+        R, tr = result.head.rotation[ti], result.head.translation[ti]
         for i in range(3):
             for j in range(3):
                 m[i, j] = float(R[j, i])       # USD multiplies row vectors: p' = p M
@@ -193,34 +200,32 @@ def _write_head(stage, result):
 
 def _write_keypoints(stage, result):
     kp = UsdGeom.Points.Define(stage, KEYPOINTS)
-    if result.keypoints.shape[1] == 0:
+    k = result.keypoints
+    if k.count == 0:
         raise WarpfaceError("no key points to write")
-    kp.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.ascontiguousarray(result.keypoint_ids, np.int64)))
+    kp.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.ascontiguousarray(k.ids, np.int64)))
     kp.CreateWidthsAttr(Vt.FloatArray([float(_point_width(result.points[0]) * 8)]))
     kp.SetWidthsInterpolation(UsdGeom.Tokens.constant)
     kp.GetPrim().CreateAttribute("warpface:origin", Sdf.ValueTypeNames.StringArray, custom=True,
-                                 variability=Sdf.VariabilityUniform).Set(Vt.StringArray(list(result.keypoint_origin)))
+                                 variability=Sdf.VariabilityUniform).Set(Vt.StringArray(list(k.origin)))
     conf = UsdGeom.PrimvarsAPI(kp.GetPrim()).CreatePrimvar("confidence", Sdf.ValueTypeNames.FloatArray,
                                                            UsdGeom.Tokens.vertex)
     kpa, kpe = kp.GetPointsAttr(), kp.CreateExtentAttr()
     for ti, t in enumerate(result.times):
         tc = Usd.TimeCode(float(t))
-        pts = vec3f_array(result.keypoints[ti], "key points")
+        pts = vec3f_array(k.positions[ti], "key points")
         kpa.Set(pts, tc)
         kpe.Set(UsdGeom.PointBased.ComputeExtent(pts), tc)
-        c = result.keypoint_confidence if result.keypoint_confidence is not None else result.keypoint_valid
-        conf.Set(float_array(np.asarray(c[ti], np.float32), "confidence"), tc)
+        conf.Set(float_array(np.asarray(k.confidence[ti], np.float32), "confidence"), tc)
 
 
 def _point_width(points: np.ndarray) -> float:
-    ext = np.ptp(points, axis=0)
-    area = float(np.sort(ext)[-2:].prod()) if len(points) > 1 else 1.0
-    return max(np.sqrt(area / max(len(points), 1)), 1e-6)
+    """A point's display width: the sample's spacing."""
+    return max(surface_spacing(points), 1e-6)
 
 
-def read_tracked(path: str) -> dict:
-    """Read a ``warpface usd`` result: times (T,), points (T, N, 3), topology or None, keypoints (T, M, 3),
-    keypoint_ids (M,), keypoint_origin (M,), and stage metadata. Raises WarpfaceError when it is not one."""
+def read_tracked(path: str) -> TrackedScene:
+    """Read a ``warpface usd`` result. Raises WarpfaceError naming the file when it is not one."""
     stage = open_stage(path)
     face = stage.GetPrimAtPath(FACE)
     if not face or not face.IsA(UsdGeom.PointBased):
@@ -233,38 +238,52 @@ def read_tracked(path: str) -> dict:
     times = np.array(pattr.GetTimeSamples(), np.float64)
     if len(times) == 0:
         raise WarpfaceError(f"{path}: {FACE}.points has no time samples")
-    points = np.stack([np.asarray(pattr.Get(Usd.TimeCode(t)), np.float32) for t in times])
-    kattr = UsdGeom.Points(kp).GetPointsAttr()
-    keypoints = np.stack([np.asarray(kattr.Get(Usd.TimeCode(t)), np.float32) for t in times])
-    topo = None
-    if face.IsA(UsdGeom.Mesh):
-        m = UsdGeom.Mesh(face)
-        topo = (np.asarray(m.GetFaceVertexCountsAttr().Get(), np.int32), np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int32))
-    head = None
-    hp = stage.GetPrimAtPath(HEAD)
-    if hp and hp.IsA(UsdGeom.Xform):
-        xf = UsdGeom.Xformable(hp)
-        mats = [np.array(xf.GetLocalTransformation(Usd.TimeCode(float(t))), np.float64) for t in times]
-        head = (np.stack([m[:3, :3].T for m in mats]), np.stack([m[3, :3] for m in mats]))
     cld = stage.GetRootLayer().customLayerData.get("warpface", {})
-    ref_time = float(cld.get("referenceTime", times[0]))
-    err_pv = UsdGeom.PrimvarsAPI(face).GetPrimvar("trackingError")
-    error = None
-    if err_pv and err_pv.HasAuthoredValue():
-        error = np.stack([np.asarray(err_pv.Get(Usd.TimeCode(t)), np.float32) for t in times])
-    conf_pv = UsdGeom.PrimvarsAPI(kp).GetPrimvar("confidence")
-    kvalid = None
-    if conf_pv and conf_pv.HasAuthoredValue():
-        kvalid = np.stack([np.asarray(conf_pv.Get(Usd.TimeCode(t)), np.float32) > 0 for t in times])
-    import json
     try:
-        iterations = json.loads(cld.get("iterations", "[]"))
-    except ValueError:
+        iterations = [IterationRecord.from_dict(r) for r in json.loads(cld.get("iterations", "[]"))]
+    except (ValueError, TypeError):
         iterations = []
-    return dict(times=times, points=points, topology=topo, keypoints=keypoints, reference_time=ref_time, head=head,
-                error=error, keypoint_valid=kvalid, iterations=iterations, provenance={k: str(v) for k, v in cld.items()},
-                keypoint_ids=np.asarray(UsdGeom.Points(kp).GetIdsAttr().Get(), np.int64),
-                keypoint_origin=list(kp.GetAttribute("warpface:origin").Get()),
-                meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)), up_axis=str(UsdGeom.GetStageUpAxis(stage)),
-                time_codes_per_second=float(stage.GetTimeCodesPerSecond()),
-                frames_per_second=float(stage.GetFramesPerSecond()))
+    return TrackedScene(times=times, points=_samples(pattr, times), topology=_topology(face),
+                        keypoints=_read_keypoints(kp, times), reference_time=float(cld.get("referenceTime", times[0])),
+                        head=_read_head(stage, times), error=_primvar_samples(face, "trackingError", times),
+                        iterations=iterations, provenance={k: str(v) for k, v in cld.items()},
+                        meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
+                        up_axis=str(UsdGeom.GetStageUpAxis(stage)),
+                        time_codes_per_second=float(stage.GetTimeCodesPerSecond()),
+                        frames_per_second=float(stage.GetFramesPerSecond()))
+
+
+def _samples(attr, times) -> np.ndarray:
+    """(T, n, ...) float32 values of an array attribute at each time code."""
+    return np.stack([np.asarray(attr.Get(Usd.TimeCode(float(t))), np.float32) for t in times])
+
+
+def _primvar_samples(prim, name, times) -> np.ndarray | None:
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
+    return _samples(pv.GetAttr(), times) if pv and pv.HasAuthoredValue() else None
+
+
+def _topology(face) -> Topology | None:
+    if not face.IsA(UsdGeom.Mesh):
+        return None
+    m = UsdGeom.Mesh(face)
+    return Topology(np.asarray(m.GetFaceVertexCountsAttr().Get(), np.int32),
+                    np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int32))
+
+
+def _read_keypoints(kp, times) -> TrackedKeypoints:
+    positions = _samples(UsdGeom.Points(kp).GetPointsAttr(), times)
+    conf = _primvar_samples(kp, "confidence", times)
+    if conf is None:
+        conf = np.ones(positions.shape[:2], np.float32)
+    return TrackedKeypoints(positions=positions, ids=np.asarray(UsdGeom.Points(kp).GetIdsAttr().Get(), np.int64),
+                            origin=list(kp.GetAttribute("warpface:origin").Get()), valid=conf > 0, confidence=conf)
+
+
+def _read_head(stage, times) -> HeadMotion | None:
+    hp = stage.GetPrimAtPath(HEAD)
+    if not (hp and hp.IsA(UsdGeom.Xform)):
+        return None
+    xf = UsdGeom.Xformable(hp)
+    mats = [np.array(xf.GetLocalTransformation(Usd.TimeCode(float(t))), np.float64) for t in times]
+    return HeadMotion(np.stack([m[:3, :3].T for m in mats]), np.stack([m[3, :3] for m in mats]))

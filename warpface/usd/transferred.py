@@ -1,15 +1,17 @@
-"""Transfer I/O: reading a target face and writing /Transferred/face (issue: motion transfer)."""
+"""Transfer I/O: reading a static face with landmarks (a target or a template) and writing /Transferred/face."""
 from __future__ import annotations
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, Vt
 
 from ..errors import WarpfaceError
+from ..geometry import Topology, UVSet
+from ..scene import FaceMesh, TrackedScene
 from .stage import AtomicStage, check_output_path, int_array, open_stage, vec3f_array
-from .tracked import provenance, write_stage_metadata
+from .tracked import provenance, write_stage_metadata, write_uvs
 
 
-def read_target(path: str) -> dict:
+def read_target(path: str) -> FaceMesh:
     """The default prim's ``face`` (static Mesh or Points) and ``landmarks`` (Points with ids)."""
     stage = open_stage(path)
     root = stage.GetDefaultPrim()
@@ -30,40 +32,37 @@ def read_target(path: str) -> dict:
         raise WarpfaceError(f"{path}: {lm.GetPath()} has no points")
     if ids is None or len(ids) != len(lp):
         raise WarpfaceError(f"{path}: {lm.GetPath()}.ids must name each of its {len(lp)} landmarks")
-    out = dict(points=np.asarray(pts, np.float32), landmarks=np.asarray(lp, np.float32), ids=np.asarray(ids, np.int64),
-               topology=None, st=None, normals=None, meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)))
+    topology = uvs = None
     if face.IsA(UsdGeom.Mesh):
         m = UsdGeom.Mesh(face)
-        out["topology"] = (np.asarray(m.GetFaceVertexCountsAttr().Get(), np.int32),
-                           np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int32))
+        topology = Topology(np.asarray(m.GetFaceVertexCountsAttr().Get(), np.int32),
+                            np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int32))
         st = UsdGeom.PrimvarsAPI(face).GetPrimvar("st")
         if st and st.HasAuthoredValue():
-            out["st"] = (np.asarray(st.Get(), np.float32), st.GetInterpolation(),
-                         np.asarray(st.GetIndices(), np.int32) if st.IsIndexed() else None)
-    return out
+            uvs = UVSet(np.asarray(st.Get(), np.float32), str(st.GetInterpolation()),
+                        np.asarray(st.GetIndices(), np.int32) if st.IsIndexed() else None)
+    return FaceMesh(points=np.asarray(pts, np.float32), landmarks=np.asarray(lp, np.float32),
+                    ids=np.asarray(ids, np.int64), topology=topology, uvs=uvs,
+                    meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)))
 
 
-def write_transferred(path: str, points: np.ndarray, times: np.ndarray, target: dict, source: dict, *,
+def write_transferred(path: str, points: np.ndarray, times: np.ndarray, target: FaceMesh, source: TrackedScene, *,
                       inputs: tuple, command: str, version: str, parameters: str, normals=None) -> None:
     """points (T, V, 3) at ``times`` as /Transferred/face, with the target's topology and UVs."""
     check_output_path(path, *inputs)
     with AtomicStage(path) as out:
         stage = out.stage
         root = UsdGeom.Xform.Define(stage, "/Transferred")
-        write_stage_metadata(stage, meters_per_unit=source["meters_per_unit"], up_axis=source["up_axis"],
-                             tcps=source["time_codes_per_second"], fps=source["frames_per_second"],
+        write_stage_metadata(stage, meters_per_unit=source.meters_per_unit, up_axis=source.up_axis,
+                             tcps=source.time_codes_per_second, fps=source.frames_per_second,
                              start=times[0], end=times[-1], default_prim=root.GetPrim())
-        if target["topology"] is not None:
+        if target.topology is not None:
             face = UsdGeom.Mesh.Define(stage, "/Transferred/face")
-            face.CreateFaceVertexCountsAttr(int_array(target["topology"][0], "faceVertexCounts"))
-            face.CreateFaceVertexIndicesAttr(int_array(target["topology"][1], "faceVertexIndices"))
+            face.CreateFaceVertexCountsAttr(int_array(target.topology.counts, "faceVertexCounts"))
+            face.CreateFaceVertexIndicesAttr(int_array(target.topology.indices, "faceVertexIndices"))
             face.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-            if target["st"] is not None:
-                vals, interp, idx = target["st"]
-                pv = UsdGeom.PrimvarsAPI(face.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, interp)
-                pv.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(vals.reshape(-1, 2), np.float32)))
-                if idx is not None:
-                    pv.SetIndices(int_array(idx, "st indices"))
+            if target.uvs is not None:
+                write_uvs(face, target.uvs)
             face.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
         else:
             face = UsdGeom.Points.Define(stage, "/Transferred/face")
@@ -72,7 +71,7 @@ def write_transferred(path: str, points: np.ndarray, times: np.ndarray, target: 
             arr = vec3f_array(points[f], "transferred points")
             pa.Set(arr, Usd.TimeCode(float(t)))
             ea.Set(UsdGeom.PointBased.ComputeExtent(arr), Usd.TimeCode(float(t)))
-            if normals is not None and target["topology"] is not None:
+            if normals is not None and target.topology is not None:
                 face.GetNormalsAttr().Set(vec3f_array(normals[f], "normals"), Usd.TimeCode(float(t)))
         stage.GetRootLayer().customLayerData = {"warpface": provenance(version, command, parameters, [])}
         out.commit()

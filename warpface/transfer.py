@@ -14,63 +14,17 @@ Methods:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .errors import WarpfaceError
+from .geometry import surface_spacing, vertex_normals
 from .nearest import PointIndex
 from .rbf import deform, deform_framed, evaluate_numpy, fit_rbf
 from .rigid import kabsch
-from .settings import RBFSettings
+from .scene import TrackedScene
+from .settings import RBFSettings, TransferSettings
 
 __all__ = ["TransferSettings", "transfer_motion"]
-
-
-@dataclass(frozen=True, kw_only=True)
-class TransferSettings:
-    """method: 'displacement' or 'paper'. alpha: strength of the transferred motion (paper eq. 8, where
-    1 reproduces the source's key-point motion magnitude). head_motion: also apply the source's rigid head motion.
-    keypoints: target key points sampled by the 'paper' method.
-    scale: carry displacements through the local Jacobian of the landmark map (the faces' proportions); off by
-    default because expression displacements measured on ICT identities do not scale with face size.
-    correspondence: 'surface' (default: a thin-plate landmark map, then a nearest point that faces the same way,
-    refined by ``refine`` rounds of smooth non-rigid ICP), 'tracked' (the source reference tracked onto the target
-    with key-point insertion) or 'landmarks' (thin-plate landmark map and plain nearest point: the reference).
-    refine: ICP rounds of the 'surface' correspondence; refine_points: target points that steer each round (drawn
-    afresh every round); refine_reverse: source points that steer it the other way (each pulls the mapped target
-    point nearest it; 0: one-way); refine_smoothing: their smoothing in the last round (at a face scale of ~38
-    units across: unit-free), ``refine_anneal`` times larger each round before (stiff to soft); facing_cos: the least
-    cosine between a target point's mapped normal and its match's (keeps lips from matching the facing lip).
-    remove_head_motion: take displacements in the source head's frame (the tracker's /Tracked/head when present,
-    else a trimmed Kabsch of the tracked points); off
-    by default: on expressive sequences without head motion the estimate itself adds error (RESULTS.md)."""
-
-    method: str = "displacement"
-    alpha: float = 1.0
-    head_motion: bool = False
-    keypoints: int = 500
-    scale: bool = False
-    remove_head_motion: bool = False
-    correspondence: str = "surface"
-    refine: int = 16
-    refine_points: int = 1500
-    refine_reverse: int = 1500
-    refine_smoothing: float = 2.0
-    refine_anneal: float = 2.0
-    facing_cos: float = 0.5
-    seed: int = 0
-    device: str | None = None
-
-    def __post_init__(self):
-        if self.correspondence not in ("surface", "tracked", "landmarks"):
-            raise ValueError(f"correspondence must be 'surface', 'tracked' or 'landmarks', got {self.correspondence!r}")
-        if (self.refine < 0 or self.refine_points < 1 or self.refine_reverse < 0 or self.refine_smoothing < 0
-                or self.refine_anneal < 1 or not -1.0 <= self.facing_cos <= 1.0):
-            raise ValueError("refine >= 0, refine_points >= 1, refine_reverse >= 0, refine_smoothing >= 0, "
-                             "refine_anneal >= 1 and -1 <= facing_cos <= 1 expected")
-        if self.method not in ("displacement", "paper"):
-            raise ValueError(f"transfer method must be 'displacement' or 'paper', got {self.method!r}")
 
 
 def _landmark_pairs(src_kp, src_ids, src_origin, tgt_lm, tgt_ids, what):
@@ -105,7 +59,6 @@ def _oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, devic
     not inside the mouth)."""
     P = np.asarray(points, np.float64)
     if triangles is not None and len(triangles):
-        from .track import vertex_normals
         n = vertex_normals(P[None], np.asarray(triangles, np.int64), device=device)[0].astype(np.float64)
     else:
         n = PointIndex(P.astype(np.float32), device=device).normals().numpy().astype(np.float64)
@@ -142,7 +95,7 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
     idx = PointIndex(P.astype(np.float32), device=device)
     tps = RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0)
     rng = np.random.default_rng(s.seed)
-    h = 0.5 * _spacing(Q) + 1e-6
+    h = 0.5 * surface_spacing(Q) + 1e-6
     src, dst, smooth = Kq, Kp, np.zeros(len(Kq))
     from .progress import Reporter
     with (report or Reporter(True)).bar(s.refine + 1, "matching the faces") as bar:
@@ -182,24 +135,24 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
     return nn
 
 
-def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: np.ndarray, target_ids: np.ndarray,
-                    settings: TransferSettings | None = None, *, target_triangles: np.ndarray | None = None,
-                    what: str = "target", report=None) -> np.ndarray:
+def transfer_motion(source: TrackedScene, target_points: np.ndarray, target_landmarks: np.ndarray,
+                    target_ids: np.ndarray, settings: TransferSettings | None = None, *,
+                    target_triangles: np.ndarray | None = None, what: str = "target", report=None) -> np.ndarray:
     """Transferred target points (T, V, 3) float32 for every source frame.
 
-    source: ``warpface.usd.read_tracked`` output (points (T, N, 3), keypoints (T, M, 3), keypoint_ids, keypoint_origin,
-    times, reference_time, optional topology (counts, indices) or triangles (F, 3)). target_points (V, 3);
-    target_landmarks (L, 3) with target_ids (L,); target_triangles (F, 3) when the target is a mesh (its normals
-    steer the 'surface' correspondence). report: a :class:`warpface.progress.Reporter` for a progress bar."""
+    source: a tracked result (points (T, N, 3), its key points, times, reference, topology or None, head motion
+    or None). target_points (V, 3); target_landmarks (L, 3) with target_ids (L,); target_triangles (F, 3) when the
+    target is a mesh (its normals steer the 'surface' correspondence). report: a
+    :class:`warpface.progress.Reporter` for a progress bar."""
     from .device import resolve_device
     s = settings or TransferSettings()
     dev = resolve_device(s.device)
-    S = np.asarray(source["points"], np.float64)
+    S = np.asarray(source.points, np.float64)
     T = S.shape[0]
-    ref = int(np.argmin(np.abs(source["times"] - source.get("reference_time", source["times"][0]))))
-    a, b = _landmark_pairs(source["keypoints"][ref], source["keypoint_ids"], source["keypoint_origin"],
-                           target_landmarks, target_ids, what)
-    Ks = np.asarray(source["keypoints"], np.float64)[:, a]        # (T, L', 3)
+    ref = source.reference
+    sk = source.keypoints
+    a, b = _landmark_pairs(sk.positions[ref], sk.ids, sk.origin, target_landmarks, target_ids, what)
+    Ks = np.asarray(sk.positions, np.float64)[:, a]        # (T, L', 3)
     Kt = np.asarray(target_landmarks, np.float64)[b]
     T0 = np.asarray(target_points, np.float64)
     rbf = RBFSettings(kernel="linear", affine=True, smoothing=0.01)
@@ -214,7 +167,7 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
         m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
                     smoothing=0.0), mm_per_unit=10.0)
     if s.correspondence == "surface":
-        nP = _oriented_normals(S[ref], _source_triangles(source), device=dev)
+        nP = _oriented_normals(S[ref], source.triangles(), device=dev)
         nQ = _oriented_normals(T0, target_triangles, device=dev)
         i0 = _surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev, report=report)
     elif s.correspondence == "tracked":
@@ -228,7 +181,7 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
     J = None
     if s.scale:
         # local Jacobian of the target->source map, inverted: source displacements scaled to the target's proportions
-        h = 0.05 * _spacing(T0) + 1e-4
+        h = 0.05 * surface_spacing(T0) + 1e-4
         Jt = np.empty((len(T0), 3, 3))
         for c in range(3):
             e = np.zeros(3)
@@ -237,8 +190,8 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
         J = np.linalg.inv(Jt)
     if not s.remove_head_motion:
         R, t = np.tile(np.eye(3), (T, 1, 1)), np.zeros((T, 3))
-    elif source.get("head") is not None:
-        R, t = source["head"]               # the tracker's own estimate (whole-scan robust ICP)
+    elif source.head is not None:
+        R, t = source.head.rotation, source.head.translation    # the tracker's own estimate (whole-scan ICP)
     else:
         R, t = _head_motion(S, ref)
     out = np.empty((T, len(T0), 3), np.float32)
@@ -254,22 +207,6 @@ def transfer_motion(source: dict, target_points: np.ndarray, target_landmarks: n
             y = (y - cT) @ R[f].T + cT + (R[f] @ cS + t[f] - cS)
         out[f] = y
     return out
-
-
-def _source_triangles(source: dict):
-    """The source's triangles (F, 3), from 'triangles' or a 'topology' (counts, indices) pair; None for points."""
-    if source.get("triangles") is not None:
-        return np.asarray(source["triangles"], np.int64).reshape(-1, 3)
-    topo = source.get("topology")
-    if topo is None:
-        return None
-    from .capture import Topology
-    return Topology(*topo).triangles() if isinstance(topo, tuple) else topo.triangles()
-
-
-def _spacing(p):
-    ext = np.sort(np.ptp(p, axis=0))[::-1]
-    return float(np.sqrt(max(ext[0] * ext[1], 1e-12) / len(p)))
 
 
 def _paper(S, Ks, Kt, T0, rbf, s, dev, ref=0):

@@ -1,0 +1,188 @@
+"""Key points from images: detect 2-D landmarks in every camera's image, stabilise them over time with optical
+flow (warpface.flow), and lift them onto each frame's scan (warpface.lift); paper sections 3 and 5.1.
+
+Shapes: T frames, V views, L = 68 iBUG landmarks. Pixels (x right, y down); 3-D points in stage units.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import ibug
+from .calibration import apply_calibration, load_calibration
+from .capture import Capture
+from .detectors import Detector, make_detector
+from .errors import WarpfaceError
+from .flow import refine_with_flow
+from .lift import lift_landmarks
+from .progress import Reporter
+from .settings import LandmarkSettings
+
+__all__ = ["LandmarkReport", "detect_keypoints", "ensure_keypoints", "despike"]
+
+
+@dataclass
+class LandmarkReport:
+    """What detection found. pixels (V, T, L, 2) NaN where not detected; detected (V, T) bool;
+    jitter_px: RMS frame-to-frame second difference of the 2-D tracks before and after flow refinement;
+    jitter_mm: the same for the lifted 3-D trajectories; warnings: one line per problem frame."""
+
+    pixels: np.ndarray
+    detected: np.ndarray
+    confidence: np.ndarray
+    jitter_px: tuple
+    jitter_mm: float
+    warnings: list
+
+    def summary(self) -> str:
+        V, T = self.detected.shape
+        return (f"landmarks: a face in {int(self.detected.sum())} of {V * T} images ({V} views x {T} frames); "
+                f"2-D jitter {self.jitter_px[0]:.2f} px -> {self.jitter_px[1]:.2f} px with flow; "
+                f"3-D jitter {self.jitter_mm:.2f} mm")
+
+
+def _jitter(tracks: np.ndarray) -> float:
+    """RMS second difference over time of tracks (..., T, L, D), ignoring NaNs."""
+    if tracks.shape[-3] < 3:
+        return 0.0
+    a = tracks[..., 2:, :, :] - 2 * tracks[..., 1:-1, :, :] + tracks[..., :-2, :, :]
+    n = np.linalg.norm(a, axis=-1)
+    n = n[np.isfinite(n)]
+    return float(np.sqrt((n ** 2).mean())) if len(n) else 0.0
+
+
+def despike(tracks: np.ndarray, threshold: float) -> np.ndarray:
+    """(T, L) bool: spikes in 3-D tracks (T, L, 3).
+
+    Each sample is compared with what its neighbours predict without it: the mean of the two either side, and the
+    linear extrapolations from the two before and the two after. Its residual is the smallest of those misses, so
+    one bad neighbour cannot make a good sample look bad, and a spike is far from every prediction. Smooth motion,
+    even fast, leaves residuals of about the frame-to-frame acceleration. NaN samples are never spikes; T < 5 finds
+    none."""
+    T = len(tracks)
+    out = np.zeros(tracks.shape[:2], bool)
+    if T < 5:
+        return out      # too short to tell a spike from the motion
+    x = np.asarray(tracks, np.float64)
+    nan = np.full_like(x[:1], np.nan)
+    prev1, prev2 = np.concatenate([nan, x[:-1]]), np.concatenate([nan, nan, x[:-2]])
+    next1, next2 = np.concatenate([x[1:], nan]), np.concatenate([x[2:], nan, nan])
+    preds = np.stack([0.5 * (prev1 + next1), 2 * prev1 - prev2, 2 * next1 - next2])
+    r = np.linalg.norm(x[None] - preds, axis=-1)
+    with np.errstate(invalid="ignore"):
+        r = np.where(np.isfinite(r), r, np.inf).min(0)
+    return np.isfinite(r) & (r > threshold) & np.isfinite(x).all(-1)
+
+
+def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None, *, device: str = "cpu",
+                     detector: Detector | None = None, report: Reporter | None = None
+                     ) -> tuple[Capture, LandmarkReport]:
+    """A copy of ``capture`` whose key points (T, 68, 3) are detected in the images of ``capture.views``, and
+    what detection found. ``capture`` itself is not changed.
+
+    A frame whose image is missing, or where no face is found, is reported in the warnings (the report's and the
+    new capture's) and its landmarks are missing (NaN) in that view; the run goes on."""
+    s = settings or LandmarkSettings()
+    views = capture.views or []
+    if not views:
+        raise WarpfaceError(f"{capture.path}: the capture has no cameras with images to detect key points in")
+    own = detector is None
+    det = detector or make_detector(s.backend)
+    rep = report or Reporter(quiet=True)
+    try:
+        pixels, conf, detected, images, warnings = _detect_images(capture, views, det, rep)
+    finally:
+        if own:
+            det.close()
+    refined, kp, kconf = _lift(capture, s, views, pixels, images, conf, detected, device, rep)
+    out = dataclasses.replace(capture, keypoints=kp, keypoint_ids=np.arange(ibug.COUNT, dtype=np.int64),
+                              keypoint_names=list(ibug.NAMES), keypoint_confidence=kconf,
+                              keypoints_prim=f"(detected: {det.name})", warnings=list(capture.warnings) + warnings)
+    out.check_keypoints(ignore=None if s.contour else ibug.CONTOUR)
+    return out, LandmarkReport(pixels=refined, detected=detected, confidence=kconf,
+                               jitter_px=(_jitter(pixels), _jitter(refined)),
+                               jitter_mm=_jitter(kp.astype(np.float64)) * capture.mm_per_unit, warnings=warnings)
+
+
+def ensure_keypoints(capture: Capture, settings: LandmarkSettings | None = None, *, device: str,
+                     report: Reporter | None = None, force: bool = False) -> tuple[Capture, LandmarkReport | None]:
+    """The capture with key points: itself when it has them (and ``force`` is off), else detected in its images,
+    or, with ``settings.scan_views`` > 0, in renders of its own scan (warpface.scanviews). Returns (capture, the
+    detection's report or None)."""
+    s = settings or LandmarkSettings()
+    if capture.keypoints is not None and not force:
+        return capture, None
+    rep = report or Reporter(quiet=True)
+    if s.scan_views > 0:
+        from .scanviews import scan_views
+        with rep.bar(1, "rendering the scan") as bar:
+            capture = dataclasses.replace(capture, views=scan_views(capture, cameras=s.scan_views,
+                                                                    forward=s.face_forward, device=device))
+            bar.update()
+    if not capture.views:
+        raise WarpfaceError(f"{capture.path}: the capture has no key points and no cameras with images "
+                            f"(--scan-views N detects them in renders of the scan)")
+    return detect_keypoints(capture, s, device=device, report=rep)
+
+
+def _detect_images(capture, views, det, rep):
+    """Every view's 2-D landmarks in every frame: pixels (V, T, L, 2) NaN where not found, confidence (V, T, L),
+    detected (V, T) bool, the images (V lists of T), and one warning per missing image or face."""
+    T, V, L = capture.frames, len(views), ibug.COUNT
+    pixels = np.full((V, T, L, 2), np.nan)
+    conf = np.zeros((V, T, L))
+    detected = np.zeros((V, T), bool)
+    warnings: list[str] = []
+    images: list[list] = [[None] * T for _ in range(V)]
+    with rep.bar(V * T, "detecting landmarks") as bar:
+        for v, view in enumerate(views):
+            for t in range(T):
+                try:
+                    img = view.image(t)
+                except FileNotFoundError as e:
+                    warnings.append(f"{view.prim or view.name} at time {capture.times[t]:g}: image {e.args[0]} is "
+                                    f"missing or unreadable; its landmarks are missing in that frame")
+                    img = None
+                images[v][t] = img
+                if img is not None:
+                    d = det.detect(img)
+                    if d is None:
+                        warnings.append(f"{view.prim or view.name} at time {capture.times[t]:g}: no face found; its "
+                                        f"landmarks are missing in that frame")
+                    else:
+                        pixels[v, t], conf[v, t], detected[v, t] = d.points, d.confidence, True
+                bar.update(1)
+    return pixels, conf, detected, images, warnings
+
+
+def _lift(capture, s, views, pixels, images, conf, detected, device, rep):
+    """The 2-D tracks (V, T, L, 2), flow-refined, lifted onto every frame's scan: (refined pixels, key points
+    (T, L, 3) float32, confidence (T, L) float32), with spikes removed and the calibration applied."""
+    T, V, L = capture.frames, len(views), ibug.COUNT
+    if s.optical_flow:
+        refined = np.stack([refine_with_flow(images[v], pixels[v], weight=s.flow_weight,
+                                             max_error_px=s.flow_max_error_px) for v in range(V)])
+    else:
+        refined = pixels
+    kp = np.full((T, L, 3), np.nan, np.float32)
+    kconf = np.zeros((T, L), np.float32)
+    with rep.bar(T, "lifting landmarks") as bar:
+        for t in range(T):
+            if detected[:, t].any():
+                P, c = lift_landmarks(capture.scans[t], [vw.cameras[t] for vw in views], refined[:, t],
+                                      mm_per_unit=capture.mm_per_unit, device=device, settings=s.lift,
+                                      confidence=conf[:, t])
+                kp[t], kconf[t] = P.astype(np.float32), c.astype(np.float32)
+            bar.update(1)
+    if s.despike_mm > 0:
+        spikes = despike(kp, s.despike_mm / capture.mm_per_unit)
+        kp[spikes] = np.nan
+        kconf[spikes] = 0.0
+    if s.calibration is not None:
+        kp = apply_calibration(kp, load_calibration(s.calibration), capture.scans, device=device).astype(np.float32)
+    if not s.contour:
+        kp[:, ibug.CONTOUR] = np.nan
+        kconf[:, ibug.CONTOUR] = 0.0
+    return refined, kp, kconf

@@ -1,0 +1,69 @@
+"""Surface helpers shared by every stage: mesh topology, the spacing of a surface sample, vertex normals.
+
+Shapes: points (N, 3) or (T, N, 3) in stage units; triangles (F, 3) int.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .kernels import geometry as _geo
+
+__all__ = ["Topology", "UVSet", "surface_spacing", "vertex_normals"]
+
+
+@dataclass(frozen=True, eq=False)
+class Topology:
+    """Mesh topology in USD order: counts (F,) int32, indices (sum counts,) int32."""
+
+    counts: np.ndarray
+    indices: np.ndarray
+
+    def triangles(self) -> np.ndarray:
+        """Fan triangulation (F', 3) int64 of every polygon."""
+        counts = self.counts.astype(np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        tris = []
+        for k in range(3, int(counts.max(initial=3)) + 1):
+            sel = starts[counts == k]
+            for j in range(1, k - 1):
+                tris.append(np.stack([self.indices[sel], self.indices[sel + j], self.indices[sel + j + 1]], 1))
+        return np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class UVSet:
+    """A mesh's texture coordinates as USD stores them: values (U, 2) float32, interpolation ('vertex' or
+    'faceVarying') and indices (I,) int32 or None."""
+
+    values: np.ndarray
+    interpolation: str
+    indices: np.ndarray | None = None
+
+
+def surface_spacing(points: np.ndarray) -> float:
+    """Typical spacing of a surface sample (P, 3): sqrt(area / P), the area from the two largest bounding-box
+    extents; 1 for fewer than two points."""
+    if len(points) < 2:
+        return 1.0
+    ext = np.sort(np.ptp(points, axis=0))[::-1]
+    area = max(ext[0] * max(ext[1], 1e-9), 1e-12)
+    return float(np.sqrt(area / len(points)))
+
+
+def vertex_normals(points: np.ndarray, triangles: np.ndarray, *, device: str) -> np.ndarray:
+    """Area-weighted unit vertex normals (T, N, 3) float32 of points (T, N, 3) on triangles (F, 3)."""
+    T, N, _ = points.shape
+    p = wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
+    tri = wp.array(np.ascontiguousarray(triangles, np.int32), dtype=wp.vec3i, device=device)
+    flat = np.asarray(triangles, np.int64).reshape(-1)
+    order = np.argsort(flat, kind="stable")                     # each vertex's triangles, in triangle order
+    start = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=N)[:N])]).astype(np.int32)
+    inc = wp.array((order // 3).astype(np.int32), dtype=wp.int32, device=device)
+    out = wp.empty((T, N), dtype=wp.vec3, device=device)
+    wp.launch(_geo.vertex_normals, dim=(T, N), inputs=[p, tri, wp.array(start, dtype=wp.int32, device=device), inc],
+              outputs=[out], device=device)
+    wp.launch(_geo.normalize_vec3, dim=(T, N), inputs=[out], device=device)
+    return out.numpy()

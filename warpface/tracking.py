@@ -1,0 +1,522 @@
+"""Tracking: the reference frame's points follow the face through every frame (paper sections 4 and 5).
+
+:class:`Tracker` holds what does not change during a run (the capture, its scan indices, the lip split and the
+head motion) and :meth:`Tracker.run` reads as the method's stages: head motion, key-point low-pass, RBF fit and
+deformation with its error field, then key-point insertion (candidates, registration, pruning) until the error
+stops improving, then surface projection. Each evaluated key-point set is an :class:`Estimate`.
+
+Shapes: T frames, N reference points, M key points; positions in stage units, errors in stage units (the log in
+mm).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from . import temporal
+from .capture import Capture
+from .device import resolve_device
+from .errors import WarpfaceError
+from .geometry import Topology, UVSet, surface_spacing
+from .insertion import inlier_mask, prune, refine_candidates, select_candidates
+from .kernels import nearest as _nk
+from .keypoints import KeyPointSet
+from .lips import LipSplit
+from .nearest import FrameIndex, PointIndex
+from .progress import Reporter
+from .rbf import RBFModel, compose_rigid, deform, evaluate_numpy, fit_rbf, frames_of
+from .rigid import SHARED_AFTER, head_motion
+from .settings import TrackSettings
+
+__all__ = ["Tracker", "TrackResult", "TrackedKeypoints", "HeadMotion", "IterationRecord", "track"]
+
+# a key point the registration placed in fewer than this share of the frames carries no motion
+MIN_PLACED = 0.5
+# the final surface projection moves a point at most this far (mm) onto the scan's tangent plane
+PROJECTION_MM = 2.0
+
+
+@dataclass(frozen=True, eq=False)
+class HeadMotion:
+    """The rigid head motion x_t = R_t x_ref + t_t: rotation (T, 3, 3), translation (T, 3), float64."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class TrackedKeypoints:
+    """The key points of a result: positions (T, M, 3) float32 (the fitted ones where used, the deformation's
+    elsewhere), ids (M,) int64, origin (M strings, 'landmark' or 'added'), valid (T, M) bool (used in that
+    frame's fit) and confidence (T, M) float32 (0 where not used; detected landmarks carry their lifting
+    confidence)."""
+
+    positions: np.ndarray
+    ids: np.ndarray
+    origin: list
+    valid: np.ndarray
+    confidence: np.ndarray
+
+    @property
+    def count(self) -> int:
+        """M."""
+        return self.positions.shape[1]
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One row of the convergence log: the error after a stage (mm, over the non-reference frames).
+
+    iteration: 0 for the landmarks alone, then one per insertion iteration, then the surface projection.
+    stage: None for the RBF stages, 'surface projection' for the last. keypoints: M after it; added, removed: by
+    it. seconds: its time. smoothing_frames: the median low-pass sigma of its new key points (of the landmarks in
+    row 0). lip_split (row 0): whether the lip split was on. rejected: the error rose and the row was undone.
+    sampled ... selected: candidate counts through sections 5.2-5.3. stage_seconds: candidates, refine and
+    evaluate times."""
+
+    iteration: int
+    mean_mm: float
+    rmse_mm: float
+    keypoints: int
+    added: int = 0
+    removed: int = 0
+    seconds: float = 0.0
+    stage: str | None = None
+    smoothing_frames: float | None = None
+    lip_split: bool | None = None
+    rejected: bool | None = None
+    sampled: int | None = None
+    above_threshold: int | None = None
+    local_maxima: int | None = None
+    temporal: int | None = None
+    selected: int | None = None
+    stage_seconds: dict | None = None
+
+    def to_dict(self) -> dict:
+        """The row as a JSON-ready dict, without the fields that do not apply."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> IterationRecord:
+        """A row from :meth:`to_dict`'s form (unknown keys are ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclass(eq=False)
+class TrackResult:
+    """The reference frame's points (or a template's vertices) followed through every frame.
+
+    times (T,) float64; points (T, N, 3) float32 stage units, N in the reference frame's order; error (T, N)
+    float32, distance to the nearest scan point of each frame, stage units; keypoints: the key points used;
+    iterations: the convergence log; topology: the mesh's, or None for points; head: the rigid head motion or
+    None; uvs: a template's texture coordinates or None; settings: what produced it; device; seconds."""
+
+    times: np.ndarray
+    points: np.ndarray
+    error: np.ndarray
+    keypoints: TrackedKeypoints
+    iterations: list
+    topology: Topology | None
+    settings: TrackSettings
+    device: str
+    seconds: float = 0.0
+    head: HeadMotion | None = None
+    uvs: UVSet | None = None
+
+    def final_record(self) -> IterationRecord:
+        """The last row of the log that was kept."""
+        return next(r for r in reversed(self.iterations) if not r.rejected)
+
+
+@dataclass(eq=False)
+class Estimate:
+    """One key-point set and what it gives: the RBF model, the deformed reference points P (T, N, 3), their
+    nearest-scan distance (T, N) and the error field (T, N) that drives insertion (the distance, or the
+    point-to-plane error), with that error's mean and RMS in mm."""
+
+    keypoints: KeyPointSet
+    model: RBFModel
+    points: np.ndarray
+    distance: np.ndarray
+    error: np.ndarray
+    mean_mm: float
+    rmse_mm: float
+
+
+class Tracker:
+    """One capture's tracking run.
+
+    capture: a :class:`warpface.Capture` with key points; settings: :class:`warpface.TrackSettings`. Building it
+    indexes every frame's scan on the device; :meth:`run` tracks. After the run, :meth:`carry` moves other points
+    of the reference surface (a fitted template) by the same final deformation."""
+
+    def __init__(self, capture: Capture, settings: TrackSettings | None = None, *, report: Reporter | None = None):
+        s = settings or TrackSettings()
+        self.capture, self.settings = capture, s
+        self.report = report or Reporter(True)
+        self.device = resolve_device(s.device)
+        if capture.keypoints is None:
+            raise WarpfaceError(f"{capture.path}: no key points (detect them first: warpface.detect_keypoints)")
+        self.T, self.ref, self.mmu = capture.frames, capture.reference, capture.mm_per_unit
+        self.F0 = np.asarray(capture.scans[capture.reference], np.float32)
+        self.N = len(self.F0)
+        with self.report.bar(2, "indexing scans") as bar:
+            # frames_per_chunk streams long captures: only one chunk of frames is on the device at a time
+            self.scan_index = FrameIndex(capture.scans, device=self.device, frames_per_chunk=s.frames_per_chunk)
+            bar.update()
+            self.ref_index = PointIndex(self.F0, device=self.device)
+            bar.update()
+        self.F0_wp = wp.array(self.F0, dtype=wp.vec3, device=self.device)
+        self.others = np.array([t for t in range(self.T) if t != self.ref])
+        self.use_head = s.head_motion.enabled and s.rbf.mode == "displacement"
+        self.degree = 2 if s.temporal.filter == "quadratic" else 0
+        self.head = HeadMotion(np.tile(np.eye(3), (self.T, 1, 1)), np.zeros((self.T, 3)))
+        self.lips: LipSplit | None = None
+        self.F0_lip = None
+        self.final: Estimate | None = None
+        self._group_cache: dict = {}
+
+    # -- the run -------------------------------------------------------------------------------------------------
+
+    def run(self) -> TrackResult:
+        """Track the capture: the stages of the method, in order."""
+        t_start = time.perf_counter()
+        landmarks = self.initial_keypoints()
+        self.split_lips(landmarks)
+        # the head motion first (from the raw landmarks and the whole scans), then the landmarks' low-pass runs in
+        # the head's frame, so a turning head does not lag behind
+        self.estimate_head_motion(landmarks)
+        sigma = self.choose_lowpass(landmarks)
+        landmarks = self.lowpass(landmarks, sigma)
+        est = self.evaluate(landmarks)
+        log = [IterationRecord(iteration=0, mean_mm=round(est.mean_mm, 4), rmse_mm=round(est.rmse_mm, 4),
+                               keypoints=landmarks.count, seconds=round(time.perf_counter() - t_start, 3),
+                               lip_split=self.lips is not None, smoothing_frames=float(np.median(sigma)))]
+        self.report.info(f"iteration 0: {landmarks.count} key points, mean {est.mean_mm:.3f} mm, "
+                         f"rmse {est.rmse_mm:.3f} mm")
+        est = self.insert_keypoints(est, landmarks, sigma, log)
+        if self.settings.surface_projection:
+            est = self.project_to_surface(est, log)
+        self.final = est
+        return self.result(est, landmarks, log, time.perf_counter() - t_start)
+
+    def initial_keypoints(self) -> KeyPointSet:
+        """The capture's landmarks as a key-point set (those missing at the reference frame left out)."""
+        cap = self.capture
+        kp = KeyPointSet.from_landmarks(cap.keypoints, cap.keypoint_ids, cap.reference)
+        if kp.count == 0:
+            raise WarpfaceError(f"{cap.path}: no usable key points at the reference frame")
+        return kp
+
+    def split_lips(self, kp: KeyPointSet) -> None:
+        """Let the lips part (RBFSettings.lip_split_mm), from the reference frame's inner-lip landmarks."""
+        r = self.settings.rbf
+        if r.lip_split_mm <= 0 or r.mode != "displacement":
+            return
+        self.lips = LipSplit.from_keypoints(kp.ref, kp.ids, depth=r.lip_split_mm / self.mmu,
+                                            reach=r.lip_reach_mm / self.mmu)
+        if self.lips is None:
+            self.report.info("lip split off: it needs the iBUG landmark ids 8, 27 and 60-67 at the reference frame")
+        else:
+            self.F0_lip = wp.array(self.lips.coordinate(self.F0).astype(np.float32), dtype=float, device=self.device)
+
+    def estimate_head_motion(self, kp: KeyPointSet) -> None:
+        """The per-frame rigid head motion (warpface.rigid), in displacement mode when enabled."""
+        if not self.use_head:
+            return
+        hm = self.settings.head_motion
+        reach = hm.reach_mm / self.mmu
+        if reach > 0 and not kp.has_contour():
+            # without the jaw contour the open jaw is 'far from every landmark' too: the weights would fit it
+            self.report.info("head motion: equal sample weights (weighting by the distance to the landmarks "
+                             "needs the jaw-contour landmarks, iBUG 0-16)")
+            reach = 0.0
+        with self.report.bar(1, "head motion") as bar:
+            R, t = head_motion(self.scan_index, self.F0, self.ref, kp.frames, kp.valid, seed=self.settings.seed,
+                               keypoint_reach=reach, shared_after=SHARED_AFTER if hm.shared else None)
+            self.head = HeadMotion(R, t)
+            bar.update()
+
+    def _head(self):
+        """(R, t) of the head motion, or (None, None) without one."""
+        return (self.head.rotation, self.head.translation) if self.use_head else (None, None)
+
+    def choose_lowpass(self, kp: KeyPointSet):
+        """The landmarks' low-pass sigma (frames): the setting, or with 'auto' one per landmark (or one for all)
+        chosen by cross-validation of the trajectories in the head's frame."""
+        ts = self.settings.temporal
+        if ts.sigma_frames != "auto":
+            return ts.sigma_frames
+        # fast motion wants a narrow filter, slow motion and noisy detections a wide one: let the landmarks say,
+        # each its own where neighbours > 0 (the motion differs across the face: a nose bridge stays still)
+        local, times = kp.in_head(*self._head()), self.capture.times
+        if ts.neighbours > 0:
+            pick = temporal.choose_sigmas(local, times, self.degree, neighbours=ts.neighbours)
+        else:
+            pick = temporal.choose_sigma(local, times, self.degree)
+        sigma = 1.5 if pick is None else pick
+        msg = f"sigma {sigma:g} frames" if np.ndim(sigma) == 0 else \
+            f"sigma {np.median(sigma):g} frames (per landmark {sigma.min():g}-{sigma.max():g})"
+        self.report.info(f"key-point low-pass: {msg}, chosen by cross-validation")
+        return sigma
+
+    def lowpass(self, kp: KeyPointSet, sigma, columns: np.ndarray | None = None) -> KeyPointSet:
+        """Key-point trajectories low-passed in the head's frame (warpface.temporal)."""
+        return temporal.lowpass_in_head(kp, *self._head(), sigma, self.capture.times, self.ref, columns=columns,
+                                        degree=self.degree)
+
+    def evaluate(self, kp: KeyPointSet) -> Estimate:
+        """Section 4 and the error field: fit the RBFs to the key points, deform the reference points onto every
+        frame and measure each one's distance to that frame's scan."""
+        model = self.fit(kp)
+        plane = self.settings.insertion.error_metric == "plane"
+        P = np.empty((self.T, self.N, 3), np.float32)
+        d = np.empty((self.T, self.N), np.float32)
+        e = d if not plane else np.empty((self.T, self.N), np.float32)
+        for a, b in self.scan_index.ranges():
+            idx_c = self.scan_index.index(a)
+            Pc = deform(self.F0_wp, frames_of(model, a, b), device=self.device, point_lip=self.F0_lip)
+            flat = Pc.flatten()
+            dist, idx = idx_c.nearest(flat, self._groups(b - a, self.N))
+            d[a:b] = dist.numpy().reshape(b - a, self.N)
+            if plane:
+                e[a:b] = idx_c.point_to_plane(flat, idx, self.scan_index.chunk_normals(a)).numpy().reshape(b - a, self.N)
+            P[a:b] = Pc.numpy()
+        mean, rmse = self.stats(e)
+        return Estimate(kp, model, P, d, e, mean, rmse)
+
+    def fit(self, kp: KeyPointSet) -> RBFModel:
+        """The per-frame RBF maps of section 4 through the key points; in displacement mode with head motion, fitted
+        to the expression in the head's frame and composed with the rigid motion."""
+        r = self.settings.rbf
+        smoothing = r.landmark_smoothing * kp.is_landmark().astype(np.float64) if r.landmark_smoothing > 0 else None
+        # anatomical widths (jaw contour, brows) in displacement mode; the paper's variant has one width
+        widths = kp.width_scale(r.contour_width, r.brow_width) if r.mode == "displacement" else None
+        frames = kp.frames
+        if self.use_head:
+            R, t = self.head.rotation, self.head.translation
+            frames = np.einsum("tji,tmj->tmi", R, kp.frames - t[:, None])          # R^T (K - t)
+        model = fit_rbf(kp.ref, frames, kp.valid, r, mm_per_unit=self.mmu, frame_labels=self.capture.times,
+                        src_lip=self.lip_coordinate(kp.ref), point_smoothing=smoothing, width_scale=widths)
+        return compose_rigid(model, self.head.rotation, self.head.translation) if self.use_head else model
+
+    def insert_keypoints(self, est: Estimate, landmarks: KeyPointSet, sigma, log: list) -> Estimate:
+        """Section 5: add key points where the error is high, until the mean error improves by less than the
+        tolerance, stops falling, or no candidate is left."""
+        ins = self.settings.insertion
+        rng = np.random.default_rng(self.settings.seed)
+        eligible = inlier_mask(self.ref_index, surface_spacing(self.F0)) if ins.iterations else None
+        with self.report.bar(ins.iterations, "inserting key points") as bar:
+            for it in range(1, ins.iterations + 1):
+                step = self.insertion_step(it, est, landmarks, sigma, eligible, rng)
+                if step is None:
+                    break
+                new, row = step
+                improvement = (est.mean_mm - new.mean_mm) / max(est.mean_mm, 1e-12)
+                if new.mean_mm >= est.mean_mm:
+                    log.append(dataclasses.replace(row, rejected=True))
+                    self.report.info(f"iteration {it}: error rose to {new.mean_mm:.3f} mm; keeping the previous "
+                                     f"key points")
+                    break
+                est = new
+                log.append(row)
+                self.report.info(f"iteration {it}: +{row.added} -{row.removed} -> {row.keypoints} key points, mean "
+                                 f"{est.mean_mm:.3f} mm, rmse {est.rmse_mm:.3f} mm ({row.seconds:.1f} s)")
+                bar.update()
+                if improvement < ins.tolerance:
+                    break
+        return est
+
+    def insertion_step(self, it: int, est: Estimate, landmarks: KeyPointSet, sigma, eligible, rng):
+        """One iteration of section 5: candidates (5.2-5.3), their registration in every frame (5.4), the new key
+        points' low-pass, pruning (5.5) and the new estimate. None when nothing could be added."""
+        ins = self.settings.insertion
+        radius = ins.radius_mm / self.mmu
+        t0 = time.perf_counter()
+        kp = est.keypoints
+        near_kp = np.zeros(self.N, bool)          # points already at a key point cannot become one again
+        if kp.count:
+            _, kidx = self.ref_index.nearest(kp.ref)
+            near_kp[kidx.numpy()] = True
+        picked, info = select_candidates(self.ref_index, est.error, eligible & ~near_kp, self.ref, ins, radius, rng)
+        t_cand = time.perf_counter()
+        if len(picked) == 0:
+            self.report.info(f"iteration {it}: no candidates left; stopping")
+            return None
+        pos, valid = refine_candidates(picked, self.ref_index, self.scan_index, est.points, self.ref, ins,
+                                       self.settings.registration, radius)
+        t_ref = time.perf_counter()
+        placed = valid[self.others].mean(0) >= MIN_PLACED if len(self.others) else np.ones(len(picked), bool)
+        picked, pos, valid = picked[placed], pos[:, placed], valid[:, placed]
+        if len(picked) == 0:
+            self.report.info(f"iteration {it}: no candidate could be registered; stopping")
+            return None
+        new = kp.extend(self.F0[picked].astype(np.float64), pos, valid)
+        is_added = np.arange(new.count) >= kp.count
+        added_sigma = self.added_sigma(new, is_added, sigma, landmarks)
+        new = self.lowpass(new, added_sigma, columns=is_added)
+        removed = 0
+        if ins.prune:
+            new, removed = prune(new, kp.count, self.keypoint_error(new), keep_landmarks=ins.keep_landmarks)
+        t_eval = time.perf_counter()
+        out = self.evaluate(new)
+        t_end = time.perf_counter()
+        # where the iteration's time went (evaluate: RBF fit, deformation, nearest-point error)
+        info["stage_seconds"] = dict(candidates=round(t_cand - t0, 3), refine=round(t_ref - t_cand, 3),
+                                     evaluate=round(t_end - t_eval, 3))
+        med = np.median(np.asarray(added_sigma)[is_added] if np.ndim(added_sigma) else added_sigma)
+        row = IterationRecord(iteration=it, mean_mm=round(out.mean_mm, 4), rmse_mm=round(out.rmse_mm, 4),
+                              keypoints=new.count, added=int(len(picked)), removed=removed,
+                              seconds=round(time.perf_counter() - t0, 3), smoothing_frames=float(med), **info)
+        return out, row
+
+    def added_sigma(self, new: KeyPointSet, is_added: np.ndarray, sigma, landmarks: KeyPointSet):
+        """The low-pass sigma of the key points just added (is_added (M,)): the setting, else each one's nearest
+        landmark's; with 'auto', the new key points' own cross-validated one where that is larger (noisier
+        registrations on sparse scans: cross-validation undersmooths errors correlated over time, as
+        registration lag is)."""
+        ts = self.settings.temporal
+        if ts.added_sigma_frames is not None:
+            return ts.added_sigma_frames
+        if ts.sigma_frames != "auto":
+            return sigma
+        own = temporal.choose_sigma(new.in_head(*self._head()), self.capture.times, self.degree, columns=is_added)
+        if np.ndim(sigma):
+            near = ((new.ref[:, None] - landmarks.ref[None]) ** 2).sum(-1).argmin(1)
+            return np.where(is_added, np.maximum(sigma[near], own or 0.0), 0.0)
+        return max(sigma, own) if own is not None else sigma
+
+    def project_to_surface(self, est: Estimate, log: list) -> Estimate:
+        """Move each tracked point along the scan normal onto the scan's tangent plane (at most PROJECTION_MM):
+        removes the off-surface residual the key-point RBF leaves between key points."""
+        t0 = time.perf_counter()
+        P, dist = self.project(est.points)
+        mean, rmse = self.stats(dist)
+        log.append(IterationRecord(iteration=log[-1].iteration + 1, stage="surface projection",
+                                   mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=est.keypoints.count,
+                                   seconds=round(time.perf_counter() - t0, 3)))
+        return dataclasses.replace(est, points=P, distance=dist)
+
+    def result(self, est: Estimate, landmarks: KeyPointSet, log: list, seconds: float) -> TrackResult:
+        """The result record: points, error, every key point (landmarks pruned on the way stay in, marked unused,
+        so transfer finds their ids), the log and the head motion."""
+        kp = est.keypoints
+        gone = ~np.isin(landmarks.ids, kp.ids)
+        if gone.any():
+            kp = KeyPointSet(np.concatenate([kp.ref, landmarks.ref[gone]]),
+                             np.concatenate([kp.frames, landmarks.frames[:, gone]], axis=1),
+                             np.concatenate([kp.valid, np.zeros((self.T, int(gone.sum())), bool)], axis=1),
+                             np.concatenate([kp.ids, landmarks.ids[gone]]), kp.origin + ["landmark"] * int(gone.sum()))
+        # positions of every key point in every frame: the fitted ones where valid, the deformation elsewhere
+        k_lip = self.lip_coordinate(kp.ref)
+        Kdef = np.stack([evaluate_numpy(est.model, kp.ref, t, point_lip=k_lip) for t in range(self.T)])
+        kpos = np.where(kp.valid[..., None], kp.frames, Kdef).astype(np.float32)
+        conf = kp.valid.astype(np.float32)
+        cap = self.capture
+        if cap.keypoint_confidence is not None:
+            col = {int(i): c for c, i in enumerate(cap.keypoint_ids)}
+            for m, (i, o) in enumerate(zip(kp.ids, kp.origin)):
+                if o == "landmark" and int(i) in col:
+                    conf[:, m] *= np.asarray(cap.keypoint_confidence, np.float32)[:, col[int(i)]]
+        return TrackResult(times=cap.times, points=est.points.astype(np.float32),
+                           error=est.distance.astype(np.float32),
+                           keypoints=TrackedKeypoints(kpos, kp.ids, list(kp.origin), kp.valid, conf),
+                           iterations=log, topology=cap.topology, settings=self.settings, device=self.device,
+                           seconds=seconds, head=self.head if self.use_head else None)
+
+    # -- helpers the stages share ---------------------------------------------------------------------------------
+
+    def lip_coordinate(self, points: np.ndarray, normals: np.ndarray | None = None,
+                       labels: np.ndarray | None = None):
+        """(n,) lip coordinates of reference-frame points (n, 3) with optional normals (n, 3) and lip labels (n,)
+        (warpface.lips), or None without a lip split."""
+        return None if self.lips is None else self.lips.coordinate(points, normals, labels)
+
+    def _groups(self, frames: int, n: int) -> wp.array:
+        """The frame (0..frames-1 within a chunk) of each of frames x n flattened queries, made once per shape."""
+        key = (frames, n)
+        if key not in self._group_cache:
+            self._group_cache[key] = wp.array(np.repeat(np.arange(frames, dtype=np.int32), n), dtype=wp.int32,
+                                              device=self.device)
+        return self._group_cache[key]
+
+    def project(self, P: np.ndarray, reference: np.ndarray | None = None):
+        """Snap tracked points (T, n, 3) onto the scan's tangent planes; returns them and the new nearest distance.
+
+        reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan)."""
+        n = P.shape[1]
+        Pn = np.empty_like(P, dtype=np.float32)
+        d = np.empty((self.T, n), np.float32)
+        for a, b in self.scan_index.ranges():
+            idx_c = self.scan_index.index(a)
+            groups = self._groups(b - a, n)
+            flat = wp.array(np.ascontiguousarray(P[a:b].reshape(-1, 3), np.float32), dtype=wp.vec3, device=self.device)
+            _, idx = idx_c.nearest(flat, groups)
+            out = wp.empty_like(flat)
+            wp.launch(_nk.project_to_plane, dim=flat.shape[0],
+                      inputs=[flat, idx, idx_c.points, self.scan_index.chunk_normals(a),
+                              float(PROJECTION_MM / self.mmu)], outputs=[out], device=self.device)
+            Pn[a:b] = out.numpy().reshape(b - a, n, 3)
+            dd, _ = idx_c.nearest(out, groups)
+            d[a:b] = dd.numpy().reshape(b - a, n)
+        Pn[self.ref] = self.F0 if reference is None else reference
+        d[self.ref] = 0.0
+        return Pn, d
+
+    def distance(self, P: np.ndarray) -> np.ndarray:
+        """(T, n) distance from points (T, n, 3) to the nearest scan point of their frame."""
+        T, n, _ = P.shape
+        return self.scan_index.nearest(P.reshape(-1, 3), np.repeat(np.arange(T), n))[0].reshape(T, n)
+
+    def stats(self, e: np.ndarray) -> tuple[float, float]:
+        """Mean and RMS (mm) of an error field (T, N) over the non-reference frames."""
+        x = e[self.others].astype(np.float64) * self.mmu
+        return float(x.mean()), float(np.sqrt((x * x).mean()))
+
+    def keypoint_error(self, kp: KeyPointSet) -> np.ndarray:
+        """(M,) mean distance from each key point's frame positions to that frame's scan, over valid frames."""
+        pos = np.where(np.isfinite(kp.frames), kp.frames, 0.0)
+        d = self.distance(pos)
+        v = kp.valid.copy()
+        v[self.ref] = False
+        return np.where(v, d, 0.0).sum(0) / np.maximum(v.sum(0), 1)
+
+    def carry(self, points: np.ndarray, normals: np.ndarray | None = None, labels: np.ndarray | None = None):
+        """Move other points of the reference surface (V, 3) (a fitted template) by the run's final deformation
+        and, when on, its surface projection. normals (V, 3) and lip labels (V,) pick each one's lip where the
+        lips touch (warpface.lips). Returns positions (T, V, 3) float32 (exact at the reference frame) and their
+        distance to each frame's scan (T, V) float32."""
+        if self.final is None:
+            raise RuntimeError("Tracker.carry needs a finished run()")
+        C = np.ascontiguousarray(points, np.float32).reshape(-1, 3)
+        Cw = wp.array(C, dtype=wp.vec3, device=self.device)
+        c_lip = self.lip_coordinate(C, normals, labels)
+        model = self.final.model
+        Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=self.device, point_lip=c_lip).numpy()
+                             for a, b in self.scan_index.ranges()])
+        if self.settings.surface_projection:
+            Pc, err = self.project(Pc, reference=C)
+        else:
+            err = self.distance(Pc)
+        Pc[self.ref] = C
+        return Pc.astype(np.float32), err.astype(np.float32)
+
+
+def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: bool = True) -> TrackResult:
+    """Track ``capture``: deform its reference frame onto every frame with key-point RBFs, inserting key points
+    where the error is high (paper section 5) until it stops improving.
+
+    A capture with cameras and images but no key points gets them detected first, with default
+    :class:`warpface.LandmarkSettings`. Returns a :class:`TrackResult` with points (T, N, 3) and error (T, N) in
+    stage units."""
+    report = Reporter(quiet)
+    if capture.keypoints is None:
+        from .detection import detect_keypoints
+        capture, _ = detect_keypoints(capture, device=resolve_device((settings or TrackSettings()).device),
+                                      report=report)
+    return Tracker(capture, settings, report=report).run()
