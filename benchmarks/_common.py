@@ -34,7 +34,7 @@ def table(rows, cols):
 
 
 def face_like(n, rng):
-    """n points on a face-sized curved sheet (cm)."""
+    """N points on a face-sized curved sheet (cm)."""
     u = rng.uniform(-1, 1, (n, 2))
     return np.c_[8 * u[:, 0], 10 * u[:, 1], 5 * (1 - 0.4 * u[:, 0] ** 2 - 0.25 * u[:, 1] ** 2)
                  + 2 * np.exp(-(u[:, 0] ** 2 + u[:, 1] ** 2) / 0.05)].astype(np.float32)
@@ -52,7 +52,8 @@ def simulator_parser():
 def simulated_captures(a):
     """(case, capture, face) for each case of the parsed arguments a (from :func:`simulator_parser`), made by the
     shared bench's simulator: the capture dict is ictscan.make_capture's (scans, landmarks, truth, poses, ...),
-    face its ICT model (``face.landmarks``: the 68 landmark vertices)."""
+    face its ICT model (``face.landmarks``: the 68 landmark vertices).
+    """
     ictscan, face, cases = bench_simulator(a.bench_cases, a.only)
     for case in cases:
         yield case, ictscan.make_capture(face, ictscan.Spec(**case)), face
@@ -60,7 +61,8 @@ def simulated_captures(a):
 
 def bench_simulator(cases_path, only=None):
     """The shared bench's simulator module (ictscan, imported at run time from beside CASES.json or from
-    ../shared/bench, never copied), its ICT face model, and the cases of CASES.json (only: names to keep)."""
+    ../shared/bench, never copied), its ICT face model, and the cases of CASES.json (only: names to keep).
+    """
     import json
     import os
     import sys

@@ -9,12 +9,12 @@ the noisy landmarks, as the tracker does; the score is the distance (mm) between
 pose put 5000 reference scan points, as a mean over the non-reference frames and at the worst frame. Variants:
 
   landmarks:       the landmark Kabsch fit that seeds the ICP (no ICP);
-  equal:           equal sample weights, per-frame robust weights (session 6);
-  reach:           HeadMotionSettings.reach_mm weights, per-frame robust weights (session 7);
+  equal:           equal sample weights, per-frame robust weights;
+  reach:           HeadMotionSettings.reach_mm weights, per-frame robust weights;
   reach + shared:  the same, then each sample's robust weight scaled by its mean over all frames (the default);
   equal + shared:  equal sample weights with the shared robust weights.
 
-The ratio column is each variant's mean error over session 7's (reach).
+The ratio column is each variant's mean error over the reach variant's.
 """
 import os
 import sys
@@ -41,7 +41,8 @@ VARIANTS = {
 
 def pose_error(R, t, poses, X):
     """(T - 1,) mean distance (mm) between the estimated (R (T, 3, 3), t (T, 3)) and the true relative poses at
-    points X (n, 3) of the reference frame 0."""
+    points X (n, 3) of the reference frame 0.
+    """
     R0, t0 = poses[0]
     out = []
     for f in range(1, len(poses)):

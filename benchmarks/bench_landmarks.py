@@ -8,7 +8,6 @@ the inner 51 points in the frontal view (px), and the lifted 3-D error against t
 each lifting variant, plus the jitter before and after Lucas-Kanade refinement.
 """
 import argparse
-import dataclasses
 import os
 import sys
 import tempfile
@@ -19,12 +18,12 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import table  # noqa: E402
 
-from warpface.geometry import Topology  # noqa: E402
-from warpface.detectors import INNER_51, make_detector  # noqa: E402
+from warpface.calibration import fit_calibration, save_calibration  # noqa: E402
 from warpface.cameras import View  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
-from warpface.calibration import fit_calibration, save_calibration  # noqa: E402
 from warpface.detection import _jitter, detect_keypoints  # noqa: E402
+from warpface.detectors import INNER_51, make_detector  # noqa: E402
+from warpface.geometry import Topology  # noqa: E402
 from warpface.scanviews import scan_views  # noqa: E402
 from warpface.settings import LandmarkSettings, LiftSettings, ScannerSettings  # noqa: E402
 from warpface.synth import synthesize  # noqa: E402

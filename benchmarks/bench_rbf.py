@@ -38,7 +38,7 @@ def measure(a):
     for M in a.centres:
         K0 = X[rng.choice(a.n, M, replace=False)].astype(np.float64)
         Kt = K0[None] + rng.normal(scale=0.2, size=(a.frames, M, 3))
-        model = fit_rbf(K0, Kt, np.ones((a.frames, M), bool), s, mm_per_unit=10.0)
+        fit_rbf(K0, Kt, np.ones((a.frames, M), bool), s, mm_per_unit=10.0)          # compile and warm up
         t0 = time.perf_counter()
         sp = RBFInterpolator(K0, Kt[0] - K0, kernel="linear", degree=1)
         ref = X + sp(X)

@@ -29,11 +29,10 @@ from scipy.spatial import cKDTree
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
-from _common import devices, face_like, table, timeit  # noqa: E402
-
 import bench_gmm  # noqa: E402
 import bench_nearest  # noqa: E402
 import bench_rbf  # noqa: E402
+from _common import devices, face_like, table, timeit  # noqa: E402
 
 
 def stage_candidates(n: int, devs, candidates: int = 4000, radius: float = 1.0):

@@ -19,17 +19,17 @@ surface (a fitted vertex just past the scanned patch's border has its truth ther
   template normal: that error's component along A's surface normal;
   template area true / normal: the same, each vertex weighted by its share of the fitted face's area. ICT's
                    vertices crowd the lips and eyes, 370x denser than the cheeks; the scan's points sample the
-                   skin uniformly, so this, not the per-vertex mean, is what the key-points issue's goals measure;
+                   skin uniformly, so this, not the per-vertex mean, is what the tracking goals measure;
   fit offset:      the fitted template's distance to A's reference surface (per vertex, and per area): the fit's
                    residual, which the tracked frames inherit where nothing is seen;
   template seen / unseen true / normal: the per-vertex score split by whether the vertex's truth lies within
                    SEEN_MM of that frame's scan (inside the mouth, under an eyelid and beyond the rig's view, only
                    the deformation's prior moves a vertex);
-  template closest true / normal: the same with the plain closest point (the score before session 5);
+  template closest true / normal: the same with the plain closest point (a simpler truth);
   face area true / normal, and face seen0 area true / normal: the per-area scores over ICT's whole face area
                    (`face_vertex_end`, the region the bench's scanner samples), and over the part of it whose
-                   truth lies within SEEN_MM of the reference frame's scan. The second is the key-points issue's
-                   goals measured like for like: the bench scores the reference scan's points, which sample that
+                   truth lies within SEEN_MM of the reference frame's scan. The second measures the tracking
+                   goals like for like: the bench scores the reference scan's points, which sample that
                    part uniformly per area. With it: the landmark-tps reference (the fitted template carried by
                    scipy's thin-plate RBF of the key points, as run_cases's landmark-tps) and its ratio, and the
                    nearest-point figure (template vertex to scan) beside its sampling floor (truth to scan);
@@ -70,7 +70,8 @@ def _same_side_closest(verts, tris, queries, normals, k=48, reach=None, closest_
     units) where the nearest agreeing one is further than reach beyond it: a surface that close is not a contact's
     other side, and the vertex's normal is what is off (at the template's border, its fan of long triangles).
     closest_face: (Q,) each query's exact closest face (a BVH query), added to the candidates: the k nearest
-    centroids miss it where A's triangles are long (under the chin, 10 mm across)."""
+    centroids miss it where A's triangles are long (under the chin, 10 mm across).
+    """
     from scipy.spatial import cKDTree
     corners = verts[tris]
     fn = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
@@ -110,7 +111,8 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
     scans: T arrays (n_t, 3), the capture; with them the template is also scored where the capture saw it: at
     (frame, vertex) pairs whose same-side truth lies within SEEN_MM of that frame's scan.
     tps: (T, V', 3) the landmark-only reference (the fitted template carried by a thin-plate RBF of the key
-    points), scored per area on the same regions against the same truth."""
+    points), scored per area on the same regions against the same truth.
+    """
     frames = len(verts)
     mesh = trimesh.Trimesh(res.points[0].astype(np.float64), res.topology.triangles(), process=False)
     vn = mesh.vertex_normals
@@ -156,7 +158,7 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
                 out[f"{rname}_area_normal_mm"] = f"{(dn_all[:, m] * w).sum(1).mean() * 10:.3f}"
                 if rname == "face_seen0":
                     # the nearest-point figure and its sampling floor (the true surface point's distance to the
-                    # same scan), as the key-points issue's third goal measures them on the scan points
+                    # same scan), as the tracking goals measure them on the scan points
                     near, floor = (np.stack([nearest(P[t][m], scans[t], device=device)[0] for t in range(1, frames)])
                                    for P in (res.points, truth))
                     out["face_seen0_nearest_mm"] = f"{(near * w).sum(1).mean() * 10:.3f}"
@@ -167,7 +169,7 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
                     out[f"{rname}_tps_ratio"] = f"{tps_mm / true_mm:.1f}"
         if name == "" and scans is not None:
             # an unseen vertex (inside the closed mouth, under the eyelid, beyond the rig's view) moves by the
-            # prior alone; the scan points, which the key-points issue's goals score, are all seen by definition
+            # prior alone; the scan points, which the tracking goals score, are all seen by definition
             seen = np.stack([nearest(truth[t][inner], scans[t], device=device)[0] * 10 <= SEEN_MM
                              for t in range(1, frames)])
             out["seen_share"] = f"{seen.mean():.3f}"
@@ -195,7 +197,8 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
 
 def _landmark_tps(points, keypoints):
     """The run_cases landmark-tps reference applied to the fitted template: points (V, 3) at the reference frame
-    (frame 0), keypoints (T, K, 3); scipy's thin-plate RBF with an affine term per frame. Returns (T, V, 3)."""
+    (frame 0), keypoints (T, K, 3); scipy's thin-plate RBF with an affine term per frame. Returns (T, V, 3).
+    """
     from scipy.interpolate import RBFInterpolator
     k0 = keypoints[0].astype(np.float64)
     p0 = points.astype(np.float64)
@@ -213,7 +216,7 @@ def bench_cases(a):
     import json
     bench = os.path.join(os.path.dirname(os.path.abspath(a.bench_cases)))
     sys.path.insert(0, bench)
-    import ictscan                                       # the shared bench's simulator, not part of warpface
+    import ictscan  # the shared bench's simulator, not part of warpface
     model = ictscan.ICTFace(os.path.join(bench, "..", "data", "ict-face", "ict_face_light.npz"))
     narrow = int(np.load(NPZ)["narrow_face_vertex_end"])
     face_end = int(np.load(NPZ)["face_vertex_end"])

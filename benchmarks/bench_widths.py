@@ -32,12 +32,12 @@ from warpface.settings import HeadMotionSettings, RBFSettings  # noqa: E402
 
 MMU = 10.0          # the simulator's stage unit is the centimetre
 VARIANTS = {
-    "one width x3 (session 6)": dict(contour_width=1.0, brow_width=1.0),
+    "one width x3": dict(contour_width=1.0, brow_width=1.0),
     "one width x2": dict(contour_width=1.0, brow_width=1.0, width_factor=2.0),
     "one width x4": dict(contour_width=1.0, brow_width=1.0, width_factor=4.0),
     "contour x1.5": dict(contour_width=1.5, brow_width=1.0),
     "brows x0.67": dict(contour_width=1.0),
-    "contour x1.5, brows x0.67 (sessions 7-8)": dict(contour_width=1.5),
+    "contour x1.5, brows x0.67": dict(contour_width=1.5),
     "contour x1.75, brows x0.67 (default)": dict(),
 }
 

@@ -12,7 +12,8 @@ def vertex_normals(
 ):
     """Launch dim (T, N): the sum of the area-weighted normals of the triangles around each vertex, in the fixed
     order of its incidence list (inc_tri[inc_start[i]:inc_start[i + 1]]), not atomics, so every run and device
-    gives the same bits. points/out (T, N)."""
+    gives the same bits. points/out (T, N).
+    """
     t, i = wp.tid()
     n = wp.vec3(0.0)
     for k in range(inc_start[i], inc_start[i + 1]):
@@ -36,7 +37,8 @@ def normalize_vec3(v: wp.array2d(dtype=wp.vec3)):
 def closest_on_mesh(mesh: wp.uint64, queries: wp.array(dtype=wp.vec3), max_dist: float,
                     face: wp.array(dtype=wp.int32), bary: wp.array(dtype=wp.vec2)):
     """Launch dim (Q,): the closest point of the mesh to each query, as its triangle and barycentrics (Warp's
-    convention, p = u*a + v*b + (1-u-v)*c); face -1 when nothing lies within max_dist."""
+    convention, p = u*a + v*b + (1-u-v)*c); face -1 when nothing lies within max_dist.
+    """
     i = wp.tid()
     q = wp.mesh_query_point_no_sign(mesh, queries[i], max_dist)
     if q.result:

@@ -41,7 +41,8 @@ def store_moments(
     row_inliers: wp.array(dtype=float),
 ):
     """Write source point x's row sums to row r; it counts as an inlier with a target within 2 sigma. Rows, not
-    atomic sums: the order of float atomics differs between CUDA runs, and tracking must repeat exactly."""
+    atomic sums: the order of float atomics differs between CUDA runs, and tracking must repeat exactly.
+    """
     row_w[r] = w_sum
     row_sx[r] = w_sum * x
     row_sy[r] = sy
@@ -69,7 +70,8 @@ def sum_rows(
     out_inliers: wp.array(dtype=float),
 ):
     """Launch dim (P,): patch p's moments, the rows of its source points in order (a fixed summation order on
-    every device). The rows hold source points first .. first + count - 1; src_start (P + 1,) the patch ranges."""
+    every device). The rows hold source points first .. first + count - 1; src_start (P + 1,) the patch ranges.
+    """
     p = wp.tid()
     lo = wp.max(src_start[p], first)
     hi = wp.min(src_start[p + 1], first + count)
@@ -111,7 +113,8 @@ def rigid_stats(
     field (:func:`sum_rows` adds them up per patch).
 
     W = sum w_ij, sx = sum w_ij x_i, sy = sum w_ij y_j, sxy = sum w_ij x_i y_j^T with
-    w_ij = exp(-|R x_i + t - y_j|^2 / (4 sigma^2)); inliers counts source points with a target within 2 sigma."""
+    w_ij = exp(-|R x_i + t - y_j|^2 / (4 sigma^2)); inliers counts source points with a target within 2 sigma.
+    """
     s = wp.tid()
     p = src_patch[s]
     x = src[s]
@@ -141,7 +144,8 @@ def rigid_stats_cutoff(
 
     grid: a HashGrid over ``tgt`` whose groups are the patch indices. Pairs beyond the reach weigh at most
     exp(-reach^2) each (1.2e-4 at reach 3), so the fine scales, where almost every pair is negligible, cost a
-    small fraction of the full double sum."""
+    small fraction of the full double sum.
+    """
     s = wp.tid()
     p = src_patch[s]
     x = src[s]
@@ -179,7 +183,8 @@ def rigid_cost(
     out_cost: wp.array(dtype=float),
 ):
     """Launch dim (S,): out_cost[p] += -norm[p] * sum_j exp(-|R x_s + t - y_j|^2 / (4 sigma^2)); differentiable
-    (used with wp.Tape to check the analytic gradient). norm[p] = 1 / (m n)."""
+    (used with wp.Tape to check the analytic gradient). norm[p] = 1 / (m n).
+    """
     s = wp.tid()
     p = src_patch[s]
     z = rot[p] * src[s] + trans[p]
@@ -226,7 +231,8 @@ def gather_within(
     out_index: wp.array(dtype=wp.int32),
 ):
     """Launch dim (P,): write every stride[p]-th point within radius of centre p to out_index[out_start[p]:
-    out_start[p + 1]], in grid order: an even subsample of the ball, the same on every run."""
+    out_start[p + 1]], in grid order: an even subsample of the ball, the same on every run.
+    """
     p = wp.tid()
     c = centres[p]
     g = groups[p]
@@ -257,7 +263,8 @@ def gather_patch_points(
     out: wp.array(dtype=wp.vec3),
 ):
     """Launch dim (S,): out[s] = (points[frame[s], index[s]] - centre[patch[s]]) * inv_scale, the common
-    normalisation of a patch pair."""
+    normalisation of a patch pair.
+    """
     s = wp.tid()
     out[s] = (points[frame[s], index[s]] - centre[patch[s]]) * inv_scale
 

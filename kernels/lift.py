@@ -46,7 +46,8 @@ def lift_pixels(grid: wp.uint64, pixel3: wp.array(dtype=wp.vec3), depth: wp.arra
 
     out_depth: weighted z of the chosen surface, -1 when nothing lies within ``search``; out_point: the weighted mean
     of its points; out_gap: the image distance (px) from the pixel to that surface (> radius: snapped, not on the
-    ray); out_behind: the fraction of near points behind the chosen surface (high at silhouettes and edges)."""
+    ray); out_behind: the fraction of near points behind the chosen surface (high at silhouettes and edges).
+    """
     l = wp.tid()
     c = targets[l]
     q3 = wp.vec3(c[0], c[1], 0.0)

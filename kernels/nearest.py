@@ -34,7 +34,8 @@ def nearest_within(
     (P,)); that keeps a match from crossing to a facing surface, the lower lip for the upper. Otherwise the normal
     arrays are not read (pass empty ones).
     Writes out_index[q] = -1 where no target lies within radius; the caller retries those with a larger one.
-    The answer is exact whenever it is found, since every target within radius is visited."""
+    The answer is exact whenever it is found, since every target within radius is visited.
+    """
     a = wp.tid()
     q = active[a]
     p = queries[q]
@@ -81,7 +82,8 @@ def estimate_normals(
     out_normals: wp.array(dtype=wp.vec3),
 ):
     """Launch dim (P,): unit normal of each point from the PCA of its neighbours within radius
-    (the eigenvector of the smallest covariance eigenvalue). Sign is arbitrary."""
+    (the eigenvector of the smallest covariance eigenvalue). Sign is arbitrary.
+    """
     i = wp.tid()
     p = points[i]
     query = _query(grid, p, radius, point_group[i])
@@ -121,7 +123,8 @@ def neighbourhood_stats(
     out_count: wp.array(dtype=wp.int32),
 ):
     """Launch dim (C,): for query point ``points[queries[c]]``, the sum of ``values`` over the points within
-    radius, the largest value among those other than itself, and their count. points, values (N,)."""
+    radius, the largest value among those other than itself, and their count. points, values (N,).
+    """
     c = wp.tid()
     i = queries[c]
     p = points[i]
@@ -151,7 +154,8 @@ def neighbourhood_correlation(
     out_corr: wp.array(dtype=float),
 ):
     """Launch dim (C,): mean Pearson correlation between the (standardised) time series of query point
-    ``queries[c]`` and those of its neighbours within radius. series (N, T), each row zero-mean unit-norm."""
+    ``queries[c]`` and those of its neighbours within radius. series (N, T), each row zero-mean unit-norm.
+    """
     c = wp.tid()
     i = queries[c]
     p = points[i]
@@ -183,7 +187,8 @@ def project_to_plane(
     out: wp.array(dtype=wp.vec3),
 ):
     """Launch dim (Q,): move each query along its nearest target's normal onto that target's tangent plane,
-    by at most max_step (a larger gap is an occlusion or a hole, not surface noise)."""
+    by at most max_step (a larger gap is an occlusion or a hole, not surface noise).
+    """
     i = wp.tid()
     q = queries[i]
     j = nearest[i]

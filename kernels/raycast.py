@@ -13,7 +13,8 @@ def cast_pixels(mesh: wp.uint64, Kinv: wp.mat33, Rcw: wp.mat33, C: wp.vec3, stri
     """One thread per output pixel (row i, column j), sampling image pixel (u0 + j*stride, v0 + i*stride).
 
     depth: z along the optical axis (inf on a miss); face -1 on a miss; bary: the hit's (u, v) in Warp's
-    mesh_eval_position convention; normal: the face normal turned towards the camera; position: the hit point."""
+    mesh_eval_position convention; normal: the face normal turned towards the camera; position: the hit point.
+    """
     i, j = wp.tid()
     u = u0 + float(j * stride)
     v = v0 + float(i * stride)

@@ -24,6 +24,7 @@ CUBIC = wp.constant(4)
 
 @wp.func
 def rbf_phi(r: float, kind: int, eps: float):
+    """The radial kernel of ``kind`` (warpface.rbf._KIND) at distance r with shape parameter eps."""
     if kind == 0:
         s = eps * r
         return wp.exp(-s * s)
@@ -79,7 +80,8 @@ def deform_shared_points(
 
     points/point_lip (N,), centres/coeffs/scales/centre_lip (T, M), affine (T, 4), out (T, N). Centre j of frame
     t has shape parameter eps * scales[t, j] (per-centre widths; all ones for one width); distances are taken
-    with the fourth coordinates point_lip / centre_lip (warpface.lips; zeros for plain 3-D distances)."""
+    with the fourth coordinates point_lip / centre_lip (warpface.lips; zeros for plain 3-D distances).
+    """
     t, i = wp.tid()
     x = points[i]
     y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales, point_lip[i], centre_lip)
@@ -105,7 +107,8 @@ def deform_framed_points(
 ):
     """Launch dim (P,): each point is deformed by the RBF of its own frame ``point_frame[p]``.
 
-    points, point_frame, point_lip, out (P,); centres/coeffs/scales/centre_lip (T, M); affine (T, 4)."""
+    points, point_frame, point_lip, out (P,); centres/coeffs/scales/centre_lip (T, M); affine (T, 4).
+    """
     p = wp.tid()
     x = points[p]
     t = point_frame[p]

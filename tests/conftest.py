@@ -2,7 +2,6 @@ import importlib.util
 import os
 import sys
 
-import numpy as np
 import pytest
 import warp as wp
 
@@ -11,7 +10,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _shared_dir() -> str:
     """The shared data: $WARPFACE_SHARED, else ../shared beside the checkout, else ../shared beside the local
-    repository this checkout was cloned from (a scratch clone in /tmp has no ../shared of its own)."""
+    repository this checkout was cloned from (a scratch clone in /tmp has no ../shared of its own).
+    """
     if os.environ.get("WARPFACE_SHARED"):
         return os.path.abspath(os.environ["WARPFACE_SHARED"])
     here = os.path.abspath(os.path.join(ROOT, "..", "shared"))
@@ -81,8 +81,9 @@ def shared_dir():
 
 
 def usd_validation_errors(path):
-    from warpface.usd.validate import usd_validation_errors as v
     from pxr import Usd
+
+    from warpface.usd.validate import usd_validation_errors as v
     return v(Usd.Stage.Open(path))
 
 

@@ -11,7 +11,8 @@ def usd_validation_errors(path):
 
 def write_capture(path, scans, keypoints):
     """A minimal capture (points in cm, /Capture/scan and /Capture/landmarks): scans T arrays (n, 3), keypoints
-    (T, K, 3)."""
+    (T, K, 3).
+    """
     st = Usd.Stage.CreateNew(path)
     UsdGeom.SetStageMetersPerUnit(st, 0.01)
     st.SetStartTimeCode(0)
@@ -29,7 +30,8 @@ def write_capture(path, scans, keypoints):
 def crossed_lips():
     """Two lip sheets (cm) that meet only at the mouth corners (|x| >= 2) and cross at the slit: the upper lip's
     free edge sits 1 mm below the lower's. Returns points (V, 3), triangles (F, 3), iBUG outer-lip landmarks
-    (49-53 upper, 55-59 lower) and their ids, and each vertex's true lip (+1 upper, -1 lower)."""
+    (49-53 upper, 55-59 lower) and their ids, and each vertex's true lip (+1 upper, -1 lower).
+    """
     xs = np.linspace(-2.5, 2.5, 11)
     rows = np.linspace(0.0, 1.0, 6)
     pts, lip, index = [], [], {}

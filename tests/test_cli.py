@@ -1,11 +1,8 @@
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import pytest
-
 from support import run_cli
 
 from warpface.cli import main
@@ -150,3 +147,10 @@ def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_
     assert outs["small"] == dict(sigmas=[0.2, 0.1], iterations=2, accel=[1.0, 3.0], patch_points=[16, 64],
                                  min_inliers=0.6, stiffness=0.2, coarse=2.5)
 
+
+
+def test_docs_cli_reference_is_current():
+    """docs/cli.md is the parser's help; regenerate it with `python -m warpface.cli --markdown > docs/cli.md`."""
+    from warpface.cli import reference
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "cli.md")
+    assert open(path).read() == reference(), "docs/cli.md is stale: python -m warpface.cli --markdown > docs/cli.md"

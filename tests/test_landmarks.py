@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from warpface.detectors import INNER_51, make_detector
-from warpface.errors import WarpfaceError
 from warpface.calibration import apply_calibration, face_frame, fit_calibration, load_calibration, save_calibration
 from warpface.detection import detect_keypoints
+from warpface.detectors import INNER_51, make_detector
+from warpface.errors import WarpfaceError
 from warpface.settings import LandmarkSettings
 
 HAVE_DLIB = bool(importlib.util.find_spec("dlib") and importlib.util.find_spec("face_recognition_models"))
@@ -74,8 +74,8 @@ def test_unknown_and_missing_backends_say_how_to_fix():
 # ---- with the ICT face model and the dlib extra --------------------------------------------------------------
 
 def _ict_scan(shared, frames=3, points=40000):
-    from warpface.geometry import Topology
     from warpface.cameras import camera_rig
+    from warpface.geometry import Topology
     from warpface.settings import ScannerSettings
     from warpface.synth import synthesize
     d = np.load(os.path.join(shared, "data", "ict-face", "ict_face_light.npz"))
@@ -196,7 +196,6 @@ def test_scan_views_render_the_scan_for_the_detector(ict_images):
 
 def test_calibrate_command_and_its_use(ict_images, tmp_path):
     """`warpface calibrate` on a capture with images and wanted landmarks, then `usd --landmark-calibration`."""
-    import shutil
     from warpface.usd.synthetic import write_synthetic
     src, syn = ict_images
     # the same scan with its true landmarks written as the wanted ones

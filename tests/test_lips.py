@@ -8,8 +8,9 @@ from warpface.settings import RBFSettings
 
 
 def _mouth():
-    """iBUG ids 8 (chin), 27 (nose bridge) and the inner lips 60-67 of a closed mouth in the z = 0 plane, cm;
-    the upper inner lip (61-63) and the lower one (65-67) touch (0.02 cm apart)."""
+    """IBUG ids 8 (chin), 27 (nose bridge) and the inner lips 60-67 of a closed mouth in the z = 0 plane, cm;
+    the upper inner lip (61-63) and the lower one (65-67) touch (0.02 cm apart).
+    """
     pos = {8: (0.0, -4.0, 0.0), 27: (0.0, 4.0, 0.0), 60: (-2.5, 0.0, 0.0), 64: (2.5, 0.0, 0.0)}
     for k, x in zip((61, 62, 63), (-1.2, 0.0, 1.2)):
         pos[k] = (x, 0.01, 0.0)

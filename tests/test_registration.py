@@ -1,8 +1,7 @@
 import numpy as np
-import pytest
 import warp as wp
-
 from warpface.kernels import gmm as _k
+
 from warpface.registration import make_patch_pairs, register_rigid, rigid_cost_and_gradient
 from warpface.rigid import _rotvec
 

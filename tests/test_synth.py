@@ -4,16 +4,14 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 import trimesh
 from pxr import Usd, UsdGeom, Vt
+from support import usd_validation_errors
 
 from warpface.cameras import camera_rig
 from warpface.render import MeshCaster, shade, splat
 from warpface.settings import ScannerSettings
 from warpface.synth import barycentric_points, synthesize
-
-from support import usd_validation_errors
 
 
 def _ball(frames=3):
@@ -135,7 +133,8 @@ def test_synth_bad_input(tmp_path):
 
 def test_synth_reads_blend_shape_weights(tmp_path):
     """A mesh plus blend-shape weights (UsdSkel) is an animated mesh too."""
-    from pxr import Sdf, UsdSkel
+    from pxr import UsdSkel
+
     from warpface.usd.synthetic import read_animated_mesh
     V, F = _ball(1)
     path = str(tmp_path / "bs.usda")

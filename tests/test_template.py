@@ -5,7 +5,6 @@ import sys
 import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom, Vt
-
 from support import usd_validation_errors
 
 
@@ -33,7 +32,8 @@ def _template_file(path, sample, n=28):
 
 def _template_truth(sample, truth_cap, res, T):
     """Where each fitted template vertex really went: the surface point it sits on at the reference (closest of a
-    dense (u, v) sampling of the reference face), followed through the frames. Returns (T, V, 3)."""
+    dense (u, v) sampling of the reference face), followed through the frames. Returns (T, V, 3).
+    """
     ts = np.linspace(0, 1, T)
 
     def face(u, v, f):
@@ -168,8 +168,9 @@ def test_template_lips_setting_chooses_the_mesh_rule(monkeypatch):
     # the template fit labels each vertex's lip along the template's mesh unless told to use normals
     import types
 
-    import warpface.template as tm
     from support import crossed_lips
+
+    import warpface.template as tm
     from warpface.geometry import Topology
     from warpface.scene import FaceMesh
     from warpface.settings import TemplateSettings

@@ -4,8 +4,14 @@ import pytest
 import warpface
 from warpface.insertion import select_candidates
 from warpface.nearest import PointIndex
-from warpface.settings import (HeadMotionSettings, InsertionSettings, RBFSettings, RegistrationSettings,
-                               TemporalSettings, TrackSettings)
+from warpface.settings import (
+    HeadMotionSettings,
+    InsertionSettings,
+    RBFSettings,
+    RegistrationSettings,
+    TemporalSettings,
+    TrackSettings,
+)
 
 
 def _true_error(res, cap_dict, ref):
@@ -37,7 +43,8 @@ def test_candidate_selection_finds_planted_error_peaks(device):
 @pytest.mark.parametrize("mode", ["error", "random"])
 def test_insertion_lowers_the_error_and_stops(device, sample, mode):
     cap_dict = sample.build_capture(points=4000, frames=5, seed=5)
-    import tempfile, os
+    import os
+    import tempfile
     with tempfile.TemporaryDirectory() as d:
         p = os.path.join(d, "c.usdc")
         sample.write_capture(p, cap_dict)
@@ -79,6 +86,7 @@ def test_deterministic_for_a_seed(device, small_capture):
 
 def test_vertex_normals_match_an_area_weighted_reference_and_repeat_exactly(device):
     import trimesh
+
     from warpface.geometry import vertex_normals
     m = trimesh.creation.icosphere(subdivisions=3)
     rng = np.random.default_rng(3)
@@ -98,7 +106,8 @@ def test_vertex_normals_match_an_area_weighted_reference_and_repeat_exactly(devi
 
 def test_landmark_smoothing_approximates_a_wrong_landmark_instead_of_passing_through_it(device, small_capture):
     """One landmark displaced 4 mm in one frame (a detector's miss): the exact fit drags the skin around it along;
-    with landmark smoothing the deformation follows that landmark less, and the other frames stay accurate."""
+    with landmark smoothing the deformation follows that landmark less, and the other frames stay accurate.
+    """
     from warpface.settings import RBFSettings
     cap = warpface.read_capture(small_capture[0])
     k, t = 5, 3
@@ -154,7 +163,7 @@ def test_streaming_in_chunks_of_frames_gives_the_same_result(small_capture, devi
     ins = InsertionSettings(iterations=2, candidates=600)
     whole = warpface.track(cap, TrackSettings(device=device, insertion=ins))
     streamed = warpface.track(cap, TrackSettings(device=device, insertion=ins, frames_per_chunk=chunk))
-    assert streamed.keypoints.shape == whole.keypoints.shape
+    assert streamed.keypoints.positions.shape == whole.keypoints.positions.shape
     np.testing.assert_allclose(streamed.points, whole.points, atol=2e-5)
     np.testing.assert_allclose(streamed.error, whole.error, atol=2e-5)
     assert [r.keypoints for r in streamed.iterations] == [r.keypoints for r in whole.iterations]

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, Vt
-
 from support import run_cli, tracked_scene
 
 import warpface
@@ -12,7 +11,8 @@ from warpface.usd.validate import usd_validation_errors
 
 def _pair(sample, frames=4):
     """Source: the procedural face with its expression; target: a wider, longer face; truth: the target with the
-    same expression displacements."""
+    same expression displacements.
+    """
     uv, counts, idx = sample.grid_mesh(30)
     w = np.stack([np.linspace(0, 1, frames), np.linspace(0, 0.6, frames), np.zeros(frames)], 1)
     S = np.stack([sample.surface(uv[:, 0], uv[:, 1], *w[f]) for f in range(frames)]).astype(np.float32)
@@ -89,6 +89,7 @@ def test_surface_correspondence_on_ict_beats_the_landmark_reference(shared_dir):
     # ICT identities A (source, smiling and opening the jaw) and B (target); the truth is B with the same
     # expression: the landmark-map nearest copy crosses the lips and goes wrong where the jaw opens
     import os
+
     from warpface.geometry import Topology
     d = np.load(os.path.join(shared_dir, "data", "ict-face", "ict_face_light.npz"))
     names = [str(s) for s in d["expression_names"]]

@@ -66,7 +66,8 @@ def _pose(t):
 
 def build_capture(points=15000, frames=10, seed=7, noise_cm=0.01, keypoint_noise_cm=0.05, outliers=0.001):
     """Returns dict: scans (list of (n_t, 3) float32), keypoints (T, K, 3) float32, truth (T, N0, 3) float32 (where
-    each reference-frame sample really went), uv0 (N0, 2) and weights (T, 3) of the expression curves."""
+    each reference-frame sample really went), uv0 (N0, 2) and weights (T, 3) of the expression curves.
+    """
     rng = np.random.default_rng(seed)
     ts = np.linspace(0.0, 1.0, frames)
     amp = np.sin(np.pi * ts) ** 2
@@ -157,7 +158,8 @@ def write_capture(path, cap=None, *, mesh=False, fps=24.0, meters_per_unit=0.01,
 
 def write_performance(path, *, frames=10, n=80):
     """The procedural face as an animated Mesh (time-sampled points) with warpface:landmarkVertices: the input of
-    `warpface synth`, which turns it into a capture with cameras and images."""
+    `warpface synth`, which turns it into a capture with cameras and images.
+    """
     from pxr import Sdf, Usd, UsdGeom, Vt
     uv, counts, idx = grid_mesh(n)
     # the key points become vertices of the grid: append them, so the mesh carries its own landmarks

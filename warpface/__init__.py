@@ -1,10 +1,10 @@
 """warpface: 4D facial-capture tracking and motion transfer on NVIDIA Warp, with OpenUSD I/O.
 
-    import warpface
-    run = warpface.track_file("capture.usdc", "tracked.usdc")          # what `warpface usd` does
-    cap = warpface.read_capture("capture.usdc")
-    result = warpface.track(cap, warpface.TrackSettings(device="cuda"))
-    warpface.write_tracked("tracked.usdc", result, cap)
+import warpface
+run = warpface.track_file("capture.usdc", "tracked.usdc")          # what `warpface usd` does
+cap = warpface.read_capture("capture.usdc")
+result = warpface.track(cap, warpface.TrackSettings(device="cuda"))
+warpface.write_tracked("tracked.usdc", result, cap)
 """
 from __future__ import annotations
 
@@ -25,9 +25,22 @@ from .errors import WarpfaceError  # noqa: E402
 from .geometry import Topology, UVSet  # noqa: E402
 from .pipeline import TrackRun, track_file  # noqa: E402
 from .scene import FaceMesh, TrackedScene  # noqa: E402
-from .settings import (CaptureSettings, HeadMotionSettings, InsertionSettings, LandmarkSettings,  # noqa: E402
-                       LiftSettings, OutputSettings, PipelineSettings, RBFSettings, RegistrationSettings,
-                       ScannerSettings, TemplateSettings, TemporalSettings, TrackSettings, TransferSettings)
+from .settings import (  # noqa: E402
+    CaptureSettings,
+    HeadMotionSettings,
+    InsertionSettings,
+    LandmarkSettings,
+    LiftSettings,
+    OutputSettings,
+    PipelineSettings,
+    RBFSettings,
+    RegistrationSettings,
+    ScannerSettings,
+    TemplateSettings,
+    TemporalSettings,
+    TrackSettings,
+    TransferSettings,
+)
 from .synth import synthesize  # noqa: E402
 from .tracking import HeadMotion, IterationRecord, TrackedKeypoints, Tracker, TrackResult, track  # noqa: E402
 
@@ -49,7 +62,8 @@ def read_capture(path: str, settings: CaptureSettings | None = None) -> Capture:
     """Read a capture (docs/usd-contract.md): the prims and frames of ``settings``.
 
     A capture with cameras and images but no key-points prim comes back with ``keypoints`` None:
-    :func:`detect_keypoints` returns a copy with them (``track`` does it for you with default settings)."""
+    :func:`detect_keypoints` returns a copy with them (``track`` does it for you with default settings).
+    """
     from .usd import read_capture as _read
     return _read(path, settings)
 
@@ -76,7 +90,8 @@ def transfer_file(source: str, target: str, out: str | None = None, settings: Tr
     """Transfer the tracked motion in ``source`` (a ``warpface usd`` result) onto the face in ``target``.
 
     Returns (times (T,), points (T, V, 3) float32); writes /Transferred/face to ``out`` when given.
-    quiet=False shows a progress bar on stderr."""
+    quiet=False shows a progress bar on stderr.
+    """
     import numpy as np
 
     from .device import resolve_device

@@ -1,3 +1,4 @@
+"""``python -m warpface``: the command line."""
 from .cli import main
 
 raise SystemExit(main())

@@ -21,7 +21,8 @@ __all__ = ["face_frame", "fit_calibration", "apply_calibration", "save_calibrati
 def face_frame(points: np.ndarray):
     """A similarity frame of a face from its 68 landmarks (68, 3): (origin (3,), axes (3, 3) as columns x, y, z,
     scale = the distance between the eye centres). x runs from the image-left eye to the other, y from the mouth up
-    to the eyes, z out of the face. None when fewer than 3 points of an eye or of the mouth are present."""
+    to the eyes, z out of the face. None when fewer than 3 points of an eye or of the mouth are present.
+    """
     groups = [points[i][np.isfinite(points[i]).all(1)] for i in (ibug.RIGHT_EYE, ibug.LEFT_EYE, ibug.MOUTH)]
     if min(len(g) for g in groups) < 3:
         return None
@@ -42,7 +43,8 @@ def face_frame(points: np.ndarray):
 
 def fit_calibration(lifted: np.ndarray, wanted: np.ndarray) -> np.ndarray:
     """Per-landmark offsets (68, 3) in face-frame units: the median over frames of wanted - lifted, expressed in
-    each frame's :func:`face_frame` of the lifted landmarks. lifted, wanted: (T, 68, 3); NaN rows are skipped."""
+    each frame's :func:`face_frame` of the lifted landmarks. lifted, wanted: (T, 68, 3); NaN rows are skipped.
+    """
     offs = []
     for P, Q in zip(lifted, wanted):
         f = face_frame(P)
@@ -57,7 +59,8 @@ def fit_calibration(lifted: np.ndarray, wanted: np.ndarray) -> np.ndarray:
 
 def apply_calibration(keypoints: np.ndarray, offsets: np.ndarray, scans: list, *, device: str) -> np.ndarray:
     """Move lifted landmarks (T, 68, 3) by calibration offsets (68, 3), then back onto each frame's scan (nearest
-    scan point). Frames without a face frame are left as they are."""
+    scan point). Frames without a face frame are left as they are.
+    """
     from .nearest import PointIndex
     out = np.array(keypoints, np.float64)
     for t, P in enumerate(out):
@@ -103,7 +106,8 @@ def calibrate_capture(path: str, out: str, *, backend: str | None, combine: str,
                       device: str | None, quiet: bool, version: str) -> tuple[int, float]:
     """`warpface calibrate`: detect landmarks in the images of the capture at ``path``, fit the offsets that carry
     them onto its own key points (the 68 iBUG landmarks as the studio defines them) and save them to ``out``.
-    Returns (frames used, the median distance (mm) of the inner 51 before calibration)."""
+    Returns (frames used, the median distance (mm) of the inner 51 before calibration).
+    """
     from .detection import detect_keypoints
     from .device import resolve_device
     from .progress import Reporter

@@ -52,7 +52,8 @@ class Camera:
     def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (n, 3) -> pixels (n, 2) float64 and depth z (n,) along the optical axis (stage units).
 
-        Distortion is applied as in ``cv2.projectPoints``."""
+        Distortion is applied as in ``cv2.projectPoints``.
+        """
         X = np.asarray(X, np.float64).reshape(-1, 3)
         xc = X @ self.R.T + self.t
         z = xc[:, 2]
@@ -145,7 +146,8 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
 def frame_points(points: np.ndarray, forward, up, *, percentile: float = 2.0) -> tuple[np.ndarray, float]:
     """Centre (3,) and radius of what a front view of points (n, 3) must show: the box between the given
     percentiles (stray outliers must not set the framing), measured across the view (``forward`` the direction the
-    face looks, ``up`` the image up)."""
+    face looks, ``up`` the image up).
+    """
     P = np.asarray(points, np.float64)
     lo, hi = np.percentile(P, percentile, axis=0), np.percentile(P, 100.0 - percentile, axis=0)
     fwd, upv = np.asarray(forward, np.float64), np.asarray(up, np.float64)
@@ -160,7 +162,8 @@ def camera_rig(centre, radius: float, distance: float, *, yaws_deg=(-35.0, 0.0, 
 
     radius: the half-size of what must fit in the image (stage units); distance: from centre to each camera;
     forward: the direction the face looks. The focal length makes a sphere of ``radius`` fill ``fill`` of the
-    shorter image side."""
+    shorter image side.
+    """
     c = np.asarray(centre, np.float64)
     up, fwd = np.asarray(up, np.float64), np.asarray(forward, np.float64)
     W, H = image_size
@@ -182,7 +185,8 @@ class View:
 
     name: the camera's name; prim: its USD path (or ''); cameras: T Camera, one per frame (the rig may move);
     images: T image paths (absolute) or None where that frame has none; image_arrays: optionally T in-memory
-    grey images (H, W) uint8 that take the place of the files."""
+    grey images (H, W) uint8 that take the place of the files.
+    """
 
     name: str
     prim: str
@@ -192,7 +196,8 @@ class View:
 
     def image(self, frame: int) -> np.ndarray | None:
         """Frame ``frame``'s grey image (H, W) uint8, or None when it has none; raises FileNotFoundError when the
-        file is missing or unreadable."""
+        file is missing or unreadable.
+        """
         if self.image_arrays is not None:
             return self.image_arrays[frame]
         path = self.images[frame]

@@ -46,15 +46,18 @@ class Capture:
 
     @property
     def mm_per_unit(self) -> float:
+        """Millimetres per stage unit."""
         return self.meters_per_unit * 1000.0
 
     @property
     def frames(self) -> int:
+        """T, the number of frames."""
         return len(self.times)
 
     def check_keypoints(self, ignore: np.ndarray | None = None) -> None:
         """Raise WarpfaceError when no key point is usable at the reference frame; warn about missing ones
-        (except the columns in ``ignore``, left out on purpose)."""
+        (except the columns in ``ignore``, left out on purpose).
+        """
         if self.keypoints is None:
             raise WarpfaceError(f"{self.path}: no key points: the capture has no key-points prim"
                                 + (" (detect them from its images first)" if self.views else ""))

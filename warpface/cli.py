@@ -74,7 +74,8 @@ def _default_text(v) -> str:
 
 def add_settings(parser, cls, dest: str = "", group=None) -> None:
     """Add an option for every command-line field of settings class ``cls`` (and its nested settings, each an
-    argument group) to ``parser``; dest prefixes the dotted destination (``track.rbf.kernel``)."""
+    argument group) to ``parser``; dest prefixes the dotted destination (``track.rbf.kernel``).
+    """
     target = group or parser
     for f in dataclasses.fields(cls):
         m, name = f.metadata, f"{dest}{f.name}"
@@ -103,7 +104,8 @@ def add_settings(parser, cls, dest: str = "", group=None) -> None:
 
 def build_settings(cls, values: dict, dest: str = ""):
     """An instance of settings class ``cls`` from parsed options ``values`` (dotted destinations); fields not
-    given keep their defaults. A field with ``also`` sets those sibling fields to its value too."""
+    given keep their defaults. A field with ``also`` sets those sibling fields to its value too.
+    """
     kw = {}
     for f in dataclasses.fields(cls):
         name = f"{dest}{f.name}"
@@ -324,6 +326,7 @@ def _cmd_check(args, command: str) -> int:
 
 def _cmd_transfer(args, command: str) -> int:
     import time
+
     from . import transfer_file
     from .settings import TransferSettings
     s = _settings_or_usage(TransferSettings, args)

@@ -27,7 +27,8 @@ __all__ = ["LandmarkReport", "detect_keypoints", "ensure_keypoints", "despike"]
 class LandmarkReport:
     """What detection found. pixels (V, T, L, 2) NaN where not detected; detected (V, T) bool;
     jitter_px: RMS frame-to-frame second difference of the 2-D tracks before and after flow refinement;
-    jitter_mm: the same for the lifted 3-D trajectories; warnings: one line per problem frame."""
+    jitter_mm: the same for the lifted 3-D trajectories; warnings: one line per problem frame.
+    """
 
     pixels: np.ndarray
     detected: np.ndarray
@@ -37,6 +38,7 @@ class LandmarkReport:
     warnings: list
 
     def summary(self) -> str:
+        """One line: faces found, 2-D and 3-D jitter."""
         V, T = self.detected.shape
         return (f"landmarks: a face in {int(self.detected.sum())} of {V * T} images ({V} views x {T} frames); "
                 f"2-D jitter {self.jitter_px[0]:.2f} px -> {self.jitter_px[1]:.2f} px with flow; "
@@ -60,7 +62,8 @@ def despike(tracks: np.ndarray, threshold: float) -> np.ndarray:
     linear extrapolations from the two before and the two after. Its residual is the smallest of those misses, so
     one bad neighbour cannot make a good sample look bad, and a spike is far from every prediction. Smooth motion,
     even fast, leaves residuals of about the frame-to-frame acceleration. NaN samples are never spikes; T < 5 finds
-    none."""
+    none.
+    """
     T = len(tracks)
     out = np.zeros(tracks.shape[:2], bool)
     if T < 5:
@@ -83,7 +86,8 @@ def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
     what detection found. ``capture`` itself is not changed.
 
     A frame whose image is missing, or where no face is found, is reported in the warnings (the report's and the
-    new capture's) and its landmarks are missing (NaN) in that view; the run goes on."""
+    new capture's) and its landmarks are missing (NaN) in that view; the run goes on.
+    """
     s = settings or LandmarkSettings()
     views = capture.views or []
     if not views:
@@ -110,7 +114,8 @@ def ensure_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
                      report: Reporter | None = None, force: bool = False) -> tuple[Capture, LandmarkReport | None]:
     """The capture with key points: itself when it has them (and ``force`` is off), else detected in its images,
     or, with ``settings.scan_views`` > 0, in renders of its own scan (warpface.scanviews). Returns (capture, the
-    detection's report or None)."""
+    detection's report or None).
+    """
     s = settings or LandmarkSettings()
     if capture.keypoints is not None and not force:
         return capture, None
@@ -129,7 +134,8 @@ def ensure_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
 
 def _detect_images(capture, views, det, rep):
     """Every view's 2-D landmarks in every frame: pixels (V, T, L, 2) NaN where not found, confidence (V, T, L),
-    detected (V, T) bool, the images (V lists of T), and one warning per missing image or face."""
+    detected (V, T) bool, the images (V lists of T), and one warning per missing image or face.
+    """
     T, V, L = capture.frames, len(views), ibug.COUNT
     pixels = np.full((V, T, L, 2), np.nan)
     conf = np.zeros((V, T, L))
@@ -159,7 +165,8 @@ def _detect_images(capture, views, det, rep):
 
 def _lift(capture, s, views, pixels, images, conf, detected, device, rep):
     """The 2-D tracks (V, T, L, 2), flow-refined, lifted onto every frame's scan: (refined pixels, key points
-    (T, L, 3) float32, confidence (T, L) float32), with spikes removed and the calibration applied."""
+    (T, L, 3) float32, confidence (T, L) float32), with spikes removed and the calibration applied.
+    """
     T, V, L = capture.frames, len(views), ibug.COUNT
     if s.optical_flow:
         refined = np.stack([refine_with_flow(images[v], pixels[v], weight=s.flow_weight,

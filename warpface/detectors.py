@@ -38,7 +38,8 @@ MEDIAPIPE_TO_IBUG68 = np.array([
 @dataclass
 class Detection:
     """One face's landmarks: points (68, 2) float64 pixels (x right, y down, pixel centres at integers);
-    confidence (68,) in [0, 1]; box (x, y, w, h) of the face in pixels."""
+    confidence (68,) in [0, 1]; box (x, y, w, h) of the face in pixels.
+    """
 
     points: np.ndarray
     confidence: np.ndarray
@@ -47,11 +48,13 @@ class Detection:
 
 class Detector:
     """Base class: ``detect(image)`` takes a grey (H, W) uint8 image and returns the largest face's Detection or
-    None when no face is found."""
+    None when no face is found.
+    """
 
     name = "detector"
 
     def detect(self, image: np.ndarray) -> Detection | None:
+        """The largest face's landmarks in a grey (H, W) uint8 image, or None."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -219,7 +222,8 @@ def available_detectors() -> list[str]:
 
 def make_detector(spec: str | None = None) -> Detector:
     """A detector from a back-end spec: 'dlib', 'dlib:PATH', 'mediapipe', 'mediapipe:PATH', 'opencv-lbf:PATH', or
-    None / 'auto' for the first installed of dlib and mediapipe."""
+    None / 'auto' for the first installed of dlib and mediapipe.
+    """
     if spec in (None, "", "auto"):
         have = available_detectors()
         if not have:

@@ -45,7 +45,8 @@ def resolve_device(device: str | None = None) -> str:
 
 def peak_device_bytes(device: str) -> int | None:
     """High-water mark of Warp's CUDA memory pool on ``device``, in bytes, since the process started (None on the
-    CPU, or where the pool is off and nothing is tracked)."""
+    CPU, or where the pool is off and nothing is tracked).
+    """
     if not str(device).startswith("cuda"):
         return None
     try:
@@ -61,7 +62,8 @@ _POOL = None
 
 def host_threads(device: str) -> int:
     """Worker threads for CPU launches: Warp runs a CPU kernel on one core, and releases the GIL while it runs, so
-    independent slices of one launch can run on every core. 1 on CUDA. ``WARPFACE_CPU_THREADS`` overrides."""
+    independent slices of one launch can run on every core. 1 on CUDA. ``WARPFACE_CPU_THREADS`` overrides.
+    """
     if not str(device).startswith("cpu"):
         return 1
     env = os.environ.get("WARPFACE_CPU_THREADS")
@@ -77,7 +79,8 @@ def host_threads(device: str) -> int:
 def run_split(device: str, n: int, fn, *, min_chunk: int = 2048, module=None) -> None:
     """Call fn(a, b) over contiguous slices [a, b) of range(n), in parallel threads on the CPU.
 
-    module: the Python module of the kernels fn launches, loaded first so no two threads compile it at once."""
+    module: the Python module of the kernels fn launches, loaded first so no two threads compile it at once.
+    """
     global _POOL
     k = host_threads(device)
     if k <= 1 or n < 2 * min_chunk:

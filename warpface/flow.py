@@ -12,7 +12,8 @@ __all__ = ["refine_with_flow"]
 def refine_with_flow(images: list, pixels: np.ndarray, *, weight: float, max_error_px: float) -> np.ndarray:
     """Blend each frame's detections (T, L, 2) with the previous frame's refined points carried by pyramidal
     Lucas-Kanade flow. images: T greyscale images (H, W) uint8 or None; weight: of the flowed position against
-    the detection; max_error_px: forward-backward error above which the flow is not trusted."""
+    the detection; max_error_px: forward-backward error above which the flow is not trusted.
+    """
     import cv2
     out = pixels.copy()
     lk = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))

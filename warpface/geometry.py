@@ -36,7 +36,8 @@ class Topology:
 @dataclass(frozen=True, eq=False)
 class UVSet:
     """A mesh's texture coordinates as USD stores them: values (U, 2) float32, interpolation ('vertex' or
-    'faceVarying') and indices (I,) int32 or None."""
+    'faceVarying') and indices (I,) int32 or None.
+    """
 
     values: np.ndarray
     interpolation: str
@@ -45,7 +46,8 @@ class UVSet:
 
 def surface_spacing(points: np.ndarray) -> float:
     """Typical spacing of a surface sample (P, 3): sqrt(area / P), the area from the two largest bounding-box
-    extents; 1 for fewer than two points."""
+    extents; 1 for fewer than two points.
+    """
     if len(points) < 2:
         return 1.0
     ext = np.sort(np.ptp(points, axis=0))[::-1]

@@ -35,7 +35,8 @@ NAMES = ([f"jaw_{i:02d}" for i in range(17)] + [f"brow_r_{i}" for i in range(5)]
 
 def numbered_as_ibug(ids: np.ndarray, is_landmark: np.ndarray) -> np.ndarray | None:
     """(M,) bool of the landmarks among key points with ids (M,) when every landmark id lies within 0-67, else
-    None (another numbering: the iBUG rules are off)."""
+    None (another numbering: the iBUG rules are off).
+    """
     lm = np.asarray(is_landmark, bool)
     own = np.asarray(ids)[lm]
     return lm if len(own) and not ((own < 0) | (own > COUNT - 1)).any() else None
@@ -43,14 +44,16 @@ def numbered_as_ibug(ids: np.ndarray, is_landmark: np.ndarray) -> np.ndarray | N
 
 def has_contour(ids: np.ndarray, is_landmark: np.ndarray, least: int = 9) -> bool:
     """Whether at least ``least`` of the jaw-contour landmarks (ids 0-16) are among key points numbered as iBUG.
-    Detected landmarks leave the contour out by default."""
+    Detected landmarks leave the contour out by default.
+    """
     lm = numbered_as_ibug(ids, is_landmark)
     return lm is not None and int((lm & (np.asarray(ids) <= CONTOUR[-1])).sum()) >= least
 
 
 def width_scale(ids: np.ndarray, is_landmark: np.ndarray, contour: float, brow: float) -> np.ndarray | None:
     """(M,) kernel-width multipliers: ``contour`` at the jaw-contour landmarks, ``brow`` at the brows, 1 elsewhere
-    and at added key points. None when both are 1, or when the key points are not numbered as iBUG."""
+    and at added key points. None when both are 1, or when the key points are not numbered as iBUG.
+    """
     lm = numbered_as_ibug(ids, is_landmark)
     if (contour == 1.0 and brow == 1.0) or lm is None:
         return None

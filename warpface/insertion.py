@@ -42,7 +42,8 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.nda
     """Reference-point indices (K,) of new key points, and counts of each stage.
 
     error: (T, N) error field. eligible: (N,) bool. Sections 5.2 (neighbourhood error sum above the mean, a local
-    maximum of the smoothed error among candidates) and 5.3 (temporal correlation with neighbours above the mean)."""
+    maximum of the smoothed error among candidates) and 5.3 (temporal correlation with neighbours above the mean).
+    """
     T, N = error.shape
     frames = np.array([t for t in range(T) if t != ref_frame])
     E = error[frames].mean(0)
@@ -116,7 +117,8 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
     picked (K,) reference indices; scan_index: the FrameIndex of every frame's scan; deformed (T, N, 3) current
     D(F^0 -> F^t) of the reference points.
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
-    overlap: occlusion, holes, parted lips)."""
+    overlap: occlusion, holes, parted lips).
+    """
     T = deformed.shape[0]
     K = len(picked)
     frames = np.array([t for t in range(T) if t != ref_frame])
@@ -150,7 +152,8 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
 def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs, iterations=None):
     """One patch scale of section 5.4: (shift (P, 3), rotation (P, 3, 3), good (P,)) of every frame x pick pair,
     P = frames x picks, centred at flat_c (P, 3) with the deformed source patch turned by rot (P, 3, 3), or not
-    turned where rot is None."""
+    turned where rot is None.
+    """
     K = len(picked)
     src_cap, tgt_cap = rs.patch_points
     flat_g = np.repeat(frames, K)
@@ -184,7 +187,8 @@ def prune(new: KeyPointSet, previous_count: int, error: np.ndarray, *, keep_land
 
     new: the key points after insertion, the first ``previous_count`` of them the existing ones; error (M,) each
     key point's mean distance to the scans. Never drops a frame below a solvable fit (8 key points). Returns the
-    kept set and how many were dropped."""
+    kept set and how many were dropped.
+    """
     is_new = np.arange(new.count) >= previous_count
     thresh = error[is_new].max() if is_new.any() else np.inf
     drop = (~is_new) & (error > thresh)

@@ -23,7 +23,8 @@ __all__ = ["ViewLift", "lift_view", "lift_landmarks"]
 @dataclass
 class ViewLift:
     """One view's lift of L landmarks. points (L, 3) float64 (NaN where missing); confidence (L,) in [0, 1];
-    on_ray (L,) bool: the surface was found on the ray itself (not snapped from nearby)."""
+    on_ray (L,) bool: the surface was found on the ray itself (not snapped from nearby).
+    """
 
     points: np.ndarray
     confidence: np.ndarray
@@ -52,7 +53,8 @@ def lift_view(scan: np.ndarray | wp.array, camera: Camera, pixels: np.ndarray, *
               _projected: _ProjectedScan | None = None) -> ViewLift:
     """Lift landmark pixels (L, 2) of one view (NaN rows: not detected) onto a scan (n, 3), stage units.
 
-    confidence (L,): the detector's, multiplied into the result's (default 1)."""
+    confidence (L,): the detector's, multiplied into the result's (default 1).
+    """
     s = settings or LiftSettings()
     pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
     L = len(pixels)
@@ -95,7 +97,8 @@ def lift_landmarks(scan: np.ndarray, cameras: list[Camera], pixels: np.ndarray, 
     """Lift one frame's landmarks seen in V views.
 
     scan (n, 3) stage units; pixels (V, L, 2), NaN where a view did not detect a landmark; confidence (V, L) or None.
-    Returns (points (L, 3) float64, NaN where no view found the surface; confidence (L,) in [0, 1])."""
+    Returns (points (L, 3) float64, NaN where no view found the surface; confidence (L,) in [0, 1]).
+    """
     s = settings or LiftSettings()
     pixels = np.asarray(pixels, np.float64)
     V, L = pixels.shape[:2]

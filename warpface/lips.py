@@ -26,7 +26,8 @@ class LipSplit:
     """The slit of the reference frame's inner-lip landmarks.
 
     landmarks: (K, 3) reference-frame key points with ids (K,). depth: the lip coordinate's scale; reach: the split
-    fades out over 2.5 reach above and below the slit (along it, it tapers to 0 at the corners)."""
+    fades out over 2.5 reach above and below the slit (along it, it tapers to 0 at the corners).
+    """
 
     def __init__(self, landmarks: np.ndarray, ids: np.ndarray, *, depth: float, reach: float):
         pos = {int(i): np.asarray(p, np.float64) for i, p in zip(ids, landmarks) if np.isfinite(p).all()}
@@ -63,7 +64,8 @@ class LipSplit:
         labels: (N,) +1 upper lip, -1 lower, 0 unknown: the lip a mesh vertex belongs to along its surface
         (:func:`lip_labels`); it decides wherever it is not 0;
         normals: (N, 3) unit surface normals (a template mesh's), for the points without a label: the upper
-        lip's inner surface faces down, the lower lip's up."""
+        lip's inner surface faces down, the lower lip's up.
+        """
         d = np.asarray(points, np.float64) - self.centre
         u = d @ self.right
         h = d @ self.up - np.interp(u, self.xs, self.hs)
@@ -96,7 +98,8 @@ def lip_labels(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray,
     the nearer vermilion border, nearer by edge-path length over the mesh. The upper and lower lips meet only at
     the mouth corners (or deep inside the mouth), so the path from one lip's inner surface to the other lip goes
     round a corner: the label holds where the lips touch and cross in space and a fitted template's normals are
-    folded (public-jaw-brow: 100 upper-lip vertices there faced up and went down with the jaw)."""
+    folded (public-jaw-brow: 100 upper-lip vertices there faced up and went down with the jaw).
+    """
     pos = {int(i): np.asarray(p, np.float64) for i, p in zip(ids, landmarks) if np.isfinite(p).all()}
     if not all(k in pos for k in _UPPER_OUTER + _LOWER_OUTER):
         return None

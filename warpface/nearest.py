@@ -18,7 +18,8 @@ class PointIndex:
     """A hash grid over target points, optionally split into groups (frames).
 
     targets: (P, 3) float32 points, or a list of per-frame arrays (n_t, 3) that become groups 0..T-1.
-    ``offsets`` (T + 1,) gives each group's slice of the concatenated targets."""
+    ``offsets`` (T + 1,) gives each group's slice of the concatenated targets.
+    """
 
     def __init__(self, targets, *, device: str, cell: float | None = None, dims: int = 128):
         if isinstance(targets, (list, tuple)):
@@ -74,7 +75,8 @@ class PointIndex:
         is within acos(min_cos) of the query's count (ungrouped indexes only); a query with no such target anywhere
         gets index -1.
         Returns (dist (Q,) float32, index (Q,) int32) as Warp arrays. Exact: queries with nothing inside the
-        search radius are retried with a doubled radius until the radius covers every target."""
+        search radius are retried with a doubled radius until the radius covers every target.
+        """
         dev = self.device
         qn = tn = self._no_normals
         min_cos = -2.0
@@ -124,7 +126,8 @@ class PointIndex:
 
     def normals(self, radius: float | None = None) -> wp.array:
         """Unit normals (P,) of the targets by neighbourhood PCA within radius (default 2.5 point spacings,
-        about 20 neighbours: enough for a stable plane, few enough for 100k x 40 points)."""
+        about 20 neighbours: enough for a stable plane, few enough for 100k x 40 points).
+        """
         r = float(radius) if radius else 2.5 * self.cell / 3.0
         groups = np.repeat(np.arange(len(self.offsets) - 1, dtype=np.int32), np.diff(self.offsets)) if self.grouped \
             else np.full(len(self.points_np), -1, np.int32)
@@ -155,7 +158,8 @@ class FrameIndex:
     whole: each chunk is a grouped :class:`PointIndex` built when needed (only one is kept when streaming).
 
     scans: T arrays (n_t, 3) float32. frames_per_chunk: None keeps all frames in one resident chunk.
-    Global point indices run over the concatenation of the scans (``points_np``, ``offsets`` (T + 1,))."""
+    Global point indices run over the concatenation of the scans (``points_np``, ``offsets`` (T + 1,)).
+    """
 
     def __init__(self, scans, *, device: str, frames_per_chunk: int | None = None):
         self.scans = [np.ascontiguousarray(s, np.float32).reshape(-1, 3) for s in scans]
@@ -173,6 +177,7 @@ class FrameIndex:
 
     @property
     def streaming(self) -> bool:
+        """Whether only one chunk of frames is on the device at a time."""
         return self.chunk < self.T
 
     def ranges(self):
@@ -208,7 +213,8 @@ class FrameIndex:
 
     def nearest(self, queries: np.ndarray, groups: np.ndarray):
         """Nearest scan point of each query (Q, 3) in its frame ``groups`` (Q,): (dist (Q,) float32, global index
-        (Q,) int64), numpy."""
+        (Q,) int64), numpy.
+        """
         q = np.ascontiguousarray(queries, np.float32).reshape(-1, 3)
         g = np.asarray(groups, np.int64)
         dist = np.zeros(len(q), np.float32)
@@ -224,7 +230,8 @@ class FrameIndex:
 
     def gather(self, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, gather_fn):
         """``gather_fn(index, centres, local_groups, radius, cap) -> (idx, start, take)`` chunk by chunk, with the
-        results put back in the order of ``centres`` and made global."""
+        results put back in the order of ``centres`` and made global.
+        """
         g = np.asarray(groups, np.int64)
         if not self.streaming:      # one chunk holding every frame: its indices are already global
             idx, start, take = gather_fn(self.index(0), centres, g, radius, cap)

@@ -1,5 +1,6 @@
 """One `warpface usd` run, file to file: read the capture, detect key points where it has none, track, place a
-template, write the point cache. The command line and :func:`warpface.track_file` both run this."""
+template, write the point cache. The command line and :func:`warpface.track_file` both run this.
+"""
 from __future__ import annotations
 
 import json
@@ -19,7 +20,8 @@ __all__ = ["TrackRun", "track_file", "write_result"]
 @dataclass(frozen=True, eq=False)
 class TrackRun:
     """What a :func:`track_file` run did: the result, the capture it tracked, the landmark detection's summary (or
-    None), the warnings, and its timings (s)."""
+    None), the warnings, and its timings (s).
+    """
 
     result: TrackResult
     capture: object
@@ -49,7 +51,8 @@ def track_file(input: str, output: str, settings: PipelineSettings | None = None
 
     settings: what to read, how to detect, track, place a template and write (:class:`PipelineSettings`).
     command: the command line recorded in the output's provenance (default: this call). Raises WarpfaceError
-    with a one-line message naming the file on bad input; writes nothing then."""
+    with a one-line message naming the file on bad input; writes nothing then.
+    """
     from . import __version__
     from .detection import ensure_keypoints
     from .usd import read_capture, read_target

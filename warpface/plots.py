@@ -47,7 +47,8 @@ def frame_error_plot(times, stats: list, path: str) -> None:
 
 def convergence_plot(iterations: list, path: str) -> None:
     """Mean and RMSE error (mm) and key-point count per iteration (IterationRecord rows), saved as a PNG at
-    ``path``."""
+    ``path``.
+    """
     plt = _pyplot()
     rows = [r for r in iterations if not r.rejected]
     it = [r.iteration for r in rows]

@@ -10,8 +10,8 @@ import numpy as np
 import warp as wp
 from threadpoolctl import threadpool_limits
 
-from .errors import WarpfaceError
 from .device import run_split
+from .errors import WarpfaceError
 from .kernels import rbf as _k
 from .settings import RBFSettings
 
@@ -25,7 +25,8 @@ class RBFModel:
     """T per-frame RBF maps x -> [x +] affine_t(x) + sum_j phi(|x - c_tj|; eps s_tj) w_tj.
 
     centres (T, M, 3), coeffs (T, M, 3), affine (T, 4, 3) rows (b, a_x, a_y, a_z), all float64.
-    Missing key points have zero coefficients. ``add_input`` is True in displacement mode."""
+    Missing key points have zero coefficients. ``add_input`` is True in displacement mode.
+    """
 
     centres: np.ndarray
     coeffs: np.ndarray
@@ -46,6 +47,7 @@ class RBFModel:
 
     @property
     def frames(self) -> int:
+        """T, the number of per-frame maps."""
         return self.centres.shape[0]
 
 
@@ -78,7 +80,8 @@ def default_width(keypoints: np.ndarray, factor: float) -> float:
 def local_scales(X: np.ndarray, width: float, factor: float, k: int = 3) -> np.ndarray:
     """(M,) multipliers of the shape parameter 1/width for centres X (M, 3): each centre's own width is ``factor``
     times its mean distance to its k nearest other centres, kept within [0.5, 1] x ``width``: dense key points
-    (the lips) get a narrower reach, none a wider one (wider ones broke the forehead: RESULTS.md)."""
+    (the lips) get a narrower reach, none a wider one (a wider reach on the sparse forehead carries motion too far).
+    """
     M = len(X)
     if M <= k:
         return np.ones(M)
@@ -98,7 +101,8 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
     dst: (T, M, 3). valid: (T, M) bool, key points used in each frame's fit (others get zero weight).
     point_smoothing: optional (M,) extra smoothing per centre, added to settings.smoothing (exact where 0).
     width_scale: optional (M,) positive multipliers of each centre's kernel width (gaussian and paper kernels).
-    Frames with equal masks and shared centres share one factorisation."""
+    Frames with equal masks and shared centres share one factorisation.
+    """
     dst = np.asarray(dst, np.float64)
     T, M, _ = dst.shape
     shared = src.ndim == 2
@@ -195,7 +199,8 @@ def _system(X, kernel, eps, smoothing, displacement, lip=None):
 
 def compose_rigid(model: RBFModel, R: np.ndarray, t: np.ndarray) -> RBFModel:
     """The maps x -> R_t f_t(x) + t_t for rigid motions R (T, 3, 3), t (T, 3) applied after ``model`` (displacement
-    mode: f_t(x) = x + d_t(x)). Exact: the rotation distributes over the RBF weights and the affine part."""
+    mode: f_t(x) = x + d_t(x)). Exact: the rotation distributes over the RBF weights and the affine part.
+    """
     if not model.add_input:
         raise ValueError("compose_rigid needs a displacement-mode model")
     coeffs = np.einsum("tij,tmj->tmi", R, model.coeffs)
@@ -210,7 +215,8 @@ def compose_rigid(model: RBFModel, R: np.ndarray, t: np.ndarray) -> RBFModel:
 
 def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int, point_lip: np.ndarray | None = None) -> np.ndarray:
     """Host float64 reference of frame t's map on points (N, 3) -> (N, 3); point_lip (N,): their fourth
-    coordinate when the model has lip coordinates on its centres (default 0)."""
+    coordinate when the model has lip coordinates on its centres (default 0).
+    """
     x = np.asarray(points, np.float64)
     eps = model.eps * model.scale_array()[t][None, :]
     r = _cdist4(x, model.centres[t], point_lip, model.lip_array()[t])
@@ -240,7 +246,8 @@ def frames_of(model: RBFModel, a: int, b: int) -> RBFModel:
 def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) -> wp.array:
     """Deform one point set (N, 3) by every frame's map. Returns a Warp array (T, N) of vec3 on ``device``.
 
-    point_lip: (N,) fourth coordinates of the points (warpface.lips) for a model with lip coordinates on its centres; None: 0."""
+    point_lip: (N,) fourth coordinates of the points (warpface.lips) for a model with lip coordinates on its centres; None: 0.
+    """
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     c, w, a, sc, cl = _device_model(model, device)
     T, N = model.frames, pts.shape[0]
@@ -260,7 +267,8 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) ->
 
 def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_lip=None) -> wp.array:
     """Deform P points, each by the map of its frame. points (P, 3), point_frame (P,) int32, point_lip (P,) or
-    None. Returns (P,) vec3."""
+    None. Returns (P,) vec3.
+    """
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
     c, w, a, sc, cl = _device_model(model, device)

@@ -46,6 +46,7 @@ class PatchPairs:
 
     @property
     def count(self) -> int:
+        """The number of patch pairs."""
         return len(self.m)
 
 
@@ -131,7 +132,8 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
     reach: Gauss transforms sum only the pairs within reach * 2 sigma, found on a patch-grouped hash grid (their
     weights are above exp(-reach^2)); None sums every pair.
     Returns R (P, 3, 3), t (P, 3) float64 (x -> R x + t), and the inlier fraction (P,): the share of source points
-    with a target within 2 sigma of the finest scale after registration."""
+    with a target within 2 sigma of the finest scale after registration.
+    """
     P = pp.count
     R = np.tile(np.eye(3), (P, 1, 1)) if R0 is None else np.array(R0, np.float64)
     t = np.zeros((P, 3)) if t0 is None else np.array(t0, np.float64)
@@ -210,7 +212,8 @@ def rigid_cost_and_gradient(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma:
     """The rigid GMM L2 cost C (P,) and its analytic gradients with respect to the translation (P, 3) and to a
     left rotation increment omega (R <- exp([omega]x) R), (P, 3).
 
-    C = -1/(m n) sum_ij exp(-|R x_i + t - y_j|^2 / (4 sigma^2))."""
+    C = -1/(m n) sum_ij exp(-|R x_i + t - y_j|^2 / (4 sigma^2)).
+    """
     P = pp.count
     W, sx, sy, sxy, _ = _stats(pp, R, t, np.full(P, sigma))
     norm = 1.0 / (pp.m * pp.n)

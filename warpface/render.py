@@ -22,7 +22,8 @@ class Hits:
 
     depth (h, w) float32 z along the optical axis, inf on a miss; face (h, w) int32 triangle, -1 on a miss;
     bary (h, w, 2) float32 in Warp's mesh convention (p = u*a + v*b + (1-u-v)*c); normal (h, w, 3) unit, facing the
-    camera; position (h, w, 3) float32 world points; direction (h, w, 3) unit world ray directions."""
+    camera; position (h, w, 3) float32 world points; direction (h, w, 3) unit world ray directions.
+    """
 
     depth: np.ndarray
     face: np.ndarray
@@ -33,13 +34,15 @@ class Hits:
 
     @property
     def hit(self) -> np.ndarray:
+        """(H, W) bool: the pixels whose ray hit the mesh."""
         return self.face >= 0
 
 
 class MeshCaster:
     """Ray casting against one triangle mesh whose vertices may move (refit, not rebuild).
 
-    vertices (V, 3) float32 stage units; triangles (F, 3) int."""
+    vertices (V, 3) float32 stage units; triangles (F, 3) int.
+    """
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, *, device: str):
         self.device = device
@@ -103,7 +106,8 @@ def point_lighting(points: np.ndarray, normals: np.ndarray, camera: Camera, *, c
                    centre: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Headlight Lambert term (n,) of points (n, 3) with PCA normals (n, 3) (no sign, so |n . d|), and the point
     spacing in pixels at ``centre`` (default: the points' mean), for choosing a splat size. cell: the points'
-    PointIndex cell (3 spacings)."""
+    PointIndex cell (3 spacings).
+    """
     P = np.asarray(points, np.float64)
     d = P - camera.centre
     lam = np.abs((np.asarray(normals, np.float64) * d).sum(1)) / np.linalg.norm(d, axis=1)
@@ -116,7 +120,8 @@ def splat(points: np.ndarray, values: np.ndarray, camera: Camera, *, device: str
     """Render points (n, 3) carrying scalars ``values`` (n,) as seen by ``camera``, with z-buffer visibility.
 
     radius: splat half-size in pixels; tolerance: how far behind the front surface (stage units) a point still counts
-    as visible. Returns (image (H, W) float32 with NaN where nothing lands, depth (H, W) float32, inf where empty)."""
+    as visible. Returns (image (H, W) float32 with NaN where nothing lands, depth (H, W) float32, inf where empty).
+    """
     W, H = camera.image_size
     n = len(points)
     p = wp.array(np.ascontiguousarray(points, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)

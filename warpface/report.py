@@ -12,11 +12,10 @@ import shutil
 import numpy as np
 
 from .cameras import camera_rig, frame_points
-
 from .errors import WarpfaceError
-from .scene import TrackedScene
 from .heatmap import heat_colors
 from .render import MeshCaster, point_lighting, splat
+from .scene import TrackedScene
 
 __all__ = ["write_report", "frame_statistics", "render_frame"]
 
@@ -39,7 +38,8 @@ def _front_camera(points: np.ndarray, size: int, forward, up):
 def render_frame(points: np.ndarray, values: np.ndarray, camera, *, triangles: np.ndarray | None, vmax: float,
                  device: str, colors: np.ndarray | None = None) -> np.ndarray:
     """A shaded heat-map image (H, W, 3) uint8 BGR of points (N, 3) carrying values (N,) (or RGB colors (N, 3) in
-    [0, 1]), ray cast on ``triangles`` when given, else splatted. Background black."""
+    [0, 1]), ray cast on ``triangles`` when given, else splatted. Background black.
+    """
     W, H = camera.image_size
     col = heat_colors(values, vmax) if colors is None else np.asarray(colors, np.float32)
     if triangles is not None and len(triangles):
@@ -81,7 +81,8 @@ def write_report(tracked: TrackedScene, html_path: str, *, frames: np.ndarray | 
                  heatmap_max_mm: float = 2.0, forward=(0.0, 0.0, 1.0), device: str = "cpu", source: str = "") -> dict:
     """Write ``html_path`` and its PNGs (in ``<stem>_files/``) for a tracked result from
     ``warpface.usd.read_tracked``. frames: indices to render (default: reference, median and worst frame).
-    Returns dict(images=[paths], stats=[per-frame dicts])."""
+    Returns dict(images=[paths], stats=[per-frame dicts]).
+    """
     import cv2
     mmu = tracked.meters_per_unit * 1000.0
     times, P = tracked.times, tracked.points

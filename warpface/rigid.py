@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .nearest import PointIndex
-
 __all__ = ["kabsch", "head_motion"]
 
 SHARED_AFTER = 4        # per-frame iterations before the robust weights are shared over frames
@@ -50,7 +48,8 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
     by its mean robust weight over all frames: skin that moves with the expression in some frames (a scalp the
     brows pull, a neck the jaw stretches) is not the skull in any, and in the frames where it moves little it
     would otherwise pull the fit by its small, expression-correlated residuals. None: per-frame weights only.
-    Returns R (T, 3, 3), t (T, 3) float64; the reference frame gets the identity."""
+    Returns R (T, 3, 3), t (T, 3) float64; the reference frame gets the identity.
+    """
     T = keypoints.shape[0]
     rng = np.random.default_rng(seed)
     src = ref_points[rng.choice(len(ref_points), size=min(samples, len(ref_points)), replace=False)].astype(np.float64)

@@ -1,5 +1,6 @@
 """Grey renders of a capture's own scan, for captures with neither key points nor images: the landmark detectors
-then see the scan as a camera would (``warpface usd --scan-views N``)."""
+then see the scan as a camera would (``warpface usd --scan-views N``).
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -15,7 +16,8 @@ def scan_views(capture: Capture, *, cameras: int = 3, spread_deg: float = 30.0, 
     into ``cameras`` virtual cameras (an arc of +-``spread_deg`` around ``forward``, the direction the face looks) and
     shaded by their normals. The detectors then see a grey render of the scan.
 
-    Returns V :class:`warpface.cameras.View` with in-memory images (H, W) uint8."""
+    Returns V :class:`warpface.cameras.View` with in-memory images (H, W) uint8.
+    """
     from .cameras import View, camera_rig, frame_points
     from .nearest import PointIndex
     from .render import point_lighting, splat

@@ -1,5 +1,6 @@
 """What the readers return: a tracked result read back from USD, and a static face with landmarks (a transfer
-target or a template mesh). Plain records, independent of USD."""
+target or a template mesh). Plain records, independent of USD.
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -20,7 +21,8 @@ class TrackedScene:
     times (T,) float64; points (T, N, 3) float32 stage units; topology (a Mesh's) or None; keypoints (their
     confidence is 1 where used when the file has none); reference_time: the tracked reference frame's time code;
     head: the rigid head motion (/Tracked/head) or None; error (T, N) float32 or None; iterations: the convergence
-    log (IterationRecord); provenance: customLayerData['warpface'] as strings; stage metadata."""
+    log (IterationRecord); provenance: customLayerData['warpface'] as strings; stage metadata.
+    """
 
     times: np.ndarray
     points: np.ndarray
@@ -51,7 +53,8 @@ class FaceMesh:
     """A static face with landmarks (warpface.usd.read_target): a transfer target or a template mesh.
 
     points (V, 3) float32 and landmarks (L, 3) float32 in stage units, ids (L,) int64 (matching a capture's key
-    points), topology (a Mesh's) or None for points, uvs or None, meters_per_unit."""
+    points), topology (a Mesh's) or None for points, uvs or None, meters_per_unit.
+    """
 
     points: np.ndarray
     landmarks: np.ndarray

@@ -141,7 +141,8 @@ class CaptureSettings(_Validated):
 @dataclass(frozen=True, kw_only=True)
 class HeadMotionSettings(_Validated):
     """The per-frame rigid head motion (warpface.rigid): robust point-to-plane ICP of the whole reference scan onto
-    every frame; the RBFs then model the expression in the head's frame (displacement mode only)."""
+    every frame; the RBFs then model the expression in the head's frame (displacement mode only).
+    """
 
     enabled: bool = opt(True, "skip the per-frame rigid head-motion estimate", flag="--no-head-motion")
     reach_mm: float = opt(20.0, "the fit weighs each sample by 1 - exp(-(d/MM)^2), d its distance to the nearest "
@@ -214,7 +215,8 @@ class RBFSettings(_Validated):
 @dataclass(frozen=True, kw_only=True)
 class InsertionSettings(_Validated):
     """Automatic key-point insertion (paper section 5, warpface.insertion); the paper's values where it gives
-    them."""
+    them.
+    """
 
     iterations: int = opt(8, "key-point insertion iterations at most; 0 = landmarks only", ge=0)
     tolerance: float = opt(0.01, "stop when the mean error improves by less than this fraction (paper: 1 %)")
@@ -238,7 +240,8 @@ class InsertionSettings(_Validated):
 @dataclass(frozen=True, kw_only=True)
 class RegistrationSettings(_Validated):
     """The GMM L2 patch registration that places each new key point in every frame (paper section 5.4,
-    warpface.registration)."""
+    warpface.registration).
+    """
 
     sigmas: tuple = opt((0.15, 0.08, 0.04), "coarse-to-fine Gaussian scales, as fractions of R",
                         flag="--gmm-sigmas", metavar="S,S,...", parse=parse_floats)

@@ -23,7 +23,8 @@ __all__ = ["SyntheticCapture", "synthesize", "barycentric_points"]
 class SyntheticCapture:
     """scans: T arrays (n_t, 3) float32; truth_face: T arrays (n_t,) int32 triangle of each point (-1: outlier);
     truth_bary: T arrays (n_t, 2) float32 in Warp's convention (p = u*a + v*b + (1-u-v)*c);
-    images: V lists of T (H, W) uint8; cameras: V lists of T Camera; landmarks: (T, L, 3) float32 or None."""
+    images: V lists of T (H, W) uint8; cameras: V lists of T Camera; landmarks: (T, L, 3) float32 or None.
+    """
 
     times: np.ndarray
     scans: list
@@ -52,7 +53,8 @@ def synthesize(vertices: np.ndarray, triangles: np.ndarray, times: np.ndarray | 
 
     vertices (T, V, 3) stage units; triangles (F, 3); scan_triangles: (F,) bool, the triangles that return points
     (others, e.g. eyeballs, only occlude and appear in images); landmark_vertices (L,) int: vertices whose true
-    positions are returned as ``landmarks``; cameras: a fixed rig (default: ``camera_rig`` around frame 0)."""
+    positions are returned as ``landmarks``; cameras: a fixed rig (default: ``camera_rig`` around frame 0).
+    """
     s = settings or ScannerSettings()
     vertices = np.asarray(vertices, np.float32)
     if vertices.ndim != 3 or vertices.shape[2] != 3:

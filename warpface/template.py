@@ -22,8 +22,14 @@ from .geometry import Topology, UVSet
 from .lips import lip_labels
 from .progress import Reporter
 from .scene import FaceMesh
-from .settings import (HeadMotionSettings, InsertionSettings, RBFSettings, TemplateSettings, TemporalSettings,
-                       TrackSettings)
+from .settings import (
+    HeadMotionSettings,
+    InsertionSettings,
+    RBFSettings,
+    TemplateSettings,
+    TemporalSettings,
+    TrackSettings,
+)
 from .tracking import Tracker, TrackResult, track
 
 __all__ = ["FittedTemplate", "fit_to_scan", "conform", "fit_template", "carry_template", "track_template"]
@@ -38,7 +44,8 @@ FIT_REACH_MM = 10.0
 class FittedTemplate:
     """A template fitted to a capture's reference frame: points (V, 3) float64 and unit normals (V, 3) in the
     capture's units, the lip of each vertex along the mesh (V,) int8 (+1 upper, -1 lower, 0 unknown) or None, its
-    topology and UVs."""
+    topology and UVs.
+    """
 
     points: np.ndarray
     normals: np.ndarray
@@ -54,7 +61,8 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
     are scan_keypoints (L, 3) (NaN: not used). Thin-plate landmark RBF with an affine term, then key-point insertion
     against the scan, then a snap onto its tangent planes (a two-frame capture through :func:`warpface.track`).
     head_motion: estimate a rigid motion first (the transfer's source-onto-target fit uses it).
-    Returns (V, 3) float64, stage units."""
+    Returns (V, 3) float64, stage units.
+    """
     ok = np.isfinite(landmarks).all(1) & np.isfinite(scan_keypoints).all(1)
     if ok.sum() < 4:
         raise WarpfaceError(f"the template fit needs at least 4 landmarks seen in both, found {int(ok.sum())}")
@@ -82,7 +90,8 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
     travel together and nothing slides. Vertices whose nearest scan point is further than ``max_step`` (default: 8
     scan spacings, at least ``min_reach``, stage units) are where the scan has nothing (the back of the head) and
     only follow their neighbours; stray scan points (5 or fewer others within 3 spacings) are left out.
-    Returns (V, 3) float64, and with return_distance also each vertex's final distance to the scan (V,) float32."""
+    Returns (V, 3) float64, and with return_distance also each vertex's final distance to the scan (V,) float32.
+    """
     from .insertion import inlier_mask
     from .nearest import PointIndex
     P = np.asarray(points, np.float64).copy()
@@ -153,7 +162,8 @@ def carry_template(tracker: Tracker, scan_result: TrackResult, fitted: FittedTem
                    settings: TemplateSettings | None = None, *, report: Reporter | None = None) -> TrackResult:
     """The fitted template moved through every frame by the finished ``tracker``'s final deformation, then
     conformed to each frame's scan: a result with the template's vertices (T, V, 3), topology and UVs, and the
-    scan result's key points, log and head motion."""
+    scan result's key points, log and head motion.
+    """
     s = settings or TemplateSettings()
     cap = tracker.capture
     points, error = tracker.carry(fitted.points, fitted.normals, fitted.lips)
@@ -179,7 +189,8 @@ def track_template(capture: Capture, template: FaceMesh, settings: TrackSettings
                    quiet: bool = True) -> tuple[TrackResult, TrackResult]:
     """Track ``capture`` and carry the fitted ``template`` (in the capture's units) through it.
 
-    Returns (template result: points (T, V, 3) with the template's topology and UVs, scan result)."""
+    Returns (template result: points (T, V, 3) with the template's topology and UVs, scan result).
+    """
     s = settings or TrackSettings()
     report = Reporter(quiet)
     tracker = Tracker(capture, s, report=report)

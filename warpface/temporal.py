@@ -17,7 +17,8 @@ SIGMA_GRID = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
 
 def _local_basis(times: np.ndarray, sigma_frames: float, degree: int):
     """Weights W (T, T) and polynomial bases X (T, T, degree + 1) of a local fit at each frame (rows) over all
-    frames (columns); offsets in units of sigma, so the fits stay well conditioned."""
+    frames (columns); offsets in units of sigma, so the fits stay well conditioned.
+    """
     step = float(np.median(np.diff(times)))
     u = (times[None, :] - times[:, None]) / (sigma_frames * step)
     return np.exp(-0.5 * u * u), np.stack([u ** k for k in range(degree + 1)], axis=-1)
@@ -25,7 +26,8 @@ def _local_basis(times: np.ndarray, sigma_frames: float, degree: int):
 
 def _ridge(degree: int) -> np.ndarray:
     """(degree + 1, degree + 1) relative ridge on the slope and curvature of a local fit: with few samples in the
-    window the fit falls back to the weighted average instead of extrapolating."""
+    window the fit falls back to the weighted average instead of extrapolating.
+    """
     return np.diag([0.0] + [1e-6] * degree)
 
 
@@ -37,7 +39,8 @@ def lowpass(kp: KeyPointSet, sigma_frames, times: np.ndarray, reference: int, co
     sigma_frames: one width for every smoothed key point, or (M,) widths (0: unsmoothed; :func:`choose_sigmas`).
     times (T,); columns (M,) bool: the key points to smooth (default all). Missing samples get zero weight.
     Landmarks take their smoothed reference-frame position as K^0; added key points keep their exact reference
-    position (a reference scan point)."""
+    position (a reference scan point).
+    """
     sig = np.broadcast_to(np.asarray(sigma_frames, np.float64), (kp.count,))
     sel = np.ones(kp.count, bool) if columns is None else np.asarray(columns, bool).copy()
     sel &= sig > 0
@@ -74,7 +77,8 @@ def _lowpass_columns(kp: KeyPointSet, f: np.ndarray, cols: np.ndarray, sigma_fra
 def lowpass_in_head(kp: KeyPointSet, R: np.ndarray | None, t: np.ndarray | None, sigma_frames, times: np.ndarray,
                     reference: int, columns: np.ndarray | None = None, degree: int = 0) -> KeyPointSet:
     """:func:`lowpass` in the head's frame: the rigid head motion x = R_t y + t_t (R (T, 3, 3), t (T, 3)) is
-    taken out before the low-pass and put back after, so a turning head does not lag behind. R None: world."""
+    taken out before the low-pass and put back after, so a turning head does not lag behind. R None: world.
+    """
     if R is None or not np.any(np.asarray(sigma_frames) > 0):
         return lowpass(kp, sigma_frames, times, reference, columns, degree)
     sm = lowpass(kp.in_head(R, t), sigma_frames, times, reference, columns, degree)
@@ -87,7 +91,8 @@ def choose_sigma(kp: KeyPointSet, times: np.ndarray, degree: int = 0, grid=SIGMA
     """The low-pass width (frames) that minimises generalised cross-validation over the complete trajectories
     (Craven & Wahba): GCV = T sum ||(I - S) x||^2 / (T - tr S)^2 for the smoother matrix S. It picks a narrow
     filter for fast motion and a wide one for slow motion or noisy key points. None: too few frames or no
-    trajectory seen in every frame. columns: (M,) bool, the key points to judge (default all)."""
+    trajectory seen in every frame. columns: (M,) bool, the key points to judge (default all).
+    """
     scores, _ = _gcv(kp, times, degree, grid, columns)
     if scores is None:
         return None
@@ -100,7 +105,8 @@ def choose_sigmas(kp: KeyPointSet, times: np.ndarray, degree: int = 0, grid=SIGM
     point and its ``neighbours - 1`` nearest at the reference frame (among the judged, complete ones), so a
     still nose bridge gets a wide filter while the lips beside a fast-opening mouth keep a narrow one. Key
     points not judged get 0 (left alone by :func:`lowpass`); judged ones with gaps take the pooled width of the
-    complete ones. None: as :func:`choose_sigma`."""
+    complete ones. None: as :func:`choose_sigma`.
+    """
     scores, full = _gcv(kp, times, degree, grid, columns)
     if scores is None:
         return None
@@ -118,7 +124,8 @@ def choose_sigmas(kp: KeyPointSet, times: np.ndarray, degree: int = 0, grid=SIGM
 
 def _gcv(kp: KeyPointSet, times: np.ndarray, degree: int, grid, columns: np.ndarray | None):
     """GCV scores (len(grid), F) of the F complete judged trajectories, and their (M,) mask; (None, mask) where
-    there are too few frames or none complete."""
+    there are too few frames or none complete.
+    """
     full = kp.valid.all(0) if columns is None else kp.valid.all(0) & np.asarray(columns, bool)
     T = len(times)
     if T < 5 or not full.any():

@@ -53,7 +53,8 @@ class TrackedKeypoints:
     """The key points of a result: positions (T, M, 3) float32 (the fitted ones where used, the deformation's
     elsewhere), ids (M,) int64, origin (M strings, 'landmark' or 'added'), valid (T, M) bool (used in that
     frame's fit) and confidence (T, M) float32 (0 where not used; detected landmarks carry their lifting
-    confidence)."""
+    confidence).
+    """
 
     positions: np.ndarray
     ids: np.ndarray
@@ -76,7 +77,8 @@ class IterationRecord:
     it. seconds: its time. smoothing_frames: the median low-pass sigma of its new key points (of the landmarks in
     row 0). lip_split (row 0): whether the lip split was on. rejected: the error rose and the row was undone.
     sampled ... selected: candidate counts through sections 5.2-5.3. stage_seconds: candidates, refine and
-    evaluate times."""
+    evaluate times.
+    """
 
     iteration: int
     mean_mm: float
@@ -114,7 +116,8 @@ class TrackResult:
     times (T,) float64; points (T, N, 3) float32 stage units, N in the reference frame's order; error (T, N)
     float32, distance to the nearest scan point of each frame, stage units; keypoints: the key points used;
     iterations: the convergence log; topology: the mesh's, or None for points; head: the rigid head motion or
-    None; uvs: a template's texture coordinates or None; settings: what produced it; device; seconds."""
+    None; uvs: a template's texture coordinates or None; settings: what produced it; device; seconds.
+    """
 
     times: np.ndarray
     points: np.ndarray
@@ -137,7 +140,8 @@ class TrackResult:
 class Estimate:
     """One key-point set and what it gives: the RBF model, the deformed reference points P (T, N, 3), their
     nearest-scan distance (T, N) and the error field (T, N) that drives insertion (the distance, or the
-    point-to-plane error), with that error's mean and RMS in mm."""
+    point-to-plane error), with that error's mean and RMS in mm.
+    """
 
     keypoints: KeyPointSet
     model: RBFModel
@@ -153,7 +157,8 @@ class Tracker:
 
     capture: a :class:`warpface.Capture` with key points; settings: :class:`warpface.TrackSettings`. Building it
     indexes every frame's scan on the device; :meth:`run` tracks. After the run, :meth:`carry` moves other points
-    of the reference surface (a fitted template) by the same final deformation."""
+    of the reference surface (a fitted template) by the same final deformation.
+    """
 
     def __init__(self, capture: Capture, settings: TrackSettings | None = None, *, report: Reporter | None = None):
         s = settings or TrackSettings()
@@ -248,7 +253,8 @@ class Tracker:
 
     def choose_lowpass(self, kp: KeyPointSet):
         """The landmarks' low-pass sigma (frames): the setting, or with 'auto' one per landmark (or one for all)
-        chosen by cross-validation of the trajectories in the head's frame."""
+        chosen by cross-validation of the trajectories in the head's frame.
+        """
         ts = self.settings.temporal
         if ts.sigma_frames != "auto":
             return ts.sigma_frames
@@ -272,7 +278,8 @@ class Tracker:
 
     def evaluate(self, kp: KeyPointSet) -> Estimate:
         """Section 4 and the error field: fit the RBFs to the key points, deform the reference points onto every
-        frame and measure each one's distance to that frame's scan."""
+        frame and measure each one's distance to that frame's scan.
+        """
         model = self.fit(kp)
         plane = self.settings.insertion.error_metric == "plane"
         P = np.empty((self.T, self.N, 3), np.float32)
@@ -292,7 +299,8 @@ class Tracker:
 
     def fit(self, kp: KeyPointSet) -> RBFModel:
         """The per-frame RBF maps of section 4 through the key points; in displacement mode with head motion, fitted
-        to the expression in the head's frame and composed with the rigid motion."""
+        to the expression in the head's frame and composed with the rigid motion.
+        """
         r = self.settings.rbf
         smoothing = r.landmark_smoothing * kp.is_landmark().astype(np.float64) if r.landmark_smoothing > 0 else None
         # anatomical widths (jaw contour, brows) in displacement mode; the paper's variant has one width
@@ -307,7 +315,8 @@ class Tracker:
 
     def insert_keypoints(self, est: Estimate, landmarks: KeyPointSet, sigma, log: list) -> Estimate:
         """Section 5: add key points where the error is high, until the mean error improves by less than the
-        tolerance, stops falling, or no candidate is left."""
+        tolerance, stops falling, or no candidate is left.
+        """
         ins = self.settings.insertion
         rng = np.random.default_rng(self.settings.seed)
         eligible = inlier_mask(self.ref_index, surface_spacing(self.F0)) if ins.iterations else None
@@ -334,7 +343,8 @@ class Tracker:
 
     def insertion_step(self, it: int, est: Estimate, landmarks: KeyPointSet, sigma, eligible, rng):
         """One iteration of section 5: candidates (5.2-5.3), their registration in every frame (5.4), the new key
-        points' low-pass, pruning (5.5) and the new estimate. None when nothing could be added."""
+        points' low-pass, pruning (5.5) and the new estimate. None when nothing could be added.
+        """
         ins = self.settings.insertion
         radius = ins.radius_mm / self.mmu
         t0 = time.perf_counter()
@@ -379,7 +389,8 @@ class Tracker:
         """The low-pass sigma of the key points just added (is_added (M,)): the setting, else each one's nearest
         landmark's; with 'auto', the new key points' own cross-validated one where that is larger (noisier
         registrations on sparse scans: cross-validation undersmooths errors correlated over time, as
-        registration lag is)."""
+        registration lag is).
+        """
         ts = self.settings.temporal
         if ts.added_sigma_frames is not None:
             return ts.added_sigma_frames
@@ -393,7 +404,8 @@ class Tracker:
 
     def project_to_surface(self, est: Estimate, log: list) -> Estimate:
         """Move each tracked point along the scan normal onto the scan's tangent plane (at most PROJECTION_MM):
-        removes the off-surface residual the key-point RBF leaves between key points."""
+        removes the off-surface residual the key-point RBF leaves between key points.
+        """
         t0 = time.perf_counter()
         P, dist = self.project(est.points)
         mean, rmse = self.stats(dist)
@@ -404,7 +416,8 @@ class Tracker:
 
     def result(self, est: Estimate, landmarks: KeyPointSet, log: list, seconds: float) -> TrackResult:
         """The result record: points, error, every key point (landmarks pruned on the way stay in, marked unused,
-        so transfer finds their ids), the log and the head motion."""
+        so transfer finds their ids), the log and the head motion.
+        """
         kp = est.keypoints
         gone = ~np.isin(landmarks.ids, kp.ids)
         if gone.any():
@@ -434,7 +447,8 @@ class Tracker:
     def lip_coordinate(self, points: np.ndarray, normals: np.ndarray | None = None,
                        labels: np.ndarray | None = None):
         """(n,) lip coordinates of reference-frame points (n, 3) with optional normals (n, 3) and lip labels (n,)
-        (warpface.lips), or None without a lip split."""
+        (warpface.lips), or None without a lip split.
+        """
         return None if self.lips is None else self.lips.coordinate(points, normals, labels)
 
     def _groups(self, frames: int, n: int) -> wp.array:
@@ -448,7 +462,8 @@ class Tracker:
     def project(self, P: np.ndarray, reference: np.ndarray | None = None):
         """Snap tracked points (T, n, 3) onto the scan's tangent planes; returns them and the new nearest distance.
 
-        reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan)."""
+        reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan).
+        """
         n = P.shape[1]
         Pn = np.empty_like(P, dtype=np.float32)
         d = np.empty((self.T, n), np.float32)
@@ -490,7 +505,8 @@ class Tracker:
         """Move other points of the reference surface (V, 3) (a fitted template) by the run's final deformation
         and, when on, its surface projection. normals (V, 3) and lip labels (V,) pick each one's lip where the
         lips touch (warpface.lips). Returns positions (T, V, 3) float32 (exact at the reference frame) and their
-        distance to each frame's scan (T, V) float32."""
+        distance to each frame's scan (T, V) float32.
+        """
         if self.final is None:
             raise RuntimeError("Tracker.carry needs a finished run()")
         C = np.ascontiguousarray(points, np.float32).reshape(-1, 3)
@@ -513,7 +529,8 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
 
     A capture with cameras and images but no key points gets them detected first, with default
     :class:`warpface.LandmarkSettings`. Returns a :class:`TrackResult` with points (T, N, 3) and error (T, N) in
-    stage units."""
+    stage units.
+    """
     report = Reporter(quiet)
     if capture.keypoints is None:
         from .detection import detect_keypoints

@@ -56,7 +56,8 @@ def _head_motion(S: np.ndarray, ref: int):
 def _oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, device: str) -> np.ndarray:
     """Unit normals (N, 3) float64 of points (N, 3): area-weighted vertex normals when triangles (F, 3) are given,
     else neighbourhood-PCA normals turned away from the points' centroid (right for a face seen from the front,
-    not inside the mouth)."""
+    not inside the mouth).
+    """
     P = np.asarray(points, np.float64)
     if triangles is not None and len(triangles):
         n = vertex_normals(P[None], np.asarray(triangles, np.int64), device=device)[0].astype(np.float64)
@@ -68,7 +69,8 @@ def _oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, devic
 
 def _mapped_normals(Q, nQ, m, dev, h):
     """Normals (V, 3) of the target points Q (V, 3) with normals nQ after the map m: two tangent vectors carried
-    by the map (finite differences of step h), crossed."""
+    by the map (finite differences of step h), crossed.
+    """
     a = np.where(np.abs(nQ[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     t1 = np.cross(nQ, a)
     t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-12)
@@ -88,7 +90,8 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
     the same way (``facing_cos``); then ``refine`` rounds of non-rigid ICP: the map is refitted through the
     landmarks (exact), ``refine_points`` random target points pulled to their matches and ``refine_reverse``
     random source points pulling the mapped target point nearest them (smoothed, stiff to soft), so the surface
-    shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of ~38 units."""
+    shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of ~38 units.
+    """
     s = settings
     k = 38.0 / max(float(np.linalg.norm(np.ptp(Q, axis=0))), 1e-12)
     P, Q, Kp, Kq = P * k, Q * k, Kp * k, Kq * k
@@ -143,7 +146,8 @@ def transfer_motion(source: TrackedScene, target_points: np.ndarray, target_land
     source: a tracked result (points (T, N, 3), its key points, times, reference, topology or None, head motion
     or None). target_points (V, 3); target_landmarks (L, 3) with target_ids (L,); target_triangles (F, 3) when the
     target is a mesh (its normals steer the 'surface' correspondence). report: a
-    :class:`warpface.progress.Reporter` for a progress bar."""
+    :class:`warpface.progress.Reporter` for a progress bar.
+    """
     from .device import resolve_device
     s = settings or TransferSettings()
     dev = resolve_device(s.device)

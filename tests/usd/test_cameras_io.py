@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from pxr import Gf, Usd, UsdGeom
 
-from warpface.cameras import Camera, camera_rig
+from warpface.cameras import camera_rig
 from warpface.errors import WarpfaceError
 from warpface.usd.cameras import define_camera, find_views
 

@@ -3,6 +3,7 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom, Vt
 
 from warpface.errors import WarpfaceError
+from warpface.settings import CaptureSettings
 from warpface.usd import read_capture
 
 
@@ -18,7 +19,7 @@ def test_reads_points_capture(small_capture):
 
 def test_frames_and_reference_selection(small_capture):
     path, _ = small_capture
-    c = read_capture(path, frames="0:4x2", reference_frame=3)
+    c = read_capture(path, CaptureSettings(frames="0:4x2", reference_frame=3))
     assert list(c.times) == [0, 2, 3, 4]
     assert c.times[c.reference] == 3
 

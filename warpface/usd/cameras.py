@@ -1,5 +1,6 @@
 """Capture cameras in USD: UsdGeomCamera prims with OpenCV intrinsics, translate + orient extrinsics and a
-time-sampled ``warpface:image`` path per frame (see docs/usd-contract.md, "Cameras and images")."""
+time-sampled ``warpface:image`` path per frame (see docs/usd-contract.md, "Cameras and images").
+"""
 from __future__ import annotations
 
 import os
@@ -81,7 +82,8 @@ def _intrinsics(prim, path, images) -> tuple[np.ndarray, tuple, np.ndarray]:
 
 def find_views(stage, path: str, root: str, times) -> list[View]:
     """Every camera under ``root`` that carries ``warpface:image``, read at ``times``. Raises WarpfaceError for a
-    camera without intrinsics."""
+    camera without intrinsics.
+    """
     rprim = stage.GetPrimAtPath(root) if root else stage.GetPseudoRoot()
     if not rprim:
         return []
@@ -108,7 +110,8 @@ def find_views(stage, path: str, root: str, times) -> list[View]:
 
 def define_camera(stage, prim_path: str, cameras: list[Camera], times, images: list | None = None) -> None:
     """Author one UsdGeomCamera: intrinsics from cameras[0] (lens attributes and the exact OpenCV values),
-    translate + orient ops (time-sampled when the camera moves) and ``warpface:image`` strings per time."""
+    translate + orient ops (time-sampled when the camera moves) and ``warpface:image`` strings per time.
+    """
     c0 = cameras[0]
     if any(not np.allclose(c.K, c0.K) or c.image_size != c0.image_size for c in cameras):
         raise ValueError(f"{prim_path}: intrinsics must be the same in every frame (only the pose may move)")

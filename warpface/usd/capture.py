@@ -5,10 +5,10 @@ import numpy as np
 from pxr import Tf, Usd, UsdGeom
 
 from ..capture import Capture
-from ..geometry import Topology
-from ..settings import CaptureSettings
 from ..errors import WarpfaceError
 from ..frames import select_times
+from ..geometry import Topology
+from ..settings import CaptureSettings
 from .cameras import find_views
 from .stage import open_stage
 
@@ -25,6 +25,7 @@ def _time_samples(prim) -> list[float]:
 
 
 def find_scan_prim(stage, path: str, requested: str | None):
+    """The scan prim: ``requested``, else /Capture/scan, else the only animated PointBased prim."""
     if requested:
         prim = stage.GetPrimAtPath(requested)
         if not prim or not prim.IsValid():
@@ -54,7 +55,8 @@ def read_capture(path: str, settings: CaptureSettings | None = None, *, detect: 
 
     Without a key-points prim, or with ``detect``, cameras carrying ``warpface:image`` are read into
     ``capture.views`` and ``capture.keypoints`` is None: detect them with ``warpface.detect_keypoints``.
-    ``scan_only`` reads neither key points nor cameras (the caller renders the scan to detect in)."""
+    ``scan_only`` reads neither key points nor cameras (the caller renders the scan to detect in).
+    """
     c = settings or CaptureSettings()
     stage = open_stage(path)
     try:

@@ -60,7 +60,8 @@ def check_output_path(out_path: str, *inputs: str) -> None:
 class AtomicStage:
     """Create a stage at a temporary name beside ``path``; ``commit`` saves and renames it into place.
 
-    '.usd' is written in the crate (usdc) format; '.usda' as text."""
+    '.usd' is written in the crate (usdc) format; '.usda' as text.
+    """
 
     def __init__(self, path: str):
         self.path = path
@@ -72,6 +73,7 @@ class AtomicStage:
         self.stage = Usd.Stage.CreateNew(self._tmp)
 
     def commit(self):
+        """Save the temporary layer and rename it over the output path."""
         self.stage.GetRootLayer().Save()
         layer = self.stage.GetRootLayer()
         del self.stage
@@ -79,6 +81,7 @@ class AtomicStage:
         os.replace(self._tmp, self.path)
 
     def abort(self):
+        """Drop the temporary layer; the output path is left untouched."""
         try:
             del self.stage
         except AttributeError:
@@ -104,6 +107,7 @@ def vec3f_array(a: np.ndarray, what: str) -> Vt.Vec3fArray:
 
 
 def float_array(a: np.ndarray, what: str) -> Vt.FloatArray:
+    """A Vt.FloatArray from a 1-D float array, checked (``what`` names it in errors)."""
     a = np.asarray(a)
     if a.ndim != 1:
         raise ValueError(f"{what}: expected shape (n,), got {a.shape}")
@@ -111,6 +115,7 @@ def float_array(a: np.ndarray, what: str) -> Vt.FloatArray:
 
 
 def int_array(a: np.ndarray, what: str) -> Vt.IntArray:
+    """A Vt.IntArray from a 1-D int array, checked (``what`` names it in errors)."""
     a = np.asarray(a)
     if a.ndim != 1:
         raise ValueError(f"{what}: expected shape (n,), got {a.shape}")

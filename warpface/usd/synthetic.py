@@ -22,7 +22,8 @@ def read_animated_mesh(path: str, *, mesh_prim: str | None = None, frames: str |
     UsdSkel animation (``blendShapeWeights`` time samples; points = rest + sum of weight x offsets).
 
     Returns dict(times (T,), vertices (T, V, 3) float32, counts, indices, prim, meters_per_unit, up_axis, fps, tcps,
-    landmark_vertices (L,) int64 or None from ``warpface:landmarkVertices``)."""
+    landmark_vertices (L,) int64 or None from ``warpface:landmarkVertices``).
+    """
     stage = open_stage(path)
     if mesh_prim:
         prim = stage.GetPrimAtPath(mesh_prim)
@@ -64,7 +65,8 @@ def read_animated_mesh(path: str, *, mesh_prim: str | None = None, frames: str |
 
 def _blend_shape_animation(prim):
     """(weight time samples, SkelAnimation prim) when the mesh is bound to blend shapes driven by a SkelAnimation
-    (UsdSkel: the mesh's skel:blendShapes and skel:blendShapeTargets, the bound skeleton's animationSource)."""
+    (UsdSkel: the mesh's skel:blendShapes and skel:blendShapeTargets, the bound skeleton's animationSource).
+    """
     from pxr import UsdSkel
     binding = UsdSkel.BindingAPI(prim)
     if not binding.GetBlendShapeTargetsRel().GetTargets():
@@ -122,7 +124,8 @@ def write_synthetic(out: str, syn, *, triangles: np.ndarray, vertices: np.ndarra
                     up_axis: str, fps: float, tcps: float, provenance: dict, write_landmarks: bool = False,
                     landmark_vertices: np.ndarray | None = None) -> dict:
     """Write the capture to ``out`` with its images in ``<stem>_images/`` and the truth in ``<stem>.truth.npz``,
-    each atomically. Returns the two extra paths."""
+    each atomically. Returns the two extra paths.
+    """
     stem = os.path.splitext(out)[0]
     img_dir, truth = stem + "_images", stem + ".truth.npz"
     tmp_dir = os.path.join(os.path.dirname(os.path.abspath(out)), f".{os.path.basename(img_dir)}.{os.getpid()}.tmp")

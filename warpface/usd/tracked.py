@@ -11,10 +11,10 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from ..capture import Capture
 from ..errors import WarpfaceError
 from ..geometry import Topology, UVSet, surface_spacing
+from ..heatmap import heat_colors
 from ..scene import TrackedScene
 from ..settings import LAYOUTS, settings_json
 from ..tracking import HeadMotion, IterationRecord, TrackedKeypoints, TrackResult
-from ..heatmap import heat_colors
 from .stage import AtomicStage, check_output_path, float_array, int_array, open_stage, vec3f_array
 
 ROOT = "/Tracked"
@@ -25,6 +25,7 @@ HEAD = "/Tracked/head"
 
 
 def write_stage_metadata(stage, *, meters_per_unit, up_axis, tcps, fps, start, end, default_prim):
+    """Units, up axis, time codes and the default prim of an output stage."""
     UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if str(up_axis).upper() == "Z" else UsdGeom.Tokens.y)
     stage.SetTimeCodesPerSecond(tcps)
@@ -36,7 +37,8 @@ def write_stage_metadata(stage, *, meters_per_unit, up_axis, tcps, fps, start, e
 
 def provenance(version: str, command: str, parameters: str, iterations: list, extra: dict | None = None) -> dict:
     """customLayerData['warpface']: every value a string, so DCCs and validators take it as plain metadata.
-    iterations: IterationRecord rows."""
+    iterations: IterationRecord rows.
+    """
     d = {"version": version, "command": command, "parameters": parameters,
          "iterations": json.dumps([r.to_dict() for r in iterations])}
     for k, v in (extra or {}).items():
@@ -100,7 +102,8 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
     layout: 'single' (one animated /Tracked/face), 'per-frame-prims' (/Tracked/frames/f0000... static prims with
     animated visibility, for Maya's native importer) or 'clips' (per-frame layers in OUT_clips/, stitched into
     /Tracked/face with value clips, for long captures).
-    include_scan: reference the capture's scan prim as /Tracked/scan (a relative path to the input), for overlays."""
+    include_scan: reference the capture's scan prim as /Tracked/scan (a relative path to the input), for overlays.
+    """
     if layout not in LAYOUTS:
         raise WarpfaceError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     check_output_path(path, capture.path)

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Usd, UsdGeom
 
 from ..errors import WarpfaceError
 from ..geometry import Topology, UVSet
@@ -48,7 +48,7 @@ def read_target(path: str) -> FaceMesh:
 
 def write_transferred(path: str, points: np.ndarray, times: np.ndarray, target: FaceMesh, source: TrackedScene, *,
                       inputs: tuple, command: str, version: str, parameters: str, normals=None) -> None:
-    """points (T, V, 3) at ``times`` as /Transferred/face, with the target's topology and UVs."""
+    """Points (T, V, 3) at ``times`` as /Transferred/face, with the target's topology and UVs."""
     check_output_path(path, *inputs)
     with AtomicStage(path) as out:
         stage = out.stage
