@@ -33,6 +33,13 @@ def table(rows, cols):
         print("  ".join(str(r.get(c, "")).ljust(x) for c, x in zip(cols, w)))
 
 
+def print_measurement(measure, parser):
+    """Run a benchmark's ``measure(args) -> (title, rows, columns)`` on its parsed arguments and print the table."""
+    title, rows, cols = measure(parser().parse_args())
+    print(title)
+    table(rows, cols)
+
+
 def face_like(n, rng):
     """N points on a face-sized curved sheet (cm)."""
     u = rng.uniform(-1, 1, (n, 2))

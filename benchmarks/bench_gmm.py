@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import devices, table  # noqa: E402
+from _common import devices, print_measurement  # noqa: E402
 
 from warpface.registration import make_patch_pairs, register_rigid  # noqa: E402
 from warpface.rigid import _rotvec  # noqa: E402
@@ -73,11 +73,5 @@ def measure(a):
     return f"one {a.source}-point patch against one {a.target}-point patch", rows, ["method", "device", "seconds", "err_mm", "speedup_vs_pycpd"]
 
 
-def main():
-    title, rows, cols = measure(parser().parse_args())
-    print(title)
-    table(rows, cols)
-
-
 if __name__ == "__main__":
-    main()
+    print_measurement(measure, parser)

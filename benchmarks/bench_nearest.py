@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import devices, face_like, table, timeit  # noqa: E402
+from _common import devices, face_like, print_measurement, timeit  # noqa: E402
 
 from warpface.nearest import PointIndex  # noqa: E402
 
@@ -52,11 +52,5 @@ def measure(a):
     return f"nearest point, N={a.n} queries and targets per frame (cKDTree: build + query, one core)", rows, ["device", "frames", "build_ms", "query_ms", "per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err"]
 
 
-def main():
-    title, rows, cols = measure(parser().parse_args())
-    print(title)
-    table(rows, cols)
-
-
 if __name__ == "__main__":
-    main()
+    print_measurement(measure, parser)

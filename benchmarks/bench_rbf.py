@@ -14,7 +14,7 @@ import numpy as np
 from scipy.interpolate import RBFInterpolator
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import devices, face_like, table, timeit  # noqa: E402
+from _common import devices, face_like, print_measurement, timeit  # noqa: E402
 
 from warpface.rbf import deform, deform_framed, fit_rbf  # noqa: E402
 from warpface.settings import RBFSettings  # noqa: E402
@@ -63,11 +63,5 @@ def measure(a):
     return f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T)", rows, ["M", "device", "fwd_ms", "inv_ms", "Gpairs_s", "scipy_ms", "speedup_vs_scipy", "max_rel_err"]
 
 
-def main():
-    title, rows, cols = measure(parser().parse_args())
-    print(title)
-    table(rows, cols)
-
-
 if __name__ == "__main__":
-    main()
+    print_measurement(measure, parser)

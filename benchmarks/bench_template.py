@@ -100,6 +100,33 @@ SAME_SIDE_REACH_MM = 2.0
 STRETCH = 3.0
 
 
+def _stretched_edges(res, verts, template_index, face_end) -> dict:
+    """A web across the opening mouth: the template's face edges stretched past STRETCH x their reference length,
+    in the frame with the most, beside the same edges of A's own mesh (ICT's vertices of the same index).
+    """
+    tri_t = np.asarray(res.topology.triangles(), np.int64)
+    e = np.unique(np.sort(np.concatenate([tri_t[:, [0, 1]], tri_t[:, [1, 2]], tri_t[:, [2, 0]]]), axis=1), axis=0)
+    e = e[(template_index[e] < face_end).all(1)]
+    out = {}
+    for key, X in (("stretched_edges", res.points), ("truth_stretched_edges", verts[:, template_index])):
+        length = np.linalg.norm(X[:, e[:, 0]] - X[:, e[:, 1]], axis=-1)
+        out[key] = int((length[1:] > STRETCH * np.maximum(length[:1], 1e-12)).sum(1).max())
+    return out
+
+
+def _seen_split(truth, inner, dt, dn, scans, device) -> dict:
+    """The template's error split by what the capture saw: an unseen vertex (inside the closed mouth, under the
+    eyelid, beyond the rig's view) moves by the prior alone; the scan points, which the tracking goals score, are
+    all seen by definition.
+    """
+    seen = np.stack([nearest(truth[t][inner], scans[t], device=device)[0] * 10 <= SEEN_MM
+                     for t in range(1, len(truth))])
+    return dict(seen_share=f"{seen.mean():.3f}", template_seen_true_mm=f"{dt[seen].mean() * 10:.3f}",
+                template_seen_normal_mm=f"{dn[seen].mean() * 10:.3f}",
+                template_unseen_true_mm=f"{dt[~seen].mean() * 10:.3f}",
+                template_unseen_normal_mm=f"{dn[~seen].mean() * 10:.3f}")
+
+
 def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_rows, device, scans=None,
            face_end=None, tps=None):
     """Template and scan scores (mm): verts (T, V, 3) of identity A on triangles tris (F, 3), its whole surface (a
@@ -168,24 +195,9 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
                     out[f"{rname}_tps_area_true_mm"] = f"{tps_mm:.3f}"
                     out[f"{rname}_tps_ratio"] = f"{tps_mm / true_mm:.1f}"
         if name == "" and scans is not None:
-            # an unseen vertex (inside the closed mouth, under the eyelid, beyond the rig's view) moves by the
-            # prior alone; the scan points, which the tracking goals score, are all seen by definition
-            seen = np.stack([nearest(truth[t][inner], scans[t], device=device)[0] * 10 <= SEEN_MM
-                             for t in range(1, frames)])
-            out["seen_share"] = f"{seen.mean():.3f}"
-            out["template_seen_true_mm"] = f"{dt[seen].mean() * 10:.3f}"
-            out["template_seen_normal_mm"] = f"{dn[seen].mean() * 10:.3f}"
-            out["template_unseen_true_mm"] = f"{dt[~seen].mean() * 10:.3f}"
-            out["template_unseen_normal_mm"] = f"{dn[~seen].mean() * 10:.3f}"
+            out.update(_seen_split(truth, inner, dt, dn, scans, device))
     if face_end is not None:
-        # a web across the opening mouth: template edges stretched past STRETCH x their reference length, in the
-        # frame with the most, beside the same edges of A's own mesh (ICT's vertices of the same index)
-        tri_t = np.asarray(res.topology.triangles(), np.int64)
-        e = np.unique(np.sort(np.concatenate([tri_t[:, [0, 1]], tri_t[:, [1, 2]], tri_t[:, [2, 0]]]), axis=1), axis=0)
-        e = e[(template_index[e] < face_end).all(1)]
-        for key, X in (("stretched_edges", res.points), ("truth_stretched_edges", verts[:, template_index])):
-            length = np.linalg.norm(X[:, e[:, 0]] - X[:, e[:, 1]], axis=-1)
-            out[key] = int((length[1:] > STRETCH * np.maximum(length[:1], 1e-12)).sum(1).max())
+        out.update(_stretched_edges(res, verts, template_index, face_end))
     es = np.full(scan_res.points.shape[:2], np.nan)
     es[:, scan_rows] = np.linalg.norm(scan_res.points[:, scan_rows] - scan_truth, axis=-1) * 10   # NaN at outliers
     _, j = nearest(res.points[0], scan_res.points[0])

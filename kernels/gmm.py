@@ -26,6 +26,19 @@ def gauss_row(z: wp.vec3, tgt: wp.array(dtype=wp.vec3), start: int, end: int, in
     return w_sum, sy, best
 
 
+@wp.struct
+class Moments:
+    """Gauss-weighted moments of a correspondence field, one entry per source point (rows) or per patch: W (n,),
+    sx (n,) vec3, sy (n,) vec3, sxy (n,) mat33 and the inlier count (n,).
+    """
+
+    w: wp.array(dtype=float)
+    sx: wp.array(dtype=wp.vec3)
+    sy: wp.array(dtype=wp.vec3)
+    sxy: wp.array(dtype=wp.mat33)
+    inliers: wp.array(dtype=float)
+
+
 @wp.func
 def store_moments(
     r: int,
@@ -34,23 +47,19 @@ def store_moments(
     sy: wp.vec3,
     best: float,
     sigma: float,
-    row_w: wp.array(dtype=float),
-    row_sx: wp.array(dtype=wp.vec3),
-    row_sy: wp.array(dtype=wp.vec3),
-    row_sxy: wp.array(dtype=wp.mat33),
-    row_inliers: wp.array(dtype=float),
+    rows: Moments,
 ):
     """Write source point x's row sums to row r; it counts as an inlier with a target within 2 sigma. Rows, not
     atomic sums: the order of float atomics differs between CUDA runs, and tracking must repeat exactly.
     """
-    row_w[r] = w_sum
-    row_sx[r] = w_sum * x
-    row_sy[r] = sy
-    row_sxy[r] = wp.outer(x, sy)
+    rows.w[r] = w_sum
+    rows.sx[r] = w_sum * x
+    rows.sy[r] = sy
+    rows.sxy[r] = wp.outer(x, sy)
     if best <= 4.0 * sigma * sigma:
-        row_inliers[r] = 1.0
+        rows.inliers[r] = 1.0
     else:
-        row_inliers[r] = 0.0
+        rows.inliers[r] = 0.0
 
 
 @wp.kernel
@@ -58,16 +67,8 @@ def sum_rows(
     src_start: wp.array(dtype=wp.int32),
     first: int,
     count: int,
-    row_w: wp.array(dtype=float),
-    row_sx: wp.array(dtype=wp.vec3),
-    row_sy: wp.array(dtype=wp.vec3),
-    row_sxy: wp.array(dtype=wp.mat33),
-    row_inliers: wp.array(dtype=float),
-    out_w: wp.array(dtype=float),
-    out_sx: wp.array(dtype=wp.vec3),
-    out_sy: wp.array(dtype=wp.vec3),
-    out_sxy: wp.array(dtype=wp.mat33),
-    out_inliers: wp.array(dtype=float),
+    rows: Moments,
+    out: Moments,
 ):
     """Launch dim (P,): patch p's moments, the rows of its source points in order (a fixed summation order on
     every device). The rows hold source points first .. first + count - 1; src_start (P + 1,) the patch ranges.
@@ -82,16 +83,16 @@ def sum_rows(
     inl = float(0.0)
     for j in range(lo, hi):
         r = j - first
-        w += row_w[r]
-        sx += row_sx[r]
-        sy += row_sy[r]
-        sxy += row_sxy[r]
-        inl += row_inliers[r]
-    out_w[p] = w
-    out_sx[p] = sx
-    out_sy[p] = sy
-    out_sxy[p] = sxy
-    out_inliers[p] = inl
+        w += rows.w[r]
+        sx += rows.sx[r]
+        sy += rows.sy[r]
+        sxy += rows.sxy[r]
+        inl += rows.inliers[r]
+    out.w[p] = w
+    out.sx[p] = sx
+    out.sy[p] = sy
+    out.sxy[p] = sxy
+    out.inliers[p] = inl
 
 
 @wp.kernel
@@ -103,11 +104,7 @@ def rigid_stats(
     rot: wp.array(dtype=wp.mat33),
     trans: wp.array(dtype=wp.vec3),
     sigma: wp.array(dtype=float),
-    row_w: wp.array(dtype=float),
-    row_sx: wp.array(dtype=wp.vec3),
-    row_sy: wp.array(dtype=wp.vec3),
-    row_sxy: wp.array(dtype=wp.mat33),
-    row_inliers: wp.array(dtype=float),
+    rows: Moments,
 ):
     """Launch dim (S,): each source point's row of the Gauss-weighted moments of the current correspondence
     field (:func:`sum_rows` adds them up per patch).
@@ -121,7 +118,7 @@ def rigid_stats(
     z = rot[p] * x + trans[p]
     inv = 1.0 / (4.0 * sigma[p] * sigma[p])
     w_sum, sy, best = gauss_row(z, tgt, tgt_start[p], tgt_start[p + 1], inv)
-    store_moments(s, x, w_sum, sy, best, sigma[p], row_w, row_sx, row_sy, row_sxy, row_inliers)
+    store_moments(s, x, w_sum, sy, best, sigma[p], rows)
 
 
 @wp.kernel
@@ -134,11 +131,7 @@ def rigid_stats_cutoff(
     trans: wp.array(dtype=wp.vec3),
     sigma: wp.array(dtype=float),
     reach: float,
-    row_w: wp.array(dtype=float),
-    row_sx: wp.array(dtype=wp.vec3),
-    row_sy: wp.array(dtype=wp.vec3),
-    row_sxy: wp.array(dtype=wp.mat33),
-    row_inliers: wp.array(dtype=float),
+    rows: Moments,
 ):
     """Launch dim (S,): the rows of :func:`rigid_stats`, summed only over targets within reach * 2 sigma.
 
@@ -167,7 +160,7 @@ def rigid_stats_cutoff(
             w_sum += w
             sy += w * y
             best = wp.min(best, d2)
-    store_moments(s, x, w_sum, sy, best, sg, row_w, row_sx, row_sy, row_sxy, row_inliers)
+    store_moments(s, x, w_sum, sy, best, sg, rows)
 
 
 @wp.kernel

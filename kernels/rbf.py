@@ -39,80 +39,59 @@ def rbf_phi(r: float, kind: int, eps: float):
     return r * r * r
 
 
+@wp.struct
+class RBFMaps:
+    """T per-frame maps x -> [x +] affine_t(x) + sum_j phi(|(x, lip) - (c_tj, lip_tj)|; eps s_tj) w_tj.
+
+    centres, coeffs (T, M) vec3; affine (T, 4) vec3 rows (b, a_x, a_y, a_z); scales (T, M) per-centre multipliers of
+    eps (all ones for one width); centre_lip (T, M) the centres' lip coordinate (warpface.lips; zeros for plain 3-D
+    distances); kind: the kernel id; add_input: 1 in displacement mode (the map adds x).
+    """
+
+    centres: wp.array2d(dtype=wp.vec3)
+    coeffs: wp.array2d(dtype=wp.vec3)
+    affine: wp.array2d(dtype=wp.vec3)
+    scales: wp.array2d(dtype=float)
+    centre_lip: wp.array2d(dtype=float)
+    kind: int
+    eps: float
+    add_input: int
+
+
 @wp.func
-def rbf_sum(
-    x: wp.vec3,
-    t: int,
-    centres: wp.array2d(dtype=wp.vec3),
-    coeffs: wp.array2d(dtype=wp.vec3),
-    affine: wp.array2d(dtype=wp.vec3),
-    kind: int,
-    eps: float,
-    scales: wp.array2d(dtype=float),
-    lip: float,
-    centre_lip: wp.array2d(dtype=float),
-):
-    """The map of frame t at x, whose fourth coordinate (the lip coordinate) is ``lip`` (centres': centre_lip[t, j]; all 0 in 3-D)."""
-    acc = affine[t, 0] + x[0] * affine[t, 1] + x[1] * affine[t, 2] + x[2] * affine[t, 3]
-    m = centres.shape[1]
+def rbf_map(maps: RBFMaps, t: int, x: wp.vec3, lip: float):
+    """Frame t's map at x, whose lip coordinate is ``lip``."""
+    acc = maps.affine[t, 0] + x[0] * maps.affine[t, 1] + x[1] * maps.affine[t, 2] + x[2] * maps.affine[t, 3]
+    m = maps.centres.shape[1]
     for j in range(m):
-        dl = lip - centre_lip[t, j]
-        r = wp.sqrt(wp.length_sq(x - centres[t, j]) + dl * dl)
-        acc += rbf_phi(r, kind, eps * scales[t, j]) * coeffs[t, j]
+        dl = lip - maps.centre_lip[t, j]
+        r = wp.sqrt(wp.length_sq(x - maps.centres[t, j]) + dl * dl)
+        acc += rbf_phi(r, maps.kind, maps.eps * maps.scales[t, j]) * maps.coeffs[t, j]
+    if maps.add_input != 0:
+        acc = acc + x
     return acc
 
 
 @wp.kernel
 def deform_shared_points(
     points: wp.array(dtype=wp.vec3),
-    centres: wp.array2d(dtype=wp.vec3),
-    coeffs: wp.array2d(dtype=wp.vec3),
-    affine: wp.array2d(dtype=wp.vec3),
-    kind: int,
-    eps: float,
-    scales: wp.array2d(dtype=float),
     point_lip: wp.array(dtype=float),
-    centre_lip: wp.array2d(dtype=float),
-    add_input: int,
+    maps: RBFMaps,
     out: wp.array2d(dtype=wp.vec3),
 ):
-    """Launch dim (T, N): out[t, i] = [points[i] +] rbf_t(points[i]).
-
-    points/point_lip (N,), centres/coeffs/scales/centre_lip (T, M), affine (T, 4), out (T, N). Centre j of frame
-    t has shape parameter eps * scales[t, j] (per-centre widths; all ones for one width); distances are taken
-    with the fourth coordinates point_lip / centre_lip (warpface.lips; zeros for plain 3-D distances).
-    """
+    """Launch dim (T, N): out[t, i] = map_t(points[i]); points, point_lip (N,), out (T, N)."""
     t, i = wp.tid()
-    x = points[i]
-    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales, point_lip[i], centre_lip)
-    if add_input != 0:
-        y = y + x
-    out[t, i] = y
+    out[t, i] = rbf_map(maps, t, points[i], point_lip[i])
 
 
 @wp.kernel
 def deform_framed_points(
     points: wp.array(dtype=wp.vec3),
     point_frame: wp.array(dtype=wp.int32),
-    centres: wp.array2d(dtype=wp.vec3),
-    coeffs: wp.array2d(dtype=wp.vec3),
-    affine: wp.array2d(dtype=wp.vec3),
-    kind: int,
-    eps: float,
-    scales: wp.array2d(dtype=float),
     point_lip: wp.array(dtype=float),
-    centre_lip: wp.array2d(dtype=float),
-    add_input: int,
+    maps: RBFMaps,
     out: wp.array(dtype=wp.vec3),
 ):
-    """Launch dim (P,): each point is deformed by the RBF of its own frame ``point_frame[p]``.
-
-    points, point_frame, point_lip, out (P,); centres/coeffs/scales/centre_lip (T, M); affine (T, 4).
-    """
+    """Launch dim (P,): each point deformed by the map of its own frame; points, point_frame, point_lip, out (P,)."""
     p = wp.tid()
-    x = points[p]
-    t = point_frame[p]
-    y = rbf_sum(x, t, centres, coeffs, affine, kind, eps, scales, point_lip[p], centre_lip)
-    if add_input != 0:
-        y = y + x
-    out[p] = y
+    out[p] = rbf_map(maps, point_frame[p], points[p], point_lip[p])

@@ -78,3 +78,27 @@ def tracked_scene(points, keypoints, *, triangles=None, topology=None, times=Non
                           valid=np.ones((T, K), bool), confidence=np.ones((T, K), np.float32))
     return TrackedScene(times=np.arange(T, dtype=float) if times is None else times, points=points, topology=topology,
                         keypoints=kp, reference_time=0.0)
+
+
+def write_face(path, points, counts, indices, landmarks, ids, *, root="/Head", uv=None):
+    """A static face with landmarks, as `warpface transfer` targets and `--template` meshes are (cm): the default
+    prim ``root`` holds a Mesh 'face' (points (V, 3), counts, indices, optional vertex st (V, 2)) and Points
+    'landmarks' (landmarks (L, 3) with ids (L,); None: an empty prim).
+    """
+    from pxr import Sdf
+    st = Usd.Stage.CreateNew(path)
+    UsdGeom.SetStageMetersPerUnit(st, 0.01)
+    st.SetDefaultPrim(UsdGeom.Xform.Define(st, root).GetPrim())
+    m = UsdGeom.Mesh.Define(st, f"{root}/face")
+    m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, np.float32)))
+    m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.asarray(counts, np.int32)))
+    m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(indices, np.int32)))
+    if uv is not None:
+        pv = UsdGeom.PrimvarsAPI(m.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                            UsdGeom.Tokens.vertex)
+        pv.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(uv, np.float32)))
+    p = UsdGeom.Points.Define(st, f"{root}/landmarks")
+    if landmarks is not None:
+        p.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(landmarks, np.float32)))
+        p.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.asarray(ids, np.int64)))
+    st.GetRootLayer().Save()

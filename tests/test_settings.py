@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from support import write_face
 
 import warpface
 from warpface import settings as S
@@ -55,22 +56,9 @@ class _StubDetector:
 
 def _head_mesh(path, sample):
     """A small template Mesh whose landmark ids match the sample capture's key points."""
-    from pxr import Usd, UsdGeom, Vt
     uv, counts, idx = sample.grid_mesh(12)
-    P = sample.surface(uv[:, 0], uv[:, 1], 0.0, 0.0, 0.0).astype(np.float32)
-    lm = sample.surface(sample.KEYPOINT_UV[:, 0], sample.KEYPOINT_UV[:, 1], 0.0, 0.0, 0.0).astype(np.float32)
-    st = Usd.Stage.CreateNew(path)
-    UsdGeom.SetStageMetersPerUnit(st, 0.01)
-    root = UsdGeom.Xform.Define(st, "/Head")
-    st.SetDefaultPrim(root.GetPrim())
-    m = UsdGeom.Mesh.Define(st, "/Head/face")
-    m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(P))
-    m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.asarray(counts, np.int32)))
-    m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(idx, np.int32)))
-    k = UsdGeom.Points.Define(st, "/Head/landmarks")
-    k.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(lm))
-    k.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.arange(len(lm), dtype=np.int64)))
-    st.GetRootLayer().Save()
+    lm = sample.surface(sample.KEYPOINT_UV[:, 0], sample.KEYPOINT_UV[:, 1], 0.0, 0.0, 0.0)
+    write_face(path, sample.surface(uv[:, 0], uv[:, 1], 0.0, 0.0, 0.0), counts, idx, lm, np.arange(len(lm)))
 
 
 def test_every_settings_field_is_read(reads, small_capture, sample, tmp_path, monkeypatch):

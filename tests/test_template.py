@@ -4,8 +4,8 @@ import sys
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, UsdGeom, Vt
-from support import usd_validation_errors
+from pxr import Usd, UsdGeom, Vt
+from support import usd_validation_errors, write_face
 
 
 def _template_file(path, sample, n=28):
@@ -13,20 +13,7 @@ def _template_file(path, sample, n=28):
     uv, counts, idx = sample.grid_mesh(n)
     P = sample.surface(uv[:, 0], uv[:, 1]) * np.array([1.06, 0.97, 1.0]) - np.array([0.0, 0.0, 0.3])
     L = sample.surface(sample.KEYPOINT_UV[:, 0], sample.KEYPOINT_UV[:, 1]) * np.array([1.06, 0.97, 1.0]) - np.array([0, 0, 0.3])
-    st = Usd.Stage.CreateNew(path)
-    UsdGeom.SetStageMetersPerUnit(st, 0.01)
-    root = UsdGeom.Xform.Define(st, "/Head")
-    st.SetDefaultPrim(root.GetPrim())
-    m = UsdGeom.Mesh.Define(st, "/Head/face")
-    m.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(P.astype(np.float32)))
-    m.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(counts))
-    m.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
-    pv = UsdGeom.PrimvarsAPI(m.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex)
-    pv.Set(Vt.Vec2fArray.FromNumpy((0.5 * (uv + 1)).astype(np.float32)))
-    lm = UsdGeom.Points.Define(st, "/Head/landmarks")
-    lm.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(L.astype(np.float32)))
-    lm.GetIdsAttr().Set(Vt.Int64Array.FromNumpy(np.arange(len(L), dtype=np.int64)))
-    st.GetRootLayer().Save()
+    write_face(path, P, counts, idx, L, np.arange(len(L)), uv=0.5 * (uv + 1))
     return uv
 
 

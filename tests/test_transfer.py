@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
-from pxr import Usd, UsdGeom, Vt
-from support import run_cli, tracked_scene
+from pxr import Usd, UsdGeom
+from support import run_cli, tracked_scene, write_face
 
 import warpface
 from warpface.settings import TransferSettings
@@ -35,20 +35,8 @@ def test_each_method_moves_the_target_like_the_source(device, sample, method):
     assert np.linalg.norm(pred[0] - T0, axis=1).max() < 0.05     # frame 0 is the rest pose
 
 
-def _write_target(path, T0, lm, ids, topo=None):
-    st = Usd.Stage.CreateNew(path)
-    UsdGeom.SetStageMetersPerUnit(st, 0.01)
-    root = UsdGeom.Xform.Define(st, "/Double")
-    st.SetDefaultPrim(root.GetPrim())
-    face = UsdGeom.Mesh.Define(st, "/Double/face")
-    face.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(T0))
-    face.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(topo[0]))
-    face.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(topo[1].astype(np.int32)))
-    p = UsdGeom.Points.Define(st, "/Double/landmarks")
-    if lm is not None:
-        p.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(lm))
-        p.CreateIdsAttr(Vt.Int64Array.FromNumpy(ids.astype(np.int64)))
-    st.GetRootLayer().Save()
+def _write_target(path, T0, lm, ids, topo):
+    write_face(path, T0, topo[0], topo[1], lm, ids, root="/Double")
 
 
 def test_cli_transfer_end_to_end_and_bad_inputs(sample, small_capture, tmp_path):

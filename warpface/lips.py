@@ -98,7 +98,7 @@ def lip_labels(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray,
     the nearer vermilion border, nearer by edge-path length over the mesh. The upper and lower lips meet only at
     the mouth corners (or deep inside the mouth), so the path from one lip's inner surface to the other lip goes
     round a corner: the label holds where the lips touch and cross in space and a fitted template's normals are
-    folded (public-jaw-brow: 100 upper-lip vertices there faced up and went down with the jaw).
+    folded (an upper-lip vertex whose normal faces up would go down with an opening jaw).
     """
     pos = {int(i): np.asarray(p, np.float64) for i, p in zip(ids, landmarks) if np.isfinite(p).all()}
     if not all(k in pos for k in _UPPER_OUTER + _LOWER_OUTER):

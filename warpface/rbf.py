@@ -224,10 +224,24 @@ def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int, point_lip: np.nd
     return y + x if model.add_input else y
 
 
-def _device_model(model: RBFModel, device):
-    f32 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=wp.vec3, device=device)  # noqa: E731
+def _device_maps(model: RBFModel, device) -> _k.RBFMaps:
+    """The model's maps on the device, float32."""
+    f3 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=wp.vec3, device=device)  # noqa: E731
     f1 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=float, device=device)  # noqa: E731
-    return f32(model.centres), f32(model.coeffs), f32(model.affine), f1(model.scale_array()), f1(model.lip_array())
+    maps = _k.RBFMaps()
+    maps.centres, maps.coeffs, maps.affine = f3(model.centres), f3(model.coeffs), f3(model.affine)
+    maps.scales, maps.centre_lip = f1(model.scale_array()), f1(model.lip_array())
+    maps.kind, maps.eps, maps.add_input = _KIND[model.kernel], float(model.eps), int(model.add_input)
+    return maps
+
+
+def _frame_range(maps: _k.RBFMaps, f0: int, f1: int) -> _k.RBFMaps:
+    """The maps of frames f0..f1-1 (views, no copy)."""
+    part = _k.RBFMaps()
+    part.centres, part.coeffs, part.affine = maps.centres[f0:f1], maps.coeffs[f0:f1], maps.affine[f0:f1]
+    part.scales, part.centre_lip = maps.scales[f0:f1], maps.centre_lip[f0:f1]
+    part.kind, part.eps, part.add_input = maps.kind, maps.eps, maps.add_input
+    return part
 
 
 def _point_lip(point_lip, n: int, device) -> wp.array:
@@ -249,16 +263,14 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) ->
     point_lip: (N,) fourth coordinates of the points (warpface.lips) for a model with lip coordinates on its centres; None: 0.
     """
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
-    c, w, a, sc, cl = _device_model(model, device)
+    maps = _device_maps(model, device)
     T, N = model.frames, pts.shape[0]
     pl = _point_lip(point_lip, N, device)
     if out is None:
         out = wp.empty((T, N), dtype=wp.vec3, device=device)
 
     def chunk(f0, f1):
-        wp.launch(_k.deform_shared_points, dim=(f1 - f0, N), inputs=[pts, c[f0:f1], w[f0:f1], a[f0:f1], _KIND[model.kernel],
-                                                                   float(model.eps), sc[f0:f1], pl, cl[f0:f1],
-                                                                   int(model.add_input)],
+        wp.launch(_k.deform_shared_points, dim=(f1 - f0, N), inputs=[pts, pl, _frame_range(maps, f0, f1)],
                   outputs=[out[f0:f1]], device=device)
 
     run_split(device, T, chunk, min_chunk=1, module=_k)
@@ -271,9 +283,8 @@ def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_li
     """
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
-    c, w, a, sc, cl = _device_model(model, device)
     out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
-    wp.launch(_k.deform_framed_points, dim=pts.shape[0], inputs=[pts, pf, c, w, a, _KIND[model.kernel], float(model.eps),
-                                                               sc, _point_lip(point_lip, pts.shape[0], device), cl,
-                                                               int(model.add_input)], outputs=[out], device=device)
+    wp.launch(_k.deform_framed_points, dim=pts.shape[0],
+              inputs=[pts, pf, _point_lip(point_lip, pts.shape[0], device), _device_maps(model, device)],
+              outputs=[out], device=device)
     return out

@@ -70,9 +70,13 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
                       wp.array(np.concatenate([[0], np.cumsum(m)]).astype(np.int32), dtype=wp.int32, device=device))
 
 
-def _moments(n: int, dev: str) -> list:
-    """Arrays (n,) for W, sx, sy, sxy and the inlier count: per source point (rows) or per patch."""
-    return [wp.empty(n, dtype=dt, device=dev) for dt in (float, wp.vec3, wp.vec3, wp.mat33, float)]
+def _moments(n: int, dev: str) -> _k.Moments:
+    """Moments (n,) for W, sx, sy, sxy and the inlier count: per source point (rows) or per patch."""
+    m = _k.Moments()
+    m.w, m.sx, m.sy = wp.empty(n, dtype=float, device=dev), wp.empty(n, dtype=wp.vec3, device=dev), \
+        wp.empty(n, dtype=wp.vec3, device=dev)
+    m.sxy, m.inliers = wp.empty(n, dtype=wp.mat33, device=dev), wp.empty(n, dtype=float, device=dev)
+    return m
 
 
 def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reach: float | None = None):
@@ -93,13 +97,13 @@ def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reac
         rows = _moments(n, dev)
         if grid is None:
             wp.launch(_k.rigid_stats, dim=n, inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw, tw, sw],
-                      outputs=rows, device=dev)
+                      outputs=[rows], device=dev)
         else:
             wp.launch(_k.rigid_stats_cutoff, dim=n, inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b], pp.tgt, Rw, tw,
-                                                          sw, float(reach)], outputs=rows, device=dev)
+                                                          sw, float(reach)], outputs=[rows], device=dev)
         outs = _moments(P, dev)
-        wp.launch(_k.sum_rows, dim=P, inputs=[pp.src_start, int(a), int(n), *rows], outputs=outs, device=dev)
-        parts[a] = [o.numpy().astype(np.float64) for o in outs]
+        wp.launch(_k.sum_rows, dim=P, inputs=[pp.src_start, int(a), int(n), rows], outputs=[outs], device=dev)
+        parts[a] = [o.numpy().astype(np.float64) for o in (outs.w, outs.sx, outs.sy, outs.sxy, outs.inliers)]
 
     run_split(dev, pp.src.shape[0], chunk, min_chunk=1024, module=_k)
     order = [parts[a] for a in sorted(parts)]       # a fixed order: the same sums every run

@@ -1,5 +1,5 @@
 """Run inside Blender's Python (the `dcc` extra's bpy): import a USD file as a user would and record what Blender
-shows at every frame. Usage: python blender_import.py IN.usd OUT.npz
+shows at every frame: ``python blender_import.py IN.usd OUT.npz``.
 
 OUT.npz holds, for every imported mesh or point-cloud object NAME, ``NAME.frames`` (F,), ``NAME.world``
 (F, n, 3): its evaluated points in Blender's world space at each frame, and ``NAME.trackingError`` (F, n) where

@@ -70,26 +70,7 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
     warnings: list[str] = []
     prim = find_scan_prim(stage, path, scan_prim)
     sp = str(prim.GetPath())
-    times = np.array(_time_samples(prim), np.float64)
-    if len(times) < 2:
-        raise WarpfaceError(f"{path}: {sp} has {len(times)} time sample(s), expected at least 2 frames")
-    try:
-        sel = select_times(times, frames)
-    except ValueError as e:
-        raise WarpfaceError(f"--frames: {e}") from None
-    if frames is not None and len(sel) == 0:
-        raise WarpfaceError(f"{path}: --frames {frames} selects none of the {len(times)} authored time codes "
-                            f"({times[0]:g} to {times[-1]:g})")
-    if reference_frame is not None:
-        hit = np.flatnonzero(np.abs(times - reference_frame) < 1e-6)
-        if len(hit) == 0:
-            raise WarpfaceError(f"{path}: --reference-frame {reference_frame:g} is not an authored time code of {sp}")
-        if hit[0] not in sel:
-            sel = np.sort(np.append(sel, hit[0]))
-    times = times[sel]
-    if len(times) < 2:
-        raise WarpfaceError(f"{path}: the selection holds {len(times)} frame, expected at least 2")
-
+    times = _selected_times(path, prim, sp, frames, reference_frame)
     pattr = UsdGeom.PointBased(prim).GetPointsAttr()
     scans = []
     for t in times:
@@ -114,6 +95,39 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
                             f"landmarks can only be detected in a capture's images")
     if not have_prim or detect:
         return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, views)
+    keypoints, ids, names, confidence = _read_keypoints(path, kprim, kpath, times)
+    return _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
+                   confidence)
+
+
+def _selected_times(path, prim, sp, frames, reference_frame) -> np.ndarray:
+    """(T,) float64: the scan's authored time codes that ``frames`` selects, with the reference frame."""
+    times = np.array(_time_samples(prim), np.float64)
+    if len(times) < 2:
+        raise WarpfaceError(f"{path}: {sp} has {len(times)} time sample(s), expected at least 2 frames")
+    try:
+        sel = select_times(times, frames)
+    except ValueError as e:
+        raise WarpfaceError(f"--frames: {e}") from None
+    if frames is not None and len(sel) == 0:
+        raise WarpfaceError(f"{path}: --frames {frames} selects none of the {len(times)} authored time codes "
+                            f"({times[0]:g} to {times[-1]:g})")
+    if reference_frame is not None:
+        hit = np.flatnonzero(np.abs(times - reference_frame) < 1e-6)
+        if len(hit) == 0:
+            raise WarpfaceError(f"{path}: --reference-frame {reference_frame:g} is not an authored time code of {sp}")
+        if hit[0] not in sel:
+            sel = np.sort(np.append(sel, hit[0]))
+    times = times[sel]
+    if len(times) < 2:
+        raise WarpfaceError(f"{path}: the selection holds {len(times)} frame, expected at least 2")
+    return times
+
+
+def _read_keypoints(path, kprim, kpath, times):
+    """The key-points prim at ``times``: (keypoints (T, K, 3) float32, NaN where confidence is 0; ids (K,) int64;
+    names or None; confidence (T, K) float32 or None).
+    """
     if not kprim.IsA(UsdGeom.Points):
         raise WarpfaceError(f"{path}: {kpath} is a {kprim.GetTypeName() or 'typeless prim'}, expected UsdGeomPoints")
     kg = UsdGeom.Points(kprim)
@@ -128,7 +142,8 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
         if K is None:
             K = len(a)
         elif len(a) != K:
-            raise WarpfaceError(f"{path}: {kpath} has {len(a)} key points at time {t:g}, expected {K} as in the first frame")
+            raise WarpfaceError(f"{path}: {kpath} has {len(a)} key points at time {t:g}, expected {K} as in the first "
+                                f"frame")
         if conf_attr and conf_attr.HasAuthoredValue():
             c = conf_attr.Get(Usd.TimeCode(t))
             if c is not None and len(c) == K:
@@ -139,7 +154,6 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
         kps.append(a)
     if not K:
         raise WarpfaceError(f"{path}: {kpath} holds no key points")
-    keypoints = np.stack(kps)
     ids_attr = kg.GetIdsAttr()
     ids = np.asarray(ids_attr.Get(), np.int64) if ids_attr.HasAuthoredValue() else np.arange(K, dtype=np.int64)
     if len(ids) != K:
@@ -147,8 +161,7 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
     names_attr = kprim.GetAttribute("warpface:landmarkNames")
     names = list(names_attr.Get()) if names_attr and names_attr.HasAuthoredValue() else None
     confidence = np.stack(confs) if conf_attr and conf_attr.HasAuthoredValue() else None
-    return _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
-                   confidence)
+    return np.stack(kps), ids, names, confidence
 
 
 def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,

@@ -17,19 +17,19 @@ def open_stage(path: str) -> Usd.Stage:
         raise WarpfaceError(f"{path}: is a directory, expected a USD file")
     if not os.access(path, os.R_OK):
         raise WarpfaceError(f"{path}: not readable")
+    layer = _opened(path, Sdf.Layer.FindOrOpen, path)
+    return _opened(path, Usd.Stage.Open, layer)
+
+
+def _opened(path: str, open_fn, arg):
+    """open_fn(arg), or WarpfaceError naming the file when USD cannot read it."""
     try:
-        layer = Sdf.Layer.FindOrOpen(path)
+        out = open_fn(arg)
     except Tf.ErrorException as e:
         raise WarpfaceError(f"{path}: not a readable USD file ({_first_line(e)})") from None
-    if layer is None:
+    if out is None:
         raise WarpfaceError(f"{path}: not a readable USD file")
-    try:
-        stage = Usd.Stage.Open(layer)
-    except Tf.ErrorException as e:
-        raise WarpfaceError(f"{path}: not a readable USD file ({_first_line(e)})") from None
-    if stage is None:
-        raise WarpfaceError(f"{path}: not a readable USD file")
-    return stage
+    return out
 
 
 def _first_line(e: Exception) -> str:
