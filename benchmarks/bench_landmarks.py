@@ -22,8 +22,9 @@ from warpface.calibration import fit_calibration, save_calibration  # noqa: E402
 from warpface.cameras import View  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
 from warpface.detection import _jitter, detect_keypoints  # noqa: E402
-from warpface.detectors import INNER_51, make_detector  # noqa: E402
+from warpface.detectors import make_detector
 from warpface.geometry import Topology  # noqa: E402
+from warpface.ibug import INNER as INNER_51  # noqa: E402
 from warpface.scanviews import scan_views  # noqa: E402
 from warpface.settings import LandmarkSettings, LiftSettings, ScannerSettings  # noqa: E402
 from warpface.synth import synthesize  # noqa: E402

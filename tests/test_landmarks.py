@@ -10,8 +10,9 @@ import pytest
 
 from warpface.calibration import apply_calibration, face_frame, fit_calibration, load_calibration, save_calibration
 from warpface.detection import detect_keypoints
-from warpface.detectors import INNER_51, make_detector
+from warpface.detectors import make_detector
 from warpface.errors import WarpfaceError
+from warpface.ibug import INNER as INNER_51
 from warpface.settings import LandmarkSettings
 
 HAVE_DLIB = bool(importlib.util.find_spec("dlib") and importlib.util.find_spec("face_recognition_models"))

@@ -20,10 +20,9 @@ import numpy as np
 from .errors import WarpfaceError
 
 __all__ = ["Detection", "Detector", "make_detector", "available_detectors", "face_boxes", "BACKENDS",
-           "MEDIAPIPE_TO_IBUG68", "INNER_51"]
+           "MEDIAPIPE_TO_IBUG68"]
 
 BACKENDS = ("dlib", "mediapipe", "opencv-lbf:PATH")
-INNER_51 = np.arange(17, 68)   # the iBUG points that are not on the jaw contour
 
 # MediaPipe face-mesh vertex for each iBUG-68 landmark (jaw 0-16, brows 17-26, nose 27-35, eyes 36-47, lips 48-67).
 MEDIAPIPE_TO_IBUG68 = np.array([
