@@ -41,6 +41,19 @@ HOLDOUT = [
 ]
 
 
+def _points_on(S, tris, n, rng):
+    """N points (T, n, 3) sampled on the meshes S (T, V, 3): one barycentric sample per point, followed through the
+    frames (a perfectly tracked point cloud).
+    """
+    v = S[0]
+    area = np.linalg.norm(np.cross(v[tris[:, 1]] - v[tris[:, 0]], v[tris[:, 2]] - v[tris[:, 0]]), axis=1)
+    tri = rng.choice(len(tris), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    return np.einsum("nk,tnkd->tnd", bary, S[:, tris[tri]])
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=3)
@@ -48,6 +61,11 @@ def main():
     ap.add_argument("--npz", default=NPZ)
     ap.add_argument("--holdout", action="store_true", help="the held-out set (6 pairs, seeds 300+) instead")
     ap.add_argument("--seed", type=int, default=0, help="seed of the surface correspondence's ICP steering points")
+    ap.add_argument("--source", choices=("mesh", "points"), default="mesh",
+                    help="mesh: the source is A's own mesh; points: 60k points sampled on it (a tracked point cloud, "
+                         "no topology), the target B's mesh")
+    ap.add_argument("--identity-scale", type=float, nargs="+", default=[1.0],
+                    help="B's identity weights times this, one value per pair (cycled): B further from the mean face")
     a = ap.parse_args()
     d = np.load(a.npz)
     names = [str(s) for s in d["expression_names"]]
@@ -60,7 +78,7 @@ def main():
     seqs, base = (HOLDOUT, 300) if a.holdout else (SEQUENCES, 100)
     for p in range(len(seqs) if a.holdout else a.pairs):
         rng = np.random.default_rng(base + p)
-        wa, wb = rng.normal(size=100), rng.normal(size=100)
+        wa, wb = rng.normal(size=100), rng.normal(size=100) * a.identity_scale[p % len(a.identity_scale)]
         A = d["neutral"] + np.tensordot(wa, d["identity_deltas"], axes=1)
         B = d["neutral"] + np.tensordot(wb, d["identity_deltas"], axes=1)
         seq = {k: v for k, v in seqs[p % len(seqs)].items() if k in names}
@@ -69,11 +87,13 @@ def main():
         S = np.stack([A + e for e in E])[:, :fe]
         truth = np.stack([B + e for e in E])[:, :fe]
         F = a.frames
+        topology = Topology(np.full(len(tris), 3, np.int32), tris.astype(np.int32).ravel())
+        if a.source == "points":
+            S, topology = _points_on(S, tris, 60_000, np.random.default_rng(900 + p)), None
         kp = TrackedKeypoints(positions=np.stack([A[lm] + e[lm] for e in E]).astype(np.float32), ids=np.arange(68),
                               origin=["landmark"] * 68, valid=np.ones((F, 68), bool), confidence=np.ones((F, 68)))
         src = TrackedScene(times=np.arange(F, dtype=float), points=S.astype(np.float32), reference_time=0.0,
-                           topology=Topology(np.full(len(tris), 3, np.int32), tris.astype(np.int32).ravel()),
-                           keypoints=kp)
+                           topology=topology, keypoints=kp)
         T0 = B[:fe]
         denom = np.linalg.norm(truth - T0[None], axis=2).sum()
         res = {}

@@ -198,3 +198,39 @@ def project_to_plane(
         if wp.abs(d) <= max_step:
             q = q - d * n
     out[i] = q
+
+
+@wp.kernel
+def propagate_orientation(
+    grid: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    normals: wp.array(dtype=wp.vec3),
+    settled: wp.array(dtype=wp.int32),
+    radius: float,
+    out_normals: wp.array(dtype=wp.vec3),
+    out_settled: wp.array(dtype=wp.int32),
+):
+    """Launch dim (P,): a point whose normal's sign is not settled takes the sign that agrees with the settled
+    normals within radius (their sum, weighted by closeness), and is settled from then on; others are copied.
+    """
+    i = wp.tid()
+    n = normals[i]
+    out_normals[i] = n
+    out_settled[i] = settled[i]
+    if settled[i] != 0:
+        return
+    p = points[i]
+    query = wp.hash_grid_query(grid, p, radius)
+    j = int(0)
+    acc = wp.vec3(0.0)
+    found = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if settled[j] != 0:
+            d = wp.length(points[j] - p)
+            if d <= radius:
+                acc += (1.0 - d / radius) * normals[j]
+                found = 1
+    if found != 0:
+        if wp.dot(acc, n) < 0.0:
+            out_normals[i] = -n
+        out_settled[i] = 1

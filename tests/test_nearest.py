@@ -72,3 +72,27 @@ def test_facing_nearest_skips_the_facing_sheet(device):
     assert np.allclose(d.numpy(), ref.min(1), atol=1e-5)
     _, none = idx.nearest(q, facing=(np.tile([1.0, 0, 0], (200, 1)), nrm, 0.5))
     assert (none.numpy() == -1).all()                          # nothing faces +x anywhere
+
+
+def test_oriented_normals_keep_one_side_over_a_dimple(device):
+    """A sheet with a deep dimple (as nostrils or a mouth corner are): the rule 'away from the centre' flips the
+    dimple's floor, the orientation spread over the surface keeps one side out everywhere.
+    """
+    rng = np.random.default_rng(2)
+    n = 20000
+    xy = rng.uniform(-5.0, 5.0, (n, 2))
+    c = np.array([3.0, 3.0])
+    r = np.linalg.norm(xy - c, axis=1)
+    inside = r < 1.0
+    z = np.where(inside, -np.sqrt(np.maximum(1.0 - r * r, 0.0)), 0.0)     # a half-sphere hole of radius 1
+    P = np.c_[xy, z]
+    N = np.where(inside[:, None], np.c_[c - xy, -z] , [0.0, 0.0, 1.0])    # towards the hole's centre, and up
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    idx = PointIndex(P.astype(np.float32), device=device)
+    got = idx.oriented_normals(P - P.mean(0))
+    agree = (got * N).sum(1) > 0
+    assert agree.mean() > 0.98 or agree.mean() < 0.02, agree.mean()
+    plain = idx.normals().numpy()
+    plain = plain * np.where(((P - P.mean(0)) * plain).sum(1) < 0, -1.0, 1.0)[:, None]
+    naive = ((plain * N).sum(1) > 0)[inside]
+    assert naive.mean() < 0.5                                      # the centre rule alone flips the dimple

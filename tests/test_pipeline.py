@@ -10,7 +10,9 @@ from warpface.usd import read_tracked
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # points, error, key-point positions and confidence of `warpface usd usd_samples/face_capture.usdc OUT --device
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
-SAMPLE_DIGEST = "460633dc1e6f3b63d15e31de0a1020232ffdfe27628a8e880dfe8c1aacef6657"
+# the same with the RBF as configured (RBFSettings.select 'fixed'): the tracker before the landmarks chose its RBF
+FIXED_RBF_DIGEST = "460633dc1e6f3b63d15e31de0a1020232ffdfe27628a8e880dfe8c1aacef6657"
+SAMPLE_DIGEST = "5540da0ea7395e48b857db195f8ddc47499fdf684e96d773c85d9095bca1373f"
 
 
 def _digest(scene) -> str:
@@ -26,5 +28,38 @@ def test_the_sample_tracks_to_the_pinned_output_on_the_cpu(tmp_path):
                               warpface.PipelineSettings(track=warpface.TrackSettings(device="cpu")))
     assert run.result.points.shape[0] == 10 and run.landmarks is None
     assert _digest(read_tracked(out)) == SAMPLE_DIGEST
+    fixed = warpface.TrackSettings(device="cpu", rbf=warpface.RBFSettings(select="fixed"))
+    warpface.track_file(os.path.join(ROOT, "usd_samples", "face_capture.usdc"), out,
+                        warpface.PipelineSettings(track=fixed))
+    assert _digest(read_tracked(out)) == FIXED_RBF_DIGEST
     summary = run.summary("in", out)
     assert summary["mean_mm"] == run.result.final_record().mean_mm and summary["frames"] == 10
+
+
+def test_an_empty_frame_gets_a_sample_from_its_key_points(tmp_path, sample):
+    """The cache has a sample at every capture time code: an empty scan's frame is deformed by its key points
+    (trackingError NaN, warpface:tracked False there); a frame without key points either is interpolated.
+    """
+    from pxr import Usd, UsdGeom
+    cap = sample.build_capture(points=2000, frames=5)
+    cap["scans"][2] = np.zeros((0, 3), np.float32)
+    path, out = str(tmp_path / "gap.usdc"), str(tmp_path / "t.usdc")
+    sample.write_capture(path, cap)
+    fast = warpface.TrackSettings(device="cpu", insertion=warpface.InsertionSettings(iterations=0))
+    run = warpface.track_file(path, out, warpface.PipelineSettings(track=fast))
+    assert list(run.result.times) == [0, 1, 2, 3, 4]
+    assert run.result.tracked.tolist() == [True, True, False, True, True]
+    st = Usd.Stage.Open(out)
+    face = UsdGeom.Points(st.GetPrimAtPath("/Tracked/face"))
+    assert face.GetPointsAttr().GetTimeSamples() == [0, 1, 2, 3, 4]
+    err = np.asarray(UsdGeom.PrimvarsAPI(face).GetPrimvar("trackingError").Get(2))
+    assert np.isnan(err).all() and face.GetPrim().GetAttribute("warpface:tracked").Get(2) is False
+    assert face.GetPrim().GetAttribute("warpface:tracked").Get(3) is True
+    # the filled frame follows the face: nearer the truth at frame 2 than the neighbours' positions are
+    truth = cap["truth"]
+    n = truth.shape[1]
+    P = np.asarray(face.GetPointsAttr().Get(2))[:n]
+    e2 = np.linalg.norm(P - truth[2], axis=1).mean()
+    assert e2 < np.linalg.norm(truth[1] - truth[2], axis=1).mean(), e2
+    from support import usd_validation_errors
+    assert usd_validation_errors(out) == []

@@ -147,3 +147,22 @@ def test_a_wider_centre_carries_its_motion_further_and_matches_the_host_referenc
     for bad in (dict(contour_width=0.0), dict(brow_width=float("nan")), dict(width_factor=-1.0), dict(width_mm=0.0)):
         with pytest.raises(ValueError):
             RBFSettings(**bad)
+
+
+@pytest.mark.parametrize("kernel, affine, smoothing", [("gaussian", False, 0.1), ("thin_plate", True, 0.0),
+                                                      ("linear", True, 0.01)])
+def test_leave_one_out_residuals_match_refitting_without_each_point(kernel, affine, smoothing):
+    rng = np.random.default_rng(3)
+    K0 = rng.uniform(-5, 5, (20, 3))
+    Kt = K0[None] + rng.normal(scale=0.3, size=(2, 20, 3))
+    s = RBFSettings(kernel=kernel, affine=affine, smoothing=smoothing, width_mm=40.0, select="fixed")
+    valid = np.ones((2, 20), bool)
+    _, loo = fit_rbf(K0, Kt, valid, s, mm_per_unit=10.0, leave_one_out=True)
+    for t in range(2):
+        for k in (0, 7, 19):
+            v = valid.copy()
+            v[:, k] = False
+            m = fit_rbf(K0, Kt, v, s, mm_per_unit=10.0)
+            # the map fitted to the others, at the left-out point: its target minus that is the residual
+            pred = evaluate_numpy(m, K0[k:k + 1], t)[0] - K0[k]
+            np.testing.assert_allclose(loo[t, k], (Kt[t, k] - K0[k]) - pred, atol=1e-6)

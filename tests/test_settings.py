@@ -43,7 +43,7 @@ class _StubDetector:
 
     name = "stub"
 
-    def detect(self, image):
+    def detect(self, image, near=None):
         from warpface.detectors import Detection
         h, w = image.shape[:2]
         g = np.linspace(0.35, 0.65, 9)

@@ -20,10 +20,14 @@ class Capture:
     keypoints:  (T, K, 3) float32; NaN where a key point is missing in a frame. None until detected when the
                 capture has cameras with images instead of a key-points prim (warpface.detect_keypoints returns a copy
                 with them).
-    keypoint_ids: (K,) int64. keypoint_names: K strings or None. keypoint_confidence: (T, K) float32 or None.
+    keypoint_ids: (K,) int64 (their order when the file authors none: keypoint_ids_authored False).
+    keypoint_names: K strings or None. keypoint_confidence: (T, K) float32 or None.
     views:      the cameras with images (warpface.cameras.View), or an empty list.
     reference:  index into ``times`` of the frame whose points are tracked.
     topology:   the reference frame's mesh topology, or None for a point cloud.
+    skipped_times: (S,) time codes of frames the capture has but cannot be tracked (an empty scan), and
+    skipped_keypoints (S, K, 3) their key points (NaN where missing) or None: the output still gets a sample there
+    (warpface.gaps).
     """
 
     path: str
@@ -43,11 +47,24 @@ class Capture:
     time_codes_per_second: float = 24.0
     frames_per_second: float = 24.0
     warnings: list = field(default_factory=list)
+    keypoint_ids_authored: bool = True
+    skipped_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    skipped_keypoints: np.ndarray | None = None
 
     @property
     def mm_per_unit(self) -> float:
         """Millimetres per stage unit."""
         return self.meters_per_unit * 1000.0
+
+    @property
+    def ibug_numbered(self) -> bool:
+        """Whether the key points may be read as the iBUG 68-point numbering (warpface.ibug): authored ids, all
+        within 0-67, or 68 key points without ids (in that order, as the contract says).
+        """
+        ids = self.keypoint_ids
+        if ids is None or len(ids) == 0 or ((ids < 0) | (ids > 67)).any():
+            return False
+        return self.keypoint_ids_authored or len(ids) == 68
 
     @property
     def frames(self) -> int:

@@ -153,7 +153,8 @@ def _detect_images(capture, views, det, rep):
                     img = None
                 images[v][t] = img
                 if img is not None:
-                    d = det.detect(img)
+                    # the face the capture scanned: where its scan projects into this view
+                    d = det.detect(img, near=_scan_centre(capture, view, t))
                     if d is None:
                         warnings.append(f"{view.prim or view.name} at time {capture.times[t]:g}: no face found; its "
                                         f"landmarks are missing in that frame")
@@ -161,6 +162,15 @@ def _detect_images(capture, views, det, rep):
                         pixels[v, t], conf[v, t], detected[v, t] = d.points, d.confidence, True
                 bar.update(1)
     return pixels, conf, detected, images, warnings
+
+
+def _scan_centre(capture: Capture, view, t: int):
+    """(x, y) pixels where frame t's scan centre (its median point) projects into the view, or None."""
+    scan = capture.scans[t]
+    if len(scan) == 0:
+        return None
+    uv, _ = view.cameras[t].project(np.median(np.asarray(scan, np.float64), axis=0)[None])
+    return tuple(float(x) for x in uv[0]) if np.isfinite(uv).all() else None
 
 
 def _lift(capture, s, views, pixels, images, conf, detected, device, rep):

@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import WarpfaceError
 
-__all__ = ["Detection", "Detector", "make_detector", "available_detectors", "face_boxes", "BACKENDS",
+__all__ = ["Detection", "Detector", "make_detector", "available_detectors", "face_boxes", "nearest_box", "BACKENDS",
            "MEDIAPIPE_TO_IBUG68"]
 
 BACKENDS = ("dlib", "mediapipe", "opencv-lbf:PATH")
@@ -46,14 +46,16 @@ class Detection:
 
 
 class Detector:
-    """Base class: ``detect(image)`` takes a grey (H, W) uint8 image and returns the largest face's Detection or
-    None when no face is found.
+    """Base class: ``detect(image, near)`` takes a grey (H, W) uint8 image and returns the Detection of the face
+    nearest ``near`` (default the largest), or None when no face is found.
     """
 
     name = "detector"
 
-    def detect(self, image: np.ndarray) -> Detection | None:
-        """The largest face's landmarks in a grey (H, W) uint8 image, or None."""
+    def detect(self, image: np.ndarray, near: tuple | None = None) -> Detection | None:
+        """The landmarks of the face nearest ``near`` (x, y pixels: where the capture says the face is; default the
+        image centre) in a grey (H, W) uint8 image, or None.
+        """
         raise NotImplementedError
 
     def close(self) -> None:
@@ -118,19 +120,16 @@ class DlibDetector(Detector):
         self._faces = dlib.get_frontal_face_detector()
         self._shape = dlib.shape_predictor(model)
 
-    def detect(self, image):
+    def detect(self, image, near=None):
         g = _grey(image)
-        dets = list(self._faces(g, 1))
-        if dets:
-            r = max(dets, key=lambda d: d.width() * d.height())
-            box = (r.left(), r.top(), r.width(), r.height())
-        else:
-            boxes = face_boxes(g)
-            if not boxes:
-                return None
-            box = boxes[0]
-            x, y, w, h = box
-            r = self._dlib.rectangle(int(x), int(y), int(x + w), int(y + h))
+        # upsampled once (faces down to about 40 px), twice when that finds none
+        boxes = [(d.left(), d.top(), d.width(), d.height()) for d in self._faces(g, 1)] or \
+            [(d.left(), d.top(), d.width(), d.height()) for d in self._faces(g, 2)] or face_boxes(g)
+        if not boxes:
+            return None
+        box = nearest_box(boxes, g.shape, near)
+        x, y, w, h = box
+        r = self._dlib.rectangle(int(x), int(y), int(x + w), int(y + h))
         shp = self._shape(g, r)
         pts = np.array([[p.x, p.y] for p in shp.parts()], np.float64)
         return Detection(points=pts, confidence=np.ones(68), box=box)
@@ -151,18 +150,19 @@ class LBFDetector(Detector):
         except cv2.error as e:
             raise WarpfaceError(f"{model}: not a Facemark LBF model ({str(e).strip().splitlines()[-1][:120]})") from None
 
-    def detect(self, image):
+    def detect(self, image, near=None):
         g = _grey(image)
         boxes = face_boxes(g)
         if not boxes:
             return None
-        ok, lms = self._fm.fit(g, np.array(boxes[:1], np.int32))
+        box = nearest_box(boxes, g.shape, near)
+        ok, lms = self._fm.fit(g, np.array([box], np.int32))
         if not ok or not len(lms):
             return None
         pts = np.asarray(lms[0], np.float64).reshape(-1, 2)
         if len(pts) != 68:
             raise WarpfaceError(f"opencv-lbf: the model gives {len(pts)} points, expected the 68 iBUG points")
-        return Detection(points=pts, confidence=np.ones(68), box=boxes[0])
+        return Detection(points=pts, confidence=np.ones(68), box=box)
 
 
 class MediapipeDetector(Detector):
@@ -194,7 +194,8 @@ class MediapipeDetector(Detector):
             self._lm.close()
             self._lm = None
 
-    def detect(self, image):
+    def detect(self, image, near=None):
+        # one face (num_faces=1): the landmarker's own choice
         import cv2
         g = _grey(image)
         rgb = cv2.cvtColor(g, cv2.COLOR_GRAY2RGB)
@@ -207,6 +208,17 @@ class MediapipeDetector(Detector):
         pts = all_pts[MEDIAPIPE_TO_IBUG68]
         lo, hi = all_pts.min(0), all_pts.max(0)
         return Detection(points=pts, confidence=np.ones(68), box=(int(lo[0]), int(lo[1]), int(hi[0] - lo[0]), int(hi[1] - lo[1])))
+
+
+def nearest_box(boxes: list, shape: tuple, near: tuple | None = None) -> tuple:
+    """The face box (x, y, w, h) whose centre is nearest ``near`` (x, y): where the capture says its face is (the
+    largest box is not always the face a scanner framed: a poster, a bystander, a false detection in the hair);
+    without it, the largest box. shape: the image's (H, W).
+    """
+    if near is None:
+        return max(boxes, key=lambda b: b[2] * b[3])
+    cx, cy = near
+    return min(boxes, key=lambda b: (b[0] + b[2] / 2.0 - cx) ** 2 + (b[1] + b[3] / 2.0 - cy) ** 2)
 
 
 def available_detectors() -> list[str]:

@@ -11,8 +11,13 @@ _STOPS = np.array([[0.05, 0.15, 0.75], [0.0, 0.75, 0.9], [0.1, 0.8, 0.2], [0.95,
 
 
 def heat_colors(values: np.ndarray, vmax: float) -> np.ndarray:
-    """Colours (..., 3) float32 in [0, 1] for values (...) mapped linearly from 0 to vmax (clamped)."""
-    x = np.clip(np.asarray(values, np.float32) / np.float32(max(vmax, 1e-12)), 0.0, 1.0) * (len(_STOPS) - 1)
+    """Colours (..., 3) float32 in [0, 1] for values (...) mapped linearly from 0 to vmax (clamped); grey where a
+    value is NaN (a frame that was not tracked).
+    """
+    v = np.asarray(values, np.float32)
+    known = np.isfinite(v)
+    x = np.clip(np.where(known, v, 0.0) / np.float32(max(vmax, 1e-12)), 0.0, 1.0) * (len(_STOPS) - 1)
     i = np.minimum(x.astype(np.int64), len(_STOPS) - 2)
     f = (x - i)[..., None]
-    return ((1 - f) * _STOPS[i] + f * _STOPS[i + 1]).astype(np.float32)
+    out = (1 - f) * _STOPS[i] + f * _STOPS[i + 1]
+    return np.where(known[..., None], out, np.float32(0.5)).astype(np.float32)

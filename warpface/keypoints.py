@@ -1,6 +1,7 @@
 """The key-point set of a tracking run: reference positions, per-frame positions and provenance."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +17,8 @@ class KeyPointSet:
 
     ref: (M, 3) positions in the reference frame (K^0). frames: (T, M, 3) positions K^t (NaN where missing).
     valid: (T, M) bool, used in that frame's fit. ids: (M,) int64. origin: M strings 'landmark' or 'added'.
+    ibug: whether the landmark ids may be read as the iBUG 68-point numbering (warpface.ibug); False for a
+    capture whose landmarks follow another scheme or carry no ids (then the anatomical rules are off).
     """
 
     ref: np.ndarray
@@ -23,15 +26,17 @@ class KeyPointSet:
     valid: np.ndarray
     ids: np.ndarray
     origin: list
+    ibug: bool = True
 
     @classmethod
-    def from_landmarks(cls, keypoints: np.ndarray, ids: np.ndarray, reference: int) -> KeyPointSet:
+    def from_landmarks(cls, keypoints: np.ndarray, ids: np.ndarray, reference: int, *, ibug: bool = True
+                       ) -> KeyPointSet:
         """Keypoints (T, K, 3) with NaN for missing; key points missing at the reference frame are dropped."""
         ok_ref = np.isfinite(keypoints[reference]).all(1)
         kp = keypoints[:, ok_ref].astype(np.float64)
         valid = np.isfinite(kp).all(-1)
         return cls(kp[reference].copy(), kp, valid, np.asarray(ids)[ok_ref].astype(np.int64),
-                   ["landmark"] * int(ok_ref.sum()))
+                   ["landmark"] * int(ok_ref.sum()), ibug)
 
     @property
     def count(self) -> int:
@@ -44,30 +49,31 @@ class KeyPointSet:
 
     def has_contour(self, least: int = 9) -> bool:
         """Whether at least ``least`` iBUG jaw-contour landmarks are here (:func:`warpface.ibug.has_contour`)."""
-        return ibug.has_contour(self.ids, self.is_landmark(), least)
+        return self.ibug and ibug.has_contour(self.ids, self.is_landmark(), least)
 
     def width_scale(self, contour: float, brow: float) -> np.ndarray | None:
         """(M,) kernel-width multipliers at the jaw contour and brows (:func:`warpface.ibug.width_scale`)."""
-        return ibug.width_scale(self.ids, self.is_landmark(), contour, brow)
+        return ibug.width_scale(self.ids, self.is_landmark(), contour, brow) if self.ibug else None
 
     def extend(self, ref: np.ndarray, frames: np.ndarray, valid: np.ndarray) -> KeyPointSet:
         """A new set with key points appended (origin 'added', fresh ids above the current maximum)."""
         n = len(ref)
         start = int(self.ids.max()) + 1 if self.count else 0
-        return KeyPointSet(np.concatenate([self.ref, ref]), np.concatenate([self.frames, frames], axis=1),
-                           np.concatenate([self.valid, valid], axis=1),
-                           np.concatenate([self.ids, np.arange(start, start + n, dtype=np.int64)]),
-                           self.origin + ["added"] * n)
+        return dataclasses.replace(self, ref=np.concatenate([self.ref, ref]),
+                                   frames=np.concatenate([self.frames, frames], axis=1),
+                                   valid=np.concatenate([self.valid, valid], axis=1),
+                                   ids=np.concatenate([self.ids, np.arange(start, start + n, dtype=np.int64)]),
+                                   origin=self.origin + ["added"] * n)
 
     def subset(self, keep: np.ndarray) -> KeyPointSet:
         """The key points where keep (M,) is True."""
         keep = np.asarray(keep, bool)
-        return KeyPointSet(self.ref[keep], self.frames[:, keep], self.valid[:, keep], self.ids[keep],
-                           [o for o, k in zip(self.origin, keep) if k])
+        return dataclasses.replace(self, ref=self.ref[keep], frames=self.frames[:, keep], valid=self.valid[:, keep],
+                                   ids=self.ids[keep], origin=[o for o, k in zip(self.origin, keep) if k])
 
     def in_head(self, R: np.ndarray | None, t: np.ndarray | None) -> KeyPointSet:
         """The trajectories in the head's frame, R_t^T (K^t - t_t) for R (T, 3, 3), t (T, 3); R None: unchanged."""
         if R is None:
             return self
         local = np.einsum("tji,tmj->tmi", R, self.frames - t[:, None])
-        return KeyPointSet(self.ref, local, self.valid, self.ids, list(self.origin))
+        return dataclasses.replace(self, frames=local, origin=list(self.origin))

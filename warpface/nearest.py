@@ -137,6 +137,47 @@ class PointIndex:
                   outputs=[out], device=self.device)
         return out
 
+    def oriented_normals(self, seed: np.ndarray, *, rounds: int = 2000) -> np.ndarray:
+        """(P, 3) float32 unit normals, oriented consistently over the surface (an ungrouped index).
+
+        seed: (P, 3) a direction each normal should roughly face (e.g. away from the face's centre). The side spreads
+        over the surface from one point to neighbours within 2.5 spacings, wave by wave (Hoppe et al. 1992), so a
+        surface that folds (lips, nostrils, the chin's underside) keeps one side out where the seed alone would flip
+        it; a part the waves do not reach (another piece of the scan) starts again from its own point. The whole
+        then takes the side that most normals' seeds agree with.
+        """
+        n = self.normals().numpy()
+        seed = np.asarray(seed, np.float32)
+        c = (n * seed).sum(1)
+        n = np.where(c[:, None] < 0, -n, n).astype(np.float32)
+        settled = np.zeros(len(n), np.int32)
+        r = 2.5 * self.cell / 3.0
+        grid = self.grid_for(r)
+        nw = wp.array(n, dtype=wp.vec3, device=self.device)
+        budget = rounds
+        while budget > 0 and not settled.all():
+            free = np.flatnonzero(settled == 0)
+            settled[free[int(np.argmax(np.abs(c[free])))]] = 1
+            sw = wp.array(settled, dtype=wp.int32, device=self.device)
+            count = int(settled.sum())
+            while budget > 0:
+                budget -= 1
+                n2, s2 = wp.empty_like(nw), wp.empty_like(sw)
+                wp.launch(_k.propagate_orientation, dim=len(n), inputs=[grid.id, self.points, nw, sw, float(r)],
+                          outputs=[n2, s2], device=self.device)
+                nw, sw = n2, s2
+                now = int(sw.numpy().sum())
+                if now == count:
+                    break
+                count = now
+            settled = sw.numpy()
+        out = nw.numpy()
+        # one side for the whole surface: the one most normals' seeds agree with (the clearest point can sit where
+        # the seed misleads, inside a fold)
+        if ((out * seed).sum(1) < 0).sum() > len(out) / 2:
+            out = -out
+        return out
+
     def point_to_plane(self, queries, index, target_normals) -> wp.array:
         """|(q - t) . n_t| for each query and its nearest target t (from ``nearest``)."""
         q = queries if isinstance(queries, wp.array) else wp.array(np.ascontiguousarray(queries, np.float32), dtype=wp.vec3, device=self.device)

@@ -9,6 +9,7 @@ import time
 from dataclasses import dataclass
 
 from .device import peak_device_bytes, resolve_device
+from .gaps import fill_skipped_frames
 from .geometry import vertex_normals
 from .progress import Reporter
 from .settings import PipelineSettings
@@ -42,7 +43,7 @@ class TrackRun:
                     read_seconds=round(self.read_seconds, 2), track_seconds=round(self.track_seconds, 2),
                     write_seconds=round(self.write_seconds, 2), peak_device_bytes=peak_device_bytes(r.device),
                     iterations=[row.to_dict() for row in r.iterations], warnings=list(self.warnings),
-                    landmarks=self.landmarks)
+                    landmarks=self.landmarks, notes=list(r.notes))
 
 
 def track_file(input: str, output: str, settings: PipelineSettings | None = None, *, quiet: bool = True,
@@ -87,6 +88,7 @@ def track_file(input: str, output: str, settings: PipelineSettings | None = None
     result = tracker.run()
     if fitted is not None:
         result = carry_template(tracker, result, fitted, tmpl, report=report)
+    result = fill_skipped_frames(result, cap)
     t1 = time.perf_counter()
     extra = {"input": os.path.abspath(input), **({"landmarks": summary} if summary else {}),
              **({"template": os.path.abspath(tmpl.path)} if tmpl.path else {})}
@@ -112,7 +114,7 @@ def write_result(path: str, result: TrackResult, capture, settings: PipelineSett
     write_tracked(path, result, capture, command=command, version=version,
                   heatmap_max=out.heatmap_max_mm / capture.mm_per_unit, normals=normals,
                   extra={"device": result.device, "referenceTime": repr(float(capture.times[capture.reference])),
-                         "keypointsSource": capture.keypoints_prim, **(extra or {})},
+                         "keypointsSource": capture.keypoints_prim, "notes": "\n".join(result.notes), **(extra or {})},
                   layout=out.layout, include_scan=out.include_scan)
 
 

@@ -93,8 +93,13 @@ def local_scales(X: np.ndarray, width: float, factor: float, k: int = 3) -> np.n
 
 def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSettings, *, mm_per_unit: float,
             frame_labels=None, point_smoothing: np.ndarray | None = None, src_lip: np.ndarray | None = None,
-            width_scale: np.ndarray | None = None) -> RBFModel:
+            width_scale: np.ndarray | None = None, leave_one_out: bool = False):
     """Fit one map per frame taking src[t] onto dst[t].
+
+    leave_one_out: also return (T, M, 3) leave-one-out residuals, NaN where not valid: for each key point the
+    difference between its target and the map fitted to the others, from one solve (Rippa's closed form,
+    e_k = c_k / (A^-1)_kk, exact for the smoothed and polynomial-augmented systems too). Returns (model, residuals)
+    then.
 
     src: (M, 3) shared centres (the forward direction) or (T, M, 3) per-frame centres.
     src_lip: optional (M,) fourth coordinate of the shared centres (warpface.lips), shared by every frame.
@@ -134,7 +139,9 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
     centres = np.where(valid[..., None], srcT, 0.0)
     coeffs = np.zeros((T, M, 3))
     affine = np.zeros((T, 4, 3))
+    loo = np.full((T, M, 3), np.nan) if leave_one_out else None
     cache: dict[bytes, tuple] = {}
+    inverses: dict[bytes, np.ndarray] = {}
     with threadpool_limits(1):
         for t in range(T):
             idx = np.flatnonzero(valid[t])
@@ -162,13 +169,19 @@ def fit_rbf(src: np.ndarray, dst: np.ndarray, valid: np.ndarray, settings: RBFSe
             except np.linalg.LinAlgError:
                 sol = np.linalg.lstsq(A, rhs, rcond=None)[0]
             coeffs[t, idx] = sol[: len(idx)]
+            if loo is not None:
+                ikey = key if key is not None else (valid[t].tobytes(), t)
+                if ikey not in inverses:
+                    inverses[ikey] = np.diag(np.linalg.pinv(A))[: len(idx)]
+                loo[t, idx] = sol[: len(idx)] / inverses[ikey][:, None]
             if poly:
                 p = sol[len(idx):]   # (4, 3) on the shifted/scaled monomials [1, (x - shift)/scale]
                 lin = p[1:] / scale[:, None]
                 affine[t, 0] = p[0] - (shift / scale) @ p[1:]
                 affine[t, 1:] = lin
-    return RBFModel(centres, coeffs, affine, kernel, eps, displacement, scales if per_centre else None,
-                    None if lip is None else np.where(valid, lip[None, :], 0.0))
+    model = RBFModel(centres, coeffs, affine, kernel, eps, displacement, scales if per_centre else None,
+                     None if lip is None else np.where(valid, lip[None, :], 0.0))
+    return (model, loo) if leave_one_out else model
 
 
 def _cdist4(a, b, la=None, lb=None):

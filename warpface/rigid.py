@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["kabsch", "head_motion"]
+__all__ = ["kabsch", "head_motion", "landmark_head_motion"]
 
 SHARED_AFTER = 4        # per-frame iterations before the robust weights are shared over frames
 
@@ -23,6 +23,28 @@ def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None):
     d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
     return R, cb - R @ ca
+
+
+def landmark_head_motion(keypoints: np.ndarray, valid: np.ndarray, ref: int, *, iterations: int = 10):
+    """Rigid motion of each frame's key points (T, K, 3) relative to frame ``ref`` by a robust Kabsch fit: the
+    expression is an outlier (Geman-McClure weights on the residuals, rescaled by their median every round), so the
+    key points that move least with the face carry the fit. valid (T, K). Returns R (T, 3, 3), t (T, 3) float64;
+    frames with fewer than 3 shared key points get the identity.
+    """
+    T = keypoints.shape[0]
+    R = np.tile(np.eye(3), (T, 1, 1))
+    t = np.zeros((T, 3))
+    for f in range(T):
+        ok = valid[f] & valid[ref]
+        if f == ref or ok.sum() < 3:
+            continue
+        a, b = keypoints[ref, ok].astype(np.float64), keypoints[f, ok].astype(np.float64)
+        w = np.ones(len(a))
+        for _ in range(iterations):
+            R[f], t[f] = kabsch(a, b, w)
+            r = np.linalg.norm(a @ R[f].T + t[f] - b, axis=1)
+            w = 1.0 / (1.0 + (r / (2.0 * np.median(r) + 1e-12)) ** 2) ** 2
+    return R, t
 
 
 def _rotvec(w):

@@ -24,6 +24,8 @@ RBF_KERNELS = ("linear", "thin_plate", "cubic", "gaussian", "paper")
 RBF_MODES = ("displacement", "paper")
 RBF_WIDTHS = ("global", "local")
 LOWPASS_FILTERS = ("average", "quadratic")
+HEAD_ESTIMATES = ("auto", "scan", "landmarks")
+RBF_SELECTIONS = ("auto", "fixed")
 SELECTIONS = ("error", "random")
 REFINERS = ("gmm", "nearest")
 ERROR_METRICS = ("point", "plane")
@@ -145,6 +147,11 @@ class HeadMotionSettings(_Validated):
     """
 
     enabled: bool = opt(True, "skip the per-frame rigid head-motion estimate", flag="--no-head-motion")
+    estimate: str = opt("scan", "scan: robust ICP of the whole reference scan onto every frame; landmarks: a robust "
+                        "rigid fit of the landmarks alone; auto: the scan's, the landmarks' or none, whichever leaves "
+                        "the deformed reference scan nearest every frame's scan (a face mask with little rigid skin "
+                        "can make the scan's fit follow the expression)", flag="--head-motion",
+                        choices=HEAD_ESTIMATES)
     reach_mm: float = opt(20.0, "the fit weighs each sample by 1 - exp(-(d/MM)^2), d its distance to the nearest "
                           "landmark: the skin beyond the landmarks is what follows the skull, and a raised brow or an "
                           "open jaw biases it less; 0 = equal weights. Needs the jaw-contour landmarks (iBUG 0-16)",
@@ -210,6 +217,10 @@ class RBFSettings(_Validated):
                                metavar="F", gt=0.0)
     brow_width: float = opt(0.67, "the same at the brows (iBUG 17-26), whose motion fades up the forehead",
                             metavar="F", gt=0.0)
+    select: str = opt("fixed", "auto: these settings compete with a thin-plate "
+                      "spline with an affine term, and the one whose leave-one-out error over the landmarks' motion "
+                      "is lowest deforms the capture (the landmarks say which generalises); fixed: these settings "
+                      "as given", flag="--rbf-select", choices=RBF_SELECTIONS)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -235,6 +246,9 @@ class InsertionSettings(_Validated):
                                "in the output with confidence 0)")
     error_metric: str = opt("point", "error field: point (distance to the nearest scan point, the paper) or plane "
                             "(point-to-plane)", choices=ERROR_METRICS)
+    holdout: float = opt(0.15, "share of the landmarks held back to judge each iteration: one is undone when the "
+                         "deformation fitted without them misses them by more than before (the nearest-point error "
+                         "cannot see key points that slid); 0 = off (the paper)", metavar="F", ge=0.0, le=0.5)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -5,6 +5,8 @@ frame steps). Shapes: T frames, M key points.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .keypoints import KeyPointSet
@@ -54,7 +56,7 @@ def lowpass(kp: KeyPointSet, sigma_frames, times: np.ndarray, reference: int, co
     ref[lm] = np.where(np.isfinite(f[reference, lm]), f[reference, lm], ref[lm])
     f[reference, ~lm] = ref[~lm]
     f[reference, lm] = ref[lm]
-    return KeyPointSet(ref, f, kp.valid.copy(), kp.ids.copy(), list(kp.origin))
+    return dataclasses.replace(kp, ref=ref, frames=f, valid=kp.valid.copy(), ids=kp.ids.copy(), origin=list(kp.origin))
 
 
 def _lowpass_columns(kp: KeyPointSet, f: np.ndarray, cols: np.ndarray, sigma_frames: float, times: np.ndarray,
@@ -83,7 +85,7 @@ def lowpass_in_head(kp: KeyPointSet, R: np.ndarray | None, t: np.ndarray | None,
         return lowpass(kp, sigma_frames, times, reference, columns, degree)
     sm = lowpass(kp.in_head(R, t), sigma_frames, times, reference, columns, degree)
     back = np.einsum("tij,tmj->tmi", R, sm.frames) + t[:, None]
-    return KeyPointSet(sm.ref, np.where(np.isfinite(back), back, kp.frames), sm.valid, sm.ids, sm.origin)
+    return dataclasses.replace(sm, frames=np.where(np.isfinite(back), back, kp.frames))
 
 
 def choose_sigma(kp: KeyPointSet, times: np.ndarray, degree: int = 0, grid=SIGMA_GRID,

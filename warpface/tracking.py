@@ -29,13 +29,17 @@ from .lips import LipSplit
 from .nearest import FrameIndex, PointIndex
 from .progress import Reporter
 from .rbf import RBFModel, compose_rigid, deform, evaluate_numpy, fit_rbf, frames_of
-from .rigid import SHARED_AFTER, head_motion
+from .rigid import SHARED_AFTER, head_motion, landmark_head_motion
 from .settings import TrackSettings
 
 __all__ = ["Tracker", "TrackResult", "TrackedKeypoints", "HeadMotion", "IterationRecord", "track"]
 
 # a key point the registration placed in fewer than this share of the frames carries no motion
 MIN_PLACED = 0.5
+# another RBF than the one configured must predict the landmarks this much better (leave-one-out) to be chosen
+SELECT_MARGIN = 0.05
+# an insertion iteration is undone when the held-back landmarks' error rises by more than this share
+HELD_TOLERANCE = 0.01
 # the final surface projection moves a point at most this far (mm) onto the scan's tangent plane
 PROJECTION_MM = 2.0
 
@@ -116,7 +120,10 @@ class TrackResult:
     times (T,) float64; points (T, N, 3) float32 stage units, N in the reference frame's order; error (T, N)
     float32, distance to the nearest scan point of each frame, stage units; keypoints: the key points used;
     iterations: the convergence log; topology: the mesh's, or None for points; head: the rigid head motion or
-    None; uvs: a template's texture coordinates or None; settings: what produced it; device; seconds.
+    None; uvs: a template's texture coordinates or None; settings: what produced it; device; seconds; notes: what
+    the tracker chose for this capture and why (one line each: the landmark scheme, the head motion, the RBF);
+    tracked: (T,) bool, False at frames the capture could not track, whose sample was filled in (warpface.gaps),
+    or None when every frame was tracked.
     """
 
     times: np.ndarray
@@ -130,6 +137,8 @@ class TrackResult:
     seconds: float = 0.0
     head: HeadMotion | None = None
     uvs: UVSet | None = None
+    notes: list = dataclasses.field(default_factory=list)
+    tracked: np.ndarray | None = None
 
     def final_record(self) -> IterationRecord:
         """The last row of the log that was kept."""
@@ -179,11 +188,13 @@ class Tracker:
         self.F0_wp = wp.array(self.F0, dtype=wp.vec3, device=self.device)
         self.others = np.array([t for t in range(self.T) if t != self.ref])
         self.use_head = s.head_motion.enabled and s.rbf.mode == "displacement"
+        self.rbf = s.rbf
         self.degree = 2 if s.temporal.filter == "quadratic" else 0
-        self.head = HeadMotion(np.tile(np.eye(3), (self.T, 1, 1)), np.zeros((self.T, 3)))
+        self.head = _identity_head(self.T)
         self.lips: LipSplit | None = None
         self.F0_lip = None
         self.final: Estimate | None = None
+        self.notes: list[str] = []
         self._group_cache: dict = {}
 
     # -- the run -------------------------------------------------------------------------------------------------
@@ -194,11 +205,9 @@ class Tracker:
         landmarks = self.initial_keypoints()
         self.split_lips(landmarks)
         # the head motion first (from the raw landmarks and the whole scans), then the landmarks' low-pass runs in
-        # the head's frame, so a turning head does not lag behind
-        self.estimate_head_motion(landmarks)
-        sigma = self.choose_lowpass(landmarks)
-        landmarks = self.lowpass(landmarks, sigma)
-        est = self.evaluate(landmarks)
+        # the head's frame, so a turning head does not lag behind; which head motion and which RBF, the landmarks'
+        # own motion decides (leave-one-out)
+        sigma, landmarks, est = self.choose_deformation(landmarks)
         log = [IterationRecord(iteration=0, mean_mm=round(est.mean_mm, 4), rmse_mm=round(est.rmse_mm, 4),
                                keypoints=landmarks.count, seconds=round(time.perf_counter() - t_start, 3),
                                lip_split=self.lips is not None, smoothing_frames=float(np.median(sigma)))]
@@ -213,15 +222,24 @@ class Tracker:
     def initial_keypoints(self) -> KeyPointSet:
         """The capture's landmarks as a key-point set (those missing at the reference frame left out)."""
         cap = self.capture
-        kp = KeyPointSet.from_landmarks(cap.keypoints, cap.keypoint_ids, cap.reference)
+        kp = KeyPointSet.from_landmarks(cap.keypoints, cap.keypoint_ids, cap.reference, ibug=cap.ibug_numbered)
         if kp.count == 0:
             raise WarpfaceError(f"{cap.path}: no usable key points at the reference frame")
+        if not kp.ibug:
+            why = "no ids" if not cap.keypoint_ids_authored else f"ids {int(kp.ids.min())}-{int(kp.ids.max())}"
+            self.note(f"landmarks: {kp.count}, not numbered as iBUG's 68 ({why}): the generic path (no lip split, "
+                      f"one kernel width, equal head-motion weights)")
         return kp
+
+    def note(self, line: str) -> None:
+        """Record a choice the run made (TrackResult.notes) and say it."""
+        self.notes.append(line)
+        self.report.info(line)
 
     def split_lips(self, kp: KeyPointSet) -> None:
         """Let the lips part (RBFSettings.lip_split_mm), from the reference frame's inner-lip landmarks."""
         r = self.settings.rbf
-        if r.lip_split_mm <= 0 or r.mode != "displacement":
+        if r.lip_split_mm <= 0 or r.mode != "displacement" or not kp.ibug:
             return
         self.lips = LipSplit.from_keypoints(kp.ref, kp.ids, depth=r.lip_split_mm / self.mmu,
                                             reach=r.lip_reach_mm / self.mmu)
@@ -230,10 +248,80 @@ class Tracker:
         else:
             self.F0_lip = wp.array(self.lips.coordinate(self.F0).astype(np.float32), dtype=float, device=self.device)
 
-    def estimate_head_motion(self, kp: KeyPointSet) -> None:
-        """The per-frame rigid head motion (warpface.rigid), in displacement mode when enabled."""
+    def choose_deformation(self, raw: KeyPointSet):
+        """The head motion and the RBF settings of the run, among the candidates that HeadMotionSettings.estimate
+        and RBFSettings.select allow. For each head motion (with its own low-pass), the RBF whose deformation
+        predicts each landmark's motion best from the others' (the mean leave-one-out error over the landmarks and
+        frames); between head motions, the one whose deformed reference scan lies nearest every frame's scan (the
+        landmarks cannot judge the skin far from them, which is what the head motion moves). Sets them on the
+        tracker; returns (the low-pass sigma, the low-passed landmarks, their Estimate).
+        """
+        heads = self.head_candidates(raw)
+        rbfs = self.rbf_candidates()
+        options, lines = [], []
+        for hname, head in heads:
+            self.use_head, self.head = head is not None, head or _identity_head(self.T)
+            sigma = self.choose_lowpass(raw, say=len(heads) == 1)
+            kp = self.lowpass(raw, sigma)
+            best, scores = None, []
+            for rname, r in rbfs if len(rbfs) > 1 else []:
+                err = self.loo_error(kp, r)
+                scores.append(f"{rname} {err:.3f}")
+                # the settings as given win unless another candidate is clearly better (SELECT_MARGIN)
+                score = err if rname == "as set" else err * (1.0 + SELECT_MARGIN)
+                if best is None or score < best[0]:
+                    best = (score, rname, r)
+            rname, r = (best[1], best[2]) if best else rbfs[0]
+            self.rbf = r
+            est = self.evaluate(kp)
+            options.append((est.mean_mm, hname, head, rname, r, sigma, kp, est))
+            lines.append(f"head motion {hname}: RBF {rname}" + (f" (landmark leave-one-out mm: {', '.join(scores)})"
+                                                                if scores else "") + f", scan error {est.mean_mm:.3f}")
+        _, hname, head, rname, r, sigma, kp, est = min(options, key=lambda o: o[0])
+        self.use_head, self.head, self.rbf = head is not None, head or _identity_head(self.T), r
+        if len(options) * len(rbfs) > 1:
+            self.note(f"deformation: head motion {hname}, RBF {rname}; " + "; ".join(lines))
+        return sigma, kp, est
+
+    def head_candidates(self, kp: KeyPointSet) -> list:
+        """(name, HeadMotion or None) pairs the run may use: as HeadMotionSettings says."""
         if not self.use_head:
-            return
+            return [("off", None)]
+        est = self.settings.head_motion.estimate
+        out = []
+        if est in ("auto", "scan"):
+            out.append(("scan", self.scan_head_motion(kp)))
+        if est in ("auto", "landmarks"):
+            out.append(("landmarks", HeadMotion(*landmark_head_motion(kp.frames, kp.valid, self.ref))))
+        if est == "auto":
+            out.append(("off", None))
+        return out
+
+    def rbf_candidates(self) -> list:
+        """(name, RBFSettings) pairs the landmarks choose among: the settings, and with RBFSettings.select 'auto' a
+        thin-plate spline with an affine term (the landmark-only reference's own kind), exact and smoothed, in
+        displacement mode. Narrower or wider Gaussians are not among them: the landmarks' leave-one-out error
+        cannot see how far a kernel carries motion beyond them, which is where widths differ.
+        """
+        r = self.settings.rbf
+        if r.select == "fixed" or r.mode != "displacement":
+            return [("as set", r)]
+        out = [("as set", r)]
+        out += [("thin-plate + affine", dataclasses.replace(r, kernel="thin_plate", affine=True, smoothing=0.0)),
+                ("thin-plate + affine, smoothed", dataclasses.replace(r, kernel="thin_plate", affine=True,
+                                                                      smoothing=0.0, landmark_smoothing=1.0))]
+        return out
+
+    def loo_error(self, kp: KeyPointSet, r) -> float:
+        """Mean leave-one-out error (mm) of the key points' deformation with RBF settings r, over the non-reference
+        frames: each key point's target against the map fitted to the others.
+        """
+        _, e = self.fit(kp, r, leave_one_out=True)
+        n = np.linalg.norm(e[self.others], axis=-1)
+        return float(np.nanmean(n) * self.mmu)
+
+    def scan_head_motion(self, kp: KeyPointSet) -> HeadMotion:
+        """The per-frame rigid head motion from the whole scans (warpface.rigid.head_motion)."""
         hm = self.settings.head_motion
         reach = hm.reach_mm / self.mmu
         if reach > 0 and not kp.has_contour():
@@ -244,14 +332,14 @@ class Tracker:
         with self.report.bar(1, "head motion") as bar:
             R, t = head_motion(self.scan_index, self.F0, self.ref, kp.frames, kp.valid, seed=self.settings.seed,
                                keypoint_reach=reach, shared_after=SHARED_AFTER if hm.shared else None)
-            self.head = HeadMotion(R, t)
             bar.update()
+        return HeadMotion(R, t)
 
     def _head(self):
         """(R, t) of the head motion, or (None, None) without one."""
         return (self.head.rotation, self.head.translation) if self.use_head else (None, None)
 
-    def choose_lowpass(self, kp: KeyPointSet):
+    def choose_lowpass(self, kp: KeyPointSet, say: bool = True):
         """The landmarks' low-pass sigma (frames): the setting, or with 'auto' one per landmark (or one for all)
         chosen by cross-validation of the trajectories in the head's frame.
         """
@@ -268,7 +356,8 @@ class Tracker:
         sigma = 1.5 if pick is None else pick
         msg = f"sigma {sigma:g} frames" if np.ndim(sigma) == 0 else \
             f"sigma {np.median(sigma):g} frames (per landmark {sigma.min():g}-{sigma.max():g})"
-        self.report.info(f"key-point low-pass: {msg}, chosen by cross-validation")
+        if say:
+            self.report.info(f"key-point low-pass: {msg}, chosen by cross-validation")
         return sigma
 
     def lowpass(self, kp: KeyPointSet, sigma, columns: np.ndarray | None = None) -> KeyPointSet:
@@ -297,11 +386,12 @@ class Tracker:
         mean, rmse = self.stats(e)
         return Estimate(kp, model, P, d, e, mean, rmse)
 
-    def fit(self, kp: KeyPointSet) -> RBFModel:
-        """The per-frame RBF maps of section 4 through the key points; in displacement mode with head motion, fitted
-        to the expression in the head's frame and composed with the rigid motion.
+    def fit(self, kp: KeyPointSet, r=None, leave_one_out: bool = False):
+        """The per-frame RBF maps of section 4 through the key points (RBF settings r, default the run's); in
+        displacement mode with head motion, fitted to the expression in the head's frame and composed with the
+        rigid motion. With leave_one_out: (maps, the (T, M, 3) leave-one-out residuals in the head's frame).
         """
-        r = self.settings.rbf
+        r = r or self.rbf
         smoothing = r.landmark_smoothing * kp.is_landmark().astype(np.float64) if r.landmark_smoothing > 0 else None
         # anatomical widths (jaw contour, brows) in displacement mode; the paper's variant has one width
         widths = kp.width_scale(r.contour_width, r.brow_width) if r.mode == "displacement" else None
@@ -309,9 +399,12 @@ class Tracker:
         if self.use_head:
             R, t = self.head.rotation, self.head.translation
             frames = np.einsum("tji,tmj->tmi", R, kp.frames - t[:, None])          # R^T (K - t)
-        model = fit_rbf(kp.ref, frames, kp.valid, r, mm_per_unit=self.mmu, frame_labels=self.capture.times,
-                        src_lip=self.lip_coordinate(kp.ref), point_smoothing=smoothing, width_scale=widths)
-        return compose_rigid(model, self.head.rotation, self.head.translation) if self.use_head else model
+        out = fit_rbf(kp.ref, frames, kp.valid, r, mm_per_unit=self.mmu, frame_labels=self.capture.times,
+                      src_lip=self.lip_coordinate(kp.ref), point_smoothing=smoothing, width_scale=widths,
+                      leave_one_out=leave_one_out)
+        if leave_one_out:
+            return out
+        return compose_rigid(out, self.head.rotation, self.head.translation) if self.use_head else out
 
     def insert_keypoints(self, est: Estimate, landmarks: KeyPointSet, sigma, log: list) -> Estimate:
         """Section 5: add key points where the error is high, until the mean error improves by less than the
@@ -320,6 +413,8 @@ class Tracker:
         ins = self.settings.insertion
         rng = np.random.default_rng(self.settings.seed)
         eligible = inlier_mask(self.ref_index, surface_spacing(self.F0)) if ins.iterations else None
+        held = self.held_landmarks(landmarks)
+        held_mm = self.held_error(est.keypoints, landmarks, held)
         with self.report.bar(ins.iterations, "inserting key points") as bar:
             for it in range(1, ins.iterations + 1):
                 step = self.insertion_step(it, est, landmarks, sigma, eligible, rng)
@@ -332,6 +427,15 @@ class Tracker:
                     self.report.info(f"iteration {it}: error rose to {new.mean_mm:.3f} mm; keeping the previous "
                                      f"key points")
                     break
+                new_held = self.held_error(new.keypoints, landmarks, held)
+                if new_held > held_mm * (1.0 + HELD_TOLERANCE):
+                    # the new key points pull the deformation away from landmarks it was not fitted to: their
+                    # registrations slid, and the nearest-point error cannot see it
+                    log.append(dataclasses.replace(row, rejected=True))
+                    self.report.info(f"iteration {it}: the held-back landmarks' error rose ({held_mm:.3f} -> "
+                                     f"{new_held:.3f} mm); keeping the previous key points")
+                    break
+                held_mm = new_held
                 est = new
                 log.append(row)
                 self.report.info(f"iteration {it}: +{row.added} -{row.removed} -> {row.keypoints} key points, mean "
@@ -340,6 +444,32 @@ class Tracker:
                 if improvement < ins.tolerance:
                     break
         return est
+
+    def held_landmarks(self, landmarks: KeyPointSet) -> np.ndarray:
+        """The ids (H,) of the landmarks that judge each insertion iteration (InsertionSettings.holdout of them,
+        spread over the face: every k-th in id order); empty when off or with too few landmarks.
+        """
+        share = self.settings.insertion.holdout
+        ids = np.sort(landmarks.ids[landmarks.is_landmark()])
+        if share <= 0 or len(ids) < 12:
+            return np.zeros(0, np.int64)
+        return ids[:: max(int(round(1.0 / share)), 2)]
+
+    def held_error(self, kp: KeyPointSet, landmarks: KeyPointSet, held: np.ndarray) -> float:
+        """Mean distance (mm) from the held-back landmarks to where the deformation fitted without them puts them,
+        over the non-reference frames where they were seen (0 with none held back).
+        """
+        if len(held) == 0:
+            return 0.0
+        without = kp.subset(~(np.isin(kp.ids, held) & kp.is_landmark()))
+        model = self.fit(without)
+        h = np.flatnonzero(np.isin(landmarks.ids, held) & landmarks.is_landmark())
+        ref = landmarks.ref[h]
+        lip = self.lip_coordinate(ref)
+        d = [np.linalg.norm(evaluate_numpy(model, ref, t, point_lip=lip) - landmarks.frames[t, h], axis=1)
+             [landmarks.valid[t, h]] for t in self.others]
+        d = np.concatenate(d) if d else np.zeros(0)
+        return float(d.mean() * self.mmu) if len(d) else 0.0
 
     def insertion_step(self, it: int, est: Estimate, landmarks: KeyPointSet, sigma, eligible, rng):
         """One iteration of section 5: candidates (5.2-5.3), their registration in every frame (5.4), the new key
@@ -421,10 +551,11 @@ class Tracker:
         kp = est.keypoints
         gone = ~np.isin(landmarks.ids, kp.ids)
         if gone.any():
-            kp = KeyPointSet(np.concatenate([kp.ref, landmarks.ref[gone]]),
-                             np.concatenate([kp.frames, landmarks.frames[:, gone]], axis=1),
-                             np.concatenate([kp.valid, np.zeros((self.T, int(gone.sum())), bool)], axis=1),
-                             np.concatenate([kp.ids, landmarks.ids[gone]]), kp.origin + ["landmark"] * int(gone.sum()))
+            kp = dataclasses.replace(kp, ref=np.concatenate([kp.ref, landmarks.ref[gone]]),
+                                     frames=np.concatenate([kp.frames, landmarks.frames[:, gone]], axis=1),
+                                     valid=np.concatenate([kp.valid, np.zeros((self.T, int(gone.sum())), bool)], axis=1),
+                                     ids=np.concatenate([kp.ids, landmarks.ids[gone]]),
+                                     origin=kp.origin + ["landmark"] * int(gone.sum()))
         # positions of every key point in every frame: the fitted ones where valid, the deformation elsewhere
         k_lip = self.lip_coordinate(kp.ref)
         Kdef = np.stack([evaluate_numpy(est.model, kp.ref, t, point_lip=k_lip) for t in range(self.T)])
@@ -440,7 +571,7 @@ class Tracker:
                            error=est.distance.astype(np.float32),
                            keypoints=TrackedKeypoints(kpos, kp.ids, list(kp.origin), kp.valid, conf),
                            iterations=log, topology=cap.topology, settings=self.settings, device=self.device,
-                           seconds=seconds, head=self.head if self.use_head else None)
+                           seconds=seconds, head=self.head if self.use_head else None, notes=list(self.notes))
 
     # -- helpers the stages share ---------------------------------------------------------------------------------
 
@@ -521,6 +652,10 @@ class Tracker:
             err = self.distance(Pc)
         Pc[self.ref] = C
         return Pc.astype(np.float32), err.astype(np.float32)
+
+
+def _identity_head(T: int) -> HeadMotion:
+    return HeadMotion(np.tile(np.eye(3), (T, 1, 1)), np.zeros((T, 3)))
 
 
 def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: bool = True) -> TrackResult:

@@ -55,15 +55,15 @@ def _head_motion(S: np.ndarray, ref: int):
 
 def _oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, device: str) -> np.ndarray:
     """Unit normals (N, 3) float64 of points (N, 3): area-weighted vertex normals when triangles (F, 3) are given,
-    else neighbourhood-PCA normals turned away from the points' centroid (right for a face seen from the front,
-    not inside the mouth).
+    else neighbourhood-PCA normals oriented consistently over the surface (PointIndex.oriented_normals).
     """
     P = np.asarray(points, np.float64)
     if triangles is not None and len(triangles):
         n = vertex_normals(P[None], np.asarray(triangles, np.int64), device=device)[0].astype(np.float64)
     else:
-        n = PointIndex(P.astype(np.float32), device=device).normals().numpy().astype(np.float64)
-        n *= np.where(((P - P.mean(0)) * n).sum(1) < 0, -1.0, 1.0)[:, None]
+        # away from the centre where that is clear, and elsewhere (the folds of the lips and nostrils, the chin's
+        # underside) the side of the neighbours, spread over the surface
+        n = PointIndex(P.astype(np.float32), device=device).oriented_normals(P - P.mean(0)).astype(np.float64)
     return n
 
 

@@ -129,7 +129,8 @@ def test_nan_points_and_empty_frames_are_skipped_with_warnings(tmp_path, sample)
     p = str(tmp_path / "holes.usdc")
     sample.write_capture(p, cap)
     c = read_capture(p)
-    assert c.frames == 3 and list(c.times) == [0, 1, 3]
+    assert c.frames == 3 and list(c.times) == [0, 1, 3] and list(c.skipped_times) == [2]
+    assert c.skipped_keypoints.shape == (1, c.keypoints.shape[1], 3)
     assert np.isfinite(c.scans[1]).all()
     assert any("NaN" in w for w in c.warnings) and any("empty" in w for w in c.warnings)
     cap["scans"][0][0] = np.nan

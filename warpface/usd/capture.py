@@ -95,9 +95,11 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
                             f"landmarks can only be detected in a capture's images")
     if not have_prim or detect:
         return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, views)
-    keypoints, ids, names, confidence = _read_keypoints(path, kprim, kpath, times)
-    return _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
-                   confidence)
+    keypoints, ids, names, confidence, authored = _read_keypoints(path, kprim, kpath, times)
+    cap = _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
+                  confidence)
+    cap.keypoint_ids_authored = authored
+    return cap
 
 
 def _selected_times(path, prim, sp, frames, reference_frame) -> np.ndarray:
@@ -126,7 +128,7 @@ def _selected_times(path, prim, sp, frames, reference_frame) -> np.ndarray:
 
 def _read_keypoints(path, kprim, kpath, times):
     """The key-points prim at ``times``: (keypoints (T, K, 3) float32, NaN where confidence is 0; ids (K,) int64;
-    names or None; confidence (T, K) float32 or None).
+    names or None; confidence (T, K) float32 or None; whether ids are authored).
     """
     if not kprim.IsA(UsdGeom.Points):
         raise WarpfaceError(f"{path}: {kpath} is a {kprim.GetTypeName() or 'typeless prim'}, expected UsdGeomPoints")
@@ -161,7 +163,7 @@ def _read_keypoints(path, kprim, kpath, times):
     names_attr = kprim.GetAttribute("warpface:landmarkNames")
     names = list(names_attr.Get()) if names_attr and names_attr.HasAuthoredValue() else None
     confidence = np.stack(confs) if conf_attr and conf_attr.HasAuthoredValue() else None
-    return np.stack(kps), ids, names, confidence
+    return np.stack(kps), ids, names, confidence, ids_attr.HasAuthoredValue()
 
 
 def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
@@ -183,8 +185,10 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
             warnings.append(f"{sp} at time {t:g}: dropped {int(bad.sum())} NaN/inf scan points")
             scans[i] = s[~bad]
         if len(scans[i]) == 0:
-            warnings.append(f"{sp} at time {t:g}: empty frame skipped")
+            warnings.append(f"{sp} at time {t:g}: empty frame: not tracked; its output sample comes from its key "
+                            f"points or the frames beside it")
             keep[i] = False
+    skipped_times, skipped_kp = times[~keep], None if keypoints is None else keypoints[~keep]
     if not keep.all():
         ref_t = times[ref_index]
         times = times[keep]
@@ -223,7 +227,8 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
     cap = Capture(path=path, scan_prim=sp, keypoints_prim=kpath, times=times, scans=scans, keypoints=keypoints,
                   keypoint_ids=ids, keypoint_names=names, topology=topology, reference=ref_index,
                   meters_per_unit=mpu, up_axis=str(UsdGeom.GetStageUpAxis(stage)), time_codes_per_second=tcps,
-                  frames_per_second=fps, warnings=warnings, views=views, keypoint_confidence=confidence)
+                  frames_per_second=fps, warnings=warnings, views=views, keypoint_confidence=confidence,
+                  skipped_times=skipped_times, skipped_keypoints=skipped_kp)
     if keypoints is not None:
         cap.check_keypoints()
     return cap

@@ -91,6 +91,9 @@ def _face_sample(face, result, ti, tc, heatmap_max, normals):
     face.GetDisplayColorPrimvar().Set(vec3f_array(heat_colors(result.error[ti], heatmap_max), "displayColor"), tc)
     if normals is not None and face.GetPrim().IsA(UsdGeom.Mesh):
         UsdGeom.Mesh(face.GetPrim()).GetNormalsAttr().Set(vec3f_array(normals[ti], "normals"), tc)
+    if result.tracked is not None:
+        face.GetPrim().CreateAttribute("warpface:tracked", Sdf.ValueTypeNames.Bool, custom=True).Set(
+            bool(result.tracked[ti]), tc)
 
 
 def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: str, version: str,
