@@ -10,9 +10,9 @@ from warpface.usd import read_tracked
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # points, error, key-point positions and confidence of `warpface usd usd_samples/face_capture.usdc OUT --device
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
-# the same with the RBF as configured (RBFSettings.select 'fixed'): the tracker before the landmarks chose its RBF
-FIXED_RBF_DIGEST = "460633dc1e6f3b63d15e31de0a1020232ffdfe27628a8e880dfe8c1aacef6657"
-SAMPLE_DIGEST = "5540da0ea7395e48b857db195f8ddc47499fdf684e96d773c85d9095bca1373f"
+SAMPLE_DIGEST = "460633dc1e6f3b63d15e31de0a1020232ffdfe27628a8e880dfe8c1aacef6657"
+# the same with the RBF chosen by the landmarks' leave-one-out error (RBFSettings.select 'auto': thin-plate here)
+AUTO_RBF_DIGEST = "5540da0ea7395e48b857db195f8ddc47499fdf684e96d773c85d9095bca1373f"
 
 
 def _digest(scene) -> str:
@@ -28,10 +28,10 @@ def test_the_sample_tracks_to_the_pinned_output_on_the_cpu(tmp_path):
                               warpface.PipelineSettings(track=warpface.TrackSettings(device="cpu")))
     assert run.result.points.shape[0] == 10 and run.landmarks is None
     assert _digest(read_tracked(out)) == SAMPLE_DIGEST
-    fixed = warpface.TrackSettings(device="cpu", rbf=warpface.RBFSettings(select="fixed"))
-    warpface.track_file(os.path.join(ROOT, "usd_samples", "face_capture.usdc"), out,
-                        warpface.PipelineSettings(track=fixed))
-    assert _digest(read_tracked(out)) == FIXED_RBF_DIGEST
+    auto = warpface.TrackSettings(device="cpu", rbf=warpface.RBFSettings(select="auto"))
+    run = warpface.track_file(os.path.join(ROOT, "usd_samples", "face_capture.usdc"), out,
+                              warpface.PipelineSettings(track=auto))
+    assert _digest(read_tracked(out)) == AUTO_RBF_DIGEST and "thin-plate" in run.result.notes[-1]
     summary = run.summary("in", out)
     assert summary["mean_mm"] == run.result.final_record().mean_mm and summary["frames"] == 10
 

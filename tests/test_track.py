@@ -248,3 +248,26 @@ def test_coarse_patch_sees_the_shape_that_a_sliding_patch_cannot(device, coarse)
         assert err < 0.1              # the wide patch holds the bump and follows it
     else:
         assert err > 0.2              # flat within R: nothing tells the patch it slid (why coarse exists)
+
+
+def test_held_back_landmarks_see_key_points_that_pull_the_deformation_away(small_capture):
+    """InsertionSettings.holdout: the deformation fitted without the held-back landmarks misses them by more when
+    wrong key points are added beside them, and an iteration that does so is undone.
+    """
+    from warpface.tracking import Tracker
+    cap = warpface.read_capture(small_capture[0])
+    tr = Tracker(cap, TrackSettings(device="cpu", insertion=InsertionSettings(holdout=0.2)))
+    kp = tr.initial_keypoints()
+    _, lm, est = tr.choose_deformation(kp)
+    held = tr.held_landmarks(lm)
+    assert 0 < len(held) < lm.count
+    base = tr.held_error(lm, lm, held)
+    # key points next to the held-back landmarks, moved 5 mm the wrong way in every frame after the reference
+    h = np.flatnonzero(np.isin(lm.ids, held))
+    ref = lm.ref[h] + 0.05
+    frames = lm.frames[:, h] + 0.05
+    frames[1:] += np.array([0.5, 0.0, 0.0])
+    bad = lm.extend(ref, frames, np.ones((cap.frames, len(h)), bool))
+    assert tr.held_error(bad, lm, held) > 1.5 * base
+    off = Tracker(cap, TrackSettings(device="cpu", insertion=InsertionSettings(holdout=0.0)))
+    assert len(off.held_landmarks(lm)) == 0 and off.held_error(lm, lm, np.zeros(0, np.int64)) == 0.0

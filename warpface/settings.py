@@ -246,9 +246,10 @@ class InsertionSettings(_Validated):
                                "in the output with confidence 0)")
     error_metric: str = opt("point", "error field: point (distance to the nearest scan point, the paper) or plane "
                             "(point-to-plane)", choices=ERROR_METRICS)
-    holdout: float = opt(0.15, "share of the landmarks held back to judge each iteration: one is undone when the "
-                         "deformation fitted without them misses them by more than before (the nearest-point error "
-                         "cannot see key points that slid); 0 = off (the paper)", metavar="F", ge=0.0, le=0.5)
+    holdout: float = opt(0.0, "share of the landmarks held back to judge each iteration: one is undone when the "
+                         "deformation fitted without them misses them by more than before (key points that slid, "
+                         "which the nearest-point error cannot see); 0 = off. Off by default: noisy landmarks also "
+                         "stop iterations that help", metavar="F", ge=0.0, le=0.5)
 
 
 @dataclass(frozen=True, kw_only=True)

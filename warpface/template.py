@@ -76,7 +76,8 @@ def fit_to_scan(points: np.ndarray, landmarks: np.ndarray, scan: np.ndarray, sca
                        # the landmarks interpolated exactly (the tracker's landmark smoothing is for noise over time)
                        rbf=RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0, lip_split_mm=0.0,
                                        landmark_smoothing=0.0),
-                       insertion=InsertionSettings(iterations=iterations, temporal_filter=False))
+                       # one other frame: nothing over time to filter, and no landmarks to spare for holding back
+                       insertion=InsertionSettings(iterations=iterations, temporal_filter=False, holdout=0.0))
     return track(cap, st).points[1].astype(np.float64)
 
 
