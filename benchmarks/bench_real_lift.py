@@ -1,0 +1,111 @@
+"""Landmarks from images of a real scan: menpo's 3dMD scan of 'james' (../shared/data/menpo), rendered with its own
+texture from three calibrated views, detected with dlib and lifted onto points sampled on the scan, against the
+scan's own 68 3-D landmarks.
+
+    python benchmarks/bench_real_lift.py [--views-deg 25] [--size 640]
+
+james.ljson groups its landmarks chin 0-16, one eye 17-22, the other 23-28, one brow 29-33, the nose 34-42, the
+other brow 43-47, the mouth 48-67 (not the iBUG order): within each group the points are matched to the iBUG ones
+by nearest position (an assignment), so the figures measure placement, not the files' numbering.
+"""
+import argparse
+import json
+import os
+import sys
+
+import cv2
+import numpy as np
+import trimesh
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import table  # noqa: E402
+
+from warpface.cameras import View, camera_rig  # noqa: E402
+from warpface.capture import Capture  # noqa: E402
+from warpface.detection import detect_keypoints  # noqa: E402
+from warpface.render import MeshCaster, shade  # noqa: E402
+from warpface.settings import LandmarkSettings  # noqa: E402
+
+MENPO = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "menpo")
+GROUPS = {"jaw": (range(0, 17), [range(0, 17)]), "brows": (range(17, 27), [range(29, 34), range(43, 48)]),
+          "nose": (range(27, 36), [range(34, 43)]), "eyes": (range(36, 48), [range(17, 23), range(23, 29)]),
+          "mouth": (range(48, 68), [range(48, 68)])}
+
+
+def load_obj(path):
+    """(vertices (V, 3), uvs (U, 2), triangles (F, 3), triangle uv indices (F, 3)) of a triangle OBJ."""
+    V, VT, F, FT = [], [], [], []
+    for line in open(path):
+        if line.startswith("v "):
+            V.append([float(x) for x in line.split()[1:4]])
+        elif line.startswith("vt "):
+            VT.append([float(x) for x in line.split()[1:3]])
+        elif line.startswith("f "):
+            c = [p.split("/") for p in line.split()[1:4]]
+            F.append([int(a[0]) - 1 for a in c])
+            FT.append([int(a[1]) - 1 for a in c])
+    return np.array(V), np.array(VT), np.array(F), np.array(FT)
+
+
+def render(caster, cam, VT, FT, tex):
+    """A textured grey render (H, W) uint8 of the mesh from cam."""
+    h = caster.cast(cam)
+    hit = h.face >= 0
+    f = np.where(hit, h.face, 0)
+    u, v = h.bary[..., 0], h.bary[..., 1]
+    uv = u[..., None] * VT[FT[f, 0]] + v[..., None] * VT[FT[f, 1]] + (1 - u - v)[..., None] * VT[FT[f, 2]]
+    H, W = tex.shape
+    px = np.clip((uv[..., 0] * (W - 1)).astype(int), 0, W - 1)
+    py = np.clip(((1 - uv[..., 1]) * (H - 1)).astype(int), 0, H - 1)
+    return shade(h, albedo=np.where(hit, tex[py, px], 0.0), ambient=0.35)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--views-deg", type=float, default=25.0, help="yaw of the outer cameras")
+    ap.add_argument("--size", type=int, default=640)
+    a = ap.parse_args()
+    V, VT, F, FT = load_obj(os.path.join(MENPO, "james.obj"))
+    tex = cv2.imread(os.path.join(MENPO, "james.jpg"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+    L = np.array(json.load(open(os.path.join(MENPO, "james.ljson")))["groups"]["LJSON"]["landmarks"]["points"])
+    # the face's frame from the scan itself: up from the mouth to the eyes, forward along its normals there
+    up = 0.5 * (L[17:23].mean(0) + L[23:29].mean(0)) - L[48:68].mean(0)
+    up /= np.linalg.norm(up)
+    _, j = cKDTree(V).query(L[17:68])
+    fwd = trimesh.Trimesh(V, F, process=False).vertex_normals[j].mean(0)
+    fwd -= up * (fwd @ up)
+    fwd /= np.linalg.norm(fwd)
+    centre, radius = L[34:43].mean(0), 0.65 * np.linalg.norm(L[16] - L[0])
+    cams = camera_rig(centre, radius, 6 * radius, yaws_deg=(-a.views_deg, 0.0, a.views_deg),
+                      image_size=(a.size, a.size), up=up, forward=fwd)
+    caster = MeshCaster(V.astype(np.float32), F, device="cpu")
+    images = [render(caster, c, VT, FT, tex) for c in cams]
+    rng = np.random.default_rng(0)
+    area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    tri = rng.choice(len(F), 80_000, p=area / area.sum())
+    r1, r2 = rng.random(80_000), rng.random(80_000)
+    s = np.sqrt(r1)
+    P = (1 - s)[:, None] * V[F[tri, 0]] + (s * (1 - r2))[:, None] * V[F[tri, 1]] + (s * r2)[:, None] * V[F[tri, 2]]
+    views = [View(name=c.name, prim="", cameras=[c], images=[None], image_arrays=[im]) for c, im in zip(cams, images)]
+    cap = Capture(path="james", scan_prim="", keypoints_prim="", times=np.zeros(1), scans=[P.astype(np.float32)],
+                  keypoints=None, keypoint_ids=None, views=views, meters_per_unit=0.001)
+    out, rep = detect_keypoints(cap, LandmarkSettings(backend="dlib", contour=True), device="cpu")
+    K = out.keypoints[0].astype(np.float64)
+    order = np.zeros(68, int)
+    for dst, srcs in GROUPS.values():
+        dst, src = np.array(list(dst)), np.concatenate([np.array(list(r)) for r in srcs])
+        r, c = linear_sum_assignment(np.nan_to_num(np.linalg.norm(K[dst][:, None] - L[src][None], axis=-1), nan=1e6))
+        order[dst[r]] = src[c]
+    e = np.linalg.norm(K - L[order], axis=1)
+    rows = [dict(landmarks=name, median_mm=f"{np.nanmedian(e[list(dst)]):.2f}") for name, (dst, _) in GROUPS.items()]
+    rows += [dict(landmarks="inner 51", median_mm=f"{np.nanmedian(e[17:]):.2f}"),
+             dict(landmarks="all 68", median_mm=f"{np.nanmedian(e):.2f}")]
+    print(f"james (3dMD scan, {len(cams)} textured views, {a.size} px), dlib, faces found in "
+          f"{int(rep.detected.sum())} of {len(cams)} views; lifted against james.ljson")
+    table(rows, ["landmarks", "median_mm"])
+
+
+if __name__ == "__main__":
+    main()
