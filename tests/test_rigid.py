@@ -67,3 +67,20 @@ def test_shared_weights_keep_skin_that_moves_in_some_frames_out_of_every_frame()
     # where it moves most flag it for all (without any scalp motion both give 0.009, the sampling floor)
     assert shared[:2].mean() < 0.7 * per_frame[:2].mean()
     assert shared.mean() < 0.75 * per_frame.mean()
+
+
+def test_landmark_head_motion_is_robust_to_the_expression():
+    """The robust landmark fit recovers the head's rigid motion although a quarter of the landmarks (a mouth) move
+    with the expression.
+    """
+    from warpface.rigid import landmark_head_motion
+    rng = np.random.default_rng(4)
+    K0 = rng.uniform(-5, 5, (40, 3))
+    a = 0.1
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([0.3, -0.2, 0.1])
+    K1 = K0 @ R.T + t
+    K1[:10] += rng.normal(scale=1.0, size=(10, 3))          # the expression
+    Rs, ts = landmark_head_motion(np.stack([K0, K1]), np.ones((2, 40), bool), 0)
+    assert np.allclose(Rs[0], np.eye(3)) and np.allclose(ts[0], 0.0)
+    assert np.abs(Rs[1] - R).max() < 0.01 and np.abs(ts[1] - t).max() < 0.05

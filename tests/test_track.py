@@ -271,3 +271,20 @@ def test_held_back_landmarks_see_key_points_that_pull_the_deformation_away(small
     assert tr.held_error(bad, lm, held) > 1.5 * base
     off = Tracker(cap, TrackSettings(device="cpu", insertion=InsertionSettings(holdout=0.0)))
     assert len(off.held_landmarks(lm)) == 0 and off.held_error(lm, lm, np.zeros(0, np.int64)) == 0.0
+
+
+def test_automatic_head_motion_keeps_the_estimate_that_fits_the_scans_best(small_capture):
+    """HeadMotionSettings.estimate 'auto': the scan's, the landmarks' or no head motion, whichever leaves the
+    deformed reference nearest every frame's scan; the run says which, with each one's error.
+    """
+    import re
+    cap = warpface.read_capture(small_capture[0])
+    s = TrackSettings(device="cpu", head_motion=HeadMotionSettings(estimate="auto"),
+                      insertion=InsertionSettings(iterations=0))
+    r = warpface.track(cap, s)
+    note = next(n for n in r.notes if n.startswith("deformation:"))
+    errs = {k: float(v) for k, v in re.findall(r"head motion (\w+): RBF [^,]*, scan error ([0-9.]+)", note)}
+    assert set(errs) == {"scan", "landmarks", "off"}
+    chosen = re.match(r"deformation: head motion (\w+)", note).group(1)
+    assert errs[chosen] == min(errs.values())
+    assert (r.head is None) == (chosen == "off")
