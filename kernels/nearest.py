@@ -207,11 +207,14 @@ def propagate_orientation(
     normals: wp.array(dtype=wp.vec3),
     settled: wp.array(dtype=wp.int32),
     radius: float,
+    min_cos: float,
     out_normals: wp.array(dtype=wp.vec3),
     out_settled: wp.array(dtype=wp.int32),
 ):
     """Launch dim (P,): a point whose normal's sign is not settled takes the sign that agrees with the settled
-    normals within radius (their sum, weighted by closeness), and is settled from then on; others are copied.
+    normals within radius whose lines lie within min_cos of its own (their sum, weighted by closeness and by that
+    agreement: the side spreads along smooth surface, not across a fold where two sheets touch), and is settled
+    from then on; others are copied.
     """
     i = wp.tid()
     n = normals[i]
@@ -227,8 +230,9 @@ def propagate_orientation(
     while wp.hash_grid_query_next(query, j):
         if settled[j] != 0:
             d = wp.length(points[j] - p)
-            if d <= radius:
-                acc += (1.0 - d / radius) * normals[j]
+            c = wp.abs(wp.dot(normals[j], n))
+            if d <= radius and c >= min_cos:
+                acc += (1.0 - d / radius) * c * normals[j]
                 found = 1
     if found != 0:
         if wp.dot(acc, n) < 0.0:

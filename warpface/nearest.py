@@ -13,6 +13,9 @@ from .kernels import nearest as _k
 
 __all__ = ["PointIndex", "FrameIndex", "nearest"]
 
+# orientation spreads first between neighbours whose normal lines agree this well (a smooth continuation)
+SMOOTH_COS = 0.8
+
 
 class PointIndex:
     """A hash grid over target points, optionally split into groups (frames).
@@ -155,22 +158,30 @@ class PointIndex:
         grid = self.grid_for(r)
         nw = wp.array(n, dtype=wp.vec3, device=self.device)
         budget = rounds
-        while budget > 0 and not settled.all():
-            free = np.flatnonzero(settled == 0)
-            settled[free[int(np.argmax(np.abs(c[free])))]] = 1
+
+        def spread(settled, min_cos, budget):
+            nonlocal nw
             sw = wp.array(settled, dtype=wp.int32, device=self.device)
             count = int(settled.sum())
             while budget > 0:
                 budget -= 1
                 n2, s2 = wp.empty_like(nw), wp.empty_like(sw)
-                wp.launch(_k.propagate_orientation, dim=len(n), inputs=[grid.id, self.points, nw, sw, float(r)],
-                          outputs=[n2, s2], device=self.device)
+                wp.launch(_k.propagate_orientation, dim=len(n),
+                          inputs=[grid.id, self.points, nw, sw, float(r), float(min_cos)], outputs=[n2, s2],
+                          device=self.device)
                 nw, sw = n2, s2
                 now = int(sw.numpy().sum())
                 if now == count:
                     break
                 count = now
-            settled = sw.numpy()
+            return sw.numpy(), budget
+
+        while budget > 0 and not settled.all():
+            free = np.flatnonzero(settled == 0)
+            settled[free[int(np.argmax(np.abs(c[free])))]] = 1
+            # along smooth surface first; what only a fold or a crease reaches, after
+            settled, budget = spread(settled, SMOOTH_COS, budget)
+            settled, budget = spread(settled, 0.0, budget)
         out = nw.numpy()
         # one side for the whole surface: the one most normals' seeds agree with (the clearest point can sit where
         # the seed misleads, inside a fold)
