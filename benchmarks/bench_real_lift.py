@@ -34,28 +34,14 @@ GROUPS = {"jaw": (range(0, 17), [range(0, 17)]), "brows": (range(17, 27), [range
           "mouth": (range(48, 68), [range(48, 68)])}
 
 
-def load_obj(path):
-    """(vertices (V, 3), uvs (U, 2), triangles (F, 3), triangle uv indices (F, 3)) of a triangle OBJ."""
-    V, VT, F, FT = [], [], [], []
-    for line in open(path):
-        if line.startswith("v "):
-            V.append([float(x) for x in line.split()[1:4]])
-        elif line.startswith("vt "):
-            VT.append([float(x) for x in line.split()[1:3]])
-        elif line.startswith("f "):
-            c = [p.split("/") for p in line.split()[1:4]]
-            F.append([int(a[0]) - 1 for a in c])
-            FT.append([int(a[1]) - 1 for a in c])
-    return np.array(V), np.array(VT), np.array(F), np.array(FT)
-
-
-def render(caster, cam, VT, FT, tex):
-    """A textured grey render (H, W) uint8 of the mesh from cam."""
+def render(caster, cam, uvs, triangles, tex):
+    """A textured grey render (H, W) uint8 of the mesh from cam; uvs (V, 2) per vertex."""
     h = caster.cast(cam)
     hit = h.face >= 0
     f = np.where(hit, h.face, 0)
     u, v = h.bary[..., 0], h.bary[..., 1]
-    uv = u[..., None] * VT[FT[f, 0]] + v[..., None] * VT[FT[f, 1]] + (1 - u - v)[..., None] * VT[FT[f, 2]]
+    tri = triangles[f]
+    uv = u[..., None] * uvs[tri[..., 0]] + v[..., None] * uvs[tri[..., 1]] + (1 - u - v)[..., None] * uvs[tri[..., 2]]
     H, W = tex.shape
     px = np.clip((uv[..., 0] * (W - 1)).astype(int), 0, W - 1)
     py = np.clip(((1 - uv[..., 1]) * (H - 1)).astype(int), 0, H - 1)
@@ -67,21 +53,22 @@ def main():
     ap.add_argument("--views-deg", type=float, default=25.0, help="yaw of the outer cameras")
     ap.add_argument("--size", type=int, default=640)
     a = ap.parse_args()
-    V, VT, F, FT = load_obj(os.path.join(MENPO, "james.obj"))
+    mesh = trimesh.load(os.path.join(MENPO, "james.obj"), process=False, force="mesh")   # UVs per (split) vertex
+    V, F, UV = np.asarray(mesh.vertices), np.asarray(mesh.faces), np.asarray(mesh.visual.uv)
     tex = cv2.imread(os.path.join(MENPO, "james.jpg"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
     L = np.array(json.load(open(os.path.join(MENPO, "james.ljson")))["groups"]["LJSON"]["landmarks"]["points"])
     # the face's frame from the scan itself: up from the mouth to the eyes, forward along its normals there
     up = 0.5 * (L[17:23].mean(0) + L[23:29].mean(0)) - L[48:68].mean(0)
     up /= np.linalg.norm(up)
     _, j = cKDTree(V).query(L[17:68])
-    fwd = trimesh.Trimesh(V, F, process=False).vertex_normals[j].mean(0)
+    fwd = mesh.vertex_normals[j].mean(0)
     fwd -= up * (fwd @ up)
     fwd /= np.linalg.norm(fwd)
     centre, radius = L[34:43].mean(0), 0.65 * np.linalg.norm(L[16] - L[0])
     cams = camera_rig(centre, radius, 6 * radius, yaws_deg=(-a.views_deg, 0.0, a.views_deg),
                       image_size=(a.size, a.size), up=up, forward=fwd)
     caster = MeshCaster(V.astype(np.float32), F, device="cpu")
-    images = [render(caster, c, VT, FT, tex) for c in cams]
+    images = [render(caster, c, UV, F, tex) for c in cams]
     rng = np.random.default_rng(0)
     area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
     tri = rng.choice(len(F), 80_000, p=area / area.sum())

@@ -92,6 +92,8 @@ def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
     views = capture.views or []
     if not views:
         raise WarpfaceError(f"{capture.path}: the capture has no cameras with images to detect key points in")
+    # a calibration file that cannot be read fails before the detection, not after it
+    offsets = load_calibration(s.calibration) if s.calibration is not None else None
     own = detector is None
     det = detector or make_detector(s.backend)
     rep = report or Reporter(quiet=True)
@@ -100,7 +102,7 @@ def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
     finally:
         if own:
             det.close()
-    refined, kp, kconf = _lift(capture, s, views, pixels, images, conf, detected, device, rep)
+    refined, kp, kconf = _lift(capture, s, views, pixels, images, conf, detected, offsets, device, rep)
     out = dataclasses.replace(capture, keypoints=kp, keypoint_ids=np.arange(ibug.COUNT, dtype=np.int64),
                               keypoint_names=list(ibug.NAMES), keypoint_confidence=kconf,
                               keypoints_prim=f"(detected: {det.name})", warnings=list(capture.warnings) + warnings)
@@ -173,7 +175,7 @@ def _scan_centre(capture: Capture, view, t: int):
     return tuple(float(x) for x in uv[0]) if np.isfinite(uv).all() else None
 
 
-def _lift(capture, s, views, pixels, images, conf, detected, device, rep):
+def _lift(capture, s, views, pixels, images, conf, detected, offsets, device, rep):
     """The 2-D tracks (V, T, L, 2), flow-refined, lifted onto every frame's scan: (refined pixels, key points
     (T, L, 3) float32, confidence (T, L) float32), with spikes removed and the calibration applied.
     """
@@ -197,8 +199,8 @@ def _lift(capture, s, views, pixels, images, conf, detected, device, rep):
         spikes = despike(kp, s.despike_mm / capture.mm_per_unit)
         kp[spikes] = np.nan
         kconf[spikes] = 0.0
-    if s.calibration is not None:
-        kp = apply_calibration(kp, load_calibration(s.calibration), capture.scans, device=device).astype(np.float32)
+    if offsets is not None:
+        kp = apply_calibration(kp, offsets, capture.scans, device=device).astype(np.float32)
     if not s.contour:
         kp[:, ibug.CONTOUR] = np.nan
         kconf[:, ibug.CONTOUR] = 0.0
