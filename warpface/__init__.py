@@ -72,8 +72,7 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, settings: Ou
                   command: str = "warpface.write_tracked") -> None:
     """Write a tracking result as a DCC-ready point cache (docs/usd-contract.md), atomically."""
     from .pipeline import write_result
-    write_result(path, result, capture, PipelineSettings(output=settings or OutputSettings()), command=command,
-                 version=__version__)
+    write_result(path, result, capture, PipelineSettings(output=settings or OutputSettings()), command=command)
 
 
 def transfer(source: TrackedScene, target: FaceMesh, settings: TransferSettings | None = None, *,

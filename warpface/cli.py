@@ -136,7 +136,7 @@ def _parser() -> argparse.ArgumentParser:
                                               "OpenUSD).")
     p.add_argument("--version", action="store_true", help="print the version and exit")
     sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
-    for add in (_usd_parser, _transfer_parser, _synth_parser, _report_parser, _calibrate_parser, _check_parser,
+    for add in (_usd_parser, _batch_parser, _transfer_parser, _synth_parser, _report_parser, _calibrate_parser, _check_parser,
                 _info_parser):
         add(sub)
     return p
@@ -154,7 +154,52 @@ def _usd_parser(sub) -> None:
     u.add_argument("input", metavar="IN", help="capture (.usd, .usdc, .usda)")
     u.add_argument("output", metavar="OUT", help="tracked result; .usdc unless the name ends in .usda")
     add_settings(u, PipelineSettings)
+    w = u.add_argument_group("long captures (Ray: pip install 'warpface[ray]')")
+    _window_options(w)
     _quiet(u)
+
+
+def _window_options(g) -> None:
+    g.add_argument("--window", type=int, metavar="FRAMES", help="track in overlapping windows of FRAMES frames that "
+                   "share the reference frame, one Ray task each, cross-faded over each overlap (key points are "
+                   "inserted per window, so each sees less of the motion)")
+    g.add_argument("--overlap", type=int, default=8, metavar="K", help="frames each window shares with the next "
+                   "(default 8)")
+    g.add_argument("--address", metavar="ADDR", help="join a Ray cluster: auto, or ray://HOST:10001 (default: a "
+                   "local instance, started and stopped here)")
+    g.add_argument("--workers", type=int, metavar="N", help="tasks at once on the local instance (default: one per "
+                   "CPU; with CUDA, one per GPU)")
+    g.add_argument("--retries", type=int, default=2, metavar="N", help="reruns of a task whose worker died "
+                   "(default 2); a capture's own error is not retried")
+
+
+EPILOG_BATCH = """\
+examples:
+  warpface batch shoot/*.usdc -o tracked/                       # a local Ray instance, one task per capture
+  warpface batch takes.csv -o tracked/ --device cuda            # one GPU per task
+  warpface batch takes.json -o tracked/ --address auto          # on the running Ray cluster
+  warpface batch long_take.usdc -o tracked/ --window 50         # one take split into 50-frame windows
+
+A manifest (.json: a list of objects; .csv: a header row) has one capture per row with the keys input
+(required), output (the output's name, default the input's stem), template, frames and reference_frame; a row's
+values override the options given here, which apply to every row. Paths in a manifest are relative to it.
+An output that exists and whose provenance matches its row's input and options is skipped (--force redoes it), so
+a stopped batch resumes where it stopped. Each row's record goes into OUTDIR/batch.json; the exit code is 1 when
+any row failed.
+"""
+
+
+def _batch_parser(sub) -> None:
+    from .settings import PipelineSettings
+    b = sub.add_parser("batch", help="track many captures (or a long one in windows) on Ray",
+                       description="Track captures into OUTDIR/NAME.usdc, one Ray task per capture or frame window, "
+                                   "with every `warpface usd` option.", epilog=EPILOG_BATCH)
+    b.add_argument("inputs", nargs="+", metavar="INPUT", help="capture files, globs, or manifests (.json, .csv)")
+    b.add_argument("-o", "--outdir", required=True, metavar="OUTDIR", help="folder for the outputs and batch.json")
+    b.add_argument("--force", action="store_true", help="recompute outputs that are already current")
+    add_settings(b, PipelineSettings)
+    _window_options(b.add_argument_group("Ray and long captures"))
+    _quiet(b)
 
 
 def _transfer_parser(sub) -> None:
@@ -270,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help(sys.stderr)
         return 2
-    commands = {"usd": _cmd_usd, "check": _cmd_check, "info": _cmd_info, "transfer": _cmd_transfer,
+    commands = {"usd": _cmd_usd, "batch": _cmd_batch, "check": _cmd_check, "info": _cmd_info, "transfer": _cmd_transfer,
                 "synth": _cmd_synth, "report": _cmd_report, "calibrate": _cmd_calibrate}
     try:
         return commands[args.command](args, "warpface " + " ".join(shlex.quote(a) for a in argv))
@@ -295,6 +340,15 @@ def _cmd_usd(args, command: str) -> int:
     from .pipeline import track_file
     from .settings import PipelineSettings
     settings = _settings_or_usage(PipelineSettings, args)
+    if args.window is not None:
+        from .batch import track_windows
+        _check_ray_args(args)
+        r = track_windows(args.input, settings, args.window, args.overlap, output=args.output, address=args.address,
+                          workers=args.workers, retries=args.retries, quiet=args.quiet, command=command)
+        if not args.quiet:
+            print(f"warpface: {len(r.times)} frames, {r.points.shape[1]} points, {r.notes[-1]}, error mean "
+                  f"{r.iterations[-1].mean_mm:.3f} mm -> {args.output}", file=sys.stderr)
+        return 0
     run = track_file(args.input, args.output, settings, quiet=args.quiet, command=command)
     if not args.quiet:
         s = run.summary(args.input, args.output)
@@ -302,6 +356,49 @@ def _cmd_usd(args, command: str) -> int:
               f"({s['added']} added), error mean {s['mean_mm']:.3f} mm rmse {s['rmse_mm']:.3f} mm, "
               f"{s['seconds']:.1f} s on {s['device']} -> {args.output}", file=sys.stderr)
     return 0
+
+
+def _check_ray_args(args) -> None:
+    if args.window is not None and args.window < 2:
+        raise _Usage("--window must be at least 2 frames")
+    if args.window is not None and not 0 <= args.overlap < args.window:
+        raise _Usage("--overlap must be at least 0 and below --window")
+    if args.workers is not None and args.workers < 1:
+        raise _Usage("--workers must be at least 1")
+    if args.retries < 0:
+        raise _Usage("--retries must be at least 0")
+
+
+def _cmd_batch(args, command: str) -> int:
+    from .batch import read_rows, track_many
+    from .settings import PipelineSettings
+    settings = _settings_or_usage(PipelineSettings, args)
+    if settings.output.report or settings.output.plot:
+        raise _Usage("--report and --plot name one file; a batch writes OUTDIR/batch.json instead")
+    _check_ray_args(args)
+    rows = read_rows(args.inputs)
+    records = track_many(rows, settings, args.outdir, address=args.address, workers=args.workers,
+                         retries=args.retries, force=args.force, window=args.window, overlap=args.overlap,
+                         quiet=args.quiet, command=command)
+    if not args.quiet:
+        print(_record_table(records), file=sys.stderr)
+    failed = sum(r.status == "failed" for r in records)
+    print(f"warpface: {len(records) - failed} of {len(records)} captures ok"
+          + (f", {failed} failed" if failed else "") + f" -> {os.path.join(args.outdir, 'batch.json')}",
+          file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _record_table(records) -> str:
+    cols = ("capture", "status", "frames", "seconds", "mean mm", "iterations", "device", "node")
+    rows = [(os.path.basename(r.output), r.status, r.frames, r.seconds, r.mean_mm, r.iterations, r.device, r.node)
+            for r in records]
+    rows = [["" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v)) for v in row] for row in rows]
+    width = [max(len(c), *(len(row[k]) for row in rows)) for k, c in enumerate(cols)]
+    line = lambda vals: "  ".join(v.ljust(w) for v, w in zip(vals, width))  # noqa: E731
+    out = [line(cols), line(["-" * w for w in width])] + [line(row) for row in rows]
+    out += [f"{os.path.basename(r.output)}: {r.error}" for r in records if r.error]
+    return "\n".join(out)
 
 
 def _xyz(text: str) -> tuple:

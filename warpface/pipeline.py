@@ -3,6 +3,7 @@ template, write the point cache. The command line and :func:`warpface.track_file
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -12,10 +13,10 @@ from .device import peak_device_bytes, resolve_device
 from .gaps import fill_skipped_frames
 from .geometry import vertex_normals
 from .progress import Reporter
-from .settings import PipelineSettings
+from .settings import PipelineSettings, settings_json
 from .tracking import Tracker, TrackResult
 
-__all__ = ["TrackRun", "track_file", "write_result"]
+__all__ = ["TrackRun", "track_file", "track_capture", "write_result", "provenance_extra"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,14 +55,30 @@ def track_file(input: str, output: str, settings: PipelineSettings | None = None
     command: the command line recorded in the output's provenance (default: this call). Raises WarpfaceError
     with a one-line message naming the file on bad input; writes nothing then.
     """
-    from . import __version__
-    from .detection import ensure_keypoints
-    from .usd import read_capture, read_target
     from .usd.stage import check_output_path
     s = settings or PipelineSettings()
     report = Reporter(quiet)
+    check_output_path(output, input, *([s.template.path] if s.template.path else []))
+    run = track_capture(input, s, report=report)
+    t1 = time.perf_counter()
+    with report.bar(1, "writing point cache") as bar:
+        write_result(output, run.result, run.capture, s,
+                     command=command or f"warpface.track_file({input!r}, {output!r})",
+                     extra=provenance_extra(input, s, run.landmarks))
+        bar.update()
+    run = dataclasses.replace(run, write_seconds=time.perf_counter() - t1, seconds=run.seconds + time.perf_counter() - t1)
+    _side_outputs(run, s, input, output)
+    return run
+
+
+def track_capture(input: str, settings: PipelineSettings, *, report: Reporter) -> TrackRun:
+    """Everything of :func:`track_file` but the writing: read ``input``, detect key points where asked, track,
+    carry the template, fill the frames that could not be tracked. Returns the run (write_seconds 0).
+    """
+    from .detection import ensure_keypoints
+    from .usd import read_capture, read_target
+    s = settings
     tmpl = s.template
-    check_output_path(output, input, *([tmpl.path] if tmpl.path else []))
     t0 = time.perf_counter()
     lm = s.landmarks
     with report.bar(1, "reading capture") as bar:
@@ -89,29 +106,39 @@ def track_file(input: str, output: str, settings: PipelineSettings | None = None
     if fitted is not None:
         result = carry_template(tracker, result, fitted, tmpl, report=report)
     result = fill_skipped_frames(result, cap)
-    t1 = time.perf_counter()
-    extra = {"input": os.path.abspath(input), **({"landmarks": summary} if summary else {}),
-             **({"template": os.path.abspath(tmpl.path)} if tmpl.path else {})}
-    with report.bar(1, "writing point cache") as bar:
-        write_result(output, result, cap, s, command=command or f"warpface.track_file({input!r}, {output!r})",
-                     version=__version__, extra=extra)
-        bar.update()
-    t_write = time.perf_counter() - t1
-    run = TrackRun(result=result, capture=cap, landmarks=summary, warnings=list(cap.warnings), read_seconds=t_read,
-                   track_seconds=result.seconds, write_seconds=t_write, seconds=time.perf_counter() - t0)
-    _side_outputs(run, s, input, output)
-    return run
+    return TrackRun(result=result, capture=cap, landmarks=summary, warnings=list(cap.warnings), read_seconds=t_read,
+                    track_seconds=result.seconds, write_seconds=0.0, seconds=time.perf_counter() - t0)
+
+
+def provenance_extra(input: str, settings: PipelineSettings, landmarks: str | None = None) -> dict:
+    """The provenance a run records besides its settings: the input (path, size and modification time, so that a
+    batch can tell a finished output from a stale one), the whole pipeline's settings, the template, the landmark
+    detection's summary.
+    """
+    st = os.stat(input)
+    return {"input": os.path.abspath(input), "inputStat": f"{st.st_size}:{st.st_mtime_ns}",
+            "pipeline": settings_json(_job_settings(settings)),
+            **({"landmarks": landmarks} if landmarks else {}),
+            **({"template": os.path.abspath(settings.template.path)} if settings.template.path else {})}
+
+
+def _job_settings(s: PipelineSettings) -> PipelineSettings:
+    """The settings that decide an output's contents (not where its side files go)."""
+    out = dataclasses.replace(s.output, report=None, plot=None)
+    tmpl = dataclasses.replace(s.template, path=os.path.abspath(s.template.path) if s.template.path else None)
+    return dataclasses.replace(s, output=out, template=tmpl)
 
 
 def write_result(path: str, result: TrackResult, capture, settings: PipelineSettings | None = None, *,
-                 command: str, version: str, extra: dict | None = None) -> None:
+                 command: str, extra: dict | None = None) -> None:
     """Write a result with its normals (a Mesh's) and provenance, as ``settings.output`` says."""
+    from . import __version__
     from .usd import write_tracked
     out = (settings or PipelineSettings()).output
     normals = None
     if result.topology is not None:
         normals = vertex_normals(result.points, result.topology.triangles(), device=result.device)
-    write_tracked(path, result, capture, command=command, version=version,
+    write_tracked(path, result, capture, command=command, version=__version__,
                   heatmap_max=out.heatmap_max_mm / capture.mm_per_unit, normals=normals,
                   extra={"device": result.device, "referenceTime": repr(float(capture.times[capture.reference])),
                          "keypointsSource": capture.keypoints_prim, "notes": "\n".join(result.notes), **(extra or {})},

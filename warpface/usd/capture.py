@@ -66,6 +66,17 @@ def read_capture(path: str, settings: CaptureSettings | None = None, *, detect: 
         raise WarpfaceError(f"{path}: could not read the capture ({msg})") from None
 
 
+def capture_times(path: str, settings: CaptureSettings | None = None) -> tuple[np.ndarray, float]:
+    """The time codes (T,) float64 that ``settings`` selects from the capture's scan (the reference frame among
+    them) and the reference time code, without reading any points. Raises WarpfaceError like :func:`read_capture`.
+    """
+    c = settings or CaptureSettings()
+    stage = open_stage(path)
+    prim = find_scan_prim(stage, path, c.scan_prim)
+    times = _selected_times(path, prim, str(prim.GetPath()), c.frames, c.reference_frame)
+    return times, float(times[0] if c.reference_frame is None else c.reference_frame)
+
+
 def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect=False, scan_only=False) -> Capture:
     warnings: list[str] = []
     prim = find_scan_prim(stage, path, scan_prim)
