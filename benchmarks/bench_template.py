@@ -207,6 +207,30 @@ def _score(res, scan_res, verts, tris, template_index, narrow, scan_truth, scan_
                 scan_true_mm=f"{np.nanmean(es[1:]):.3f}")
 
 
+def _placement(points, verts, template_index, face_end, narrow, template=None, keypoints=None) -> dict:
+    """Placement against the truth per vertex (template and actor share ICT's topology, so template vertex i is
+    actor vertex template_index[i]): points (T, V', 3) of the result, verts (T, V, 3) of the actor, mm over the
+    face area's vertices (and the narrow face's): at the reference frame (frame 0), over the other frames, and of
+    the motion alone (each vertex's displacement from the reference against the truth's). With template (V', 3)
+    and keypoints (L, 3) at the reference: the landmark-TPS placement reference (the template warped by scipy's
+    thin-plate RBF of its landmarks onto the key points, template = (points, landmarks)).
+    """
+    truth = verts[:, template_index].astype(np.float64)
+    face, inner = template_index < face_end, template_index < narrow
+    e = np.linalg.norm(points - truth, axis=-1) * 10
+    m = np.linalg.norm((points[1:] - points[:1]) - (truth[1:] - truth[:1]), axis=-1) * 10
+    out = dict(placement_ref_mm=f"{e[0, face].mean():.3f}", placement_ref_narrow_mm=f"{e[0, inner].mean():.3f}",
+               placement_frames_mm=f"{e[1:, face].mean():.3f}" if len(e) > 1 else "",
+               motion_mm=f"{m[:, face].mean():.3f}" if len(m) else "")
+    if template is not None:
+        from scipy.interpolate import RBFInterpolator
+        p0, l0 = (np.asarray(a, np.float64) for a in template)
+        warped = p0 + RBFInterpolator(l0, np.asarray(keypoints, np.float64) - l0, kernel="thin_plate_spline",
+                                      degree=1)(p0)
+        out["tps_placement_ref_mm"] = f"{(np.linalg.norm(warped - truth[0], axis=-1) * 10)[face].mean():.3f}"
+    return out
+
+
 def _landmark_tps(points, keypoints):
     """The run_cases landmark-tps reference applied to the fitted template: points (V, 3) at the reference frame
     (frame 0), keypoints (T, K, 3); scipy's thin-plate RBF with an affine term per frame. Returns (T, V, 3).
@@ -224,9 +248,13 @@ def _settings(a) -> TrackSettings:
 
 
 def bench_cases(a):
-    """Template tracking on the shared bench's captures (its simulator and cases, used at run time)."""
+    """Template tracking on the shared bench's captures (its simulator and cases, used at run time); the cases
+    may be the shared bench's file or benchmarks/template_cases.json (same fields, plus "set": tune | holdout).
+    """
     import json
-    bench = os.path.join(os.path.dirname(os.path.abspath(a.bench_cases)))
+    bench = os.path.dirname(os.path.abspath(a.bench_cases))
+    if not os.path.exists(os.path.join(bench, "ictscan.py")):     # cases of our own: the simulator is the shared one
+        bench = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "bench")
     sys.path.insert(0, bench)
     import ictscan  # the shared bench's simulator, not part of warpface
     model = ictscan.ICTFace(os.path.join(bench, "..", "data", "ict-face", "ict_face_light.npz"))
@@ -234,16 +262,20 @@ def bench_cases(a):
     face_end = int(np.load(NPZ)["face_vertex_end"])
     rows = []
     for case in json.load(open(a.bench_cases)):
-        if a.only and case["name"] not in a.only:
+        if a.only and case["name"] not in a.only or a.set and case.get("set", "tune") != a.set:
             continue
-        spec = ictscan.Spec(**case)
+        case = {k: v for k, v in case.items() if k != "set"}
+        spec = ictscan.Spec(**({**case, "frames": 1} if a.fit_only else case))
         capd = ictscan.make_capture(model, spec)
         tris = capd["tris"]
         used = np.unique(tris)
         remap = -np.ones(len(model.neutral), np.int64)
         remap[used] = np.arange(len(used))
-        idB = np.random.default_rng(10_000 + spec.identity_seed + 50).normal(size=100) * spec.identity_scale
-        B = model.shape(idB, {})
+        if a.template_identity == "generic":
+            B = model.neutral                      # ICT's generic (neutral-identity) head, as a studio's base mesh
+        else:
+            idB = np.random.default_rng(10_000 + spec.identity_seed + 50).normal(size=100) * spec.identity_scale
+            B = model.shape(idB, {})
         template = FaceMesh(points=B[used].astype(np.float32), landmarks=B[model.landmarks].astype(np.float32),
                             ids=np.arange(68), topology=Topology(np.full(len(tris), 3, np.int32),
                                                                  remap[tris].ravel().astype(np.int32)))
@@ -251,11 +283,25 @@ def bench_cases(a):
         cap = Capture(path=case["name"], scan_prim="/Capture/scan", keypoints_prim="/Capture/landmarks",
                       times=np.arange(T, dtype=np.float64), scans=capd["scans"], keypoints=np.stack(capd["landmarks"]),
                       keypoint_ids=np.arange(68), meters_per_unit=0.01)
+        verts = capd["verts"].astype(np.float64)
         t0 = time.perf_counter()
-        res, scan_res = track_template(cap, template, _settings(a), TemplateSettings(lips=a.template_lips))
+        ts = TemplateSettings(lips=a.template_lips, fit=a.template_fit)
+        if a.fit_only:
+            from warpface.template import fit_template
+            fitted = fit_template(cap, template, ts, device=a.device, seed=a.seed)
+            row = dict(case=case["name"], fit=a.template_fit, **_placement(
+                fitted.points[None], verts, used, face_end, narrow, (template.points, template.landmarks),
+                cap.keypoints[0]), seconds=f"{time.perf_counter() - t0:.0f}")
+            rows.append(row)
+            print(row, flush=True)
+            continue
+        res, scan_res = track_template(cap, template, _settings(a), ts)
         secs = time.perf_counter() - t0
         # the truth lies on A's whole surface: the template's border may sit past the scanned patch's
-        row = dict(case=case["name"], **_score(res, scan_res, capd["verts"].astype(np.float64), model.tris, used, narrow,
+        row = dict(case=case["name"], fit=a.template_fit,
+                   **_placement(res.points.astype(np.float64), verts, used, face_end, narrow,
+                                (template.points, template.landmarks), cap.keypoints[0]),
+                   **_score(res, scan_res, verts, model.tris, used, narrow,
                                                capd["truth"], capd["ref_index"], a.device, scans=capd["scans"],
                                                face_end=face_end, tps=_landmark_tps(res.points[0], cap.keypoints)),
                    semantic_fit_mm=f"{np.linalg.norm(res.points[0] - capd['verts'][0][used], axis=-1)[used < narrow].mean() * 10:.2f}",
@@ -277,6 +323,13 @@ def main():
     ap.add_argument("--template-lips", choices=("mesh", "normals"), default="mesh", help="TemplateSettings.lips")
     ap.add_argument("--bench-cases", metavar="CASES.json", help="captures from the shared bench's simulator instead")
     ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
+    ap.add_argument("--set", choices=("tune", "holdout"), help="with --bench-cases: only the cases of this set")
+    ap.add_argument("--template-fit", choices=("wrap", "track"), default="track", help="TemplateSettings.fit")
+    ap.add_argument("--template-identity", choices=("other", "generic"), default="other",
+                    help="with --bench-cases: the template is another ICT identity (identity_seed + 50) or ICT's "
+                         "generic neutral head")
+    ap.add_argument("--fit-only", action="store_true", help="with --bench-cases: only place the template on the "
+                    "reference frame and score the placement")
     a = ap.parse_args()
     if a.bench_cases:
         return bench_cases(a)

@@ -177,3 +177,20 @@ def test_template_lips_setting_chooses_the_mesh_rule(monkeypatch):
             assert fitted.lips is None
     with pytest.raises(ValueError):
         TemplateSettings(lips="position")
+
+
+def test_the_wrap_puts_each_vertex_on_its_counterpart(sample, tmp_path, device):
+    # the template is the face 6 % wider and 3 % shorter: vertex (u, v) belongs on the capture's surface(u, v). The
+    # wrap keeps each vertex's local map close to its neighbours', so it lands there; the tracker's own fit only
+    # needs the scan nearby, so between the landmarks its vertices slide
+    import warpface
+    from warpface.template import fit_template
+    cap, _, uv, tmpl = _case(sample, tmp_path, 2, 6)
+    nominal = sample.surface(uv[:, 0], uv[:, 1])
+    inner = _inner(uv)
+    err = {}
+    for fit in ("wrap", "track"):
+        fitted = fit_template(cap, tmpl, warpface.TemplateSettings(fit=fit), device=device)
+        err[fit] = np.linalg.norm(fitted.points - nominal, axis=1)[inner].mean() * 10
+        assert np.abs(fitted.normals).sum(1).min() > 0.9                 # a valid fitted mesh, normals unit
+    assert err["wrap"] < 0.7 * err["track"] and err["wrap"] < 1.0, err

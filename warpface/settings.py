@@ -31,6 +31,7 @@ REFINERS = ("gmm", "nearest")
 ERROR_METRICS = ("point", "plane")
 LIFT_COMBINE = ("triangulate", "mean", "best")
 TEMPLATE_LIPS = ("mesh", "normals")
+TEMPLATE_FITS = ("wrap", "track")
 LAYOUTS = ("single", "per-frame-prims", "clips")
 TRANSFER_METHODS = ("displacement", "paper")
 CORRESPONDENCES = ("surface", "tracked", "landmarks")
@@ -367,6 +368,11 @@ class TemplateSettings(_Validated):
                            "Mesh, with UVs if you like) and 'landmarks' (Points whose ids match the capture's key "
                            "points); it is fitted to the reference frame first", flag="--template",
                            metavar="HEAD.usd")
+    fit: str = opt("track", "how the template is placed on the reference frame: wrap, an optimal-step non-rigid ICP "
+                   "(each vertex keeps a locally affine map, relaxed from stiff to soft, with the landmarks as "
+                   "constraints), so vertices land on their anatomical counterparts; track, the tracker's own fit "
+                   "(landmark RBF, key-point insertion, snap to the scan), which keeps contact but lets vertices slide",
+                   flag="--template-fit", choices=TEMPLATE_FITS)
     conform_mm: float = opt(4.0, "after carrying it, close the template's gap to each frame's scan along the scan "
                             "normals, from scan points within MM of a vertex, smoothed over the mesh; 0 = off",
                             flag="--template-conform-mm", metavar="MM", ge=0.0)

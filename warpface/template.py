@@ -1,9 +1,11 @@
 """Tracking an artist's template mesh instead of the raw scan points: a stage before and one after tracking.
 
 Before (:func:`fit_template`): the template (a Mesh with its own landmarks, ids matching the capture's key
-points) is fitted to the reference frame's scan: a landmark RBF, then the section 5 key-point insertion with the
-template as F^0 and the scan as the only other frame, then a smooth non-rigid ICP along the scan normals
-(:func:`conform`). After (:func:`carry_template`): the fitted template follows the tracker's final deformation
+points) is fitted to the reference frame's scan: with ``TemplateSettings.fit`` 'wrap', an optimal-step non-rigid
+ICP with the landmarks as constraints (:mod:`warpface.wrap`), which keeps each vertex on its anatomical
+counterpart; with 'track', a landmark RBF, then the section 5 key-point insertion with the template as F^0 and the
+scan as the only other frame, which keeps contact but lets vertices slide to the nearest scan points. Either way a
+smooth non-rigid ICP along the scan normals closes the last gap (:func:`conform`). After (:func:`carry_template`): the fitted template follows the tracker's final deformation
 (where the lips touch, each vertex goes with its lip along the mesh, ``TemplateSettings.lips``) and surface
 projection, then the same ICP onto every frame's scan (``TemplateSettings.conform_mm``). The result has the
 template's topology and UVs.
@@ -145,9 +147,13 @@ def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSetting
                             f"({len(capture.keypoint_ids)}); expected at least 4")
     tl = template.landmarks[shared].astype(np.float64)
     ck = capture.keypoints[capture.reference][[pos[int(template.ids[k])] for k in shared]].astype(np.float64)
-    fitted = fit_to_scan(template.points, tl, capture.scans[capture.reference], ck, device=device, seed=seed,
-                         mm_per_unit=capture.mm_per_unit)
     tri = template.topology.triangles()
+    if s.fit == "wrap":
+        from .wrap import wrap_to_scan
+        fitted = wrap_to_scan(template.points, tri, tl, ck, capture.scans[capture.reference], device=device)
+    else:
+        fitted = fit_to_scan(template.points, tl, capture.scans[capture.reference], ck, device=device, seed=seed,
+                             mm_per_unit=capture.mm_per_unit)
     fitted = conform(fitted, tri, capture.scans[capture.reference], device=device, rounds=16, smoothing=3,
                      min_reach=FIT_REACH_MM / capture.mm_per_unit)
     normals = trimesh.Trimesh(fitted, tri, process=False).vertex_normals

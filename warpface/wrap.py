@@ -28,7 +28,8 @@ __all__ = ["wrap_to_scan", "surface_landmarks", "STIFFNESS"]
 # alpha, from an almost affine map to a soft one, in the normalised frame (unit RMS radius); the landmark weight
 # falls with it so that, once the scan holds the shape, the landmarks' noise does not bend it
 STIFFNESS = (100.0, 50.0, 25.0, 12.0, 6.0, 3.0, 1.5)
-GAMMA = 1.0                 # translation against the linear part of each map (normalised units)
+GAMMA = 0.1                 # translation against the linear part of each map (normalised units): a map may move
+                            # freely, but not change its shape, which is what keeps neighbours corresponding
 MIN_COS = 0.5               # a scan point counts only if its normal is within 60 degrees of the vertex's
 
 
@@ -58,11 +59,13 @@ def _affine_rows(weights: np.ndarray, corners: np.ndarray, V4: np.ndarray, n_ver
 
 def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray, targets: np.ndarray,
                  scan: np.ndarray, *, device: str, stiffness=STIFFNESS, landmark_weight: float = 1.0,
-                 iterations: int = 3, reach: float | None = None, progress=None) -> np.ndarray:
+                 gamma: float | None = None, iterations: int = 3, reach: float | None = None,
+                 progress=None) -> np.ndarray:
     """Wrap a template onto a scan: points (V, 3) and triangles (F, 3) of the template, its landmarks (L, 3) and
     where they are on the scan, targets (L, 3) (NaN: not seen), scan (N, 3) points, all in the same units.
 
-    stiffness: the alpha schedule (normalised frame); iterations: correspondence rounds per stiffness; reach: a
+    stiffness: the alpha schedule (normalised frame); gamma: the maps' translation weight (default GAMMA);
+    iterations: correspondence rounds per stiffness; reach: a
     vertex farther than this from its nearest scan point has no data term (default: 10 scan spacings), so where the
     scan has nothing (beyond its border, inside the mouth) the stiffness carries the vertex with its neighbours.
     progress: optional callable, advanced once per round.
@@ -99,7 +102,8 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     M = sparse.csr_matrix((np.r_[np.ones(len(edges)), -np.ones(len(edges))],
                            (np.r_[np.arange(len(edges)), np.arange(len(edges))], np.r_[edges[:, 0], edges[:, 1]])),
                           shape=(len(edges), n))
-    smooth = sparse.kron(M.T @ M, sparse.diags([1.0, 1.0, 1.0, GAMMA ** 2])).tocsr()
+    g = GAMMA if gamma is None else float(gamma)
+    smooth = sparse.kron(M.T @ M, sparse.diags([1.0, 1.0, 1.0, g ** 2])).tocsr()
     corners, bary = surface_landmarks(P, tri, np.asarray(landmarks, np.float64)[ok], device=device)
     DL = _affine_rows(bary, corners, V4, n)
     UL = (np.asarray(targets, np.float64)[ok] - centre) / scale
