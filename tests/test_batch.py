@@ -110,6 +110,10 @@ def test_windows_are_seamless_and_match_the_unsplit_run(local_ray, tmp_path, sam
         np.testing.assert_array_equal(p.points[0], stitched.points[0])
     for seam in seam_motion(plan, parts, stitched):
         assert seam["ratio"] <= 1.1, seam
+    # the same windows through a batch: one row, three window tasks, the same stitched points
+    rec = track_many([BatchRow(input=cap, output="long")], full, str(tmp_path / "b"), window=8, overlap=3)[0]
+    assert rec.status == "tracked" and rec.windows == 3 and rec.frames == 18
+    np.testing.assert_array_equal(read_tracked(rec.output).points, scene.points)
     whole = warpface.track_file(cap, str(tmp_path / "whole.usdc"), full).result
     true = truth["truth"]                              # the outliers' rows come after the true samples'
     n = true.shape[1]
