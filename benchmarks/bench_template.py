@@ -324,7 +324,7 @@ def main():
     ap.add_argument("--bench-cases", metavar="CASES.json", help="captures from the shared bench's simulator instead")
     ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
     ap.add_argument("--set", choices=("tune", "holdout"), help="with --bench-cases: only the cases of this set")
-    ap.add_argument("--template-fit", choices=("wrap", "track"), default="track", help="TemplateSettings.fit")
+    ap.add_argument("--template-fit", choices=("wrap", "track"), default="wrap", help="TemplateSettings.fit")
     ap.add_argument("--template-identity", choices=("other", "generic"), default="other",
                     help="with --bench-cases: the template is another ICT identity (identity_seed + 50) or ICT's "
                          "generic neutral head")

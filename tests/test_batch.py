@@ -118,7 +118,7 @@ def test_windows_are_seamless_and_match_the_unsplit_run(local_ray, tmp_path, sam
     true = truth["truth"]                              # the outliers' rows come after the true samples'
     n = true.shape[1]
     err = [np.linalg.norm(r.points[1:, :n] - true[1:], axis=-1).mean() for r in (stitched, whole)]
-    assert err[0] <= 1.1 * err[1], err
+    assert err[0] <= 1.05 * err[1], err
 
 
 def test_manifests_globs_and_overrides(tmp_path, captures):

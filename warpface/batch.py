@@ -33,6 +33,10 @@ __all__ = ["BatchRow", "BatchRecord", "WindowPlan", "read_rows", "track_many", "
            "plan_windows", "stitch_windows", "seam_motion", "DEFAULT_OVERLAP"]
 
 DEFAULT_OVERLAP = 8
+# frames on each side of the reference that every window also tracks: the reference frame's key points are
+# low-passed with their neighbours in time (they are K^0, which every frame's displacement is measured from), and a
+# window without those neighbours would measure all of its frames from a noisier K^0
+REFERENCE_CONTEXT = 6
 # a test hook: with this set to a folder, each task's first attempt leaves a marker there and kills its worker
 # process (os._exit), as a lost node would; Ray then retries it
 FAULT_ENV = "WARPFACE_BATCH_FAULT"
@@ -332,7 +336,8 @@ def _died(e: Exception) -> str:
 @dataclass(frozen=True)
 class WindowPlan:
     """One capture's windows: its selected time codes (T,), the reference time code, each window's [start, end)
-    into them, and each window's FrameSpec (its frames and the reference frame).
+    into them, and each window's FrameSpec (its frames, and the reference frame with REFERENCE_CONTEXT frames on
+    either side, which it tracks but does not output).
     """
 
     times: np.ndarray
@@ -365,7 +370,9 @@ def plan_windows(path: str, settings: PipelineSettings, window: int, overlap: in
     spans = split_windows(len(times), window, overlap)
     if len(spans) == 1:
         return None
-    specs = [",".join(repr(float(t)) for t in np.union1d(times[a:b], [ref])) for a, b in spans]
+    r = int(np.argmin(np.abs(times - ref)))
+    context = times[max(r - REFERENCE_CONTEXT, 0):r + REFERENCE_CONTEXT + 1]
+    specs = [",".join(repr(float(t)) for t in np.union1d(times[a:b], context)) for a, b in spans]
     return WindowPlan(times=times, reference=ref, spans=spans, specs=specs)
 
 

@@ -368,7 +368,7 @@ class TemplateSettings(_Validated):
                            "Mesh, with UVs if you like) and 'landmarks' (Points whose ids match the capture's key "
                            "points); it is fitted to the reference frame first", flag="--template",
                            metavar="HEAD.usd")
-    fit: str = opt("track", "how the template is placed on the reference frame: wrap, an optimal-step non-rigid ICP "
+    fit: str = opt("wrap", "how the template is placed on the reference frame: wrap, an optimal-step non-rigid ICP "
                    "(each vertex keeps a locally affine map, relaxed from stiff to soft, with the landmarks as "
                    "constraints), so vertices land on their anatomical counterparts; track, the tracker's own fit "
                    "(landmark RBF, key-point insertion, snap to the scan), which keeps contact but lets vertices slide",
