@@ -292,6 +292,7 @@ def _run(ray, todo, records, report, fault_dir, retries, window, overlap, comman
     cap_task = ray.remote(_capture_task)
     win_task = ray.remote(_window_task)
     pending: dict = {}          # ObjectRef -> (row index, window index or None)
+    where = {i: (row, out) for i, row, _, out in todo}
     windows: dict = {}          # row index -> (row, settings, out, plan, results)
     for i, row, s, out in todo:
         s, res = _resources(s)
@@ -307,7 +308,7 @@ def _run(ray, todo, records, report, fault_dir, retries, window, overlap, comman
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             i, w = pending.pop(done[0])
-            row, out = next((r, o) for j, r, _, o in todo if j == i)
+            row, out = where[i]
             try:
                 value = ray.get(done[0])
             except Exception as e:  # noqa: BLE001 - a task that died past its retries is this row's error
@@ -380,8 +381,8 @@ def stitch_windows(plan: WindowPlan, results: list[TrackResult]) -> TrackResult:
     """One result over ``plan.times`` from each window's result (the same reference points in all), cross-faded
     linearly over each overlap: at an overlap's k-th frame of K the later window weighs (k + 1) / (K + 1).
     The key points of all windows are kept (a window's added key points are not valid outside it); the head
-    motion is blended and re-orthonormalised; the convergence log is one row of the stitched error, with each
-    window's own log in ``notes``.
+    motion is blended and re-orthonormalised; the convergence log is the first window's (the written output's is
+    one row of the stitched error, with each window's log in its provenance).
     """
     T = len(plan.times)
     first = results[0]
@@ -543,6 +544,9 @@ def track_windows(capture_path: str, settings: PipelineSettings | None = None, w
     ``with_windows``, (stitched, WindowPlan or None, each window's own result).
     """
     s = settings or PipelineSettings()
+    if output:
+        from .usd.stage import check_output_path
+        check_output_path(output, capture_path)       # before any work: never the input, never a bad path
     s, res = _resources(s)
     plan = plan_windows(capture_path, s, window, overlap)
     if plan is None:
@@ -574,8 +578,6 @@ def track_windows(capture_path: str, settings: PipelineSettings | None = None, w
             raise WarpfaceError(p[1])
     results = [p[0] for p in parts]
     if output:
-        from .usd.stage import check_output_path
-        check_output_path(output, capture_path)
         stitched = _stitched_output(capture_path, s, plan, results, output, command)[0]
     else:
         stitched = stitch_windows(plan, results)
