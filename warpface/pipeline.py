@@ -101,7 +101,7 @@ def track_capture(input: str, settings: PipelineSettings, *, report: Reporter) -
     if tmpl.path:
         from .template import carry_template, fit_template
         face = read_target(tmpl.path).in_units(cap.meters_per_unit)
-        fitted = fit_template(cap, face, tmpl, device=tracker.device, seed=s.track.seed)
+        fitted = fit_template(cap, face, tmpl, device=tracker.device, seed=s.track.seed, report=report)
     result = tracker.run()
     if fitted is not None:
         result = carry_template(tracker, result, fitted, tmpl, report=report)

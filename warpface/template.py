@@ -133,7 +133,7 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
 
 
 def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSettings | None = None, *, device: str,
-                 seed: int = 0) -> FittedTemplate:
+                 seed: int = 0, report: Reporter | None = None) -> FittedTemplate:
     """The template (in the capture's units) fitted to the capture's reference frame, with its lip labels."""
     s = settings or TemplateSettings()
     if template.topology is None:
@@ -149,8 +149,11 @@ def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSetting
     ck = capture.keypoints[capture.reference][[pos[int(template.ids[k])] for k in shared]].astype(np.float64)
     tri = template.topology.triangles()
     if s.fit == "wrap":
-        from .wrap import wrap_to_scan
-        fitted = wrap_to_scan(template.points, tri, tl, ck, capture.scans[capture.reference], device=device)
+        from .wrap import STIFFNESS, wrap_to_scan
+        rounds = 3
+        with (report or Reporter(True)).bar(len(STIFFNESS) * rounds, "wrapping the template") as bar:
+            fitted = wrap_to_scan(template.points, tri, tl, ck, capture.scans[capture.reference], device=device,
+                                  iterations=rounds, progress=bar.update)
     else:
         fitted = fit_to_scan(template.points, tl, capture.scans[capture.reference], ck, device=device, seed=seed,
                              mm_per_unit=capture.mm_per_unit)
@@ -201,6 +204,6 @@ def track_template(capture: Capture, template: FaceMesh, settings: TrackSettings
     s = settings or TrackSettings()
     report = Reporter(quiet)
     tracker = Tracker(capture, s, report=report)
-    fitted = fit_template(capture, template, template_settings, device=tracker.device, seed=s.seed)
+    fitted = fit_template(capture, template, template_settings, device=tracker.device, seed=s.seed, report=report)
     scan_result = tracker.run()
     return carry_template(tracker, scan_result, fitted, template_settings, report=report), scan_result

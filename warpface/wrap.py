@@ -116,6 +116,8 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     Q = D @ X
     _, k = PointIndex(Q.astype(np.float32), device=device).nearest(Sn.astype(np.float32))
     scan_n = index.oriented_normals(vertex_normals(Q[None], tri, device=device)[0][k.numpy()]).astype(np.float64)
+    scan_n32 = scan_n.astype(np.float32)
+    LtL, LtU = DL.T @ DL, DL.T @ UL                                            # the landmark term, fixed
     beta0 = landmark_weight * np.sqrt(n / max(int(ok.sum()), 1))               # landmarks weigh as much as the data
     for alpha in stiffness:
         beta = beta0 * alpha / stiffness[0]
@@ -123,7 +125,7 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
             Q = D @ X                                                          # (V, 3) wrapped, normalised
             qn = vertex_normals(Q[None], tri, device=device)[0]
             d, j = index.nearest((Q * scale + centre).astype(np.float32),
-                                 facing=(qn.astype(np.float32), scan_n.astype(np.float32), MIN_COS))
+                                 facing=(qn.astype(np.float32), scan_n32, MIN_COS))
             d, j = d.numpy().astype(np.float64), j.numpy()
             hit = (j >= 0) & (d <= limit)
             jj = np.where(hit, j, 0)
@@ -131,8 +133,8 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
             foot = Q - ((Q - Sn[jj]) * nrm).sum(1, keepdims=True) * nrm
             w = hit.astype(np.float64)
             W = sparse.diags(w)
-            K = (alpha ** 2) * smooth + D.T @ W @ D + (beta ** 2) * (DL.T @ DL)
-            rhs = D.T @ (w[:, None] * foot) + (beta ** 2) * (DL.T @ UL)
+            K = (alpha ** 2) * smooth + D.T @ W @ D + (beta ** 2) * LtL
+            rhs = D.T @ (w[:, None] * foot) + (beta ** 2) * LtU
             X = splu(K.tocsc()).solve(rhs)
             if progress is not None:
                 progress()
