@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Run on the GPU machine (see benchmarks/RESULTS.md): STEP=tests runs the test suite on CUDA, STEP=bench the stage
 # benchmark (bench_stages.py: kernels against scipy/cKDTree/pycpd on CPU and CUDA, whole runs at three sizes on CUDA,
-# streaming and peak memory). Expects warp-lang/usd-core and friends on PYTHONPATH (carried wheels; pycpd from .whl
+# streaming and peak memory), STEP=profile the whole 150k x 40 run's profile (profile_run.py: stages, functions,
+# kernels; once more with blocking launches). PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects warp-lang/usd-core and friends on PYTHONPATH (carried wheels; pycpd from .whl
 # when carried); imports warpface from the tree. Each step has its own time limit.
 set -uo pipefail
 ln -sfn ../kernels warpface/kernels          # the source tree's stand-in for setuptools' package-dir mapping
@@ -13,11 +14,18 @@ fi
   python3 -c "import warp as wp; wp.init(); print(wp.get_cuda_device(0).name, wp.__version__)"; } > "$OUT/gpu.txt" 2>&1
 case "${STEP:-all}" in
   tests|all)
-    (time timeout ${T_TESTS:-420} python3 -m pytest -q tests -p no:cacheprovider) > "$OUT/pytest_cuda.txt" 2>&1 ;;
+    (time timeout ${T_TESTS:-420} python3 -m pytest -q tests -p no:cacheprovider ${PYTEST_ARGS:-}) > "$OUT/pytest_cuda.txt" 2>&1 ;;
 esac
 case "${STEP:-all}" in
   bench|all)
     timeout ${T_BENCH:-540} python3 benchmarks/bench_stages.py --devices cpu cuda:0 --whole-devices cuda:0 \
       --frames-per-chunk 10 ${BENCH_ARGS:-} 2>&1 | tee "$OUT/bench_stages.txt" >/dev/null ;;
+esac
+case "${STEP:-all}" in
+  profile|all)
+    timeout ${T_PROFILE:-240} python3 benchmarks/profile_run.py --device cuda:0 --kernels --top 40 \
+      > "$OUT/profile_cuda.txt" 2>&1
+    CUDA_LAUNCH_BLOCKING=1 timeout ${T_PROFILE:-240} python3 benchmarks/profile_run.py --device cuda:0 --top 50 \
+      > "$OUT/profile_cuda_blocking.txt" 2>&1 ;;
 esac
 tail -n 40 "$OUT"/*.txt

@@ -42,7 +42,8 @@ def nearest_within(
     nq = wp.vec3(0.0)
     if facing != 0:
         nq = query_normals[q]
-    best = radius
+    # squared distances: one square root per query, not per target visited
+    best = radius * radius
     best_i = int(-1)
     query = _query(grid, p, radius, query_group[q])
     j = int(0)
@@ -50,11 +51,11 @@ def nearest_within(
         if facing != 0:
             if wp.dot(target_normals[j], nq) < min_cos:
                 continue
-        d = wp.length(targets[j] - p)
+        d = wp.length_sq(targets[j] - p)
         if d < best or (d == best and (best_i < 0 or j < best_i)):
             best = d
             best_i = j
-    out_dist[q] = best
+    out_dist[q] = wp.sqrt(best)
     out_index[q] = best_i
 
 
@@ -79,12 +80,13 @@ def estimate_normals(
     points: wp.array(dtype=wp.vec3),
     point_group: wp.array(dtype=wp.int32),
     radius: float,
+    first: int,
     out_normals: wp.array(dtype=wp.vec3),
 ):
-    """Launch dim (P,): unit normal of each point from the PCA of its neighbours within radius
+    """Launch dim (n,): unit normal of points first .. first + n - 1 from the PCA of their neighbours within radius
     (the eigenvector of the smallest covariance eigenvalue). Sign is arbitrary.
     """
-    i = wp.tid()
+    i = first + wp.tid()
     p = points[i]
     query = _query(grid, p, radius, point_group[i])
     j = int(0)

@@ -15,6 +15,11 @@ __all__ = ["PointIndex", "FrameIndex", "nearest"]
 
 # orientation spreads first between neighbours whose normal lines agree this well (a smooth continuation)
 SMOOTH_COS = 0.8
+# A nearest-point query first looks one point spacing out (most tracked points lie within it of their scan), then
+# doubles its radius r where it found nothing; each round searches the grid whose cells are at least 2 r wide, so a
+# query's box touches at most 2 x 2 x 2 cells, near the surface or far from it.
+NEAREST_FIRST_SPACINGS = 1.0
+NEAREST_SPAN = 0.5
 
 
 class PointIndex:
@@ -45,30 +50,33 @@ class PointIndex:
         self.cell = float(cell) if cell else 3.0 * spacing
         lo, hi = pts.min(0), pts.max(0)
         self.diagonal = float(np.linalg.norm(hi - lo))
+        self.centre = pts.mean(0)
         self._dims = dims
         self._groups = None if groups is None else wp.array(groups, dtype=wp.int32, device=device)
-        self._levels: list[tuple[float, wp.HashGrid]] = []
+        self._levels: dict[int, tuple[float, wp.HashGrid]] = {}
         self.grid = self._level(0)[1]
         self._no_normals = wp.empty(0, dtype=wp.vec3, device=device)   # nearest() without facing= reads none
 
     def _level(self, k: int):
-        """Grid k has cells 8^k times the base cell, so a far query never sweeps more than a few cells."""
-        while len(self._levels) <= k:
-            cell = self.cell * 8.0 ** len(self._levels)
+        """Grid k has cells 2^k times the base cell (made when first needed)."""
+        if k not in self._levels:
+            cell = self.cell * 2.0 ** k
             grid = wp.HashGrid(self._dims, self._dims, self._dims, device=self.device)
             if self._groups is not None:
                 grid.build(self.points, cell, groups=self._groups)
             else:
                 grid.build(self.points, cell)
-            self._levels.append((cell, grid))
+            self._levels[k] = (cell, grid)
         return self._levels[k]
 
     def grid_for(self, radius: float) -> wp.HashGrid:
-        """The grid whose cell best suits a query of ``radius``."""
-        k = 0
-        while radius > 4.0 * self.cell * 8.0 ** k:
-            k += 1
-        return self._level(k)[1]
+        """The grid whose cell best suits a radius query (sums over every point within ``radius``): cells 8^m times
+        the base cell, the smallest with ``radius`` at most 4 cells, so a wide query never sweeps more than a few.
+        """
+        m = 0
+        while radius > 4.0 * self.cell * 8.0 ** m:
+            m += 1
+        return self._level(3 * m)[1]
 
     def nearest(self, queries, groups=None, *, radius: float | None = None, facing=None):
         """Distance to, and global index of, the nearest target of each query.
@@ -100,12 +108,10 @@ class PointIndex:
         dist = wp.empty(n, dtype=float, device=dev)
         index = wp.empty(n, dtype=wp.int32, device=dev)
         active = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=dev)
-        r = float(radius) if radius else self.cell
+        r = float(radius) if radius else NEAREST_FIRST_SPACINGS * self.cell / 3.0
         qnp = None
-        level = 0
         while active.shape[0] > 0:
-            while r > 4.0 * self._level(level)[0]:
-                level += 1
+            level = int(np.ceil(np.log2(r / (NEAREST_SPAN * self.cell)) - 1e-9))
             grid = self._level(level)[1]
 
             def chunk(a, b, grid=grid, act=active, r=r):
@@ -120,7 +126,7 @@ class PointIndex:
                 break
             if qnp is None:
                 qnp = q.numpy()
-            far = np.linalg.norm(qnp[left] - self.points_np.mean(0), axis=1).max()
+            far = np.linalg.norm(qnp[left] - self.centre, axis=1).max()
             if r > 2.0 * (self.diagonal + far) + 1.0:
                 break   # nothing to find at all: an empty group
             r *= 2.0
@@ -135,9 +141,13 @@ class PointIndex:
         groups = np.repeat(np.arange(len(self.offsets) - 1, dtype=np.int32), np.diff(self.offsets)) if self.grouped \
             else np.full(len(self.points_np), -1, np.int32)
         out = wp.empty(self.points.shape[0], dtype=wp.vec3, device=self.device)
-        wp.launch(_k.estimate_normals, dim=out.shape[0],
-                  inputs=[self.grid.id, self.points, wp.array(groups, dtype=wp.int32, device=self.device), r],
-                  outputs=[out], device=self.device)
+        gw = wp.array(groups, dtype=wp.int32, device=self.device)
+
+        def chunk(a, b):
+            wp.launch(_k.estimate_normals, dim=b - a, inputs=[self.grid.id, self.points, gw, r, int(a)],
+                      outputs=[out], device=self.device)
+
+        run_split(self.device, out.shape[0], chunk, module=_k)
         return out
 
     def oriented_normals(self, seed: np.ndarray, *, rounds: int = 2000) -> np.ndarray:

@@ -15,7 +15,7 @@ from .errors import WarpfaceError
 from .kernels import rbf as _k
 from .settings import RBFSettings
 
-__all__ = ["RBFModel", "fit_rbf", "compose_rigid", "deform", "frames_of", "deform_framed", "evaluate_numpy", "phi_numpy", "default_width"]
+__all__ = ["RBFModel", "fit_rbf", "compose_rigid", "deform", "shared_centres", "frames_of", "deform_framed", "evaluate_numpy", "phi_numpy", "default_width"]
 
 _KIND = {"gaussian": 0, "paper": 1, "thin_plate": 2, "linear": 3, "cubic": 4}
 
@@ -270,17 +270,63 @@ def frames_of(model: RBFModel, a: int, b: int) -> RBFModel:
                     None if model.scales is None else model.scales[a:b], None if model.lip is None else model.lip[a:b])
 
 
+def shared_centres(model: RBFModel):
+    """(centres (M, 3), scales (M,), lip (M,)) float64 when every frame's map has the same centre, width and lip
+    coordinate at each key point wherever its weight is not zero (the forward direction: the centres are the
+    reference key points), else None. A zero weight adds nothing wherever its centre is.
+    """
+    T, M = model.centres.shape[:2]
+    if T == 0 or M == 0:
+        return None
+    used = (model.coeffs != 0).any(-1)                                   # (T, M)
+    first = np.where(used.any(0), used.argmax(0), 0)
+    j = np.arange(M)
+    sc, lp = model.scale_array(), model.lip_array()
+    c, s, lip = model.centres[first, j], sc[first, j], lp[first, j]
+    same = (model.centres == c[None]).all(-1) & (sc == s[None]) & (lp == lip[None])
+    return (c, s, lip) if bool((same | ~used).all()) else None
+
+
+def _shared_maps(model: RBFModel, rows, device) -> _k.SharedMaps:
+    """The model's maps with shared centres (``shared_centres``) on the device, float32, weights in frame blocks."""
+    c, s, lip = rows
+    T, M = model.centres.shape[:2]
+    B = -(-T // _k.FRAME_BLOCK)
+    cols = np.zeros((M, B * _k.FRAME_BLOCK, 3), np.float32)
+    cols[:, :T] = model.coeffs.transpose(1, 0, 2)
+    maps = _k.SharedMaps()
+    maps.centres = wp.array(np.ascontiguousarray(c, np.float32), dtype=wp.vec3, device=device)
+    maps.scales = wp.array(np.ascontiguousarray(s, np.float32), dtype=float, device=device)
+    maps.centre_lip = wp.array(np.ascontiguousarray(lip, np.float32), dtype=float, device=device)
+    maps.coeffs = wp.array(cols, dtype=wp.vec3, device=device)
+    maps.affine = wp.array(np.ascontiguousarray(model.affine, np.float32), dtype=wp.vec3, device=device)
+    maps.frames, maps.kind, maps.eps, maps.add_input = T, _KIND[model.kernel], float(model.eps), int(model.add_input)
+    return maps
+
+
 def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) -> wp.array:
     """Deform one point set (N, 3) by every frame's map. Returns a Warp array (T, N) of vec3 on ``device``.
 
     point_lip: (N,) fourth coordinates of the points (warpface.lips) for a model with lip coordinates on its centres; None: 0.
+    Maps that share their centres (the forward direction) evaluate each kernel value once for FRAME_BLOCK frames.
     """
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
-    maps = _device_maps(model, device)
     T, N = model.frames, pts.shape[0]
     pl = _point_lip(point_lip, N, device)
     if out is None:
         out = wp.empty((T, N), dtype=wp.vec3, device=device)
+    rows = shared_centres(model)
+    if rows is not None:
+        shared = _shared_maps(model, rows, device)
+        B = -(-T // _k.FRAME_BLOCK)
+
+        def block(a, b):
+            wp.launch(_k.deform_shared_centres, dim=(B, b - a), inputs=[pts, pl, int(a), shared], outputs=[out],
+                      device=device)
+
+        run_split(device, N, block, module=_k)
+        return out
+    maps = _device_maps(model, device)
 
     def chunk(f0, f1):
         wp.launch(_k.deform_shared_points, dim=(f1 - f0, N), inputs=[pts, pl, _frame_range(maps, f0, f1)],
