@@ -80,13 +80,15 @@ def estimate_normals(
     points: wp.array(dtype=wp.vec3),
     point_group: wp.array(dtype=wp.int32),
     radius: float,
+    order: wp.array(dtype=wp.int32),
     first: int,
     out_normals: wp.array(dtype=wp.vec3),
 ):
-    """Launch dim (n,): unit normal of points first .. first + n - 1 from the PCA of their neighbours within radius
-    (the eigenvector of the smallest covariance eigenvalue). Sign is arbitrary.
+    """Launch dim (n,): unit normal of points order[first .. first + n - 1] from the PCA of their neighbours within
+    radius (the eigenvector of the smallest covariance eigenvalue). Sign is arbitrary. order (P,): a permutation of
+    the points, for speed only.
     """
-    i = first + wp.tid()
+    i = order[first + wp.tid()]
     p = points[i]
     query = _query(grid, p, radius, point_group[i])
     j = int(0)

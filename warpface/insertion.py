@@ -11,7 +11,7 @@ from .kernels import gmm as _g
 from .kernels import nearest as _n
 from .keypoints import KeyPointSet
 from .nearest import PointIndex
-from .registration import make_patch_pairs, register_rigid
+from .registration import patch_pairs_from_arrays, register_rigid
 from .settings import InsertionSettings, RegistrationSettings
 
 __all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune"]
@@ -161,19 +161,19 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     src_idx, src_start, _ = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
     # target: the scan of that frame within 2R of the current estimate
     tgt_idx, tgt_start, _ = scan_index.gather(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
-    sources, targets = [], []
-    for f in range(len(frames)):
-        t = frames[f]
-        for k in range(K):
-            p = f * K + k
-            centre = deformed[t, picked[k]]
-            src = deformed[t, src_idx[src_start[k]:src_start[k + 1]]] - centre
-            sources.append((src if rot is None else src @ rot[p].T) / radius)
-            tt = tgt_idx[tgt_start[p]:tgt_start[p + 1]]
-            targets.append((scan_index.points_np[tt] - flat_c[p]) / radius if len(tt) else np.zeros((0, 3)))
-    ok = np.array([len(a) >= 8 and len(b) >= 8 for a, b in zip(sources, targets)])
-    pp = make_patch_pairs([a if o else np.zeros((1, 3)) for a, o in zip(sources, ok)],
-                          [b if o else np.full((1, 3), 1e3) for b, o in zip(targets, ok)], device=ref_index.device)
+    # patch p = f K + k: frame frames[f], pick k; its points are contiguous, patches in order
+    m_k = np.diff(src_start).astype(np.int64)                                  # (K,) source points of each pick
+    D = deformed[frames]                                                       # (F, N, 3)
+    src = (D[:, src_idx[: src_start[-1]]] - np.repeat(D[:, picked], m_k, axis=1)).reshape(-1, 3)
+    m = np.tile(m_k, len(frames))
+    if rot is not None:
+        first = np.concatenate([[0], np.cumsum(m)])
+        src = np.concatenate([src[first[p]:first[p + 1]] @ rot[p].T for p in range(len(m))]) if len(src) else src
+    src = src / radius
+    n = np.diff(tgt_start).astype(np.int64)
+    tgt = (scan_index.points_np[tgt_idx[: tgt_start[-1]]] - np.repeat(flat_c, n, axis=0)) / radius
+    ok = (m >= 8) & (n >= 8)
+    pp = patch_pairs_from_arrays(src, m, tgt, n, ok, device=ref_index.device)
     # sigma never drops below the spacing of the subsampled patches (in units of R), where the mixture breaks up
     spacing = max(scan_index.cell / 3.0 / radius, np.sqrt(np.pi * 4.0 / tgt_cap), np.sqrt(np.pi / src_cap))
     sig = tuple(max(x, 0.5 * spacing) for x in rs.sigmas)

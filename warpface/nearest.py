@@ -11,7 +11,7 @@ from .device import run_split
 from .geometry import surface_spacing
 from .kernels import nearest as _k
 
-__all__ = ["PointIndex", "FrameIndex", "nearest"]
+__all__ = ["PointIndex", "FrameIndex", "nearest", "spatial_order"]
 
 # orientation spreads first between neighbours whose normal lines agree this well (a smooth continuation)
 SMOOTH_COS = 0.8
@@ -20,6 +20,17 @@ SMOOTH_COS = 0.8
 # query's box touches at most 2 x 2 x 2 cells, near the surface or far from it.
 NEAREST_FIRST_SPACINGS = 1.0
 NEAREST_SPAN = 0.5
+
+
+def spatial_order(points: np.ndarray, cell: float) -> np.ndarray:
+    """(n,) int32 order of points (n, 3) by the grid cell of side ``cell`` that holds them (rows of cells, then
+    planes): queries taken in this order visit the same cells one after another, which the CPU's cache and the
+    GPU's warps both reward; the answers do not depend on it.
+    """
+    c = np.floor(np.asarray(points, np.float64) / max(float(cell), 1e-30))
+    c = np.nan_to_num(c - np.nanmin(c, axis=0) if len(c) else c, nan=0.0).astype(np.int64)
+    key = (c[:, 2] * (c[:, 1].max(initial=0) + 1) + c[:, 1]) * (c[:, 0].max(initial=0) + 1) + c[:, 0]
+    return np.argsort(key, kind="stable").astype(np.int32)
 
 
 class PointIndex:
@@ -78,10 +89,11 @@ class PointIndex:
             m += 1
         return self._level(3 * m)[1]
 
-    def nearest(self, queries, groups=None, *, radius: float | None = None, facing=None):
+    def nearest(self, queries, groups=None, *, radius: float | None = None, facing=None, order=None):
         """Distance to, and global index of, the nearest target of each query.
 
         queries: (Q, 3) numpy or a Warp vec3 array. groups: (Q,) int32 frame of each query (grouped index only).
+        order: optional (Q,) int32 permutation the queries are taken in (``spatial_order``): speed only.
         facing: optional (query_normals (Q, 3), target_normals (P, 3), min_cos): only targets whose unit normal
         is within acos(min_cos) of the query's count (ungrouped indexes only); a query with no such target anywhere
         gets index -1.
@@ -107,7 +119,7 @@ class PointIndex:
             g = groups if isinstance(groups, wp.array) else wp.array(np.ascontiguousarray(groups, np.int32), dtype=wp.int32, device=dev)
         dist = wp.empty(n, dtype=float, device=dev)
         index = wp.empty(n, dtype=wp.int32, device=dev)
-        active = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=dev)
+        active = order if isinstance(order, wp.array) else wp.array(np.arange(n, dtype=np.int32) if order is None else np.ascontiguousarray(order, np.int32), dtype=wp.int32, device=dev)
         r = float(radius) if radius else NEAREST_FIRST_SPACINGS * self.cell / 3.0
         qnp = None
         while active.shape[0] > 0:
@@ -142,9 +154,14 @@ class PointIndex:
             else np.full(len(self.points_np), -1, np.int32)
         out = wp.empty(self.points.shape[0], dtype=wp.vec3, device=self.device)
         gw = wp.array(groups, dtype=wp.int32, device=self.device)
+        # each frame's points in spatial order: neighbours are read while still in cache
+        o = self.offsets
+        order = np.concatenate([spatial_order(self.points_np[o[k]:o[k + 1]], self.cell) + o[k]
+                                for k in range(len(o) - 1)]).astype(np.int32)
+        ow = wp.array(order, dtype=wp.int32, device=self.device)
 
         def chunk(a, b):
-            wp.launch(_k.estimate_normals, dim=b - a, inputs=[self.grid.id, self.points, gw, r, int(a)],
+            wp.launch(_k.estimate_normals, dim=b - a, inputs=[self.grid.id, self.points, gw, r, ow, int(a)],
                       outputs=[out], device=self.device)
 
         run_split(self.device, out.shape[0], chunk, module=_k)
@@ -273,9 +290,10 @@ class FrameIndex:
                                                    device=self.device)
         return self._resident_normals[key]
 
-    def nearest(self, queries: np.ndarray, groups: np.ndarray):
+    def nearest(self, queries: np.ndarray, groups: np.ndarray, order: np.ndarray | None = None):
         """Nearest scan point of each query (Q, 3) in its frame ``groups`` (Q,): (dist (Q,) float32, global index
-        (Q,) int64), numpy.
+        (Q,) int64), numpy. order: optional (Q,) permutation to take the queries in (speed only; used when every
+        frame is resident).
         """
         q = np.ascontiguousarray(queries, np.float32).reshape(-1, 3)
         g = np.asarray(groups, np.int64)
@@ -285,7 +303,8 @@ class FrameIndex:
             sel = np.flatnonzero((g >= a) & (g < b))
             if len(sel) == 0:
                 continue
-            d, i = self.index(a).nearest(q[sel], (g[sel] - a).astype(np.int32))
+            whole = len(sel) == len(q)
+            d, i = self.index(a).nearest(q[sel], (g[sel] - a).astype(np.int32), order=order if whole else None)
             dist[sel] = d.numpy()
             idx[sel] = i.numpy().astype(np.int64) + self.offsets[a]
         return dist, idx

@@ -15,7 +15,7 @@ import warp as wp
 from .device import run_split
 from .kernels import gmm as _k
 
-__all__ = ["PatchPairs", "make_patch_pairs", "register_rigid", "rigid_cost_and_gradient"]
+__all__ = ["PatchPairs", "make_patch_pairs", "patch_pairs_from_arrays", "register_rigid", "rigid_cost_and_gradient"]
 
 
 @dataclass
@@ -56,13 +56,45 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
     n = np.array([len(t) for t in targets], np.int64)
     src = np.concatenate([np.asarray(s, np.float32).reshape(-1, 3) for s in sources])
     tgt = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets])
-    sp = np.repeat(np.arange(len(m), dtype=np.int32), m)
+    return _patch_pairs(src, m, tgt, n, device)
+
+
+def patch_pairs_from_arrays(src: np.ndarray, m: np.ndarray, tgt: np.ndarray, n: np.ndarray, ok: np.ndarray, *,
+                            device: str) -> PatchPairs:
+    """PatchPairs from concatenated patches: src (sum m, 3) with m (P,) points a patch, tgt (sum n, 3) with n (P,).
+    A patch not ``ok`` (P,) gets one source point at the origin and one target far from it: it finds no overlap.
+    """
+    src = np.asarray(src, np.float32).reshape(-1, 3)
+    tgt = np.asarray(tgt, np.float32).reshape(-1, 3)
+    m, n, bad = np.asarray(m, np.int64), np.asarray(n, np.int64), ~np.asarray(ok, bool)
+    if bad.any():
+        src, m = _one_row(src, m, bad, 0.0)
+        tgt, n = _one_row(tgt, n, bad, 1e3)
+    return _patch_pairs(src, m, tgt, n, device)
+
+
+def _one_row(a: np.ndarray, counts: np.ndarray, bad: np.ndarray, fill: float):
+    """Rows a (sum counts, 3) in segments of counts (P,), each ``bad`` segment replaced by one row of ``fill``."""
+    seg = np.repeat(np.arange(len(counts)), counts)
+    new = np.where(bad, 1, counts)
+    start = np.concatenate([[0], np.cumsum(new)[:-1]])
+    within = np.arange(len(a)) - np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    out = np.empty((int(new.sum()), 3), a.dtype)
+    keep = ~bad[seg]
+    out[(start[seg] + within)[keep]] = a[keep]
+    out[start[bad]] = fill
+    return out, new
+
+
+def _patch_pairs(src: np.ndarray, m: np.ndarray, tgt: np.ndarray, n: np.ndarray, device: str) -> PatchPairs:
+    P = len(m)
+    sp = np.repeat(np.arange(P, dtype=np.int32), m)
     ts = np.concatenate([[0], np.cumsum(n)]).astype(np.int32)
     s64 = src.astype(np.float64)
-    src_sum = np.zeros((len(m), 3))
-    np.add.at(src_sum, sp, s64)
-    src_outer = np.zeros((len(m), 3, 3))
-    np.add.at(src_outer, sp, s64[:, :, None] * s64[:, None, :])
+    # per-patch sums in row order (bincount adds sequentially, as a loop would)
+    src_sum = np.stack([np.bincount(sp, s64[:, i], minlength=P) for i in range(3)], 1)
+    src_outer = np.stack([np.bincount(sp, s64[:, i] * s64[:, j], minlength=P) for i in range(3) for j in range(3)],
+                         1).reshape(P, 3, 3)
     tp = np.repeat(np.arange(len(n), dtype=np.int32), n)
     return PatchPairs(wp.array(src, dtype=wp.vec3, device=device), wp.array(sp, dtype=wp.int32, device=device),
                       wp.array(tgt, dtype=wp.vec3, device=device), wp.array(ts, dtype=wp.int32, device=device), m, n,

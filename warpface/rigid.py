@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .nearest import spatial_order
+
 __all__ = ["kabsch", "head_motion", "landmark_head_motion"]
 
 SHARED_AFTER = 4        # per-frame iterations before the robust weights are shared over frames
@@ -91,10 +93,13 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
             R[f], t[f] = kabsch(keypoints[ref, ok].astype(np.float64), keypoints[f, ok].astype(np.float64))
     frames = np.array([f for f in range(T) if f != ref])
     groups = np.repeat(frames.astype(np.int32), n)
+    # the samples in spatial order in every frame's query block (speed only)
+    perm = spatial_order(src, scan_index.cell)
+    order = (np.arange(len(frames))[:, None] * n + perm[None]).reshape(-1).astype(np.int32)
     shared = np.ones(n)
     for it in range(iterations):
         z = np.einsum("fij,nj->fni", R[frames], src) + t[frames][:, None]          # (F, n, 3)
-        _, idx = scan_index.nearest(z.reshape(-1, 3), groups)
+        _, idx = scan_index.nearest(z.reshape(-1, 3), groups, order=order)
         y = scan_index.points_np[idx].reshape(len(frames), n, 3).astype(np.float64)
         nn = normals[idx].reshape(len(frames), n, 3)
         r = np.einsum("fni,fni->fn", z - y, nn)

@@ -26,7 +26,7 @@ from .insertion import inlier_mask, prune, refine_candidates, select_candidates
 from .kernels import nearest as _nk
 from .keypoints import KeyPointSet
 from .lips import LipSplit
-from .nearest import FrameIndex, PointIndex
+from .nearest import FrameIndex, PointIndex, spatial_order
 from .progress import Reporter
 from .rbf import RBFModel, compose_rigid, deform, evaluate_numpy, fit_rbf, frames_of
 from .rigid import SHARED_AFTER, head_motion, landmark_head_motion
@@ -378,7 +378,7 @@ class Tracker:
             idx_c = self.scan_index.index(a)
             Pc = deform(self.F0_wp, frames_of(model, a, b), device=self.device, point_lip=self.F0_lip)
             flat = Pc.flatten()
-            dist, idx = idx_c.nearest(flat, self._groups(b - a, self.N))
+            dist, idx = idx_c.nearest(flat, self._groups(b - a, self.N), order=self._order(b - a, self.F0))
             d[a:b] = dist.numpy().reshape(b - a, self.N)
             if plane:
                 e[a:b] = idx_c.point_to_plane(flat, idx, self.scan_index.chunk_normals(a)).numpy().reshape(b - a, self.N)
@@ -590,6 +590,19 @@ class Tracker:
                                               device=self.device)
         return self._group_cache[key]
 
+    def _order(self, frames: int, points: np.ndarray) -> wp.array:
+        """The order (frames x n,) of frames x n flattened queries that follow reference points (n, 3) into each
+        frame: frame by frame, the points in spatial order (warpface.nearest.spatial_order), made once per shape.
+        The deformation keeps neighbours together, so the reference frame's order serves every frame.
+        """
+        key = ("order", frames, len(points))
+        if key not in self._group_cache:
+            perm = spatial_order(points, self.scan_index.cell)
+            n = len(points)
+            full = (np.arange(frames, dtype=np.int64)[:, None] * n + perm[None]).reshape(-1).astype(np.int32)
+            self._group_cache[key] = wp.array(full, dtype=wp.int32, device=self.device)
+        return self._group_cache[key]
+
     def project(self, P: np.ndarray, reference: np.ndarray | None = None):
         """Snap tracked points (T, n, 3) onto the scan's tangent planes; returns them and the new nearest distance.
 
@@ -601,14 +614,15 @@ class Tracker:
         for a, b in self.scan_index.ranges():
             idx_c = self.scan_index.index(a)
             groups = self._groups(b - a, n)
+            order = self._order(b - a, P[self.ref] if reference is None else reference)
             flat = wp.array(np.ascontiguousarray(P[a:b].reshape(-1, 3), np.float32), dtype=wp.vec3, device=self.device)
-            _, idx = idx_c.nearest(flat, groups)
+            _, idx = idx_c.nearest(flat, groups, order=order)
             out = wp.empty_like(flat)
             wp.launch(_nk.project_to_plane, dim=flat.shape[0],
                       inputs=[flat, idx, idx_c.points, self.scan_index.chunk_normals(a),
                               float(PROJECTION_MM / self.mmu)], outputs=[out], device=self.device)
             Pn[a:b] = out.numpy().reshape(b - a, n, 3)
-            dd, _ = idx_c.nearest(out, groups)
+            dd, _ = idx_c.nearest(out, groups, order=order)
             d[a:b] = dd.numpy().reshape(b - a, n)
         Pn[self.ref] = self.F0 if reference is None else reference
         d[self.ref] = 0.0
