@@ -199,13 +199,13 @@ def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypa
     ref, scans = PointIndex(F0, device=device), FrameIndex(cap.scans, device=device)
     picked = np.arange(5) * (len(F0) // 5)
     seen = {}
-    make = ins.make_patch_pairs
+    make = ins.patch_pairs_from_arrays
 
-    def spy(sources, targets, *, device):
-        seen["m"], seen["n"] = max(len(a) for a in sources), max(len(b) for b in targets)
-        return make(sources, targets, device=device)
+    def spy(src, m, tgt, n, ok, *, device):
+        seen["m"], seen["n"] = int(np.max(m)), int(np.max(n))
+        return make(src, m, tgt, n, ok, device=device)
 
-    monkeypatch.setattr(ins, "make_patch_pairs", spy)
+    monkeypatch.setattr(ins, "patch_pairs_from_arrays", spy)
     s = RegistrationSettings(patch_points=(10, 20))
     pos, valid = refine_candidates(picked, ref, scans, np.stack([F0] * cap.frames), 0, InsertionSettings(), s,
                                    0.3 * float(np.ptp(F0, 0).max()))
