@@ -96,3 +96,24 @@ def test_oriented_normals_keep_one_side_over_a_dimple(device):
     plain = plain * np.where(((P - P.mean(0)) * plain).sum(1) < 0, -1.0, 1.0)[:, None]
     naive = ((plain * N).sum(1) > 0)[inside]
     assert naive.mean() < 0.5                                      # the centre rule alone flips the dimple
+
+
+def test_far_queries_climb_the_grids_and_stay_exact(device):
+    # a scan-like sheet and queries from on it to 40 spacings off it: every round's grid is searched exactly
+    rng = np.random.default_rng(3)
+    t = np.c_[rng.uniform(-5, 5, (20000, 2)), 0.05 * rng.normal(size=20000)].astype(np.float32)
+    q = np.c_[rng.uniform(-6, 6, (3000, 2)), rng.choice([0.0, 0.1, 0.5, 1.0, 3.0], 3000)].astype(np.float32)
+    _check(q, t, device)
+
+
+def test_query_order_changes_nothing_but_speed(device):
+    from warpface.nearest import spatial_order
+    rng = np.random.default_rng(4)
+    t = rng.random((8000, 3)).astype(np.float32)
+    q = rng.random((4000, 3)).astype(np.float32)
+    order = spatial_order(q, 0.05)
+    assert np.array_equal(np.sort(order), np.arange(len(q)))
+    idx = PointIndex(t, device=device)
+    d0, i0 = idx.nearest(q)
+    d1, i1 = idx.nearest(q, order=order)
+    assert np.array_equal(d0.numpy(), d1.numpy()) and np.array_equal(i0.numpy(), i1.numpy())

@@ -166,3 +166,31 @@ def test_leave_one_out_residuals_match_refitting_without_each_point(kernel, affi
             # the map fitted to the others, at the left-out point: its target minus that is the residual
             pred = evaluate_numpy(m, K0[k:k + 1], t)[0] - K0[k]
             np.testing.assert_allclose(loo[t, k], (Kt[t, k] - K0[k]) - pred, atol=1e-6)
+
+
+@pytest.mark.parametrize("kernel", ["gaussian", "thin_plate", "linear"])
+def test_shared_centres_give_the_general_kernels_result_bit_for_bit(device, kernel, monkeypatch):
+    import warpface.rbf as rbf
+    rng = np.random.default_rng(5)
+    K0, Kt, X = _data(rng, M=30, N=2000, T=11)                    # 11 frames: one full block of 8, one partial
+    valid = rng.random(Kt.shape[:2]) > 0.15                        # key points missing in some frames
+    s = RBFSettings(kernel=kernel, mode="displacement", affine=True, width_mm=25.0)
+    model = fit_rbf(K0, Kt, valid, s, mm_per_unit=10.0, src_lip=rng.normal(size=30),
+                    width_scale=rng.uniform(0.5, 1.5, 30) if kernel == "gaussian" else None)
+    assert rbf.shared_centres(model) is not None
+    lip = rng.normal(size=len(X))
+    shared = deform(X, model, device=device, point_lip=lip).numpy()
+    monkeypatch.setattr(rbf, "shared_centres", lambda m: None)     # the per-frame kernel
+    general = deform(X, model, device=device, point_lip=lip).numpy()
+    np.testing.assert_array_equal(shared, general)
+    ref = evaluate_numpy(model, X, 7, point_lip=lip)
+    assert np.abs(shared[7] - ref).max() <= 1e-4 * np.abs(ref).max()
+
+
+def test_moving_centres_are_not_shared():
+    import warpface.rbf as rbf
+    rng = np.random.default_rng(6)
+    K0, Kt, _ = _data(rng, T=4)
+    inverse = fit_rbf(Kt, np.broadcast_to(K0, Kt.shape), np.ones(Kt.shape[:2], bool),
+                      RBFSettings(kernel="linear", mode="displacement", affine=True), mm_per_unit=10.0)
+    assert rbf.shared_centres(inverse) is None

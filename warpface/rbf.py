@@ -315,7 +315,8 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) ->
     pl = _point_lip(point_lip, N, device)
     if out is None:
         out = wp.empty((T, N), dtype=wp.vec3, device=device)
-    rows = shared_centres(model)
+    # a block of FRAME_BLOCK frames costs about as much as one frame of the general kernel: worth it from half a block
+    rows = shared_centres(model) if 2 * T >= _k.FRAME_BLOCK else None
     if rows is not None:
         shared = _shared_maps(model, rows, device)
         B = -(-T // _k.FRAME_BLOCK)
