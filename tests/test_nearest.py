@@ -117,3 +117,14 @@ def test_query_order_changes_nothing_but_speed(device):
     d0, i0 = idx.nearest(q)
     d1, i1 = idx.nearest(q, order=order)
     assert np.array_equal(d0.numpy(), d1.numpy()) and np.array_equal(i0.numpy(), i1.numpy())
+
+
+def test_a_query_that_is_not_finite_finds_nothing_and_stops_nothing(device):
+    rng = np.random.default_rng(5)
+    t = rng.random((1000, 3)).astype(np.float32)
+    q = np.array([[0.5, 0.5, 0.5], [np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0], [30.0, 30.0, 30.0]], np.float32)
+    d, i = nearest(q, t, device=device)
+    assert i[1] == -1 and i[2] == -1
+    ok = [0, 3]
+    d2, i2 = cKDTree(t).query(q[ok])
+    assert np.allclose(d[ok], d2, rtol=1e-5) and (i[ok] == i2).all()

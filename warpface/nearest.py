@@ -96,7 +96,7 @@ class PointIndex:
         order: optional (Q,) int32 permutation the queries are taken in (``spatial_order``): speed only.
         facing: optional (query_normals (Q, 3), target_normals (P, 3), min_cos): only targets whose unit normal
         is within acos(min_cos) of the query's count (ungrouped indexes only); a query with no such target anywhere
-        gets index -1.
+        gets index -1, as does a query that is not finite.
         Returns (dist (Q,) float32, index (Q,) int32) as Warp arrays. Exact: queries with nothing inside the
         search radius are retried with a doubled radius until the radius covers every target.
         """
@@ -119,7 +119,10 @@ class PointIndex:
             g = groups if isinstance(groups, wp.array) else wp.array(np.ascontiguousarray(groups, np.int32), dtype=wp.int32, device=dev)
         dist = wp.empty(n, dtype=float, device=dev)
         index = wp.empty(n, dtype=wp.int32, device=dev)
-        active = order if isinstance(order, wp.array) else wp.array(np.arange(n, dtype=np.int32) if order is None else np.ascontiguousarray(order, np.int32), dtype=wp.int32, device=dev)
+        if not isinstance(order, wp.array):
+            order = np.arange(n, dtype=np.int32) if order is None else np.ascontiguousarray(order, np.int32)
+            order = wp.array(order, dtype=wp.int32, device=dev)
+        active = order
         r = float(radius) if radius else NEAREST_FIRST_SPACINGS * self.cell / 3.0
         qnp = None
         while active.shape[0] > 0:
@@ -134,10 +137,13 @@ class PointIndex:
             run_split(dev, active.shape[0], chunk, module=_k)
             idx = index.numpy()
             left = np.flatnonzero(idx < 0).astype(np.int32)
+            if len(left) and qnp is None:
+                qnp = q.numpy()
+                finite = np.isfinite(qnp).all(1)
+            if len(left):
+                left = left[finite[left]]   # a NaN or infinite query has no nearest point: it keeps index -1
             if len(left) == 0:
                 break
-            if qnp is None:
-                qnp = q.numpy()
             far = np.linalg.norm(qnp[left] - self.centre, axis=1).max()
             if r > 2.0 * (self.diagonal + far) + 1.0:
                 break   # nothing to find at all: an empty group
