@@ -1,6 +1,7 @@
 """Motion transfer measured against ground truth on the ICT face model (../shared/data/ict-face).
 
-    python benchmarks/bench_transfer.py [--pairs 3] [--frames 12] [--holdout] [--seed S]
+    python benchmarks/bench_transfer.py [--pairs 3] [--frames 12] [--set public|holdout|unseen] [--seed S]
+        [--source mesh|points] [--identity-scale 1.0 1.4] [--methods displacement reference ...]
 
 Source: identity A with an expression sequence, perfectly tracked (its own vertices); target: identity B,
 neutral; truth: identity B with the same expression weights. Relative error = sum |pred - true| / sum |true - rest|
@@ -39,6 +40,20 @@ HOLDOUT = [
     {"mouthFrown_L": 0.8, "mouthFrown_R": 0.8, "eyeWide_L": 0.7, "eyeWide_R": 0.7},
     {"jawLeft": 0.6, "mouthRollLower": 0.7},
 ]
+# a third set, kept out of every choice of the method (the point-cloud normals' orientation included): other
+# identities (seeds 700+) and expressions neither set above uses
+UNSEEN = [
+    {"mouthUpperUp_L": 0.8, "mouthUpperUp_R": 0.8, "eyeBlink_R": 1.0},
+    {"jawRight": 0.5, "mouthLowerDown_L": 0.7, "mouthLowerDown_R": 0.7},
+    {"mouthPress_L": 0.8, "mouthPress_R": 0.8, "browOuterUp_L": 0.8, "browOuterUp_R": 0.8},
+    {"jawForward": 0.6, "mouthShrugUpper": 0.7, "mouthDimple_L": 0.6},
+]
+METHODS = {
+    "displacement": dict(),
+    "tracked": dict(correspondence="tracked"),
+    "landmarks": dict(correspondence="landmarks"),
+    "paper": dict(method="paper"),
+}
 
 
 def _points_on(S, tris, n, rng):
@@ -59,7 +74,12 @@ def main():
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--npz", default=NPZ)
-    ap.add_argument("--holdout", action="store_true", help="the held-out set (6 pairs, seeds 300+) instead")
+    ap.add_argument("--set", choices=("public", "holdout", "unseen"), default="public",
+                    help="public: --pairs of the first set (seeds 100+); holdout: 6 pairs (seeds 300+); unseen: 4 pairs "
+                         "(seeds 700+) that no choice of the method looked at")
+    ap.add_argument("--methods", nargs="+", choices=(*METHODS, "reference"), default=(*METHODS, "reference"),
+                    help="which to run (default all): warpface's correspondences, the paper's section 6, the "
+                         "nearest-copy reference")
     ap.add_argument("--seed", type=int, default=0, help="seed of the surface correspondence's ICP steering points")
     ap.add_argument("--source", choices=("mesh", "points"), default="mesh",
                     help="mesh: the source is A's own mesh; points: 60k points sampled on it (a tracked point cloud, "
@@ -75,8 +95,8 @@ def main():
     tris = Topology(counts, indices).triangles()
     tris = tris[(tris < fe).all(1)]                     # the face region's triangles
     rows = []
-    seqs, base = (HOLDOUT, 300) if a.holdout else (SEQUENCES, 100)
-    for p in range(len(seqs) if a.holdout else a.pairs):
+    seqs, base = {"public": (SEQUENCES, 100), "holdout": (HOLDOUT, 300), "unseen": (UNSEEN, 700)}[a.set]
+    for p in range(a.pairs if a.set == "public" else len(seqs)):
         rng = np.random.default_rng(base + p)
         wa, wb = rng.normal(size=100), rng.normal(size=100) * a.identity_scale[p % len(a.identity_scale)]
         A = d["neutral"] + np.tensordot(wa, d["identity_deltas"], axes=1)
@@ -97,17 +117,18 @@ def main():
         T0 = B[:fe]
         denom = np.linalg.norm(truth - T0[None], axis=2).sum()
         res = {}
-        for label, st in (("displacement", TransferSettings(device="cpu", seed=a.seed)),
-                          ("displacement, tracked correspondence", TransferSettings(correspondence="tracked", device="cpu")),
-                          ("displacement, landmark correspondence", TransferSettings(correspondence="landmarks", device="cpu")),
-                          ("paper", TransferSettings(method="paper", device="cpu"))):
+        for label in a.methods:
+            if label == "reference":
+                continue
+            st = TransferSettings(device="cpu", seed=a.seed, **METHODS[label])
             pred = transfer_motion(src, T0, B[lm], np.arange(68), st, target_triangles=tris)
             res[label] = np.linalg.norm(pred - truth, axis=2).sum() / denom
         # reference: target -> source by a landmark thin-plate map, copy the nearest source displacement
-        m = RBFInterpolator(B[lm], A[lm], kernel="thin_plate_spline", degree=1)
-        nn = cKDTree(S[0]).query(m(T0))[1]
-        pred = T0[None] + (S - S[0][None])[:, nn]
-        res["nearest-copy reference"] = np.linalg.norm(pred - truth, axis=2).sum() / denom
+        if "reference" in a.methods:
+            m = RBFInterpolator(B[lm], A[lm], kernel="thin_plate_spline", degree=1)
+            nn = cKDTree(S[0]).query(m(T0))[1]
+            pred = T0[None] + (S - S[0][None])[:, nn]
+            res["nearest-copy reference"] = np.linalg.norm(pred - truth, axis=2).sum() / denom
         for k, v in res.items():
             rows.append(dict(pair=p, expressions="+".join(seq), method=k, relative_error=f"{v:.4f}"))
     print(f"motion transfer on ICT identities, {a.frames} frames per pair (lower is better; goal <= 0.05)")

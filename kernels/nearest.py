@@ -204,41 +204,83 @@ def project_to_plane(
     out[i] = q
 
 
+@wp.func
+def _stays_near(motion: wp.array(dtype=wp.vec3), frames: int, count: int, i: int, j: int, d0: wp.vec3,
+                max_strain: float, floor: float):
+    # the offset between two points of one sheet changes only by the skin's strain; across two sheets that touch
+    # (closed lips, a closed eye) it changes as soon as they part or slide, by much more than their distance
+    limit = max_strain * wp.max(wp.length(d0), floor)
+    for t in range(frames):
+        d = motion[t * count + j] - motion[t * count + i]
+        if wp.length(d - d0) > limit:
+            return False
+    return True
+
+
 @wp.kernel
-def propagate_orientation(
+def count_surface_edges(
     grid: wp.uint64,
     points: wp.array(dtype=wp.vec3),
-    normals: wp.array(dtype=wp.vec3),
-    settled: wp.array(dtype=wp.int32),
     radius: float,
-    min_cos: float,
-    out_normals: wp.array(dtype=wp.vec3),
-    out_settled: wp.array(dtype=wp.int32),
+    motion: wp.array(dtype=wp.vec3),
+    frames: int,
+    max_strain: float,
+    floor: float,
+    out_count: wp.array(dtype=wp.int32),
 ):
-    """Launch dim (P,): a point whose normal's sign is not settled takes the sign that agrees with the settled
-    normals within radius whose lines lie within min_cos of its own (their sum, weighted by closeness and by that
-    agreement: the side spreads along smooth surface, not across a fold where two sheets touch), and is settled
-    from then on; others are copied.
+    """Launch dim (P,): how many points j > i lie within radius of point i and stay near it over the motion
+    ((frames * P,) positions, frame-major; frames 0 skips that test): their offset changes by at most max_strain
+    times their distance (at least floor), for :func:`surface_edges`.
     """
     i = wp.tid()
-    n = normals[i]
-    out_normals[i] = n
-    out_settled[i] = settled[i]
-    if settled[i] != 0:
-        return
     p = points[i]
     query = wp.hash_grid_query(grid, p, radius)
     j = int(0)
-    acc = wp.vec3(0.0)
-    found = int(0)
+    c = int(0)
     while wp.hash_grid_query_next(query, j):
-        if settled[j] != 0:
-            d = wp.length(points[j] - p)
-            c = wp.abs(wp.dot(normals[j], n))
-            if d <= radius and c >= min_cos:
-                acc += (1.0 - d / radius) * c * normals[j]
-                found = 1
-    if found != 0:
-        if wp.dot(acc, n) < 0.0:
-            out_normals[i] = -n
-        out_settled[i] = 1
+        if j > i:
+            d = points[j] - p
+            if wp.length(d) <= radius:
+                if _stays_near(motion, frames, points.shape[0], i, j, d, max_strain, floor):
+                    c += 1
+    out_count[i] = c
+
+
+@wp.kernel
+def surface_edges(
+    grid: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    normals: wp.array(dtype=wp.vec3),
+    radius: float,
+    motion: wp.array(dtype=wp.vec3),
+    frames: int,
+    max_strain: float,
+    floor: float,
+    across_weight: float,
+    start: wp.array(dtype=wp.int32),
+    out_j: wp.array(dtype=wp.int32),
+    out_weight: wp.array(dtype=float),
+):
+    """Launch dim (P,): the edges counted by :func:`count_surface_edges`, written from start[i] on: the other point
+    and a cost 1 - |n_i . n_j| + across_weight * |e . n| (e the edge's unit direction, n the normal it leaves
+    furthest along). The first term is Hoppe et al.'s (1992); the second keeps an orientation from jumping between
+    two sheets a gap apart, whose normals are parallel too but whose edge runs along them, not along the surface.
+    """
+    i = wp.tid()
+    p = points[i]
+    ni = normals[i]
+    query = wp.hash_grid_query(grid, p, radius)
+    j = int(0)
+    k = start[i]
+    while wp.hash_grid_query_next(query, j):
+        if j > i:
+            d = points[j] - p
+            ln = wp.length(d)
+            if ln <= radius:
+                if _stays_near(motion, frames, points.shape[0], i, j, d, max_strain, floor):
+                    nj = normals[j]
+                    e = d / wp.max(ln, 1.0e-12)
+                    across = wp.max(wp.abs(wp.dot(e, ni)), wp.abs(wp.dot(e, nj)))
+                    out_j[k] = j
+                    out_weight[k] = 1.0 - wp.abs(wp.dot(ni, nj)) + across_weight * across + 1.0e-6
+                    k += 1

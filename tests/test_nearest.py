@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from warpface.nearest import PointIndex, nearest
@@ -128,3 +129,31 @@ def test_a_query_that_is_not_finite_finds_nothing_and_stops_nothing(device):
     ok = [0, 3]
     d2, i2 = cKDTree(t).query(q[ok])
     assert np.allclose(d[ok], d2, rtol=1e-5) and (i[ok] == i2).all()
+
+
+def _fibonacci_sphere(n):
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(1.0 - z * z)
+    phi = np.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
+
+
+def test_oriented_normals_part_touching_sheets_by_their_motion(device):
+    """Two spheres 0.4 point spacings apart (as closed lips are): in one frame nothing tells their sheets apart, and
+    the side carried across the contact turns one of them inside out. Given frames in which the second moves away
+    and swells by 20 % (skin strain), every normal faces out.
+    """
+    n = 4000
+    u = _fibonacci_sphere(n)
+    gap = 0.4 * np.sqrt(4.0 * np.pi / n)
+    P = np.r_[u, u + [2.0 + gap, 0.0, 0.0]]
+    motion = np.stack([np.r_[u, s * u + [2.0 + gap + d, 0.0, 0.0]] for s, d in ((1.0, 0.0), (1.1, 0.2), (1.2, 0.5))])
+    idx = PointIndex(P.astype(np.float32), device=device)
+    still = idx.oriented_normals(P - P.mean(0))
+    moving = idx.oriented_normals(P - P.mean(0), motion=motion)
+    out = np.r_[u, u]
+    assert ((moving * out).sum(1) > 0).all()
+    assert ((still * out).sum(1) > 0).mean() < 0.9                # the contact misleads a single frame
+    with pytest.raises(ValueError, match="motion"):
+        idx.oriented_normals(P - P.mean(0), motion=motion[:, :10])

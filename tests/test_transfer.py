@@ -73,9 +73,11 @@ def test_cli_transfer_end_to_end_and_bad_inputs(sample, small_capture, tmp_path)
     assert rc == 1 and "landmarks" in err
 
 
-def test_surface_correspondence_on_ict_beats_the_landmark_reference(shared_dir):
-    # ICT identities A (source, smiling and opening the jaw) and B (target); the truth is B with the same
-    # expression: the landmark-map nearest copy crosses the lips and goes wrong where the jaw opens
+def _ict_pair(shared_dir):
+    """ICT identities A (source, smiling and opening the jaw over 3 frames) and B (target), from the shared face
+    model: A's face (3, V, 3), B's (V, 3), the truth (B with the same expression, (3, V, 3)), their 68 landmarks
+    ((3, 68, 3) and (68, 3)) and the face's triangles (F, 3).
+    """
     import os
 
     from warpface.geometry import Topology
@@ -91,13 +93,36 @@ def test_surface_correspondence_on_ict_beats_the_landmark_reference(shared_dir):
          for w in (0.0, 0.5, 1.0)]
     S = np.stack([A + e for e in E])[:, :fe].astype(np.float32)
     truth = np.stack([B + e for e in E])[:, :fe]
-    src = tracked_scene(S, np.stack([A[lm] + e[lm] for e in E]).astype(np.float32), triangles=tris)
-    T0 = B[:fe]
+    return S, B[:fe], truth, np.stack([A[lm] + e[lm] for e in E]).astype(np.float32), B[lm], tris
 
-    def rel(st):
-        pred = transfer_motion(src, T0, B[lm], np.arange(68), st, target_triangles=tris)
-        return np.linalg.norm(pred - truth, axis=2).sum() / np.linalg.norm(truth - T0[None], axis=2).sum()
 
-    surface = rel(TransferSettings(device="cpu", refine=2))
-    landmarks = rel(TransferSettings(device="cpu", correspondence="landmarks"))
+def _relative_error(src, T0, lm, truth, tris, settings):
+    pred = transfer_motion(src, T0, lm, np.arange(len(lm)), settings, target_triangles=tris)
+    return np.linalg.norm(pred - truth, axis=2).sum() / np.linalg.norm(truth - T0[None], axis=2).sum()
+
+
+def test_surface_correspondence_on_ict_beats_the_landmark_reference(shared_dir):
+    # the landmark-map nearest copy crosses the lips and goes wrong where the jaw opens
+    S, T0, truth, K, lm, tris = _ict_pair(shared_dir)
+    src = tracked_scene(S, K, triangles=tris)
+    surface = _relative_error(src, T0, lm, truth, tris, TransferSettings(device="cpu", refine=2))
+    landmarks = _relative_error(src, T0, lm, truth, tris, TransferSettings(device="cpu", correspondence="landmarks"))
     assert surface < 0.05 and surface < 0.6 * landmarks, (surface, landmarks)
+
+
+def test_point_cloud_source_on_ict_beats_the_landmark_reference(shared_dir):
+    """A tracked point cloud (no topology): 30k points on A's face followed through the frames. Its normals come
+    from the points alone, oriented over the surface and kept apart at the lips by their motion.
+    """
+    S, T0, truth, K, lm, tris = _ict_pair(shared_dir)
+    rng = np.random.default_rng(5)
+    v = S[0].astype(np.float64)
+    area = np.linalg.norm(np.cross(v[tris[:, 1]] - v[tris[:, 0]], v[tris[:, 2]] - v[tris[:, 0]]), axis=1)
+    tri = rng.choice(len(tris), size=30_000, p=area / area.sum())
+    a, b = np.sqrt(rng.random(len(tri))), rng.random(len(tri))
+    bary = np.stack([1 - a, a * (1 - b), a * b], 1)
+    points = np.einsum("nk,tnkd->tnd", bary, S[:, tris[tri]]).astype(np.float32)
+    src = tracked_scene(points, K)
+    surface = _relative_error(src, T0, lm, truth, tris, TransferSettings(device="cpu", refine=2))
+    landmarks = _relative_error(src, T0, lm, truth, tris, TransferSettings(device="cpu", correspondence="landmarks"))
+    assert surface < 0.6 * landmarks, (surface, landmarks)

@@ -122,9 +122,10 @@ class DlibDetector(Detector):
 
     def detect(self, image, near=None):
         g = _grey(image)
-        # upsampled once (faces down to about 40 px), twice when that finds none
-        boxes = [(d.left(), d.top(), d.width(), d.height()) for d in self._faces(g, 1)] or \
-            [(d.left(), d.top(), d.width(), d.height()) for d in self._faces(g, 2)] or face_boxes(g)
+        # upsampled once (faces down to about 40 px) and at the image's own scale, where a face that upsampling
+        # blurs below the detector's threshold can still be found; twice when neither finds one
+        boxes = _distinct([(d.left(), d.top(), d.width(), d.height()) for up in (1, 0) for d in self._faces(g, up)]) \
+            or [(d.left(), d.top(), d.width(), d.height()) for d in self._faces(g, 2)] or face_boxes(g)
         if not boxes:
             return None
         box = nearest_box(boxes, g.shape, near)
@@ -210,10 +211,28 @@ class MediapipeDetector(Detector):
         return Detection(points=pts, confidence=np.ones(68), box=(int(lo[0]), int(lo[1]), int(hi[0] - lo[0]), int(hi[1] - lo[1])))
 
 
+def _distinct(boxes: list) -> list:
+    """The boxes (x, y, w, h) less any that overlaps an earlier one by more than half (intersection over union):
+    the same face found at two scales.
+    """
+    out = []
+    for b in boxes:
+        for o in out:
+            w = min(b[0] + b[2], o[0] + o[2]) - max(b[0], o[0])
+            h = min(b[1] + b[3], o[1] + o[3]) - max(b[1], o[1])
+            inter = max(w, 0) * max(h, 0)
+            if inter > 0.5 * (b[2] * b[3] + o[2] * o[3] - inter):
+                break
+        else:
+            out.append(b)
+    return out
+
+
 def nearest_box(boxes: list, shape: tuple, near: tuple | None = None) -> tuple:
     """The face box (x, y, w, h) whose centre is nearest ``near`` (x, y): where the capture says its face is (the
-    largest box is not always the face a scanner framed: a poster, a bystander, a false detection in the hair);
-    without it, the largest box. shape: the image's (H, W).
+    largest box is not always the face a scanner framed: a poster, a bystander, a false detection in the hair or
+    the clothes); without it, the largest box (a photo's subject; the face nearest the centre is often someone
+    else's). shape: the image's (H, W).
     """
     if near is None:
         return max(boxes, key=lambda b: b[2] * b[3])

@@ -13,8 +13,12 @@ from .kernels import nearest as _k
 
 __all__ = ["PointIndex", "FrameIndex", "nearest", "spatial_order"]
 
-# orientation spreads first between neighbours whose normal lines agree this well (a smooth continuation)
-SMOOTH_COS = 0.8
+# normal orientation (oriented_normals): neighbours within this many point spacings (about 20, as for the normals
+# themselves); an edge whose offset changes by more than this share of its length (one spacing at least) over a
+# motion joins two sheets, not one; and the weight of an edge's run along a normal against its normals' disagreement
+ORIENT_SPACINGS = 2.5
+ORIENT_MAX_STRAIN = 0.5
+ORIENT_ACROSS_WEIGHT = 3.0
 # A nearest-point query first looks one point spacing out (most tracked points lie within it of their scan), then
 # doubles its radius r where it found nothing; each round searches the grid whose cells are at least 2 r wide, so a
 # query's box touches at most 2 x 2 x 2 cells, near the surface or far from it.
@@ -173,54 +177,77 @@ class PointIndex:
         run_split(self.device, out.shape[0], chunk, module=_k)
         return out
 
-    def oriented_normals(self, seed: np.ndarray, *, rounds: int = 2000) -> np.ndarray:
+    def oriented_normals(self, seed: np.ndarray, *, motion: np.ndarray | None = None) -> np.ndarray:
         """(P, 3) float32 unit normals, oriented consistently over the surface (an ungrouped index).
 
-        seed: (P, 3) a direction each normal should roughly face (e.g. away from the face's centre). The side spreads
-        over the surface from one point to neighbours within 2.5 spacings, wave by wave (Hoppe et al. 1992), so a
-        surface that folds (lips, nostrils, the chin's underside) keeps one side out where the seed alone would flip
-        it; a part the waves do not reach (another piece of the scan) starts again from its own point. The whole
-        then takes the side that most normals' seeds agree with.
+        seed: (P, 3) a direction each normal should roughly face (e.g. away from the face's centre). motion: optional
+        (T, P, 3) positions of the same points in other frames (a tracked sequence).
+
+        The side is carried from point to point along a minimum spanning tree of the neighbours within 2.5 point
+        spacings (Hoppe et al. 1992), whose edges cost more the less their normal lines agree and the more they
+        run along a normal, across a gap, rather than along the surface. With motion, two points whose offset
+        changes by more than half their distance (one spacing at least) are not neighbours: two sheets that touch in one frame (closed lips,
+        a closed eye) part in another, where one sheet's skin stays together. Each piece of the tree (a part of
+        the scan that no edge reaches) starts from the point whose normal agrees best with its seed, then takes
+        the side that most of its normals' seeds agree with.
         """
-        n = self.normals().numpy()
-        seed = np.asarray(seed, np.float32)
-        c = (n * seed).sum(1)
-        n = np.where(c[:, None] < 0, -n, n).astype(np.float32)
-        settled = np.zeros(len(n), np.int32)
-        r = 2.5 * self.cell / 3.0
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+
+        n = self.normals()
+        P = self.points.shape[0]
+        seed = np.asarray(seed, np.float64).reshape(P, 3)
+        r = ORIENT_SPACINGS * self.cell / 3.0
         grid = self.grid_for(r)
-        nw = wp.array(n, dtype=wp.vec3, device=self.device)
-        budget = rounds
-
-        def spread(settled, min_cos, budget):
-            nonlocal nw
-            sw = wp.array(settled, dtype=wp.int32, device=self.device)
-            count = int(settled.sum())
-            while budget > 0:
-                budget -= 1
-                n2, s2 = wp.empty_like(nw), wp.empty_like(sw)
-                wp.launch(_k.propagate_orientation, dim=len(n),
-                          inputs=[grid.id, self.points, nw, sw, float(r), float(min_cos)], outputs=[n2, s2],
-                          device=self.device)
-                nw, sw = n2, s2
-                now = int(sw.numpy().sum())
-                if now == count:
-                    break
-                count = now
-            return sw.numpy(), budget
-
-        while budget > 0 and not settled.all():
-            free = np.flatnonzero(settled == 0)
-            settled[free[int(np.argmax(np.abs(c[free])))]] = 1
-            # along smooth surface first; what only a fold or a crease reaches, after
-            settled, budget = spread(settled, SMOOTH_COS, budget)
-            settled, budget = spread(settled, 0.0, budget)
-        out = nw.numpy()
-        # one side for the whole surface: the one most normals' seeds agree with (the clearest point can sit where
-        # the seed misleads, inside a fold)
-        if ((out * seed).sum(1) < 0).sum() > len(out) / 2:
-            out = -out
-        return out
+        frames = 0 if motion is None else int(np.shape(motion)[0])
+        mw = wp.array(np.ascontiguousarray(motion, np.float32).reshape(-1, 3) if frames else np.zeros((1, 3), np.float32),
+                      dtype=wp.vec3, device=self.device)
+        if frames and mw.shape[0] != frames * P:
+            raise ValueError(f"PointIndex.oriented_normals: motion of shape {np.shape(motion)} for {P} points")
+        count = wp.empty(P, dtype=wp.int32, device=self.device)
+        wp.launch(_k.count_surface_edges, dim=P, inputs=[grid.id, self.points, r, mw, frames, ORIENT_MAX_STRAIN, self.cell / 3.0],
+                  outputs=[count], device=self.device)
+        c = count.numpy().astype(np.int64)
+        start = np.concatenate([[0], np.cumsum(c)])
+        E = int(start[-1])
+        ej = wp.empty(max(E, 1), dtype=wp.int32, device=self.device)
+        ew = wp.empty(max(E, 1), dtype=float, device=self.device)
+        wp.launch(_k.surface_edges, dim=P,
+                  inputs=[grid.id, self.points, n, r, mw, frames, ORIENT_MAX_STRAIN, self.cell / 3.0, ORIENT_ACROSS_WEIGHT,
+                          wp.array(start[:-1].astype(np.int32), dtype=wp.int32, device=self.device)],
+                  outputs=[ej, ew], device=self.device)
+        nn = n.numpy().astype(np.float64)
+        ei = np.repeat(np.arange(P), c)
+        tree = minimum_spanning_tree(coo_matrix((ew.numpy()[:E].astype(np.float64), (ei, ej.numpy()[:E])),
+                                                shape=(P, P)).tocsr())
+        pieces, label = connected_components(tree, directed=False)
+        # each piece's root: its point whose normal line agrees best with its seed; a virtual node P joins the
+        # roots, so one breadth-first pass orders every piece
+        agree = np.abs((nn * seed).sum(1)) / np.maximum(np.linalg.norm(seed, axis=1), 1e-30)
+        by_piece = np.lexsort((-agree, label))
+        roots = by_piece[np.concatenate([[0], np.flatnonzero(np.diff(label[by_piece])) + 1])]
+        coo = tree.tocoo()
+        rows = np.concatenate([coo.row, coo.col, np.full(pieces, P)])
+        cols = np.concatenate([coo.col, coo.row, roots])
+        forest = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(P + 1, P + 1)).tocsr()
+        _, parent = breadth_first_order(forest, P, directed=True)
+        parent = parent[:P]
+        # each point's side relative to its parent, then the product along the path to its root by pointer
+        # jumping (log depth numpy passes, no loop over points)
+        up = np.where(parent == P, 0, parent)
+        rel = np.where(parent == P, np.sign((nn * seed).sum(1)), np.sign((nn * nn[up]).sum(1)))
+        rel = np.where(rel == 0, 1.0, rel)
+        sign, anc = rel.copy(), parent.copy()
+        while (anc < P).any():
+            deep = anc < P
+            sign[deep] *= sign[anc[deep]]
+            anc[deep] = anc[anc[deep]]
+        out = nn * sign[:, None]
+        # each piece takes the side most of its normals' seeds agree with (a root can sit where the seed misleads)
+        against = np.bincount(label, weights=((out * seed).sum(1) < 0).astype(np.float64), minlength=pieces)
+        flip = against > 0.5 * np.bincount(label, minlength=pieces)
+        out[flip[label]] *= -1.0
+        return out.astype(np.float32)
 
     def point_to_plane(self, queries, index, target_normals) -> wp.array:
         """|(q - t) . n_t| for each query and its nearest target t (from ``nearest``)."""

@@ -53,18 +53,17 @@ def _head_motion(S: np.ndarray, ref: int):
     return R, t
 
 
-def _oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, device: str) -> np.ndarray:
+def _oriented_normals(points: np.ndarray, triangles: np.ndarray | None, *, device: str,
+                      motion: np.ndarray | None = None) -> np.ndarray:
     """Unit normals (N, 3) float64 of points (N, 3): area-weighted vertex normals when triangles (F, 3) are given,
-    else neighbourhood-PCA normals oriented consistently over the surface (PointIndex.oriented_normals).
+    else neighbourhood-PCA normals oriented consistently over the surface, away from the centre overall
+    (PointIndex.oriented_normals; motion (T, N, 3), the same points in every frame, keeps touching lips apart).
     """
     P = np.asarray(points, np.float64)
     if triangles is not None and len(triangles):
-        n = vertex_normals(P[None], np.asarray(triangles, np.int64), device=device)[0].astype(np.float64)
-    else:
-        # away from the centre where that is clear, and elsewhere (the folds of the lips and nostrils, the chin's
-        # underside) the side of the neighbours, spread over the surface
-        n = PointIndex(P.astype(np.float32), device=device).oriented_normals(P - P.mean(0)).astype(np.float64)
-    return n
+        return vertex_normals(P[None], np.asarray(triangles, np.int64), device=device)[0].astype(np.float64)
+    index = PointIndex(P.astype(np.float32), device=device)
+    return index.oriented_normals(P - P.mean(0), motion=motion).astype(np.float64)
 
 
 def _mapped_normals(Q, nQ, m, dev, h):
@@ -170,8 +169,15 @@ def transfer_motion(source: TrackedScene, target_points: np.ndarray, target_land
     if s.correspondence == "landmarks" or s.scale:
         m = fit_rbf(Kt, Ks[ref][None], np.ones((1, len(b)), bool), RBFSettings(kernel="thin_plate", affine=True,
                     smoothing=0.0), mm_per_unit=10.0)
+    if not s.remove_head_motion:
+        R, t = np.tile(np.eye(3), (T, 1, 1)), np.zeros((T, 3))
+    elif source.head is not None:
+        R, t = source.head.rotation, source.head.translation    # the tracker's own estimate (whole-scan ICP)
+    else:
+        R, t = _head_motion(S, ref)
+    local = (S - t[:, None]) @ R                             # R^T (S - t): expression only, in the head's frame
     if s.correspondence == "surface":
-        nP = _oriented_normals(S[ref], source.triangles(), device=dev)
+        nP = _oriented_normals(S[ref], source.triangles(), device=dev, motion=local)
         nQ = _oriented_normals(T0, target_triangles, device=dev)
         i0 = _surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev, report=report)
     elif s.correspondence == "tracked":
@@ -192,16 +198,9 @@ def transfer_motion(source: TrackedScene, target_points: np.ndarray, target_land
             e[c] = h
             Jt[:, :, c] = (evaluate_numpy(m, T0 + e, 0) - evaluate_numpy(m, T0 - e, 0)) / (2 * h)
         J = np.linalg.inv(Jt)
-    if not s.remove_head_motion:
-        R, t = np.tile(np.eye(3), (T, 1, 1)), np.zeros((T, 3))
-    elif source.head is not None:
-        R, t = source.head.rotation, source.head.translation    # the tracker's own estimate (whole-scan ICP)
-    else:
-        R, t = _head_motion(S, ref)
     out = np.empty((T, len(T0), 3), np.float32)
     for f in range(T):
-        local = (S[f] - t[f]) @ R[f]               # R^T (S - t): expression only, in the head's frame
-        disp = (local - S[ref])[nn].mean(1)
+        disp = (local[f] - S[ref])[nn].mean(1)
         if J is not None:
             disp = np.einsum("nij,nj->ni", J, disp)
         y = T0 + s.alpha * disp
