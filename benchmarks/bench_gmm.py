@@ -15,6 +15,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import devices, print_measurement  # noqa: E402
+from floors import describe, rates  # noqa: E402
 
 from warpface.registration import make_patch_pairs, register_rigid  # noqa: E402
 from warpface.rigid import _rotvec  # noqa: E402
@@ -27,6 +28,23 @@ def patch(rng, n, r):
     z = 0.08 * (x ** 2 + y ** 2) + 0.25 * np.exp(-((x - 0.3) ** 2 + (y - 0.2) ** 2) / 0.08) \
         - 0.15 * np.exp(-((x + 0.4) ** 2 + (y + 0.3) ** 2) / 0.05)
     return np.c_[u, z]
+
+
+SIGMAS = (0.15, 0.08, 0.04)
+
+
+def _pair_count(pp, sigmas, iterations, trials, reach):
+    """Gauss terms one register_rigid call must evaluate: per scale, 1 + iterations x trials transforms (and one
+    more at the end), each over the pairs within reach x 2 sigma (all m x n pairs with reach None), counted at
+    the start pose.
+    """
+    from scipy.spatial import cKDTree
+    x, y = pp.src.numpy(), pp.tgt.numpy()
+    per = []
+    for s in sigmas:
+        per.append(len(x) * len(y) if reach is None else
+                   float(cKDTree(x).count_neighbors(cKDTree(y), reach * 2.0 * s)))
+    return sum(p * (1 + iterations * trials) for p in per) + per[-1]
 
 
 def parser():
@@ -51,11 +69,14 @@ def measure(a):
         for label, reach in (("", 3.0), (", exact sums", None)):
             register_rigid(pp, (0.3,), iterations=1, reach=reach)          # compile / warm up
             t0 = time.perf_counter()
-            Rw, tw, _ = register_rigid(pp, (0.15, 0.08, 0.04), iterations=12, accel=(1.0, 3.0), reach=reach)
+            Rw, tw, _ = register_rigid(pp, SIGMAS, iterations=12, accel=(1.0, 3.0), reach=reach)
             dt = time.perf_counter() - t0
             est = src @ Rw[0].T + tw[0]
+            r = rates(dev)
+            floor = r.seconds(pairs=_pair_count(pp, SIGMAS, 12, 2, reach))
             rows.append(dict(method="warpface rigid GMM L2" + label, device=dev, seconds=f"{dt:.3f}",
-                             err_mm=f"{np.linalg.norm(est - truth, axis=1).mean() * 10:.3f}"))
+                             err_mm=f"{np.linalg.norm(est - truth, axis=1).mean() * 10:.3f}",
+                             floor_s=f"{floor:.3g}", x_floor=f"{dt / floor:.1f}", rates=describe(r)))
     try:
         from pycpd import RigidRegistration
         t0 = time.perf_counter()
@@ -70,7 +91,9 @@ def measure(a):
     for r in rows:
         if ref and r["seconds"] not in ("-",) and r["method"].startswith("warpface"):
             r["speedup_vs_pycpd"] = f"{ref / float(r['seconds']):.1f}x"
-    return f"one {a.source}-point patch against one {a.target}-point patch", rows, ["method", "device", "seconds", "err_mm", "speedup_vs_pycpd"]
+    return (f"one {a.source}-point patch against one {a.target}-point patch; floor: one Gauss term per pair within "
+            "reach of every Gauss transform of the schedule", rows,
+            ["method", "device", "seconds", "err_mm", "floor_s", "x_floor", "speedup_vs_pycpd", "rates"])
 
 
 if __name__ == "__main__":

@@ -155,6 +155,10 @@ def main():
                          "jitter mm (truth)": f"{rep.jitter_mm:.2f} ({_jitter(truth) * 10.0:.2f})",
                          "s": f"{secs:.1f}", "scan s": f"{t_scan:.1f}"})
             print(rows[-1], flush=True)
+    if not rows:        # --faces 0: only the calibration was wanted
+        det.close()
+        print(f"calibration written to {calib_path}")
+        return
     print()
     table(rows, list(rows[0].keys()))
     print()

@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import devices, face_like, print_measurement, timeit  # noqa: E402
+from floors import describe, rates  # noqa: E402
 
 from warpface.nearest import PointIndex  # noqa: E402
 
@@ -44,12 +45,26 @@ def measure(a):
         d, _ = idx.nearest(q, g)
         d = d.numpy()
         t0 = time.perf_counter()
-        ref = np.concatenate([cKDTree(scans[t]).query(q[t * a.n:(t + 1) * a.n])[0] for t in range(T)])
+        trees = [cKDTree(scans[t]) for t in range(T)]
+        ref = np.concatenate([trees[t].query(q[t * a.n:(t + 1) * a.n])[0] for t in range(T)])
         t_kd = time.perf_counter() - t0
-        rows.append(dict(device=dev, frames=T, build_ms=f"{t_build * 1e3:.0f}", query_ms=f"{t_q * 1e3:.1f}",
-                         per_frame_ms=f"{t_q / T * 1e3:.2f}", ckdtree_ms=f"{t_kd * 1e3:.0f}",
-                         speedup_vs_ckdtree=f"{t_kd / t_q:.1f}x", max_abs_err=f"{np.abs(d - ref).max():.1e}"))
-    return f"nearest point, N={a.n} queries and targets per frame (cKDTree: build + query, one core)", rows, ["device", "frames", "build_ms", "query_ms", "per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err"]
+        # floors: an exact search must at least compare every target as near as twice the answer (a grid's cells
+        # resolve no finer), counted on a sample; queries read, answers written, targets read once. The build:
+        # points read, a cell key and an index written, and a 4-pass radix sort of both
+        smp = rng.choice(a.n, 2000, replace=False)
+        near = np.mean([len(x) for x in trees[0].query_ball_point(q[smp], np.maximum(2.0 * ref[smp], 1e-6))])
+        r = rates(dev)
+        f_q = r.seconds(dists=len(q) * near, nbytes=len(q) * 20 + 12 * a.n * T)
+        f_b = r.seconds(nbytes=a.n * T * (12 + 8 + 4 * 16))
+        rows.append(dict(device=dev, frames=T, build_ms=f"{t_build * 1e3:.0f}", build_floor_ms=f"{f_b * 1e3:.3g}",
+                         query_ms=f"{t_q * 1e3:.1f}", query_floor_ms=f"{f_q * 1e3:.3g}",
+                         query_x_floor=f"{t_q / f_q:.1f}", per_frame_ms=f"{t_q / T * 1e3:.2f}",
+                         ckdtree_ms=f"{t_kd * 1e3:.0f}", speedup_vs_ckdtree=f"{t_kd / t_q:.1f}x",
+                         max_abs_err=f"{np.abs(d - ref).max():.1e}", rates=describe(r)))
+    return (f"nearest point, N={a.n} queries and targets per frame (cKDTree: build + query, one core); query floor: "
+            f"the targets within twice each answer's distance ({near:.1f} a query here)", rows,
+            ["device", "frames", "build_ms", "build_floor_ms", "query_ms", "query_floor_ms", "query_x_floor",
+             "per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err", "rates"])
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from scipy.interpolate import RBFInterpolator
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import devices, face_like, print_measurement, timeit  # noqa: E402
+from floors import describe, rates  # noqa: E402
 
 from warpface.rbf import deform, deform_framed, fit_rbf  # noqa: E402
 from warpface.settings import RBFSettings  # noqa: E402
@@ -57,10 +58,22 @@ def measure(a):
             Pd = wp.array(np.tile(X, (T, 1)), dtype=wp.vec3, device=dev)
             t_inv = timeit(lambda: deform_framed(Pd, pf, inv, device=dev), dev, repeat=3 if dev == "cpu" else 10) * a.frames / T
             pairs = a.n * M * a.frames
-            rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", inv_ms=f"{t_inv * 1e3:.2f}",
-                             Gpairs_s=f"{pairs / t_fwd / 1e9:.1f}", scipy_ms=f"{t_scipy * 1e3:.0f}",
-                             speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x", max_rel_err=f"{rel:.1e}"))
-    return f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T)", rows, ["M", "device", "fwd_ms", "inv_ms", "Gpairs_s", "scipy_ms", "speedup_vs_scipy", "max_rel_err"]
+            # forward: the kernel matrix once (N x M values), then a product with T frames' coefficients (N x M x T
+            # 3-vector multiply-adds), T frames of points written; inverse: N x M x T kernel values, each with its
+            # multiply-add, T frames of points read and written. A linear kernel value (a distance) and a
+            # 3-vector multiply-add each cost about one distance evaluation
+            r = rates(dev)
+            f_fwd = r.seconds(dists=a.n * M + pairs, nbytes=12 * a.n * (a.frames + 1))
+            f_inv = r.seconds(dists=2 * pairs, nbytes=24 * a.n * a.frames)
+            rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", fwd_floor_ms=f"{f_fwd * 1e3:.3g}",
+                             fwd_x_floor=f"{t_fwd / f_fwd:.1f}", inv_ms=f"{t_inv * 1e3:.2f}",
+                             inv_floor_ms=f"{f_inv * 1e3:.3g}", inv_x_floor=f"{t_inv / f_inv:.1f}",
+                             scipy_ms=f"{t_scipy * 1e3:.0f}", speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x",
+                             max_rel_err=f"{rel:.1e}", rates=describe(r)))
+    return (f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T); floors: "
+            "forward N x M kernel values + N x M x T multiply-adds, inverse N x M x T of both", rows,
+            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "inv_ms", "inv_floor_ms", "inv_x_floor",
+             "scipy_ms", "speedup_vs_scipy", "max_rel_err", "rates"])
 
 
 if __name__ == "__main__":

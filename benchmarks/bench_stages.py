@@ -13,7 +13,8 @@ Stages (each against its reference in the same run):
              peak CUDA pool memory, and a numpy .npy save + load of the same arrays as the I/O floor
 
 Work counted first (printed with each table): pair evaluations for RBF (N x M x T), the bytes the nearest and
-I/O stages must move. Prints one table per stage; benchmarks/RESULTS.md keeps them with the card and the date.
+I/O stages must move. Each kernel stage also prints its floor, that work at the rates of micro-kernels measured
+on the same device in the same run (benchmarks/floors.py), and its measured time's ratio to it. Prints one table per stage; benchmarks/RESULTS.md keeps them with the card and the date.
 """
 import argparse
 import json
@@ -33,6 +34,7 @@ import bench_gmm  # noqa: E402
 import bench_nearest  # noqa: E402
 import bench_rbf  # noqa: E402
 from _common import devices, face_like, table, timeit  # noqa: E402
+from floors import describe, rates, versus  # noqa: E402
 
 
 def stage_candidates(n: int, devs, candidates: int = 4000, radius: float = 1.0):
@@ -54,12 +56,16 @@ def stage_candidates(n: int, devs, candidates: int = 4000, radius: float = 1.0):
         total, _, count = _neighbourhood(idx, err, q, radius)
         rel = float(np.abs(total - ref).max() / ref.max())
         t = timeit(lambda: _neighbourhood(idx, err, q, radius), dev, repeat=5)
+        # floor: one distance test and one error read per neighbour
+        r = rates(dev)
+        floor = r.seconds(dists=float(count.sum()), nbytes=float(count.sum()) * 4 + candidates * 24)
         rows.append(dict(device=dev, candidates=candidates, mean_neighbours=f"{count.mean():.0f}",
-                         ms=f"{t * 1e3:.2f}", ckdtree_ms=f"{t_ref * 1e3:.0f}", speedup=f"{t_ref / t:.1f}x",
-                         max_rel_err=f"{rel:.1e}"))
+                         ms=f"{t * 1e3:.2f}", **versus(t, floor), ckdtree_ms=f"{t_ref * 1e3:.0f}",
+                         speedup=f"{t_ref / t:.1f}x", max_rel_err=f"{rel:.1e}", rates=describe(r)))
     return (f"candidates: neighbourhood error sums, {candidates} candidates within R={radius} cm of {n} points "
-            f"(cKDTree: build + query_ball_point + sums)", rows,
-            ["device", "candidates", "mean_neighbours", "ms", "ckdtree_ms", "speedup", "max_rel_err"])
+            f"(cKDTree: build + query_ball_point + sums); floor: one distance test per neighbour", rows,
+            ["device", "candidates", "mean_neighbours", "ms", "floor_ms", "x_floor", "ckdtree_ms", "speedup",
+             "max_rel_err", "rates"])
 
 
 def _run(cap, out, device, iterations, chunk=0):
