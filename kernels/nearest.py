@@ -1,4 +1,5 @@
-"""Hash-grid neighbourhood queries: nearest point, radius sums, normal estimation and temporal correlation.
+"""Hash-grid neighbourhood queries: nearest point, radius sums, normal estimation and orientation, temporal
+correlation.
 
 All grids may be grouped: ``group`` selects one frame's points of a grid built over several frames.
 A negative group queries every point of the grid.
@@ -218,35 +219,6 @@ def _stays_near(motion: wp.array(dtype=wp.vec3), frames: int, count: int, i: int
 
 
 @wp.kernel
-def count_surface_edges(
-    grid: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
-    radius: float,
-    motion: wp.array(dtype=wp.vec3),
-    frames: int,
-    max_strain: float,
-    floor: float,
-    out_count: wp.array(dtype=wp.int32),
-):
-    """Launch dim (P,): how many points j > i lie within radius of point i and stay near it over the motion
-    ((frames * P,) positions, frame-major; frames 0 skips that test): their offset changes by at most max_strain
-    times their distance (at least floor), for :func:`surface_edges`.
-    """
-    i = wp.tid()
-    p = points[i]
-    query = wp.hash_grid_query(grid, p, radius)
-    j = int(0)
-    c = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j > i:
-            d = points[j] - p
-            if wp.length(d) <= radius:
-                if _stays_near(motion, frames, points.shape[0], i, j, d, max_strain, floor):
-                    c += 1
-    out_count[i] = c
-
-
-@wp.kernel
 def surface_edges(
     grid: wp.uint64,
     points: wp.array(dtype=wp.vec3),
@@ -257,30 +229,40 @@ def surface_edges(
     max_strain: float,
     floor: float,
     across_weight: float,
+    write: int,
     start: wp.array(dtype=wp.int32),
+    out_count: wp.array(dtype=wp.int32),
     out_j: wp.array(dtype=wp.int32),
     out_weight: wp.array(dtype=float),
 ):
-    """Launch dim (P,): the edges counted by :func:`count_surface_edges`, written from start[i] on: the other point
-    and a cost 1 - |n_i . n_j| + across_weight * |e . n| (e the edge's unit direction, n the normal it leaves
-    furthest along). The first term is Hoppe et al.'s (1992); the second keeps an orientation from jumping between
-    two sheets a gap apart, whose normals are parallel too but whose edge runs along them, not along the surface.
+    """Launch dim (P,): the edges from point i to the points j > i within radius that stay near it over the motion
+    ((frames * P,) positions, frame-major; frames 0 skips that test): their offset changes by at most max_strain
+    times their distance (at least floor). With write 0, only their count, out_count[i]; with write 1, the edges
+    from start[i] on: the other point and a cost 1 - |n_i . n_j| + across_weight * |e . n| (e the edge's unit
+    direction, n the normal it leaves furthest along). The first term is Hoppe et al.'s (1992); the second keeps
+    an orientation from jumping between two sheets a gap apart, whose normals are parallel too but whose edge runs
+    along them, not along the surface.
     """
     i = wp.tid()
     p = points[i]
     ni = normals[i]
     query = wp.hash_grid_query(grid, p, radius)
     j = int(0)
-    k = start[i]
+    k = int(0)
+    if write != 0:
+        k = start[i]
     while wp.hash_grid_query_next(query, j):
         if j > i:
             d = points[j] - p
             ln = wp.length(d)
             if ln <= radius:
                 if _stays_near(motion, frames, points.shape[0], i, j, d, max_strain, floor):
-                    nj = normals[j]
-                    e = d / wp.max(ln, 1.0e-12)
-                    across = wp.max(wp.abs(wp.dot(e, ni)), wp.abs(wp.dot(e, nj)))
-                    out_j[k] = j
-                    out_weight[k] = 1.0 - wp.abs(wp.dot(ni, nj)) + across_weight * across + 1.0e-6
+                    if write != 0:
+                        nj = normals[j]
+                        e = d / wp.max(ln, 1.0e-12)
+                        across = wp.max(wp.abs(wp.dot(e, ni)), wp.abs(wp.dot(e, nj)))
+                        out_j[k] = j
+                        out_weight[k] = 1.0 - wp.abs(wp.dot(ni, nj)) + across_weight * across + 1.0e-6
                     k += 1
+    if write == 0:
+        out_count[i] = k

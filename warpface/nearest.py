@@ -204,18 +204,19 @@ class PointIndex:
                       dtype=wp.vec3, device=self.device)
         if frames and mw.shape[0] != frames * P:
             raise ValueError(f"PointIndex.oriented_normals: motion of shape {np.shape(motion)} for {P} points")
+        args = [grid.id, self.points, n, r, mw, frames, ORIENT_MAX_STRAIN, self.cell / 3.0, ORIENT_ACROSS_WEIGHT]
         count = wp.empty(P, dtype=wp.int32, device=self.device)
-        wp.launch(_k.count_surface_edges, dim=P, inputs=[grid.id, self.points, r, mw, frames, ORIENT_MAX_STRAIN, self.cell / 3.0],
-                  outputs=[count], device=self.device)
+        none_i, none_f = wp.empty(1, dtype=wp.int32, device=self.device), wp.empty(1, dtype=float, device=self.device)
+        wp.launch(_k.surface_edges, dim=P, inputs=[*args, 0, none_i], outputs=[count, none_i, none_f],
+                  device=self.device)
         c = count.numpy().astype(np.int64)
         start = np.concatenate([[0], np.cumsum(c)])
         E = int(start[-1])
         ej = wp.empty(max(E, 1), dtype=wp.int32, device=self.device)
         ew = wp.empty(max(E, 1), dtype=float, device=self.device)
-        wp.launch(_k.surface_edges, dim=P,
-                  inputs=[grid.id, self.points, n, r, mw, frames, ORIENT_MAX_STRAIN, self.cell / 3.0, ORIENT_ACROSS_WEIGHT,
-                          wp.array(start[:-1].astype(np.int32), dtype=wp.int32, device=self.device)],
-                  outputs=[ej, ew], device=self.device)
+        wp.launch(_k.surface_edges, dim=P, inputs=[*args, 1, wp.array(start[:-1].astype(np.int32), dtype=wp.int32,
+                                                                      device=self.device)],
+                  outputs=[count, ej, ew], device=self.device)
         nn = n.numpy().astype(np.float64)
         ei = np.repeat(np.arange(P), c)
         tree = minimum_spanning_tree(coo_matrix((ew.numpy()[:E].astype(np.float64), (ei, ej.numpy()[:E])),
