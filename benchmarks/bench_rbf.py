@@ -60,11 +60,10 @@ def measure(a):
             pairs = a.n * M * a.frames
             # forward: the kernel matrix once (N x M values), then a product with T frames' coefficients (N x M x T
             # 3-vector multiply-adds), T frames of points written; inverse: N x M x T kernel values, each with its
-            # multiply-add, T frames of points read and written. A linear kernel value (a distance) and a
-            # 3-vector multiply-add each cost about one distance evaluation
+            # multiply-add, T frames of points read and written. A linear kernel value costs a distance evaluation
             r = rates(dev)
-            f_fwd = r.seconds(dists=a.n * M + pairs, nbytes=12 * a.n * (a.frames + 1))
-            f_inv = r.seconds(dists=2 * pairs, nbytes=24 * a.n * a.frames)
+            f_fwd = r.seconds(dists=a.n * M, madds=pairs, nbytes=12 * a.n * (a.frames + 1))
+            f_inv = r.seconds(dists=pairs, madds=pairs, nbytes=24 * a.n * a.frames)
             rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", fwd_floor_ms=f"{f_fwd * 1e3:.3g}",
                              fwd_x_floor=f"{t_fwd / f_fwd:.1f}", inv_ms=f"{t_inv * 1e3:.2f}",
                              inv_floor_ms=f"{f_inv * 1e3:.3g}", inv_x_floor=f"{t_inv / f_inv:.1f}",
