@@ -186,10 +186,10 @@ class PointIndex:
         The side is carried from point to point along a minimum spanning tree of the neighbours within 2.5 point
         spacings (Hoppe et al. 1992), whose edges cost more the less their normal lines agree and the more they
         run along a normal, across a gap, rather than along the surface. With motion, two points whose offset
-        changes by more than half their distance (one spacing at least) are not neighbours: two sheets that touch in one frame (closed lips,
-        a closed eye) part in another, where one sheet's skin stays together. Each piece of the tree (a part of
-        the scan that no edge reaches) starts from the point whose normal agrees best with its seed, then takes
-        the side that most of its normals' seeds agree with.
+        changes by more than half their distance (one spacing at least) are not neighbours: two sheets that touch
+        in one frame (closed lips, a closed eye) part or slide in another, while one sheet's skin only stretches.
+        Each piece of the tree (a part of the scan that no edge reaches) starts from the point whose normal agrees
+        best with its seed, then takes the side that most of its normals' seeds agree with.
         """
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
