@@ -19,12 +19,10 @@ def test_kernels_compile_for_hopper(name, tmp_path):
     kernels = [k for k in vars(module).values() if isinstance(k, wp.Kernel)]
     if not kernels:
         pytest.skip(f"warpface.kernels.{name} defines no kernels")
-    try:
-        files = wp.compile_aot_module(module, arch=90, module_dir=str(tmp_path), use_ptx=True)
-    except RuntimeError as e:
-        if "NVRTC" in str(e) or "CUDA" in str(e):
-            pytest.skip(f"this Warp build cannot compile CUDA code: {e}")
-        raise
+    wp.init()
+    if 90 not in wp.get_cuda_supported_archs():
+        pytest.skip("this Warp build cannot compile CUDA code for sm_90")
+    files = wp.compile_aot_module(module, arch=90, module_dir=str(tmp_path), use_ptx=True)
     ptx = "".join(p.read_text() for p in files if p.suffix == ".ptx")
     for k in kernels:
         assert re.search(rf"\.entry {re.escape(k.key)}_\w*cuda_kernel_forward", ptx), k.key
