@@ -26,15 +26,17 @@ NEAREST_FIRST_SPACINGS = 1.0
 NEAREST_SPAN = 0.5
 
 
-def spatial_order(points: np.ndarray, cell: float) -> np.ndarray:
-    """(n,) int32 order of points (n, 3) by the grid cell of side ``cell`` that holds them (rows of cells, then
-    planes): queries taken in this order visit the same cells one after another, which the CPU's cache and the
-    GPU's warps both reward; the answers do not depend on it.
+def spatial_order(points: np.ndarray, cell: float, *, frames: int = 1) -> np.ndarray:
+    """(frames * n,) int32 order of points (n, 3) by the grid cell of side ``cell`` that holds them (rows of cells,
+    then planes): queries taken in this order visit the same cells one after another, which the CPU's cache and the
+    GPU's warps both reward; the answers do not depend on it. With frames > 1, the order of frames x n flattened
+    queries that follow the same points into each frame: frame by frame, the points in that order.
     """
     c = np.floor(np.asarray(points, np.float64) / max(float(cell), 1e-30))
     c = np.nan_to_num(c - np.nanmin(c, axis=0) if len(c) else c, nan=0.0).astype(np.int64)
     key = (c[:, 2] * (c[:, 1].max(initial=0) + 1) + c[:, 1]) * (c[:, 0].max(initial=0) + 1) + c[:, 0]
-    return np.argsort(key, kind="stable").astype(np.int32)
+    perm = np.argsort(key, kind="stable")
+    return (np.arange(frames, dtype=np.int64)[:, None] * len(perm) + perm[None]).reshape(-1).astype(np.int32)
 
 
 class PointIndex:

@@ -94,8 +94,7 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
     frames = np.array([f for f in range(T) if f != ref])
     groups = np.repeat(frames.astype(np.int32), n)
     # the samples in spatial order in every frame's query block (speed only)
-    perm = spatial_order(src, scan_index.cell)
-    order = (np.arange(len(frames))[:, None] * n + perm[None]).reshape(-1).astype(np.int32)
+    order = spatial_order(src, scan_index.cell, frames=len(frames))
     shared = np.ones(n)
     for it in range(iterations):
         z = np.einsum("fij,nj->fni", R[frames], src) + t[frames][:, None]          # (F, n, 3)

@@ -597,10 +597,8 @@ class Tracker:
         """
         key = ("order", frames, len(points))
         if key not in self._group_cache:
-            perm = spatial_order(points, self.scan_index.cell)
-            n = len(points)
-            full = (np.arange(frames, dtype=np.int64)[:, None] * n + perm[None]).reshape(-1).astype(np.int32)
-            self._group_cache[key] = wp.array(full, dtype=wp.int32, device=self.device)
+            self._group_cache[key] = wp.array(spatial_order(points, self.scan_index.cell, frames=frames),
+                                              dtype=wp.int32, device=self.device)
         return self._group_cache[key]
 
     def project(self, P: np.ndarray, reference: np.ndarray | None = None):
