@@ -14,11 +14,10 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import devices, print_measurement  # noqa: E402
+from _common import devices, print_measurement, rotation  # noqa: E402
 from floors import describe, rates  # noqa: E402
 
 from warpface.registration import make_patch_pairs, register_rigid  # noqa: E402
-from warpface.rigid import _rotvec  # noqa: E402
 
 
 def patch(rng, n, r):
@@ -58,7 +57,7 @@ def measure(a):
     """(title, rows, columns) of this benchmark for parsed arguments ``a``."""
     rng = np.random.default_rng(0)
     src = patch(rng, a.source, 1.0)                      # cm
-    R = _rotvec(np.array([0.02, -0.03, 0.05]))
+    R = rotation(np.array([0.02, -0.03, 0.05]))
     t = np.array([0.12, -0.08, 0.01])                    # ~1.5 mm, mostly along the surface
     truth = src @ R.T + t
     tgt = patch(rng, a.target, 2.0) @ R.T + t + rng.normal(scale=0.01, size=(a.target, 3))

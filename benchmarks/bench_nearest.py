@@ -25,6 +25,7 @@ def parser():
     ap.add_argument("--n", type=int, default=150_000)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--cpu-frames", type=int, default=4)
+    ap.add_argument("--devices", nargs="+", default=None, help="default: the CPU and every GPU")
     return ap
 
 

@@ -70,29 +70,32 @@ def sum_rows(
     rows: Moments,
     out: Moments,
 ):
-    """Launch dim (P,): patch p's moments, the rows of its source points in order (a fixed summation order on
-    every device). The rows hold source points first .. first + count - 1; src_start (P + 1,) the patch ranges.
+    """Launch dim (K, P): patch p's moments under transform set k, the rows of its source points in order (a fixed
+    summation order on every device). The rows hold source points first .. first + count - 1, set k's at
+    k * count; src_start (P + 1,) the patch ranges; out holds set k's patches at k * P.
     """
-    p = wp.tid()
+    k, p = wp.tid()
     lo = wp.max(src_start[p], first)
     hi = wp.min(src_start[p + 1], first + count)
+    base = k * count - first
     w = float(0.0)
     sx = wp.vec3(0.0)
     sy = wp.vec3(0.0)
     sxy = wp.mat33(0.0)
     inl = float(0.0)
     for j in range(lo, hi):
-        r = j - first
+        r = base + j
         w += rows.w[r]
         sx += rows.sx[r]
         sy += rows.sy[r]
         sxy += rows.sxy[r]
         inl += rows.inliers[r]
-    out.w[p] = w
-    out.sx[p] = sx
-    out.sy[p] = sy
-    out.sxy[p] = sxy
-    out.inliers[p] = inl
+    o = k * (src_start.shape[0] - 1) + p
+    out.w[o] = w
+    out.sx[o] = sx
+    out.sy[o] = sy
+    out.sxy[o] = sxy
+    out.inliers[o] = inl
 
 
 @wp.kernel
@@ -106,19 +109,21 @@ def rigid_stats(
     sigma: wp.array(dtype=float),
     rows: Moments,
 ):
-    """Launch dim (S,): each source point's row of the Gauss-weighted moments of the current correspondence
-    field (:func:`sum_rows` adds them up per patch).
+    """Launch dim (K, S): each source point's row of the Gauss-weighted moments of the correspondence field under
+    each of K transform sets (rot, trans (K * P,), P = sigma's length, set k's patch p at k * P; row k * S + s), which
+    :func:`sum_rows` adds up per patch. Several sets in one launch: the over-relaxed steps of one iteration.
 
     W = sum w_ij, sx = sum w_ij x_i, sy = sum w_ij y_j, sxy = sum w_ij x_i y_j^T with
     w_ij = exp(-|R x_i + t - y_j|^2 / (4 sigma^2)); inliers counts source points with a target within 2 sigma.
     """
-    s = wp.tid()
+    k, s = wp.tid()
     p = src_patch[s]
+    kp = k * sigma.shape[0] + p
     x = src[s]
-    z = rot[p] * x + trans[p]
+    z = rot[kp] * x + trans[kp]
     inv = 1.0 / (4.0 * sigma[p] * sigma[p])
     w_sum, sy, best = gauss_row(z, tgt, tgt_start[p], tgt_start[p + 1], inv)
-    store_moments(s, x, w_sum, sy, best, sigma[p], rows)
+    store_moments(k * src.shape[0] + s, x, w_sum, sy, best, sigma[p], rows)
 
 
 @wp.kernel
@@ -133,16 +138,18 @@ def rigid_stats_cutoff(
     reach: float,
     rows: Moments,
 ):
-    """Launch dim (S,): the rows of :func:`rigid_stats`, summed only over targets within reach * 2 sigma.
+    """Launch dim (K, S): the rows of :func:`rigid_stats` (P = sigma's length), summed only over targets within
+    reach * 2 sigma.
 
     grid: a HashGrid over ``tgt`` whose groups are the patch indices. Pairs beyond the reach weigh at most
     exp(-reach^2) each (1.2e-4 at reach 3), so the fine scales, where almost every pair is negligible, cost a
     small fraction of the full double sum.
     """
-    s = wp.tid()
+    k, s = wp.tid()
     p = src_patch[s]
+    kp = k * sigma.shape[0] + p
     x = src[s]
-    z = rot[p] * x + trans[p]
+    z = rot[kp] * x + trans[kp]
     sg = sigma[p]
     inv = 1.0 / (4.0 * sg * sg)
     r = reach * 2.0 * sg
@@ -160,7 +167,7 @@ def rigid_stats_cutoff(
             w_sum += w
             sy += w * y
             best = wp.min(best, d2)
-    store_moments(s, x, w_sum, sy, best, sg, rows)
+    store_moments(k * src.shape[0] + s, x, w_sum, sy, best, sg, rows)
 
 
 @wp.kernel

@@ -61,6 +61,93 @@ def nearest_within(
 
 
 @wp.kernel
+def nearest_exhaustive(
+    queries: wp.array(dtype=wp.vec3),
+    query_group: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    targets: wp.array(dtype=wp.vec3),
+    group_offsets: wp.array(dtype=wp.int32),
+    query_normals: wp.array(dtype=wp.vec3),
+    target_normals: wp.array(dtype=wp.vec3),
+    min_cos: float,
+    facing: int,
+    missing: float,
+    out_dist: wp.array(dtype=float),
+    out_index: wp.array(dtype=wp.int32),
+):
+    """Launch dim (A,): for query ``q = active[a]``, the nearest target of its group by comparing every one.
+
+    group_offsets (G + 1,): each group's slice of ``targets`` (a negative group compares all targets). The same
+    answer as ``nearest_within`` with any radius that reaches it (squared distances, ties to the lower index);
+    a query with no target gets index -1 and distance ``missing``. On a GPU the queries of a warp share their
+    group, so every target read is one broadcast load.
+    """
+    a = wp.tid()
+    q = active[a]
+    p = queries[q]
+    nq = wp.vec3(0.0)
+    if facing != 0:
+        nq = query_normals[q]
+    g = query_group[q]
+    lo = int(0)
+    hi = targets.shape[0]
+    if g >= 0:
+        lo = group_offsets[g]
+        hi = group_offsets[g + 1]
+    best = float(1.0e38)
+    best_i = int(-1)
+    for j in range(lo, hi):
+        if facing != 0:
+            if wp.dot(target_normals[j], nq) < min_cos:
+                continue
+        d = wp.length_sq(targets[j] - p)
+        if d < best:
+            best = d
+            best_i = j
+    if best_i < 0:
+        out_dist[q] = missing
+    else:
+        out_dist[q] = wp.sqrt(best)
+    out_index[q] = best_i
+
+
+@wp.kernel
+def flag_unresolved(
+    active: wp.array(dtype=wp.int32),
+    index: wp.array(dtype=wp.int32),
+    queries: wp.array(dtype=wp.vec3),
+    centre: wp.vec3,
+    flags: wp.array(dtype=wp.int32),
+    farthest: wp.array(dtype=float),
+):
+    """Launch dim (A,): flags[a] = 1 where query ``active[a]`` found no target and is finite (a NaN or infinite
+    query has no nearest point), else 0; farthest[0] = the largest distance of a flagged query from ``centre``
+    (a maximum, so the same whatever the order of the atomics).
+    """
+    a = wp.tid()
+    q = active[a]
+    p = queries[q]
+    f = int(0)
+    if index[q] < 0 and wp.isfinite(p):
+        f = 1
+        wp.atomic_max(farthest, 0, wp.length(p - centre))
+    flags[a] = f
+
+
+@wp.kernel
+def compact_flagged(
+    active: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    position: wp.array(dtype=wp.int32),
+    out: wp.array(dtype=wp.int32),
+):
+    """Launch dim (A,): the flagged entries of ``active`` in their order; position is the inclusive scan of flags."""
+    a = wp.tid()
+    if flags[a] != 0:
+        out[position[a] - 1] = active[a]
+
+
+@wp.kernel
 def point_to_plane(
     queries: wp.array(dtype=wp.vec3),
     nearest: wp.array(dtype=wp.int32),
@@ -81,15 +168,14 @@ def estimate_normals(
     points: wp.array(dtype=wp.vec3),
     point_group: wp.array(dtype=wp.int32),
     radius: float,
-    order: wp.array(dtype=wp.int32),
     first: int,
     out_normals: wp.array(dtype=wp.vec3),
 ):
-    """Launch dim (n,): unit normal of points order[first .. first + n - 1] from the PCA of their neighbours within
-    radius (the eigenvector of the smallest covariance eigenvalue). Sign is arbitrary. order (P,): a permutation of
-    the points, for speed only.
+    """Launch dim (n,): unit normal of the points first .. first + n - 1 in the grid's cell order from the PCA of
+    their neighbours within radius (the eigenvector of the smallest covariance eigenvalue). Sign is arbitrary.
+    Taking the points in the grid's order (built over ``points``) lets neighbouring threads read the same cells.
     """
-    i = order[first + wp.tid()]
+    i = wp.hash_grid_point_id(grid, first + wp.tid())
     p = points[i]
     query = _query(grid, p, radius, point_group[i])
     j = int(0)

@@ -12,7 +12,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
 SAMPLE_DIGEST = "460633dc1e6f3b63d15e31de0a1020232ffdfe27628a8e880dfe8c1aacef6657"
 # the same with the RBF chosen by the landmarks' leave-one-out error (RBFSettings.select 'auto': thin-plate here)
-AUTO_RBF_DIGEST = "5540da0ea7395e48b857db195f8ddc47499fdf684e96d773c85d9095bca1373f"
+AUTO_RBF_DIGEST = "e86bd97d9bc390b5bad82d9e60f25b5a80a6873cbea223172b895907cce9065f"
 
 
 def _digest(scene) -> str:

@@ -1,9 +1,9 @@
 import numpy as np
 import warp as wp
+from support import rotation
 from warpface.kernels import gmm as _k
 
 from warpface.registration import make_patch_pairs, register_rigid, rigid_cost_and_gradient
-from warpface.rigid import _rotvec
 
 
 def _surface(rng, n, r):
@@ -21,7 +21,7 @@ def _pairs(rng, P=6, noise=0.005, outliers=0, warp=0.0):
     src, tgt, truth = [], [], []
     for _ in range(P):
         x = _surface(rng, 300, 0.5)
-        R = _rotvec(rng.normal(size=3) * 0.05)
+        R = rotation(rng.normal(size=3) * 0.05)
         t = rng.normal(size=3) * 0.08
         y = _surface(rng, 1200, 1.0)
         y = y + warp * np.c_[np.zeros((len(y), 2)), np.sin(2 * y[:, 0]) * np.cos(2 * y[:, 1])]   # smooth non-rigid part
@@ -44,7 +44,7 @@ def test_cost_and_gradient_match_numpy_and_finite_differences(device):
     rng = np.random.default_rng(0)
     src, tgt, _ = _pairs(rng, P=3)
     pp = make_patch_pairs(src, tgt, device=device)
-    R = np.stack([_rotvec(rng.normal(size=3) * 0.1) for _ in range(3)])
+    R = np.stack([rotation(rng.normal(size=3) * 0.1) for _ in range(3)])
     t = rng.normal(size=(3, 3)) * 0.05
     sigma = 0.1
     c, gt, gw = rigid_cost_and_gradient(pp, R, t, sigma)
@@ -56,8 +56,8 @@ def test_cost_and_gradient_match_numpy_and_finite_differences(device):
         e = np.eye(3)[k]
         fd_t = np.array([(_numpy_cost(src[p], tgt[p], R[p], t[p] + h * e, sigma) -
                           _numpy_cost(src[p], tgt[p], R[p], t[p] - h * e, sigma)) / (2 * h) for p in range(3)])
-        fd_w = np.array([(_numpy_cost(src[p], tgt[p], _rotvec(h * e) @ R[p], t[p], sigma) -
-                          _numpy_cost(src[p], tgt[p], _rotvec(-h * e) @ R[p], t[p], sigma)) / (2 * h) for p in range(3)])
+        fd_w = np.array([(_numpy_cost(src[p], tgt[p], rotation(h * e) @ R[p], t[p], sigma) -
+                          _numpy_cost(src[p], tgt[p], rotation(-h * e) @ R[p], t[p], sigma)) / (2 * h) for p in range(3)])
         assert np.allclose(gt[:, k], fd_t, rtol=2e-3, atol=1e-7)
         assert np.allclose(gw[:, k], fd_w, rtol=2e-3, atol=1e-7)
 

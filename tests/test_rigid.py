@@ -1,7 +1,8 @@
 import numpy as np
+from support import rotation
 
 from warpface.nearest import FrameIndex
-from warpface.rigid import _rotvec, head_motion
+from warpface.rigid import head_motion
 
 
 def _head(rng, n):
@@ -22,7 +23,7 @@ def _expression(p, front):
 def test_weighting_the_skin_beyond_the_landmarks_keeps_an_expression_out_of_the_head_motion():
     rng = np.random.default_rng(4)
     F0 = _head(rng, 30000)
-    R = _rotvec(np.radians([1.0, 3.0, 0.5]))
+    R = rotation(np.radians([1.0, 3.0, 0.5]))
     t = np.array([0.2, -0.1, 0.15])
     F1 = _expression(_head(rng, 30000), 2.0) @ R.T + t       # an independent sampling of the moved head
     lm = F0[np.argsort(-F0[:, 2])[:400:10]]                  # 40 landmarks on the face
@@ -49,7 +50,7 @@ def test_shared_weights_keep_skin_that_moves_in_some_frames_out_of_every_frame()
     rng = np.random.default_rng(7)
     F0 = _head(rng, 20000)
     amps = [0.0, 0.1, 0.2, 0.4, 1.0]
-    poses = [(_rotvec(np.radians([0.5 * k, -1.0 * k, 0.3 * k])), np.array([0.05, -0.02, 0.03]) * k) for k in range(5)]
+    poses = [(rotation(np.radians([0.5 * k, -1.0 * k, 0.3 * k])), np.array([0.05, -0.02, 0.03]) * k) for k in range(5)]
     frames = [F0] + [_scalp(_head(rng, 20000), a) @ R.T + t + rng.normal(0, 0.03, (20000, 3))
                      for a, (R, t) in zip(amps[1:], poses[1:])]
     lm = F0[np.argsort(-F0[:, 2])[:400:10]]

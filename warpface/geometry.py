@@ -11,7 +11,7 @@ import warp as wp
 
 from .kernels import geometry as _geo
 
-__all__ = ["Topology", "UVSet", "surface_spacing", "vertex_normals"]
+__all__ = ["Topology", "UVSet", "bounds", "surface_spacing", "vertex_normals"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,13 +44,25 @@ class UVSet:
     indices: np.ndarray | None = None
 
 
+def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The bounding box (lo (3,), hi (3,)) of points (P, 3), in their dtype; NaN where a column holds one.
+
+    Reduced column by column: numpy reduces a narrow (P, 3) array along its long axis many times more slowly than
+    it reduces each of its three columns.
+    """
+    p = np.asarray(points)
+    return (np.array([p[:, i].min() for i in range(p.shape[1])], p.dtype),
+            np.array([p[:, i].max() for i in range(p.shape[1])], p.dtype))
+
+
 def surface_spacing(points: np.ndarray) -> float:
     """Typical spacing of a surface sample (P, 3): sqrt(area / P), the area from the two largest bounding-box
     extents; 1 for fewer than two points.
     """
     if len(points) < 2:
         return 1.0
-    ext = np.sort(np.ptp(points, axis=0))[::-1]
+    lo, hi = bounds(points)
+    ext = np.sort(hi - lo)[::-1]
     area = max(ext[0] * max(ext[1], 1e-9), 1e-12)
     return float(np.sqrt(area / len(points)))
 

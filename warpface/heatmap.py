@@ -18,6 +18,9 @@ def heat_colors(values: np.ndarray, vmax: float) -> np.ndarray:
     known = np.isfinite(v)
     x = np.clip(np.where(known, v, 0.0) / np.float32(max(vmax, 1e-12)), 0.0, 1.0) * (len(_STOPS) - 1)
     i = np.minimum(x.astype(np.int64), len(_STOPS) - 2)
-    f = (x - i)[..., None]
-    out = (1 - f) * _STOPS[i] + f * _STOPS[i + 1]
-    return np.where(known[..., None], out, np.float32(0.5)).astype(np.float32)
+    f = x - i
+    out = np.empty(v.shape + (3,), np.float32)
+    for c in range(3):      # channel by channel: three flat gathers instead of one of (..., 3) rows
+        s = _STOPS[:, c]
+        out[..., c] = np.where(known, (1 - f) * s[i] + f * s[i + 1], np.float32(0.5))
+    return out

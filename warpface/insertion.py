@@ -163,8 +163,8 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     tgt_idx, tgt_start, _ = scan_index.gather(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
     # patch p = f K + k: frame frames[f], pick k; its points are contiguous, patches in order
     m_k = np.diff(src_start).astype(np.int64)                                  # (K,) source points of each pick
-    D = deformed[frames]                                                       # (F, N, 3)
-    src = (D[:, src_idx[: src_start[-1]]] - np.repeat(D[:, picked], m_k, axis=1)).reshape(-1, 3)
+    rows = frames[:, None]                                     # gathers (F, S, 3) of deformed (T, N, 3) only
+    src = (deformed[rows, src_idx[None, : src_start[-1]]] - deformed[rows, np.repeat(picked, m_k)[None]]).reshape(-1, 3)
     m = np.tile(m_k, len(frames))
     if rot is not None:
         first = np.concatenate([[0], np.cumsum(m)])

@@ -8,7 +8,7 @@ import numpy as np
 import warp as wp
 
 from .device import run_split
-from .geometry import surface_spacing
+from .geometry import bounds, surface_spacing
 from .kernels import nearest as _k
 
 __all__ = ["PointIndex", "FrameIndex", "nearest", "spatial_order"]
@@ -24,6 +24,11 @@ ORIENT_ACROSS_WEIGHT = 3.0
 # query's box touches at most 2 x 2 x 2 cells, near the surface or far from it.
 NEAREST_FIRST_SPACINGS = 1.0
 NEAREST_SPAN = 0.5
+# The few queries left once the radius reaches this many spacings (points beyond a scan's border or in its holes)
+# are far from their surface: a box that reaches its nearest point holds a growing share of the frame, and each
+# doubling quadruples it. A GPU compares a frame's every target with them faster than it walks such boxes (the
+# targets are read once per warp, by broadcast); a CPU core does not, so there the grid search goes on.
+NEAREST_EXHAUSTIVE_SPACINGS = 4.0
 
 
 def spatial_order(points: np.ndarray, cell: float, *, frames: int = 1) -> np.ndarray:
@@ -52,22 +57,29 @@ class PointIndex:
             pts = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets]) if len(targets) else np.zeros((0, 3), np.float32)
             groups = np.repeat(np.arange(len(targets), dtype=np.int32), counts)
             self.offsets = np.concatenate([[0], np.cumsum(counts)])
-            spacing = float(np.median([surface_spacing(np.asarray(t)) for t in targets if len(t)])) if len(pts) else 1.0
         else:
             pts = np.asarray(targets, np.float32).reshape(-1, 3)
             groups = None
             self.offsets = np.array([0, len(pts)])
-            spacing = surface_spacing(pts)
         if len(pts) == 0:
             raise ValueError("PointIndex needs at least one target point")
         self.device = device
         self.grouped = groups is not None
         self.points_np = pts
         self.points = wp.array(pts, dtype=wp.vec3, device=device)
-        self.cell = float(cell) if cell else 3.0 * spacing
-        lo, hi = pts.min(0), pts.max(0)
+        if cell:
+            self.cell = float(cell)
+        elif groups is not None:
+            self.cell = 3.0 * float(np.median([surface_spacing(np.asarray(t)) for t in targets if len(t)]))
+        else:
+            self.cell = 3.0 * surface_spacing(pts)
+        # on a GPU, the queries still unanswered when the search radius reaches this many point spacings compare
+        # every target of their frame (see NEAREST_EXHAUSTIVE_SPACINGS); None searches the grid to the end
+        self.exhaustive_spacings = NEAREST_EXHAUSTIVE_SPACINGS if wp.get_device(device).is_cuda else None
+        self._group_offsets = None
+        lo, hi = bounds(pts)
         self.diagonal = float(np.linalg.norm(hi - lo))
-        self.centre = pts.mean(0)
+        self.centre = np.array([pts[:, i].mean() for i in range(3)], np.float32)   # (3,), see geometry.bounds
         self._dims = dims
         self._groups = None if groups is None else wp.array(groups, dtype=wp.int32, device=device)
         self._levels: dict[int, tuple[float, wp.HashGrid]] = {}
@@ -130,8 +142,11 @@ class PointIndex:
             order = wp.array(order, dtype=wp.int32, device=dev)
         active = order
         r = float(radius) if radius else NEAREST_FIRST_SPACINGS * self.cell / 3.0
-        qnp = None
+        exhaustive = self.exhaustive_spacings
         while active.shape[0] > 0:
+            if exhaustive is not None and r >= exhaustive * self.cell / 3.0:
+                self._nearest_exhaustive(q, g, active, qn, tn, min_cos, facing is not None, r, dist, index)
+                break
             level = int(np.ceil(np.log2(r / (NEAREST_SPAN * self.cell)) - 1e-9))
             grid = self._level(level)[1]
 
@@ -141,21 +156,43 @@ class PointIndex:
                           outputs=[dist, index], device=dev)
 
             run_split(dev, active.shape[0], chunk, module=_k)
-            idx = index.numpy()
-            left = np.flatnonzero(idx < 0).astype(np.int32)
-            if len(left) and qnp is None:
-                qnp = q.numpy()
-                finite = np.isfinite(qnp).all(1)
-            if len(left):
-                left = left[finite[left]]   # a NaN or infinite query has no nearest point: it keeps index -1
-            if len(left) == 0:
+            active, far = self._unresolved(active, q, index)
+            if active.shape[0] == 0:
                 break
-            far = np.linalg.norm(qnp[left] - self.centre, axis=1).max()
             if r > 2.0 * (self.diagonal + far) + 1.0:
                 break   # nothing to find at all: an empty group
             r *= 2.0
-            active = wp.array(left, dtype=wp.int32, device=dev)
         return dist, index
+
+    def _unresolved(self, active: wp.array, q: wp.array, index: wp.array):
+        """The finite queries of ``active`` that found no target, in their order (on the device), and their largest
+        distance from the targets' centre; only two numbers come back to the host.
+        """
+        dev, n = self.device, active.shape[0]
+        flags = wp.empty(n, dtype=wp.int32, device=dev)
+        far = wp.zeros(1, dtype=float, device=dev)
+        wp.launch(_k.flag_unresolved, dim=n, inputs=[active, index, q, wp.vec3(*self.centre)], outputs=[flags, far],
+                  device=dev)
+        position = wp.empty(n, dtype=wp.int32, device=dev)
+        wp.utils.array_scan(flags, position, inclusive=True)
+        count = int(position[n - 1:n].numpy()[0])
+        left = wp.empty(count, dtype=wp.int32, device=dev)
+        if count:
+            wp.launch(_k.compact_flagged, dim=n, inputs=[active, flags, position], outputs=[left], device=dev)
+        return left, float(far.numpy()[0])
+
+    def _nearest_exhaustive(self, q, g, active, qn, tn, min_cos: float, facing: bool, r: float, dist, index):
+        """Answer the queries ``active`` by comparing every target of their group (nearest_exhaustive)."""
+        offsets = self._group_offsets
+        if offsets is None:
+            offsets = self._group_offsets = wp.array(self.offsets.astype(np.int32), dtype=wp.int32, device=self.device)
+
+        def chunk(a, b):
+            wp.launch(_k.nearest_exhaustive, dim=b - a,
+                      inputs=[q, g, active[a:b], self.points, offsets, qn, tn, min_cos, int(facing), r],
+                      outputs=[dist, index], device=self.device)
+
+        run_split(self.device, active.shape[0], chunk, module=_k)
 
     def normals(self, radius: float | None = None) -> wp.array:
         """Unit normals (P,) of the targets by neighbourhood PCA within radius (default 2.5 point spacings,
@@ -166,14 +203,9 @@ class PointIndex:
             else np.full(len(self.points_np), -1, np.int32)
         out = wp.empty(self.points.shape[0], dtype=wp.vec3, device=self.device)
         gw = wp.array(groups, dtype=wp.int32, device=self.device)
-        # each frame's points in spatial order: neighbours are read while still in cache
-        o = self.offsets
-        order = np.concatenate([spatial_order(self.points_np[o[k]:o[k + 1]], self.cell) + o[k]
-                                for k in range(len(o) - 1)]).astype(np.int32)
-        ow = wp.array(order, dtype=wp.int32, device=self.device)
 
         def chunk(a, b):
-            wp.launch(_k.estimate_normals, dim=b - a, inputs=[self.grid.id, self.points, gw, r, ow, int(a)],
+            wp.launch(_k.estimate_normals, dim=b - a, inputs=[self.grid.id, self.points, gw, r, int(a)],
                       outputs=[out], device=self.device)
 
         run_split(self.device, out.shape[0], chunk, module=_k)

@@ -112,11 +112,16 @@ def _moments(n: int, dev: str) -> _k.Moments:
 
 
 def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reach: float | None = None):
-    """Per-patch moments W, sx, sy, sxy, inliers; reach: sum only pairs within reach * 2 sigma (None: all)."""
+    """Per-patch moments W, sx, sy, sxy, inliers under transforms R (..., P, 3, 3), t (..., P, 3): arrays
+    (..., P), (..., P, 3), (..., P, 3), (..., P, 3, 3), (..., P), float64. Leading dimensions are transform sets
+    evaluated in one launch. sigma (P,); reach: sum only pairs within reach * 2 sigma (None: all).
+    """
     dev = str(pp.src.device)
     P = pp.count
-    Rw = wp.array(R.astype(np.float32), dtype=wp.mat33, device=dev)
-    tw = wp.array(t.astype(np.float32), dtype=wp.vec3, device=dev)
+    lead = np.shape(t)[:-2]
+    K = int(np.prod(lead, dtype=np.int64))
+    Rw = wp.array(np.ascontiguousarray(R, np.float32).reshape(K * P, 3, 3), dtype=wp.mat33, device=dev)
+    tw = wp.array(np.ascontiguousarray(t, np.float32).reshape(K * P, 3), dtype=wp.vec3, device=dev)
     sw = wp.array(np.asarray(sigma, np.float32), dtype=float, device=dev)
     parts = {}
     grid = None
@@ -124,23 +129,25 @@ def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reac
         grid = pp.grid(float(reach * 2.0 * np.max(sigma)))
 
     def chunk(a, b):
-        # one row per source point, then per patch the rows in order: the same sums on every device and run
+        # one row per source point and transform set, then per patch the rows in order: the same sums on every
+        # device and run
         n = b - a
-        rows = _moments(n, dev)
+        rows = _moments(K * n, dev)
         if grid is None:
-            wp.launch(_k.rigid_stats, dim=n, inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw, tw, sw],
-                      outputs=[rows], device=dev)
+            wp.launch(_k.rigid_stats, dim=(K, n), inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw,
+                                                          tw, sw], outputs=[rows], device=dev)
         else:
-            wp.launch(_k.rigid_stats_cutoff, dim=n, inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b], pp.tgt, Rw, tw,
-                                                          sw, float(reach)], outputs=[rows], device=dev)
-        outs = _moments(P, dev)
-        wp.launch(_k.sum_rows, dim=P, inputs=[pp.src_start, int(a), int(n), rows], outputs=[outs], device=dev)
+            wp.launch(_k.rigid_stats_cutoff, dim=(K, n), inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b], pp.tgt, Rw,
+                                                               tw, sw, float(reach)], outputs=[rows], device=dev)
+        outs = _moments(K * P, dev)
+        wp.launch(_k.sum_rows, dim=(K, P), inputs=[pp.src_start, int(a), int(n), rows], outputs=[outs], device=dev)
         parts[a] = [o.numpy().astype(np.float64) for o in (outs.w, outs.sx, outs.sy, outs.sxy, outs.inliers)]
 
     run_split(dev, pp.src.shape[0], chunk, min_chunk=1024, module=_k)
     order = [parts[a] for a in sorted(parts)]       # a fixed order: the same sums every run
     W, sx, sy, sxy, inl = (sum(p[i] for p in order) for i in range(5))
-    return W, sx, sy, sxy, inl
+    return (W.reshape(*lead, P), sx.reshape(*lead, P, 3), sy.reshape(*lead, P, 3), sxy.reshape(*lead, P, 3, 3),
+            inl.reshape(*lead, P))
 
 
 def _procrustes(W, sx, sy, sxy):
@@ -202,10 +209,10 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
             dt = t1 - t
             bestJ, bestR, bestt = np.where(ok, -np.inf, J), R.copy(), t.copy()
             best_stats = [W.copy(), sx.copy(), sy.copy(), sxy.copy()]
-            for k in accel:
-                Rk = np.einsum("pij,pjk->pik", _exp_so3(k * dw), R)
-                tk = t + k * dt
-                st = _stats(pp, Rk, tk, sig, reach)[:4]
+            steps = [(np.einsum("pij,pjk->pik", _exp_so3(k * dw), R), t + k * dt) for k in accel]
+            every = _stats(pp, np.stack([r_ for r_, _ in steps]), np.stack([t_ for _, t_ in steps]), sig, reach)
+            for i, (Rk, tk) in enumerate(steps):
+                st = [x[i] for x in every[:4]]
                 Jk = objective(st[0], Rk, tk, a, s)
                 better = ok & (Jk > bestJ)
                 bestJ = np.where(better, Jk, bestJ)

@@ -49,13 +49,16 @@ def landmark_head_motion(keypoints: np.ndarray, valid: np.ndarray, ref: int, *, 
     return R, t
 
 
-def _rotvec(w):
-    th = np.linalg.norm(w)
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+def _rotvecs(w):
+    """Rodrigues: rotations (F, 3, 3) of rotation vectors (F, 3); the identity below 1e-12 rad."""
+    th = np.linalg.norm(w, axis=1)
+    k = w / np.maximum(th, 1e-300)[:, None]
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    out = np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * K @ K
+    out[th < 1e-12] = np.eye(3)
+    return out
 
 
 def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
@@ -84,7 +87,7 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
         if len(k0):
             d = np.sqrt(((src[:, None, :] - k0[None]) ** 2).sum(-1).min(1))
             far = 1.0 - np.exp(-((d / keypoint_reach) ** 2))
-    normals = scan_index.normals_np().astype(np.float64)
+    normals = scan_index.normals_np()
     R = np.tile(np.eye(3), (T, 1, 1))
     t = np.zeros((T, 3))
     for f in range(T):
@@ -100,27 +103,25 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
         z = np.einsum("fij,nj->fni", R[frames], src) + t[frames][:, None]          # (F, n, 3)
         _, idx = scan_index.nearest(z.reshape(-1, 3), groups, order=order)
         y = scan_index.points_np[idx].reshape(len(frames), n, 3).astype(np.float64)
-        nn = normals[idx].reshape(len(frames), n, 3)
+        nn = normals[idx].reshape(len(frames), n, 3).astype(np.float64)
         r = np.einsum("fni,fni->fn", z - y, nn)
         dist = np.linalg.norm(z - y, axis=2)
         # Geman-McClure: expression is an outlier
         robust = 1.0 / (1.0 + (r / (2.0 * (np.median(np.abs(r), axis=1, keepdims=True) + 1e-9))) ** 2) ** 2
         if shared_after is not None and it >= shared_after:
             shared = robust.mean(0)
-        done = True
-        for k, f in enumerate(frames):
-            gate = dist[k] <= 4.0 * (np.median(dist[k]) + 1e-9)
-            w = far * gate * shared * robust[k]
-            J = np.concatenate([np.cross(z[k], nn[k]), nn[k]], 1)           # d r / d (omega, tau)
-            A = (J * w[:, None]).T @ J + 1e-9 * np.eye(6)
-            b = -(J * w[:, None]).T @ r[k]
-            x = np.linalg.solve(A, b)
-            dR = _rotvec(x[:3])
-            R[f] = dR @ R[f]
-            t[f] = dR @ t[f] + x[3:]
-            if np.linalg.norm(x[:3]) > 1e-6 or np.linalg.norm(x[3:]) > 1e-6 * (1 + np.abs(t[f]).max()):
-                done = False
-        if done:
+        # one Gauss-Newton step of every frame at once: (F, 6) increments from (F, 6, 6) normal equations
+        gate = dist <= 4.0 * (np.median(dist, axis=1, keepdims=True) + 1e-9)
+        w = far * gate * shared * robust
+        J = np.concatenate([np.cross(z, nn), nn], 2)                        # (F, n, 6): d r / d (omega, tau)
+        Jw = (J * w[..., None]).transpose(0, 2, 1)
+        x = np.linalg.solve(Jw @ J + 1e-9 * np.eye(6), -(Jw @ r[..., None]))[..., 0]
+        dR = _rotvecs(x[:, :3])
+        R[frames] = dR @ R[frames]
+        t[frames] = (dR @ t[frames][..., None])[..., 0] + x[:, 3:]
+        moved = (np.linalg.norm(x[:, :3], axis=1) > 1e-6) | \
+            (np.linalg.norm(x[:, 3:], axis=1) > 1e-6 * (1 + np.abs(t[frames]).max(1)))
+        if not moved.any():
             if shared_after is None or it >= shared_after:
                 break
             shared_after = it + 1       # converged per frame: go on with the shared weights
