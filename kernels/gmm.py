@@ -281,3 +281,198 @@ def normalise_points(
     """Launch dim (U,): out[u] = (points[index[u]] - centre[patch[u]]) * inv_scale."""
     u = wp.tid()
     out[u] = (points[index[u]] - centre[patch[u]]) * inv_scale
+
+
+# The majorise-minimise loop of the rigid registration, on the device: per patch p the state is R (mat33d),
+# t (vec3d), the objective J and the moments of (R, t); float64 as the host's Procrustes solve was. Each step
+# solves the weighted Procrustes problem (with the stiffness prior), tries it over-relaxed by the step multipliers
+# and keeps, per patch, whichever trial raises the objective most.
+
+
+@wp.struct
+class Moments64:
+    """Per-patch moments in float64: W (P,), sx (P,) vec3d, sy (P,) vec3d, sxy (P,) mat33d, inliers (P,)."""
+
+    w: wp.array(dtype=wp.float64)
+    sx: wp.array(dtype=wp.vec3d)
+    sy: wp.array(dtype=wp.vec3d)
+    sxy: wp.array(dtype=wp.mat33d)
+    inliers: wp.array(dtype=wp.float64)
+
+
+@wp.struct
+class Prior:
+    """The stiffness prior of each patch: mu, its source point count m (P,), sum_i x_i (P,) and
+    sum_i x_i x_i^T (P,), float64; mu = 0 turns it off.
+    """
+
+    mu: wp.float64
+    m: wp.array(dtype=wp.float64)
+    src_sum: wp.array(dtype=wp.vec3d)
+    src_outer: wp.array(dtype=wp.mat33d)
+
+
+@wp.kernel
+def add_moments(part: Moments, first: int, acc: Moments64):
+    """Launch dim (n,): acc += part in float64 (acc = part where first != 0): the partial sums of one slice of
+    source points, added slice by slice in a fixed order.
+    """
+    i = wp.tid()
+    w = wp.float64(part.w[i])
+    sx = wp.vec3d(part.sx[i])
+    sy = wp.vec3d(part.sy[i])
+    sxy = wp.mat33d(part.sxy[i])
+    inl = wp.float64(part.inliers[i])
+    if first == 0:
+        w = acc.w[i] + w
+        sx = acc.sx[i] + sx
+        sy = acc.sy[i] + sy
+        sxy = acc.sxy[i] + sxy
+        inl = acc.inliers[i] + inl
+    acc.w[i] = w
+    acc.sx[i] = sx
+    acc.sy[i] = sy
+    acc.sxy[i] = sxy
+    acc.inliers[i] = inl
+
+
+@wp.func
+def exp_so3(w: wp.vec3d):
+    """Rodrigues: the rotation of rotation vector w."""
+    th = wp.length(w)
+    K = wp.mat33d(wp.float64(0.0), -w[2], w[1], w[2], wp.float64(0.0), -w[0], -w[1], w[0], wp.float64(0.0))
+    a = wp.float64(1.0)
+    b = wp.float64(0.5)
+    if th > wp.float64(1e-12):
+        a = wp.sin(th) / th
+        b = (wp.float64(1.0) - wp.cos(th)) / (th * th)
+    return wp.identity(3, dtype=wp.float64) + a * K + b * (K * K)
+
+
+@wp.func
+def log_so3(R: wp.mat33d):
+    """The rotation vector of rotation R (angles below pi)."""
+    c = wp.clamp((R[0, 0] + R[1, 1] + R[2, 2] - wp.float64(1.0)) / wp.float64(2.0), wp.float64(-1.0),
+                 wp.float64(1.0))
+    th = wp.acos(c)
+    v = wp.vec3d(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
+    s = wp.float64(0.5)
+    if th > wp.float64(1e-9):
+        s = th / (wp.float64(2.0) * wp.sin(wp.max(th, wp.float64(1e-9))))
+    return v * s
+
+
+@wp.func
+def objective(p: int, W: wp.float64, R: wp.mat33d, t: wp.vec3d, a: wp.float64, sigma: wp.float64, prior: Prior):
+    """The registration's objective: W, less the prior a * sum_i |R x_i + t - x_i|^2 / (4 sigma^2)."""
+    if prior.mu == wp.float64(0.0):
+        return W
+    S = prior.src_outer[p]
+    s = prior.src_sum[p]
+    tr_s = S[0, 0] + S[1, 1] + S[2, 2]
+    rs = R * S
+    rss = (wp.float64(2.0) * tr_s - wp.float64(2.0) * (rs[0, 0] + rs[1, 1] + rs[2, 2])
+           + wp.float64(2.0) * wp.dot(t, R * s - s) + prior.m[p] * wp.dot(t, t))
+    return W - a * rss / (wp.float64(4.0) * sigma * sigma)
+
+
+@wp.kernel
+def mm_begin(acc: Moments64, R: wp.array(dtype=wp.mat33d), t: wp.array(dtype=wp.vec3d), sigma: wp.float64,
+             prior: Prior, state: Moments64, a: wp.array(dtype=wp.float64), J: wp.array(dtype=wp.float64)):
+    """Launch dim (P,): at a new scale, the moments of the current (R, t), the prior's weight
+    a = mu W / m and the objective.
+    """
+    p = wp.tid()
+    W = acc.w[p]
+    state.w[p] = W
+    state.sx[p] = acc.sx[p]
+    state.sy[p] = acc.sy[p]
+    state.sxy[p] = acc.sxy[p]
+    ap = wp.float64(0.0)
+    if prior.mu != wp.float64(0.0):
+        ap = prior.mu * W / prior.m[p]
+    a[p] = ap
+    J[p] = objective(p, W, R[p], t[p], ap, sigma, prior)
+
+
+@wp.kernel
+def mm_trials(state: Moments64, R: wp.array(dtype=wp.mat33d), t: wp.array(dtype=wp.vec3d),
+              a: wp.array(dtype=wp.float64), prior: Prior, steps: wp.array(dtype=wp.float64),
+              trial_R: wp.array(dtype=wp.mat33d), trial_t: wp.array(dtype=wp.vec3d),
+              trial_R32: wp.array(dtype=wp.mat33), trial_t32: wp.array(dtype=wp.vec3)):
+    """Launch dim (P,): the weighted Procrustes solution (R1, t1) of the current moments (with the prior's
+    terms), and the trials exp(k log(R1 R^T)) R, t + k (t1 - t) for each step multiplier k (trial k of patch p
+    at k * P + p; float32 copies for the Gauss transforms).
+    """
+    p = wp.tid()
+    P = R.shape[0]
+    W = state.w[p]
+    sx = state.sx[p]
+    sy = state.sy[p]
+    sxy = state.sxy[p]
+    if prior.mu != wp.float64(0.0):
+        ap = a[p]
+        W = W + ap * prior.m[p]
+        sx = sx + ap * prior.src_sum[p]
+        sy = sy + ap * prior.src_sum[p]
+        sxy = sxy + ap * prior.src_outer[p]
+    Wc = wp.max(W, wp.float64(1e-30))
+    xb = sx / Wc
+    yb = sy / Wc
+    H = sxy - W * wp.outer(xb, yb)
+    U = wp.mat33d()
+    sv = wp.vec3d()
+    V = wp.mat33d()
+    wp.svd3(H, U, sv, V)
+    # R1 = V D U^T with D = diag(1, 1, sign det(V U^T)): the nearest proper rotation
+    d = wp.determinant(V * wp.transpose(U))
+    D = wp.identity(3, dtype=wp.float64)
+    if d < wp.float64(0.0):
+        D[2, 2] = wp.float64(-1.0)
+    R1 = V * D * wp.transpose(U)
+    t1 = yb - R1 * xb
+    Rp = R[p]
+    tp = t[p]
+    dw = log_so3(R1 * wp.transpose(Rp))
+    dt = t1 - tp
+    for k in range(steps.shape[0]):
+        Rk = exp_so3(steps[k] * dw) * Rp
+        tk = tp + steps[k] * dt
+        trial_R[k * P + p] = Rk
+        trial_t[k * P + p] = tk
+        trial_R32[k * P + p] = wp.mat33(Rk)
+        trial_t32[k * P + p] = wp.vec3(tk)
+
+
+@wp.kernel
+def mm_select(trials: Moments64, trial_R: wp.array(dtype=wp.mat33d), trial_t: wp.array(dtype=wp.vec3d),
+              count: int, a: wp.array(dtype=wp.float64), sigma: wp.float64, prior: Prior, state: Moments64,
+              R: wp.array(dtype=wp.mat33d), t: wp.array(dtype=wp.vec3d), J: wp.array(dtype=wp.float64),
+              R32: wp.array(dtype=wp.mat33), t32: wp.array(dtype=wp.vec3)):
+    """Launch dim (P,): per patch, the first trial whose objective beats the best so far (any trial, where the
+    patch has weight; none where it has none) becomes the state, with its moments.
+    """
+    p = wp.tid()
+    P = R.shape[0]
+    ok = state.w[p] > wp.float64(1e-12)
+    best = J[p]
+    if ok:
+        best = wp.float64(-wp.inf)
+    chosen = int(-1)
+    for k in range(count):
+        i = k * P + p
+        Jk = objective(p, trials.w[i], trial_R[i], trial_t[i], a[p], sigma, prior)
+        if ok and Jk > best:
+            best = Jk
+            chosen = i
+    if ok:
+        J[p] = best
+    if chosen >= 0:
+        R[p] = trial_R[chosen]
+        t[p] = trial_t[chosen]
+        state.w[p] = trials.w[chosen]
+        state.sx[p] = trials.sx[chosen]
+        state.sy[p] = trials.sy[chosen]
+        state.sxy[p] = trials.sxy[chosen]
+    R32[p] = wp.mat33(R[p])
+    t32[p] = wp.vec3(t[p])

@@ -128,3 +128,68 @@ def test_cutoff_gauss_transform_matches_the_exact_sums(device):
     R1, t1, _ = register_rigid(pp, (0.2, 0.1, 0.05), iterations=6, reach=None)
     R2, t2, _ = register_rigid(pp, (0.2, 0.1, 0.05), iterations=6)
     np.testing.assert_allclose(t2, t1, atol=2e-3)
+
+
+def _numpy_register(pp, sigmas, iterations, accel, stiffness, reach=3.0):
+    """The majorise-minimise loop of register_rigid written out in numpy (float64 Procrustes by LAPACK's SVD), on
+    the moments of ``_stats``: the device loop must follow it step for step.
+    """
+    from warpface.registration import _stats
+
+    def log_so3(R):
+        th = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+        v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+        return v * np.where(th > 1e-9, th / (2 * np.sin(np.maximum(th, 1e-9))), 0.5)[:, None]
+
+    P = pp.count
+    m = np.maximum(pp.m, 1).astype(np.float64)
+    S, s_sum = pp.src_outer, pp.src_sum
+
+    def objective(W, R, t, a, sig):
+        rss = (2 * np.trace(S, axis1=1, axis2=2) - 2 * np.einsum("pij,pji->p", R, S)
+               + 2 * np.einsum("pi,pi->p", t, np.einsum("pij,pj->pi", R, s_sum) - s_sum) + m * (t * t).sum(1))
+        return W - a * rss / (4 * sig * sig)
+
+    R, t = np.tile(np.eye(3), (P, 1, 1)), np.zeros((P, 3))
+    for s in sigmas:
+        sig = np.full(P, s)
+        W, sx, sy, sxy, _ = _stats(pp, R, t, sig, reach)
+        a = stiffness * W / m
+        J = objective(W, R, t, a, s)
+        for _ in range(iterations):
+            ok = W > 1e-12
+            Wp, sxp, syp = W + a * m, sx + a[:, None] * s_sum, sy + a[:, None] * s_sum
+            sxyp = sxy + a[:, None, None] * S
+            xb, yb = sxp / np.maximum(Wp, 1e-30)[:, None], syp / np.maximum(Wp, 1e-30)[:, None]
+            U, _, Vt = np.linalg.svd(sxyp - Wp[:, None, None] * xb[:, :, None] * yb[:, None, :])
+            V = np.transpose(Vt, (0, 2, 1))
+            D = np.tile(np.eye(3), (P, 1, 1))
+            D[:, 2, 2] = np.where(np.linalg.det(V @ np.transpose(U, (0, 2, 1))) < 0, -1.0, 1.0)
+            R1 = V @ D @ np.transpose(U, (0, 2, 1))
+            t1 = yb - np.einsum("pij,pj->pi", R1, xb)
+            dw, dt = log_so3(R1 @ np.transpose(R, (0, 2, 1))), t1 - t
+            trials = [(np.stack([rotation(k * w) for w in dw]) @ R, t + k * dt) for k in accel]
+            st = _stats(pp, np.stack([r for r, _ in trials]), np.stack([x for _, x in trials]), sig, reach)
+            best, nR, nt, nst = np.where(ok, -np.inf, J), R.copy(), t.copy(), [W.copy(), sx.copy(), sy.copy(), sxy.copy()]
+            for i, (Rk, tk) in enumerate(trials):
+                Jk = objective(st[0][i], Rk, tk, a, s)
+                better = ok & (Jk > best)
+                best = np.where(better, Jk, best)
+                nR[better], nt[better] = Rk[better], tk[better]
+                for dst, src in zip(nst, st[:4]):
+                    dst[better] = src[i][better]
+            R, t, J, (W, sx, sy, sxy) = nR, nt, best, nst
+    return R, t
+
+
+def test_the_device_loop_follows_the_numpy_loop(device):
+    rng = np.random.default_rng(7)
+    src, tgt, truth = _pairs(rng, P=8, noise=0.01, outliers=20)
+    pp = make_patch_pairs(src, tgt, device=device)
+    sig = (0.2, 0.1, 0.05)
+    R, t, _ = register_rigid(pp, sig, iterations=4, accel=(1.0, 3.0), stiffness=0.05)
+    R_ref, t_ref = _numpy_register(pp, sig, 4, (1.0, 3.0), 0.05)
+    np.testing.assert_allclose(R, R_ref, atol=1e-9)
+    np.testing.assert_allclose(t, t_ref, atol=1e-9)
+    tz = np.array([tr[1][2] for tr in truth])
+    assert np.abs(t[:, 2] - tz).mean() < 0.5 * np.abs(tz).mean()     # and it registers (along the normal)

@@ -2,8 +2,9 @@
 
 Each patch pair (source x_i, i < m; target y_j, j < n) is registered by maximising the Gauss-transform
 cross term of the L2 distance between the two mixtures, over a coarse-to-fine schedule of sigma. Every step
-is a majorise-minimise update: the kernel gathers the Gauss-weighted moments of all pairs on the fly, and the
-host solves the weighted Procrustes problem (3x3 SVDs, batched in numpy) that increases the objective.
+is a majorise-minimise update: one kernel gathers the Gauss-weighted moments of all pairs on the fly, another
+solves each patch's weighted Procrustes problem (a float64 3x3 SVD) that increases the objective; the loop stays
+on the device, with no copy to the host until it ends.
 """
 from __future__ import annotations
 
@@ -111,22 +112,25 @@ def _moments(n: int, dev: str) -> _k.Moments:
     return m
 
 
-def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reach: float | None = None):
-    """Per-patch moments W, sx, sy, sxy, inliers under transforms R (..., P, 3, 3), t (..., P, 3): arrays
-    (..., P), (..., P, 3), (..., P, 3), (..., P, 3, 3), (..., P), float64. Leading dimensions are transform sets
-    evaluated in one launch. sigma (P,); reach: sum only pairs within reach * 2 sigma (None: all).
+def _moments64(n: int, dev: str) -> _k.Moments64:
+    """Moments64 (n,), uninitialised."""
+    m = _k.Moments64()
+    m.w, m.sx, m.sy = wp.empty(n, dtype=wp.float64, device=dev), wp.empty(n, dtype=wp.vec3d, device=dev), \
+        wp.empty(n, dtype=wp.vec3d, device=dev)
+    m.sxy, m.inliers = wp.empty(n, dtype=wp.mat33d, device=dev), wp.empty(n, dtype=wp.float64, device=dev)
+    return m
+
+
+def _device_stats(pp: PatchPairs, Rw: wp.array, tw: wp.array, sw: wp.array, reach: float | None, sigma_max: float,
+                  out: _k.Moments64 | None = None) -> _k.Moments64:
+    """Per-patch moments (K * P,) float64 on the device under K transform sets Rw, tw (K * P,) float32 (set k's
+    patch p at k * P + p), sigma sw (P,); reach: sum only pairs within reach * 2 sigma (None: all).
     """
     dev = str(pp.src.device)
     P = pp.count
-    lead = np.shape(t)[:-2]
-    K = int(np.prod(lead, dtype=np.int64))
-    Rw = wp.array(np.ascontiguousarray(R, np.float32).reshape(K * P, 3, 3), dtype=wp.mat33, device=dev)
-    tw = wp.array(np.ascontiguousarray(t, np.float32).reshape(K * P, 3), dtype=wp.vec3, device=dev)
-    sw = wp.array(np.asarray(sigma, np.float32), dtype=float, device=dev)
+    K = Rw.shape[0] // max(P, 1)
+    grid = pp.grid(float(reach * 2.0 * sigma_max)) if reach is not None and pp.tgt_patch is not None else None
     parts = {}
-    grid = None
-    if reach is not None and pp.tgt_patch is not None:
-        grid = pp.grid(float(reach * 2.0 * np.max(sigma)))
 
     def chunk(a, b):
         # one row per source point and transform set, then per patch the rows in order: the same sums on every
@@ -139,29 +143,32 @@ def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reac
         else:
             wp.launch(_k.rigid_stats_cutoff, dim=(K, n), inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b], pp.tgt, Rw,
                                                                tw, sw, float(reach)], outputs=[rows], device=dev)
-        outs = _moments(K * P, dev)
-        wp.launch(_k.sum_rows, dim=(K, P), inputs=[pp.src_start, int(a), int(n), rows], outputs=[outs], device=dev)
-        parts[a] = [o.numpy().astype(np.float64) for o in (outs.w, outs.sx, outs.sy, outs.sxy, outs.inliers)]
+        parts[a] = _moments(K * P, dev)
+        wp.launch(_k.sum_rows, dim=(K, P), inputs=[pp.src_start, int(a), int(n), rows], outputs=[parts[a]],
+                  device=dev)
 
     run_split(dev, pp.src.shape[0], chunk, min_chunk=1024, module=_k)
-    order = [parts[a] for a in sorted(parts)]       # a fixed order: the same sums every run
-    W, sx, sy, sxy, inl = (sum(p[i] for p in order) for i in range(5))
-    return (W.reshape(*lead, P), sx.reshape(*lead, P, 3), sy.reshape(*lead, P, 3), sxy.reshape(*lead, P, 3, 3),
-            inl.reshape(*lead, P))
+    out = out if out is not None else _moments64(K * P, dev)
+    for i, a in enumerate(sorted(parts)):       # a fixed order: the same sums every run
+        wp.launch(_k.add_moments, dim=K * P, inputs=[parts[a], int(i == 0)], outputs=[out], device=dev)
+    return out
 
 
-def _procrustes(W, sx, sy, sxy):
-    """Weighted Kabsch: the R, t minimising sum w_ij |R x_i + t - y_j|^2 from the moments. Shapes (P, ...)."""
-    Wc = np.maximum(W, 1e-30)[:, None]
-    xb, yb = sx / Wc, sy / Wc
-    H = sxy - W[:, None, None] * xb[:, :, None] * yb[:, None, :]
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("pji,pkj->pik", Vt, U)))
-    D = np.tile(np.eye(3), (len(W), 1, 1))
-    D[:, 2, 2] = np.where(d == 0, 1.0, d)
-    R = np.einsum("pji,pjk,plk->pil", Vt, D, U)
-    t = yb - np.einsum("pij,pj->pi", R, xb)
-    return R, t
+def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reach: float | None = None):
+    """Per-patch moments W, sx, sy, sxy, inliers under transforms R (..., P, 3, 3), t (..., P, 3): arrays
+    (..., P), (..., P, 3), (..., P, 3), (..., P, 3, 3), (..., P), float64. Leading dimensions are transform sets
+    evaluated in one launch. sigma (P,); reach: sum only pairs within reach * 2 sigma (None: all).
+    """
+    dev = str(pp.src.device)
+    P = pp.count
+    lead = np.shape(t)[:-2]
+    K = int(np.prod(lead, dtype=np.int64))
+    Rw = wp.array(np.ascontiguousarray(R, np.float32).reshape(K * P, 3, 3), dtype=wp.mat33, device=dev)
+    tw = wp.array(np.ascontiguousarray(t, np.float32).reshape(K * P, 3), dtype=wp.vec3, device=dev)
+    sw = wp.array(np.asarray(sigma, np.float32), dtype=float, device=dev)
+    m = _device_stats(pp, Rw, tw, sw, reach, float(np.max(sigma)))
+    return (m.w.numpy().reshape(*lead, P), m.sx.numpy().reshape(*lead, P, 3), m.sy.numpy().reshape(*lead, P, 3),
+            m.sxy.numpy().reshape(*lead, P, 3, 3), m.inliers.numpy().reshape(*lead, P))
 
 
 def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2.0, 4.0), stiffness: float = 0.0,
@@ -178,77 +185,42 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
     with a target within 2 sigma of the finest scale after registration.
     """
     P = pp.count
+    dev = str(pp.src.device)
     R = np.tile(np.eye(3), (P, 1, 1)) if R0 is None else np.array(R0, np.float64)
     t = np.zeros((P, 3)) if t0 is None else np.array(t0, np.float64)
-    m = np.maximum(pp.m, 1).astype(np.float64)
+    prior = _k.Prior()
     use_prior = stiffness > 0 and pp.src_sum is not None
-
-    def objective(W, R_, t_, a, sig):
-        if not use_prior:
-            return W
-        S = pp.src_outer
-        rss = (2 * np.trace(S, axis1=1, axis2=2) - 2 * np.einsum("pij,pji->p", R_, S)
-               + 2 * np.einsum("pi,pi->p", t_, np.einsum("pij,pj->pi", R_, pp.src_sum) - pp.src_sum) + m * (t_ * t_).sum(1))
-        return W - a * rss / (4 * sig * sig)
-
+    prior.mu = wp.float64(stiffness if use_prior else 0.0)
+    prior.m = wp.array(np.maximum(pp.m, 1).astype(np.float64), dtype=wp.float64, device=dev)
+    zeros = np.zeros((P, 3))
+    prior.src_sum = wp.array(pp.src_sum if use_prior else zeros, dtype=wp.vec3d, device=dev)
+    prior.src_outer = wp.array(pp.src_outer if use_prior else np.zeros((P, 3, 3)), dtype=wp.mat33d, device=dev)
+    # the state on the device: transforms in float64 (and float32 for the Gauss transforms), moments, objective
+    Rd, td = wp.array(R, dtype=wp.mat33d, device=dev), wp.array(t, dtype=wp.vec3d, device=dev)
+    R32, t32 = wp.array(R.astype(np.float32), dtype=wp.mat33, device=dev), \
+        wp.array(t.astype(np.float32), dtype=wp.vec3, device=dev)
+    steps = wp.array(np.asarray(accel, np.float64), dtype=wp.float64, device=dev)
+    K = len(accel)
+    trial_R, trial_t = wp.empty(K * P, dtype=wp.mat33d, device=dev), wp.empty(K * P, dtype=wp.vec3d, device=dev)
+    trial_R32, trial_t32 = wp.empty(K * P, dtype=wp.mat33, device=dev), wp.empty(K * P, dtype=wp.vec3, device=dev)
+    state, current, trials = _moments64(P, dev), _moments64(P, dev), _moments64(K * P, dev)
+    a, J = wp.empty(P, dtype=wp.float64, device=dev), wp.empty(P, dtype=wp.float64, device=dev)
     for s in sigmas:
-        sig = np.full(P, s)
-        W, sx, sy, sxy, _ = _stats(pp, R, t, sig, reach)
-        a = stiffness * W / m if use_prior else np.zeros(P)
-        J = objective(W, R, t, a, s)
+        sw = wp.full(P, np.float32(s), dtype=float, device=dev)
+        s64 = wp.float64(s)
+        _device_stats(pp, R32, t32, sw, reach, float(s), out=current)
+        wp.launch(_k.mm_begin, dim=P, inputs=[current, Rd, td, s64, prior], outputs=[state, a, J], device=dev)
         for _ in range(iterations):
-            ok = W > 1e-12
-            if use_prior:
-                R1, t1 = _procrustes(W + a * m, sx + a[:, None] * pp.src_sum, sy + a[:, None] * pp.src_sum,
-                                     sxy + a[:, None, None] * pp.src_outer)
-            else:
-                R1, t1 = _procrustes(W, sx, sy, sxy)
-            # The MM step is monotone but slow along weakly constrained (sliding) directions; try it
-            # over-relaxed too and keep, per patch, whichever raises the objective most.
-            dw = _log_so3(np.einsum("pij,pkj->pik", R1, R))
-            dt = t1 - t
-            bestJ, bestR, bestt = np.where(ok, -np.inf, J), R.copy(), t.copy()
-            best_stats = [W.copy(), sx.copy(), sy.copy(), sxy.copy()]
-            steps = [(np.einsum("pij,pjk->pik", _exp_so3(k * dw), R), t + k * dt) for k in accel]
-            every = _stats(pp, np.stack([r_ for r_, _ in steps]), np.stack([t_ for _, t_ in steps]), sig, reach)
-            for i, (Rk, tk) in enumerate(steps):
-                st = [x[i] for x in every[:4]]
-                Jk = objective(st[0], Rk, tk, a, s)
-                better = ok & (Jk > bestJ)
-                bestJ = np.where(better, Jk, bestJ)
-                bestR[better], bestt[better] = Rk[better], tk[better]
-                for dst, src in zip(best_stats, st):
-                    dst[better] = src[better]
-            R, t, J = bestR, bestt, bestJ
-            W, sx, sy, sxy = best_stats
-    _, _, _, _, inl = _stats(pp, R, t, np.full(P, sigmas[-1]), reach)
-    return R, t, inl / np.maximum(pp.m, 1)
-
-
-def _hat(w):
-    K = np.zeros(w.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
-    return K
-
-
-def _exp_so3(w):
-    """Rodrigues: rotation matrices (P, 3, 3) of rotation vectors (P, 3)."""
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _hat(w)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        a = np.where(th > 1e-12, np.sin(th) / th, 1.0)
-        b = np.where(th > 1e-12, (1 - np.cos(th)) / (th * th), 0.5)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def _log_so3(R):
-    """Rotation vectors (P, 3) of rotation matrices (P, 3, 3) (angles below pi)."""
-    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    th = np.arccos(c)
-    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
-    s = np.where(th > 1e-9, th / (2 * np.sin(np.maximum(th, 1e-9))), 0.5)
-    return v * s[:, None]
+            # The MM step is monotone but slow along weakly constrained (sliding) directions; it is tried
+            # over-relaxed too, and per patch the trial that raises the objective most is kept.
+            wp.launch(_k.mm_trials, dim=P, inputs=[state, Rd, td, a, prior, steps],
+                      outputs=[trial_R, trial_t, trial_R32, trial_t32], device=dev)
+            _device_stats(pp, trial_R32, trial_t32, sw, reach, float(s), out=trials)
+            wp.launch(_k.mm_select, dim=P, inputs=[trials, trial_R, trial_t, K, a, s64, prior],
+                      outputs=[state, Rd, td, J, R32, t32], device=dev)
+    final = _device_stats(pp, R32, t32, wp.full(P, np.float32(sigmas[-1]), dtype=float, device=dev), reach,
+                          float(sigmas[-1]))
+    return Rd.numpy(), td.numpy(), final.inliers.numpy() / np.maximum(pp.m, 1)
 
 
 def rigid_cost_and_gradient(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: float):
