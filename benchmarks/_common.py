@@ -81,13 +81,3 @@ def bench_simulator(cases_path, only=None):
     cases = [c for c in json.load(open(cases_path)) if not only or c["name"] in only]
     return ictscan, face, cases
 
-
-def rotation(w):
-    """The rotation (3, 3) float64 of a rotation vector w (3,) (radians), by Rodrigues' formula."""
-    w = np.asarray(w, np.float64)
-    th = np.linalg.norm(w)
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K

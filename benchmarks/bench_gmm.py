@@ -14,10 +14,11 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import devices, print_measurement, rotation  # noqa: E402
+from _common import devices, print_measurement  # noqa: E402
 from floors import describe, rates  # noqa: E402
 
 from warpface.registration import make_patch_pairs, register_rigid  # noqa: E402
+from warpface.rigid import rotation  # noqa: E402
 
 
 def patch(rng, n, r):

@@ -14,6 +14,27 @@ def _query(grid: wp.uint64, p: wp.vec3, radius: float, group: int):
     return wp.hash_grid_query(grid, p, radius)
 
 
+@wp.func
+def _query_normal(query_normals: wp.array(dtype=wp.vec3), q: int, facing: int):
+    """Query q's normal where the facing test is on (facing != 0), else a zero vector (no normals read)."""
+    n = wp.vec3(0.0)
+    if facing != 0:
+        n = query_normals[q]
+    return n
+
+
+@wp.func
+def _faces(target_normals: wp.array(dtype=wp.vec3), j: int, nq: wp.vec3, min_cos: float, facing: int):
+    """Whether target j counts for a query of normal nq: always without the facing test, else when its normal is
+    within acos(min_cos) of nq.
+    """
+    ok = True
+    if facing != 0:     # nested, not `or`: an unused (empty) normal array must not be read
+        if wp.dot(target_normals[j], nq) < min_cos:
+            ok = False
+    return ok
+
+
 @wp.kernel
 def nearest_within(
     grid: wp.uint64,
@@ -40,18 +61,15 @@ def nearest_within(
     a = wp.tid()
     q = active[a]
     p = queries[q]
-    nq = wp.vec3(0.0)
-    if facing != 0:
-        nq = query_normals[q]
+    nq = _query_normal(query_normals, q, facing)
     # squared distances: one square root per query, not per target visited
     best = radius * radius
     best_i = int(-1)
     query = _query(grid, p, radius, query_group[q])
     j = int(0)
     while wp.hash_grid_query_next(query, j):
-        if facing != 0:
-            if wp.dot(target_normals[j], nq) < min_cos:
-                continue
+        if not _faces(target_normals, j, nq, min_cos, facing):
+            continue
         d = wp.length_sq(targets[j] - p)
         if d < best or (d == best and (best_i < 0 or j < best_i)):
             best = d
@@ -85,9 +103,7 @@ def nearest_exhaustive(
     a = wp.tid()
     q = active[a]
     p = queries[q]
-    nq = wp.vec3(0.0)
-    if facing != 0:
-        nq = query_normals[q]
+    nq = _query_normal(query_normals, q, facing)
     g = query_group[q]
     lo = int(0)
     hi = targets.shape[0]
@@ -97,9 +113,8 @@ def nearest_exhaustive(
     best = float(1.0e38)
     best_i = int(-1)
     for j in range(lo, hi):
-        if facing != 0:
-            if wp.dot(target_normals[j], nq) < min_cos:
-                continue
+        if not _faces(target_normals, j, nq, min_cos, facing):
+            continue
         d = wp.length_sq(targets[j] - p)
         if d < best:
             best = d

@@ -3,17 +3,6 @@ import numpy as np
 from pxr import Usd, UsdGeom, Vt
 
 
-def rotation(w):
-    """The rotation (3, 3) float64 of a rotation vector w (3,) (radians), by Rodrigues' formula."""
-    w = np.asarray(w, np.float64)
-    th = np.linalg.norm(w)
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
-
-
 def usd_validation_errors(path):
     """UsdValidation errors of the file at path."""
     from warpface.usd.validate import usd_validation_errors as v

@@ -1,9 +1,9 @@
 import numpy as np
 import warp as wp
-from support import rotation
 from warpface.kernels import gmm as _k
 
 from warpface.registration import make_patch_pairs, register_rigid, rigid_cost_and_gradient
+from warpface.rigid import rotation
 
 
 def _surface(rng, n, r):

@@ -1,8 +1,7 @@
 import numpy as np
-from support import rotation
 
 from warpface.nearest import FrameIndex
-from warpface.rigid import head_motion
+from warpface.rigid import head_motion, rotation
 
 
 def _head(rng, n):

@@ -10,7 +10,7 @@ import numpy as np
 
 from .nearest import spatial_order
 
-__all__ = ["kabsch", "head_motion", "landmark_head_motion"]
+__all__ = ["kabsch", "rotation", "head_motion", "landmark_head_motion"]
 
 SHARED_AFTER = 4        # per-frame iterations before the robust weights are shared over frames
 
@@ -49,14 +49,17 @@ def landmark_head_motion(keypoints: np.ndarray, valid: np.ndarray, ref: int, *, 
     return R, t
 
 
-def _rotvecs(w):
-    """Rodrigues: rotations (F, 3, 3) of rotation vectors (F, 3); the identity below 1e-12 rad."""
-    th = np.linalg.norm(w, axis=1)
-    k = w / np.maximum(th, 1e-300)[:, None]
-    K = np.zeros((len(w), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    out = np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * K @ K
+def rotation(w: np.ndarray) -> np.ndarray:
+    """Rotations (..., 3, 3) float64 of rotation vectors w (..., 3) (axis times angle, radians), by Rodrigues'
+    formula; the identity below 1e-12 rad.
+    """
+    w = np.asarray(w, np.float64)
+    th = np.linalg.norm(w, axis=-1)
+    k = w / np.maximum(th, 1e-300)[..., None]
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
+    out = np.eye(3) + np.sin(th)[..., None, None] * K + (1 - np.cos(th))[..., None, None] * K @ K
     out[th < 1e-12] = np.eye(3)
     return out
 
@@ -116,7 +119,7 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
         J = np.concatenate([np.cross(z, nn), nn], 2)                        # (F, n, 6): d r / d (omega, tau)
         Jw = (J * w[..., None]).transpose(0, 2, 1)
         x = np.linalg.solve(Jw @ J + 1e-9 * np.eye(6), -(Jw @ r[..., None]))[..., 0]
-        dR = _rotvecs(x[:, :3])
+        dR = rotation(x[:, :3])
         R[frames] = dR @ R[frames]
         t[frames] = (dR @ t[frames][..., None])[..., 0] + x[:, 3:]
         moved = (np.linalg.norm(x[:, :3], axis=1) > 1e-6) | \
