@@ -49,6 +49,15 @@ def landmark_head_motion(keypoints: np.ndarray, valid: np.ndarray, ref: int, *, 
     return R, t
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of vectors (..., 3): the same values as np.cross, without its copies and axis moves."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def rotation(w: np.ndarray) -> np.ndarray:
     """Rotations (..., 3, 3) float64 of rotation vectors w (..., 3) (axis times angle, radians), by Rodrigues'
     formula; the identity below 1e-12 rad.
@@ -116,7 +125,7 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
         # one Gauss-Newton step of every frame at once: (F, 6) increments from (F, 6, 6) normal equations
         gate = dist <= 4.0 * (np.median(dist, axis=1, keepdims=True) + 1e-9)
         w = far * gate * shared * robust
-        J = np.concatenate([np.cross(z, nn), nn], 2)                        # (F, n, 6): d r / d (omega, tau)
+        J = np.concatenate([_cross(z, nn), nn], 2)                          # (F, n, 6): d r / d (omega, tau)
         Jw = (J * w[..., None]).transpose(0, 2, 1)
         x = np.linalg.solve(Jw @ J + 1e-9 * np.eye(6), -(Jw @ r[..., None]))[..., 0]
         dR = rotation(x[:, :3])
