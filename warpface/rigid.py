@@ -50,7 +50,7 @@ def landmark_head_motion(keypoints: np.ndarray, valid: np.ndarray, ref: int, *, 
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """A x b of vectors (..., 3): the same values as np.cross, without its copies and axis moves."""
+    """Cross products a x b of vectors (..., 3): the values of np.cross, without its copies and axis moves."""
     out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
     out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
     out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
