@@ -57,7 +57,7 @@ from warpface import FaceMesh, Topology  # noqa: E402
 from warpface.capture import Capture  # noqa: E402
 from warpface.nearest import nearest  # noqa: E402
 from warpface.render import MeshCaster  # noqa: E402
-from warpface.settings import RBFSettings, ScannerSettings, TemplateSettings, TrackSettings  # noqa: E402
+from warpface.settings import TEMPLATE_FITS, RBFSettings, ScannerSettings, TemplateSettings, TrackSettings  # noqa: E402
 from warpface.synth import barycentric_points, synthesize  # noqa: E402
 from warpface.template import track_template  # noqa: E402
 
@@ -324,7 +324,7 @@ def main():
     ap.add_argument("--bench-cases", metavar="CASES.json", help="captures from the shared bench's simulator instead")
     ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
     ap.add_argument("--set", choices=("tune", "holdout"), help="with --bench-cases: only the cases of this set")
-    ap.add_argument("--template-fit", choices=("wrap", "track"), default="wrap", help="TemplateSettings.fit")
+    ap.add_argument("--template-fit", choices=TEMPLATE_FITS, default="wrap", help="TemplateSettings.fit")
     ap.add_argument("--template-identity", choices=("other", "generic"), default="other",
                     help="with --bench-cases: the template is another ICT identity (identity_seed + 50) or ICT's "
                          "generic neutral head")

@@ -189,8 +189,11 @@ def test_the_wrap_puts_each_vertex_on_its_counterpart(sample, tmp_path, device):
     nominal = sample.surface(uv[:, 0], uv[:, 1])
     inner = _inner(uv)
     err = {}
-    for fit in ("wrap", "track"):
+    for fit in ("wrap", "track", "landmarks"):
         fitted = fit_template(cap, tmpl, warpface.TemplateSettings(fit=fit), device=device)
         err[fit] = np.linalg.norm(fitted.points - nominal, axis=1)[inner].mean() * 10
         assert np.abs(fitted.normals).sum(1).min() > 0.9                 # a valid fitted mesh, normals unit
     assert err["wrap"] < 0.7 * err["track"] and err["wrap"] < 1.0, err
+    # the landmarks alone: a thin-plate map with an affine term takes up the affine difference of proportions, so
+    # it places the vertices too, without looking at the scan (then closes the gap along the normals)
+    assert err["landmarks"] < 0.7 * err["track"] and err["landmarks"] < 1.0, err

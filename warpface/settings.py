@@ -31,7 +31,7 @@ REFINERS = ("gmm", "nearest")
 ERROR_METRICS = ("point", "plane")
 LIFT_COMBINE = ("triangulate", "mean", "best")
 TEMPLATE_LIPS = ("mesh", "normals")
-TEMPLATE_FITS = ("wrap", "track")
+TEMPLATE_FITS = ("wrap", "track", "landmarks")
 LAYOUTS = ("single", "per-frame-prims", "clips")
 TRANSFER_METHODS = ("displacement", "paper")
 CORRESPONDENCES = ("surface", "tracked", "landmarks")
@@ -371,7 +371,9 @@ class TemplateSettings(_Validated):
     fit: str = opt("wrap", "how the template is placed on the reference frame: wrap, an optimal-step non-rigid ICP "
                    "(each vertex keeps a locally affine map, relaxed from stiff to soft, with the landmarks as "
                    "constraints), so vertices land on their anatomical counterparts; track, the tracker's own fit "
-                   "(landmark RBF, key-point insertion, snap to the scan), which keeps contact but lets vertices slide",
+                   "(landmark RBF, key-point insertion, snap to the scan), which keeps contact but lets vertices slide; "
+                   "landmarks, a thin-plate map through the landmarks alone, for a scan too noisy or too incomplete "
+                   "to steer the fit (each then closes its gap to the scan along the normals)",
                    flag="--template-fit", choices=TEMPLATE_FITS)
     conform_mm: float = opt(4.0, "after carrying it, close the template's gap to each frame's scan along the scan "
                             "normals, from scan points within MM of a vertex, smoothed over the mesh; 0 = off",

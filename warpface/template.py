@@ -23,6 +23,7 @@ from .errors import WarpfaceError
 from .geometry import Topology, UVSet
 from .lips import lip_labels
 from .progress import Reporter
+from .rbf import deform, fit_rbf
 from .scene import FaceMesh
 from .settings import (
     HeadMotionSettings,
@@ -154,6 +155,12 @@ def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSetting
         with (report or Reporter(True)).bar(len(STIFFNESS) * rounds, "wrapping the template") as bar:
             fitted = wrap_to_scan(template.points, tri, tl, ck, capture.scans[capture.reference], device=device,
                                   iterations=rounds, progress=bar.update)
+    elif s.fit == "landmarks":
+        # a thin-plate spline with an affine term reproduces any affine difference of proportions exactly, and
+        # bends no more than the landmarks ask
+        tps = RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0)
+        m = fit_rbf(tl, ck[None], np.ones((1, len(tl)), bool), tps, mm_per_unit=capture.mm_per_unit)
+        fitted = deform(np.asarray(template.points, np.float32), m, device=device).numpy()[0].astype(np.float64)
     else:
         fitted = fit_to_scan(template.points, tl, capture.scans[capture.reference], ck, device=device, seed=seed,
                              mm_per_unit=capture.mm_per_unit)
