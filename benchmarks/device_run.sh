@@ -2,8 +2,11 @@
 # Run on the GPU machine (see benchmarks/RESULTS.md): STEP=tests runs the test suite on CUDA, STEP=bench the stage
 # benchmark (bench_stages.py: kernels against scipy/cKDTree/pycpd on CPU and CUDA, whole runs at three sizes on CUDA,
 # streaming and peak memory), STEP=profile the whole 150k x 40 run's profile (profile_run.py: stages, functions,
-# kernels; once more with blocking launches). PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects warp-lang/usd-core and friends on PYTHONPATH (carried wheels; pycpd from .whl
-# when carried); imports warpface from the tree. Each step has its own time limit.
+# kernels; once more with blocking launches), STEP=compare the 150k x 40 sample tracked by this tree and by the
+# reference tree REF_TREE (a `git archive REV warpface kernels` extracted in a carried folder), each twice, with
+# the wall times and benchmarks/compare_usd.py's verdict. PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects
+# warp-lang/usd-core and friends on PYTHONPATH (carried wheels; pycpd from .whl when carried); imports warpface
+# from the tree. Each step has its own time limit.
 set -uo pipefail
 ln -sfn ../kernels warpface/kernels          # the source tree's stand-in for setuptools' package-dir mapping
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
@@ -27,5 +30,18 @@ case "${STEP:-all}" in
       > "$OUT/profile_cuda.txt" 2>&1
     CUDA_LAUNCH_BLOCKING=1 timeout ${T_PROFILE:-240} python3 benchmarks/profile_run.py --device cuda:0 --top 50 \
       > "$OUT/profile_cuda_blocking.txt" 2>&1 ;;
+esac
+case "${STEP:-all}" in
+  compare)
+    S=/tmp/warpface-profile-150000x40.usdc
+    [ -f "$S" ] || python3 usd_samples/make_sample.py "$S" --points 150000 --frames 40 > /dev/null
+    ref=$(realpath "$REF_TREE") && ln -sfn ../kernels "$ref/warpface/kernels"
+    for i in 1 2; do     # the first run of each compiles its kernels: the second is the figure
+      ( cd /tmp && PYTHONPATH="$ref:${PYTHONPATH#"$PWD:"}" /usr/bin/time -f "reference %e s" \
+          timeout 120 python3 -m warpface.cli usd "$S" /tmp/reference.usdc --device cuda:0 -q ) >> "$OUT/compare.txt" 2>&1
+      /usr/bin/time -f "this tree %e s" timeout 120 python3 -m warpface.cli usd "$S" /tmp/this.usdc --device cuda:0 -q \
+          >> "$OUT/compare.txt" 2>&1
+    done
+    python3 benchmarks/compare_usd.py /tmp/reference.usdc /tmp/this.usdc >> "$OUT/compare.txt" 2>&1 ;;
 esac
 tail -n 40 "$OUT"/*.txt
