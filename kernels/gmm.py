@@ -377,17 +377,13 @@ def objective(p: int, W: wp.float64, R: wp.mat33d, t: wp.vec3d, a: wp.float64, s
 
 
 @wp.kernel
-def mm_begin(acc: Moments64, R: wp.array(dtype=wp.mat33d), t: wp.array(dtype=wp.vec3d), sigma: wp.float64,
-             prior: Prior, state: Moments64, a: wp.array(dtype=wp.float64), J: wp.array(dtype=wp.float64)):
-    """Launch dim (P,): at a new scale, the moments of the current (R, t), the prior's weight
+def mm_begin(state: Moments64, R: wp.array(dtype=wp.mat33d), t: wp.array(dtype=wp.vec3d), sigma: wp.float64,
+             prior: Prior, a: wp.array(dtype=wp.float64), J: wp.array(dtype=wp.float64)):
+    """Launch dim (P,): at a new scale, given the moments of the current (R, t), the prior's weight
     a = mu W / m and the objective.
     """
     p = wp.tid()
-    W = acc.w[p]
-    state.w[p] = W
-    state.sx[p] = acc.sx[p]
-    state.sy[p] = acc.sy[p]
-    state.sxy[p] = acc.sxy[p]
+    W = state.w[p]
     ap = wp.float64(0.0)
     if prior.mu != wp.float64(0.0):
         ap = prior.mu * W / prior.m[p]

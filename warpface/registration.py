@@ -203,13 +203,13 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
     K = len(accel)
     trial_R, trial_t = wp.empty(K * P, dtype=wp.mat33d, device=dev), wp.empty(K * P, dtype=wp.vec3d, device=dev)
     trial_R32, trial_t32 = wp.empty(K * P, dtype=wp.mat33, device=dev), wp.empty(K * P, dtype=wp.vec3, device=dev)
-    state, current, trials = _moments64(P, dev), _moments64(P, dev), _moments64(K * P, dev)
+    state, trials = _moments64(P, dev), _moments64(K * P, dev)
     a, J = wp.empty(P, dtype=wp.float64, device=dev), wp.empty(P, dtype=wp.float64, device=dev)
     for s in sigmas:
         sw = wp.full(P, np.float32(s), dtype=float, device=dev)
         s64 = wp.float64(s)
-        _device_stats(pp, R32, t32, sw, reach, float(s), out=current)
-        wp.launch(_k.mm_begin, dim=P, inputs=[current, Rd, td, s64, prior], outputs=[state, a, J], device=dev)
+        _device_stats(pp, R32, t32, sw, reach, float(s), out=state)
+        wp.launch(_k.mm_begin, dim=P, inputs=[state, Rd, td, s64, prior], outputs=[a, J], device=dev)
         for _ in range(iterations):
             # The MM step is monotone but slow along weakly constrained (sliding) directions; it is tried
             # over-relaxed too, and per patch the trial that raises the objective most is kept.
