@@ -1,4 +1,5 @@
 """Tracking a template mesh (its own topology, UVs and landmarks) instead of the scan points."""
+import dataclasses
 import subprocess
 import sys
 
@@ -197,3 +198,13 @@ def test_the_wrap_puts_each_vertex_on_its_counterpart(sample, tmp_path, device):
     # the landmarks alone: a thin-plate map with an affine term takes up the affine difference of proportions, so
     # it places the vertices too, without looking at the scan (then closes the gap along the normals)
     assert err["landmarks"] < 0.7 * err["track"] and err["landmarks"] < 1.0, err
+    # a landmark hidden at the reference frame is left out of that fit, not spread over the mesh as NaN
+    kp = cap.keypoints.copy()
+    kp[cap.reference, 0] = np.nan
+    hidden = fit_template(dataclasses.replace(cap, keypoints=kp), tmpl, warpface.TemplateSettings(fit="landmarks"),
+                          device=device)
+    assert np.isfinite(hidden.points).all()
+    kp[cap.reference, 3:] = np.nan                              # three left: a one-line error, not a singular fit
+    with pytest.raises(warpface.WarpfaceError, match="at least 4 landmarks seen"):
+        fit_template(dataclasses.replace(cap, keypoints=kp), tmpl, warpface.TemplateSettings(fit="landmarks"),
+                     device=device)

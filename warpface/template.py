@@ -158,6 +158,10 @@ def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSetting
     elif s.fit == "landmarks":
         # a thin-plate spline with an affine term reproduces any affine difference of proportions exactly, and
         # bends no more than the landmarks ask
+        seen = int((np.isfinite(tl).all(1) & np.isfinite(ck).all(1)).sum())   # fit_rbf leaves the others out
+        if seen < 4:
+            raise WarpfaceError(f"{capture.path}: the landmark fit needs at least 4 landmarks seen at the reference "
+                                f"frame, found {seen}")
         tps = RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0)
         m = fit_rbf(tl, ck[None], np.ones((1, len(tl)), bool), tps, mm_per_unit=capture.mm_per_unit)
         fitted = deform(np.asarray(template.points, np.float32), m, device=device).numpy()[0].astype(np.float64)
