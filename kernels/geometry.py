@@ -47,3 +47,20 @@ def closest_on_mesh(mesh: wp.uint64, queries: wp.array(dtype=wp.vec3), max_dist:
     else:
         face[i] = -1
         bary[i] = wp.vec2(0.0, 0.0)
+
+
+@wp.kernel
+def frame_sums(values: wp.array(dtype=float), count: int, out: wp.array3d(dtype=wp.float64)):
+    """Launch dim (F, L): lane l of frame f sums values[f * count + i] and their squares in float64 over every L-th
+    i from l, into out[f, l] = (sum, sum of squares); a fixed split, so the caller's sum over lanes is the same on
+    every run and device. values (F * count,).
+    """
+    f, lane = wp.tid()
+    s = wp.float64(0.0)
+    ss = wp.float64(0.0)
+    for i in range(lane, count, out.shape[1]):
+        x = wp.float64(values[f * count + i])
+        s += x
+        ss += x * x
+    out[f, lane, 0] = s
+    out[f, lane, 1] = ss

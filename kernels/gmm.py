@@ -253,34 +253,35 @@ def gather_within(
 
 
 @wp.kernel
-def gather_patch_points(
-    points: wp.array2d(dtype=wp.vec3),
-    frame: wp.array(dtype=wp.int32),
-    index: wp.array(dtype=wp.int32),
-    patch: wp.array(dtype=wp.int32),
-    centre: wp.array(dtype=wp.vec3),
-    inv_scale: float,
-    out: wp.array(dtype=wp.vec3),
-):
-    """Launch dim (S,): out[s] = (points[frame[s], index[s]] - centre[patch[s]]) * inv_scale, the common
-    normalisation of a patch pair.
-    """
-    s = wp.tid()
-    out[s] = (points[frame[s], index[s]] - centre[patch[s]]) * inv_scale
-
-
-@wp.kernel
-def normalise_points(
+def patch_targets(
     points: wp.array(dtype=wp.vec3),
     index: wp.array(dtype=wp.int32),
-    patch: wp.array(dtype=wp.int32),
-    centre: wp.array(dtype=wp.vec3),
-    inv_scale: float,
+    start: wp.array(dtype=wp.int32),
+    out_start: wp.array(dtype=wp.int32),
+    centre: wp.array(dtype=wp.vec3d),
+    bad: wp.array(dtype=wp.int32),
+    scale: wp.float64,
+    lanes: int,
     out: wp.array(dtype=wp.vec3),
+    out_patch: wp.array(dtype=wp.int32),
 ):
-    """Launch dim (U,): out[u] = (points[index[u]] - centre[patch[u]]) * inv_scale."""
-    u = wp.tid()
-    out[u] = (points[index[u]] - centre[patch[u]]) * inv_scale
+    """Launch dim (P, lanes): patch p's targets in the patches' common frame, out[out_start[p] + i] =
+    (points[index[start[p] + i]] - centre[p]) / scale (float64, rounded once to float32), lane l writing every
+    lanes-th i; out_patch the patch of each row. A bad patch (bad[p] != 0, one output row) gets one row at
+    (1e3, 1e3, 1e3) instead: it finds no overlap.
+    """
+    p, lane = wp.tid()
+    n = start[p + 1] - start[p]
+    o = out_start[p]
+    if bad[p] != 0:
+        if lane == 0:
+            out[o] = wp.vec3(1.0e3)
+            out_patch[o] = p
+        return
+    c = centre[p]
+    for i in range(lane, n, lanes):
+        out[o + i] = wp.vec3((wp.vec3d(points[index[start[p] + i]]) - c) / scale)
+        out_patch[o + i] = p
 
 
 # The majorise-minimise loop of the rigid registration, on the device: per patch p the state is R (mat33d),

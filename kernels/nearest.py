@@ -89,18 +89,17 @@ def nearest_exhaustive(
     target_normals: wp.array(dtype=wp.vec3),
     min_cos: float,
     facing: int,
-    missing: float,
-    out_dist: wp.array(dtype=float),
-    out_index: wp.array(dtype=wp.int32),
+    part_dist: wp.array2d(dtype=float),
+    part_index: wp.array2d(dtype=wp.int32),
 ):
-    """Launch dim (A,): for query ``q = active[a]``, the nearest target of its group by comparing every one.
+    """Launch dim (A, L): lane l of query ``q = active[a]`` compares every L-th target of its group, from the l-th.
 
-    group_offsets (G + 1,): each group's slice of ``targets`` (a negative group compares all targets). The same
-    answer as ``nearest_within`` with any radius that reaches it (squared distances, ties to the lower index);
-    a query with no target gets index -1 and distance ``missing``. On a GPU the queries of a warp share their
-    group, so every target read is one broadcast load.
+    group_offsets (G + 1,): each group's slice of ``targets`` (a negative group compares all targets). Writes the
+    lane's nearest (squared distance, index; the lower index on a tie; -1 for none) to part_dist, part_index
+    (A, L), which ``nearest_exhaustive_reduce`` combines. The L lanes of a query are neighbouring threads, so a
+    warp reads consecutive targets: one coalesced load instead of a thread walking the whole frame alone.
     """
-    a = wp.tid()
+    a, lane = wp.tid()
     q = active[a]
     p = queries[q]
     nq = _query_normal(query_normals, q, facing)
@@ -112,13 +111,41 @@ def nearest_exhaustive(
         hi = group_offsets[g + 1]
     best = float(1.0e38)
     best_i = int(-1)
-    for j in range(lo, hi):
+    for j in range(lo + lane, hi, part_dist.shape[1]):
         if not _faces(target_normals, j, nq, min_cos, facing):
             continue
         d = wp.length_sq(targets[j] - p)
         if d < best:
             best = d
             best_i = j
+    part_dist[a, lane] = best
+    part_index[a, lane] = best_i
+
+
+@wp.kernel
+def nearest_exhaustive_reduce(
+    active: wp.array(dtype=wp.int32),
+    part_dist: wp.array2d(dtype=float),
+    part_index: wp.array2d(dtype=wp.int32),
+    missing: float,
+    out_dist: wp.array(dtype=float),
+    out_index: wp.array(dtype=wp.int32),
+):
+    """Launch dim (A,): the nearest of query ``active[a]``'s lanes (the lower index on a tie): the answer of one
+    pass over its group in index order, and of ``nearest_within`` with any radius that reaches it. A query with no
+    target gets index -1 and distance ``missing``.
+    """
+    a = wp.tid()
+    best = float(1.0e38)
+    best_i = int(-1)
+    for lane in range(part_dist.shape[1]):
+        j = part_index[a, lane]
+        if j >= 0:
+            d = part_dist[a, lane]
+            if d < best or (d == best and j < best_i):
+                best = d
+                best_i = j
+    q = active[a]
     if best_i < 0:
         out_dist[q] = missing
     else:
@@ -248,6 +275,30 @@ def neighbourhood_stats(
     out_sum[c] = s
     out_max_other[c] = m
     out_count[c] = k
+
+
+@wp.kernel
+def standardise_series(
+    values: wp.array2d(dtype=float),
+    frames: wp.array(dtype=wp.int32),
+    out: wp.array2d(dtype=float),
+):
+    """Launch dim (N,): point i's series over the given frames, values[frames[t], i] (values (T, N), frames (T',)),
+    less its mean and divided by its norm (at least 1e-12), in float64 summed over t in order: out (N, T').
+    """
+    i = wp.tid()
+    n = frames.shape[0]
+    s = wp.float64(0.0)
+    for t in range(n):
+        s += wp.float64(values[frames[t], i])
+    mean = s / wp.float64(n)
+    ss = wp.float64(0.0)
+    for t in range(n):
+        x = wp.float64(values[frames[t], i]) - mean
+        ss += x * x
+    norm = wp.max(wp.sqrt(ss), wp.float64(1.0e-12))
+    for t in range(n):
+        out[i, t] = float((wp.float64(values[frames[t], i]) - mean) / norm)
 
 
 @wp.kernel

@@ -162,21 +162,24 @@ def test_oriented_normals_part_touching_sheets_by_their_motion(device):
 def test_the_exhaustive_tail_gives_the_grid_search_answers(device):
     # a GPU answers the queries still open at NEAREST_EXHAUSTIVE_SPACINGS by comparing every target of their frame;
     # forced on here (any device), it must give the grid search's answers bit for bit: far queries, a frame with no
-    # points, a query that is not finite, and the facing test
+    # points, a query that is not finite, and the facing test; split over any number of lanes a query
     rng = np.random.default_rng(6)
     frames = [rng.random((n, 3)).astype(np.float32) + 3 * f for f, n in enumerate((2000, 0, 1500))]
     q = np.concatenate([rng.random((600, 3)), 20 * rng.random((60, 3))]).astype(np.float32)
     q[5] = np.nan
     g = rng.choice([0, 1, 2], len(q)).astype(np.int32)
+    frames[0][[3, 1500]] = -5.0                # a tie, far away: the lower index wins in every lane split
+    q[7], g[7] = -9.0, 0
     answers = []
-    for spacings in (None, 0.5, 4.0):
+    for spacings, lanes in ((None, 1), (0.5, 1), (0.5, 7), (4.0, 64)):
         idx = PointIndex(frames, device=device)
-        idx.exhaustive_spacings = spacings
+        idx.exhaustive_spacings, idx.exhaustive_lanes = spacings, lanes
         d, i = idx.nearest(q, g)
         answers.append((d.numpy(), i.numpy()))
     for d, i in answers[1:]:
         assert np.array_equal(i, answers[0][1]) and np.array_equal(d[i >= 0], answers[0][0][i >= 0])
     i = answers[0][1]
+    assert i[7] == 3
     assert (i[g == 1] == -1).all() and i[5] == -1 and (i[(g != 1) & (np.arange(len(q)) != 5)] >= 0).all()
 
     sheet = np.c_[rng.uniform(-1, 1, (3000, 2)), np.zeros(3000)].astype(np.float32)
@@ -185,9 +188,9 @@ def test_the_exhaustive_tail_gives_the_grid_search_answers(device):
     qs = np.c_[rng.uniform(-3, 3, (300, 2)), rng.uniform(-1, 1, 300)].astype(np.float32)
     qn = np.tile([0, 0, 1.0], (300, 1))
     facing = []
-    for spacings in (None, 0.5):
+    for spacings, lanes in ((None, 1), (0.5, 5)):
         idx = PointIndex(sheet, device=device)
-        idx.exhaustive_spacings = spacings
+        idx.exhaustive_spacings, idx.exhaustive_lanes = spacings, lanes
         d, i = idx.nearest(qs, facing=(qn, nrm, 0.5))
         facing.append((d.numpy(), i.numpy()))
     assert np.array_equal(facing[0][1], facing[1][1]) and np.array_equal(facing[0][0], facing[1][0])

@@ -12,7 +12,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
 SAMPLE_DIGEST = "460633dc1e6f3b63d15e31de0a1020232ffdfe27628a8e880dfe8c1aacef6657"
 # the same with the RBF chosen by the landmarks' leave-one-out error (RBFSettings.select 'auto': thin-plate here)
-AUTO_RBF_DIGEST = "e86bd97d9bc390b5bad82d9e60f25b5a80a6873cbea223172b895907cce9065f"
+AUTO_RBF_DIGEST = "1af17f544de06d62537387fd6e1c2cba4fbc5b914b6c567d9b0b08d3cd658dcf"
 
 
 def _digest(scene) -> str:

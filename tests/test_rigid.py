@@ -1,7 +1,7 @@
 import numpy as np
 
 from warpface.nearest import FrameIndex
-from warpface.rigid import head_motion, rotation
+from warpface.rigid import head_motion, kabsch, rotation
 
 
 def _head(rng, n):
@@ -37,6 +37,42 @@ def test_weighting_the_skin_beyond_the_landmarks_keeps_an_expression_out_of_the_
     plain, far = err(0.0), err(6.0)
     assert far < 0.25 * plain           # the back of the head follows the skull, not the raised brow
     assert far < 0.01
+
+
+def test_a_step_follows_the_numpy_gauss_newton_step_in_every_chunking(device):
+    # the point-to-plane terms and normal equations are summed on the device; one step must be the float64
+    # Gauss-Newton step written out in numpy, and streaming the frames chunk by chunk must change nothing
+    rng = np.random.default_rng(11)
+    F0 = _head(rng, 6000)
+    poses = [(np.eye(3), np.zeros(3))] + [(rotation(np.radians([0.7 * k, -1.2 * k, 0.4])), np.array([0.1, 0.05, -0.1]) * k)
+                                          for k in (1, 2)]
+    frames = [F0] + [_head(rng, 6000) @ R.T + t for R, t in poses[1:]]
+    lm = F0[np.argsort(-F0[:, 2])[:400:10]]
+    K = np.stack([lm] + [lm @ R.T + t + rng.normal(0, 0.05, lm.shape) for R, t in poses[1:]])
+    valid = np.ones(K.shape[:2], bool)
+    runs = []
+    for chunk in (None, 1):
+        index = FrameIndex([f.astype(np.float32) for f in frames], device=device, frames_per_chunk=chunk)
+        runs.append(head_motion(index, F0.astype(np.float32), 0, K, valid, samples=800, iterations=1,
+                                shared_after=None))
+    assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
+
+    src = F0.astype(np.float32)[np.random.default_rng(0).choice(len(F0), 800, replace=False)].astype(np.float64)
+    normals = index.normals_np()
+    for f in (1, 2):
+        R0, t0 = kabsch(K[0], K[f])
+        z = src @ R0.T + t0
+        _, idx = index.nearest(z, np.full(len(z), f))
+        y, nn = index.points_np[idx].astype(np.float64), normals[idx].astype(np.float64)
+        r = ((z - y) * nn).sum(1)
+        dist = np.linalg.norm(z - y, axis=1)
+        w = (1.0 / (1.0 + (r / (2.0 * (np.median(np.abs(r)) + 1e-9))) ** 2) ** 2) * (dist <= 4.0 * (np.median(dist) + 1e-9))
+        J = np.c_[np.cross(z, nn), nn]
+        x = np.linalg.solve((J * w[:, None]).T @ J + 1e-9 * np.eye(6), -(J * w[:, None]).T @ r)
+        dR = rotation(x[:3])
+        assert np.abs(runs[0][0][f] - dR @ R0).max() < 1e-12
+        assert np.abs(runs[0][1][f] - (dR @ t0 + x[3:])).max() < 1e-12
+        assert np.abs(x[:3]).max() > 1e-4          # the step moved: a test of the terms, not of the start
 
 
 def _scalp(p, amp):

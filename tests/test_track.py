@@ -199,13 +199,13 @@ def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypa
     ref, scans = PointIndex(F0, device=device), FrameIndex(cap.scans, device=device)
     picked = np.arange(5) * (len(F0) // 5)
     seen = {}
-    make = ins.patch_pairs_from_arrays
+    make = ins.patch_pairs_gathered
 
-    def spy(src, m, tgt, n, ok, *, device):
-        seen["m"], seen["n"] = int(np.max(m)), int(np.max(n))
-        return make(src, m, tgt, n, ok, device=device)
+    def spy(src, m, points, index, start, centres, scale, ok, *, device):
+        seen["m"], seen["n"] = int(np.max(m)), int(np.max(np.diff(start)))
+        return make(src, m, points, index, start, centres, scale, ok, device=device)
 
-    monkeypatch.setattr(ins, "patch_pairs_from_arrays", spy)
+    monkeypatch.setattr(ins, "patch_pairs_gathered", spy)
     s = RegistrationSettings(patch_points=(10, 20))
     pos, valid = refine_candidates(picked, ref, scans, np.stack([F0] * cap.frames), 0, InsertionSettings(), s,
                                    0.3 * float(np.ptp(F0, 0).max()))

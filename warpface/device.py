@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import warp as wp
 
 from .errors import WarpfaceError
 
-__all__ = ["resolve_device", "host_threads", "run_split", "peak_device_bytes"]
+__all__ = ["resolve_device", "host_threads", "run_split", "peak_device_bytes", "copy_to_host"]
 
 _initialised = False
 
@@ -55,6 +56,38 @@ def peak_device_bytes(device: str) -> int | None:
         return int(wp.get_mempool_used_mem_high(device))
     except Exception:   # older Warp without the query: report nothing rather than fail a finished run
         return None
+
+
+_STAGES: dict = {}
+
+
+def copy_to_host(src: wp.array, out: np.ndarray) -> np.ndarray:
+    """Copy a Warp array into the host array ``out`` (the same number of bytes, e.g. (T, n, 3) float32 for a vec3
+    array of T * n), and return ``out``.
+
+    From a GPU, through a page-locked staging buffer kept per device and dtype: a copy to freshly allocated
+    pageable memory (``wp.array.numpy()``) runs at a fraction of the bus's rate, and a tracking iteration copies
+    every point of every frame back.
+    """
+    if not out.flags.c_contiguous:
+        raise ValueError("copy_to_host needs a C-contiguous host array")
+    if src.ndim > 1:
+        src = src.flatten()
+    flat = out.reshape(-1).view(np.uint8)
+    if flat.nbytes != src.shape[0] * wp.types.type_size_in_bytes(src.dtype):
+        raise ValueError(f"copy_to_host: {src.shape[0]} elements of {src.dtype.__name__} into {out.nbytes} bytes")
+    if not src.device.is_cuda:
+        flat[:] = src.numpy().reshape(-1).view(np.uint8)
+        return out
+    n = src.shape[0]
+    key = (str(src.device), src.dtype)
+    stage = _STAGES.get(key)
+    if stage is None or stage.shape[0] < n:
+        stage = _STAGES[key] = wp.empty(max(n, 1), dtype=src.dtype, device="cpu", pinned=True)
+    wp.copy(stage, src, count=n)
+    wp.synchronize_device(src.device)
+    flat[:] = stage.numpy()[:n].reshape(-1).view(np.uint8)
+    return out
 
 
 _POOL = None

@@ -11,7 +11,7 @@ import warp as wp
 
 from .kernels import geometry as _geo
 
-__all__ = ["Topology", "UVSet", "bounds", "surface_spacing", "vertex_normals"]
+__all__ = ["Topology", "UVSet", "bounds", "frame_sums", "surface_spacing", "vertex_normals"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,3 +81,17 @@ def vertex_normals(points: np.ndarray, triangles: np.ndarray, *, device: str) ->
               outputs=[out], device=device)
     wp.launch(_geo.normalize_vec3, dim=(T, N), inputs=[out], device=device)
     return out.numpy()
+
+
+# lanes a frame is split into for frame_sums: enough threads to fill a GPU for a few frames, few enough partial sums
+SUM_LANES = 256
+
+
+def frame_sums(values: wp.array, frames: int) -> np.ndarray:
+    """(frames, 2) float64 sums of values (frames * n,) float32 per frame, and of their squares, summed on the
+    values' device in a fixed order (the same bits on every run).
+    """
+    n = values.shape[0] // max(frames, 1)
+    part = wp.empty((frames, SUM_LANES, 2), dtype=wp.float64, device=values.device)
+    wp.launch(_geo.frame_sums, dim=(frames, SUM_LANES), inputs=[values, n], outputs=[part], device=values.device)
+    return part.numpy().sum(1)

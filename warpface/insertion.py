@@ -11,7 +11,7 @@ from .kernels import gmm as _g
 from .kernels import nearest as _n
 from .keypoints import KeyPointSet
 from .nearest import PointIndex
-from .registration import patch_pairs_from_arrays, register_rigid
+from .registration import patch_pairs_gathered, register_rigid
 from .settings import InsertionSettings, RegistrationSettings
 
 __all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune"]
@@ -72,14 +72,15 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.nda
     info["above_threshold"] = int(keep.sum())
     info["local_maxima"] = int(len(sel))
     if s.temporal_filter and len(sel) > 1 and len(frames) > 2:
-        series = error[frames].T.astype(np.float64)            # (N, T')
-        series = series - series.mean(1, keepdims=True)
-        series /= np.maximum(np.linalg.norm(series, axis=1, keepdims=True), 1e-12)
         dev = ref_index.device
+        series = wp.empty((N, len(frames)), dtype=float, device=dev)      # each point's, standardised
+        wp.launch(_n.standardise_series, dim=N, inputs=[wp.array(np.ascontiguousarray(error, np.float32), dtype=float,
+                                                                 device=dev),
+                                                        wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev)],
+                  outputs=[series], device=dev)
         corr = wp.zeros(len(sel), dtype=float, device=dev)
         wp.launch(_n.neighbourhood_correlation, dim=len(sel),
-                  inputs=[ref_index.grid_for(radius).id, ref_index.points,
-                          wp.array(series.astype(np.float32), dtype=float, device=dev),
+                  inputs=[ref_index.grid_for(radius).id, ref_index.points, series,
                           wp.array(cand[sel].astype(np.int32), dtype=wp.int32, device=dev), float(radius)],
                   outputs=[corr], device=dev)
         c = corr.numpy()
@@ -90,8 +91,11 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.nda
     return np.sort(cand[sel]), info
 
 
-def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int):
-    """Indices of an even subsample (at most ``cap``) of the points within radius of each centre."""
+def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, *,
+            on_device: bool = False):
+    """Indices (sum take,) int32 of an even subsample (at most ``cap``) of the points within radius of each centre
+    (P, 3), numpy or (on_device) a Warp array; with start (P + 1,) and take (P,), the subsample of each centre.
+    """
     dev = index.device
     P = len(centres)
     c = wp.array(centres.astype(np.float32), dtype=wp.vec3, device=dev)
@@ -107,7 +111,7 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
     wp.launch(_g.gather_within, dim=P, inputs=[grid.id, index.points, c, g, float(radius),
                                                wp.array(stride.astype(np.int32), dtype=wp.int32, device=dev),
                                                wp.array(start, dtype=wp.int32, device=dev)], outputs=[out], device=dev)
-    return out.numpy()[: start[-1]], start, take
+    return (out[: int(start[-1])] if on_device else out.numpy()[: start[-1]]), start, take
 
 
 def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, deformed: np.ndarray,
@@ -159,8 +163,9 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     flat_g = np.repeat(frames, K)
     # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
     src_idx, src_start, _ = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
-    # target: the scan of that frame within 2R of the current estimate
-    tgt_idx, tgt_start, _ = scan_index.gather(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
+    # target: the scan of that frame within 2R of the current estimate (gathered, and moved to the patch frame, on
+    # the device)
+    tgt_points, tgt_idx, tgt_start = scan_index.gather_points(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
     # patch p = f K + k: frame frames[f], pick k; its points are contiguous, patches in order
     m_k = np.diff(src_start).astype(np.int64)                                  # (K,) source points of each pick
     rows = frames[:, None]                                     # gathers (F, S, 3) of deformed (T, N, 3) only
@@ -171,9 +176,8 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
         src = np.concatenate([src[first[p]:first[p + 1]] @ rot[p].T for p in range(len(m))]) if len(src) else src
     src = src / radius
     n = np.diff(tgt_start).astype(np.int64)
-    tgt = (scan_index.points_np[tgt_idx[: tgt_start[-1]]] - np.repeat(flat_c, n, axis=0)) / radius
     ok = (m >= 8) & (n >= 8)
-    pp = patch_pairs_from_arrays(src, m, tgt, n, ok, device=ref_index.device)
+    pp = patch_pairs_gathered(src, m, tgt_points, tgt_idx, tgt_start, flat_c, radius, ok, device=ref_index.device)
     # sigma never drops below the spacing of the subsampled patches (in units of R), where the mixture breaks up
     spacing = max(scan_index.cell / 3.0 / radius, np.sqrt(np.pi * 4.0 / tgt_cap), np.sqrt(np.pi / src_cap))
     sig = tuple(max(x, 0.5 * spacing) for x in rs.sigmas)

@@ -29,6 +29,10 @@ NEAREST_SPAN = 0.5
 # doubling quadruples it. A GPU compares a frame's every target with them faster than it walks such boxes (the
 # targets are read once per warp, by broadcast); a CPU core does not, so there the grid search goes on.
 NEAREST_EXHAUSTIVE_SPACINGS = 4.0
+# Each such query is split over this many neighbouring threads (a GPU keeps them busy and reads the frame coalesced),
+# in launches of at most NEAREST_EXHAUSTIVE_SLOTS query-lanes
+NEAREST_EXHAUSTIVE_LANES = 64
+NEAREST_EXHAUSTIVE_SLOTS = 1 << 21
 
 
 def spatial_order(points: np.ndarray, cell: float, *, frames: int = 1) -> np.ndarray:
@@ -76,6 +80,7 @@ class PointIndex:
         # on a GPU, the queries still unanswered when the search radius reaches this many point spacings compare
         # every target of their frame (see NEAREST_EXHAUSTIVE_SPACINGS); None searches the grid to the end
         self.exhaustive_spacings = NEAREST_EXHAUSTIVE_SPACINGS if wp.get_device(device).is_cuda else None
+        self.exhaustive_lanes = NEAREST_EXHAUSTIVE_LANES
         self._group_offsets = None
         lo, hi = bounds(pts)
         self.diagonal = float(np.linalg.norm(hi - lo))
@@ -182,17 +187,24 @@ class PointIndex:
         return left, float(far.numpy()[0])
 
     def _nearest_exhaustive(self, q, g, active, qn, tn, min_cos: float, facing: bool, r: float, dist, index):
-        """Answer the queries ``active`` by comparing every target of their group (nearest_exhaustive)."""
+        """Answer the queries ``active`` by comparing every target of their group (nearest_exhaustive over
+        ``exhaustive_lanes`` lanes a query, then nearest_exhaustive_reduce), in slices that bound the lanes' buffer.
+        """
         offsets = self._group_offsets
         if offsets is None:
             offsets = self._group_offsets = wp.array(self.offsets.astype(np.int32), dtype=wp.int32, device=self.device)
-
-        def chunk(a, b):
-            wp.launch(_k.nearest_exhaustive, dim=b - a,
-                      inputs=[q, g, active[a:b], self.points, offsets, qn, tn, min_cos, int(facing), r],
+        lanes = max(1, int(self.exhaustive_lanes))
+        step = max(1, NEAREST_EXHAUSTIVE_SLOTS // lanes)
+        n = active.shape[0]
+        part_d = wp.empty((min(n, step), lanes), dtype=float, device=self.device)
+        part_i = wp.empty((min(n, step), lanes), dtype=wp.int32, device=self.device)
+        for a in range(0, n, step):
+            b = min(a + step, n)
+            wp.launch(_k.nearest_exhaustive, dim=(b - a, lanes),
+                      inputs=[q, g, active[a:b], self.points, offsets, qn, tn, min_cos, int(facing)],
+                      outputs=[part_d, part_i], device=self.device)
+            wp.launch(_k.nearest_exhaustive_reduce, dim=b - a, inputs=[active[a:b], part_d, part_i, r],
                       outputs=[dist, index], device=self.device)
-
-        run_split(self.device, active.shape[0], chunk, module=_k)
 
     def normals(self, radius: float | None = None) -> wp.array:
         """Unit normals (P,) of the targets by neighbourhood PCA within radius (default 2.5 point spacings,
@@ -343,19 +355,26 @@ class FrameIndex:
     def normals_np(self) -> np.ndarray:
         """(P, 3) float32 unit normals of every scan point (PCA of its neighbourhood), computed chunk by chunk."""
         if self._normals is None:
-            parts = [self.index(a).normals().numpy() for a, _ in self.ranges()]
-            self._normals = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+            if not self.streaming and self.T:
+                self._normals = self.chunk_normals(0).numpy()
+            else:
+                parts = [self.index(a).normals().numpy() for a, _ in self.ranges()]
+                self._normals = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
         return self._normals
 
     def chunk_normals(self, a: int) -> wp.array:
-        """The normals of the chunk starting at frame ``a``, on the device (kept while the chunk is resident)."""
+        """The normals of the chunk starting at frame ``a``, on the device (kept while the chunk is resident).
+        Streaming, each chunk's come from the host copy (``normals_np``), not from the PCA again.
+        """
         key = ("normals", a)
         if key not in self._resident_normals:
             if self.streaming:
                 self._resident_normals.clear()
-            b = min(a + self.chunk, self.T)
-            self._resident_normals[key] = wp.array(self.normals_np()[self.offsets[a]:self.offsets[b]], dtype=wp.vec3,
-                                                   device=self.device)
+                b = min(a + self.chunk, self.T)
+                self._resident_normals[key] = wp.array(self.normals_np()[self.offsets[a]:self.offsets[b]],
+                                                       dtype=wp.vec3, device=self.device)
+            else:
+                self._resident_normals[key] = self.index(a).normals()
         return self._resident_normals[key]
 
     def nearest(self, queries: np.ndarray, groups: np.ndarray, order: np.ndarray | None = None):
@@ -376,6 +395,20 @@ class FrameIndex:
             dist[sel] = d.numpy()
             idx[sel] = i.numpy().astype(np.int64) + self.offsets[a]
         return dist, idx
+
+    def gather_points(self, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, gather_fn):
+        """The points ``gather`` picks, on the device: (points (X,) vec3, index (U,) int32 into them, start (P + 1,)
+        int64), centre p's being points[index[start[p]:start[p + 1]]]. With every frame resident, points is the
+        index's own and nothing comes to the host but the counts.
+        """
+        g = np.asarray(groups, np.int64)
+        if not self.streaming:
+            idx, start, _ = gather_fn(self.index(0), centres, g, radius, cap, on_device=True)
+            return self.index(0).points, idx, np.asarray(start, np.int64)
+        idx, start, _ = self.gather(centres, g, radius, cap, gather_fn)
+        pts = wp.array(self.points_np[idx] if len(idx) else np.zeros((1, 3), np.float32), dtype=wp.vec3,
+                       device=self.device)
+        return pts, wp.array(np.arange(len(idx), dtype=np.int32), dtype=wp.int32, device=self.device), start
 
     def gather(self, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, gather_fn):
         """``gather_fn(index, centres, local_groups, radius, cap) -> (idx, start, take)`` chunk by chunk, with the

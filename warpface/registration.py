@@ -16,7 +16,11 @@ import warp as wp
 from .device import run_split
 from .kernels import gmm as _k
 
-__all__ = ["PatchPairs", "make_patch_pairs", "patch_pairs_from_arrays", "register_rigid", "rigid_cost_and_gradient"]
+__all__ = ["PatchPairs", "make_patch_pairs", "patch_pairs_gathered", "register_rigid",
+           "rigid_cost_and_gradient"]
+
+# threads a patch's targets are moved to the common frame by (patch_pairs_gathered): neighbouring rows, one warp
+PATCH_TARGET_LANES = 32
 
 
 @dataclass
@@ -57,21 +61,40 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
     n = np.array([len(t) for t in targets], np.int64)
     src = np.concatenate([np.asarray(s, np.float32).reshape(-1, 3) for s in sources])
     tgt = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets])
-    return _patch_pairs(src, m, tgt, n, device)
+    return _patch_pairs(src, m, *_upload_targets(tgt, n, device), n, device)
 
 
-def patch_pairs_from_arrays(src: np.ndarray, m: np.ndarray, tgt: np.ndarray, n: np.ndarray, ok: np.ndarray, *,
-                            device: str) -> PatchPairs:
-    """PatchPairs from concatenated patches: src (sum m, 3) with m (P,) points a patch, tgt (sum n, 3) with n (P,).
-    A patch not ``ok`` (P,) gets one source point at the origin and one target far from it: it finds no overlap.
+def patch_pairs_gathered(src: np.ndarray, m: np.ndarray, points: wp.array, index: wp.array, start: np.ndarray,
+                         centres: np.ndarray, scale: float, ok: np.ndarray, *, device: str) -> PatchPairs:
+    """PatchPairs of sources src (sum m, 3) float32 in patches of m (P,), already in the common frame, and targets
+    gathered on the device: patch p's are points[index[start[p]:start[p + 1]]] (points (X,) vec3, index (U,)
+    int32, start (P + 1,)), moved to the common frame as (x - centres[p]) / scale (centres (P, 3) float64;
+    float64 arithmetic, one rounding to float32). A patch not ``ok`` (P,) gets one source point at the origin and
+    one target far from it: it finds no overlap.
     """
     src = np.asarray(src, np.float32).reshape(-1, 3)
-    tgt = np.asarray(tgt, np.float32).reshape(-1, 3)
-    m, n, bad = np.asarray(m, np.int64), np.asarray(n, np.int64), ~np.asarray(ok, bool)
+    m, bad = np.asarray(m, np.int64), ~np.asarray(ok, bool)
+    n = np.diff(np.asarray(start, np.int64))
     if bad.any():
         src, m = _one_row(src, m, bad, 0.0)
-        tgt, n = _one_row(tgt, n, bad, 1e3)
-    return _patch_pairs(src, m, tgt, n, device)
+    n_out = np.where(bad, 1, n)
+    out_start = np.concatenate([[0], np.cumsum(n_out)]).astype(np.int32)
+    tgt = wp.empty(max(int(out_start[-1]), 1), dtype=wp.vec3, device=device)
+    tp = wp.empty(tgt.shape[0], dtype=wp.int32, device=device)
+    if len(n):
+        wp.launch(_k.patch_targets, dim=(len(n), PATCH_TARGET_LANES),
+                  inputs=[points, index, wp.array(np.asarray(start, np.int32), dtype=wp.int32, device=device),
+                          wp.array(out_start, dtype=wp.int32, device=device),
+                          wp.array(np.ascontiguousarray(centres, np.float64), dtype=wp.vec3d, device=device),
+                          wp.array(bad.astype(np.int32), dtype=wp.int32, device=device), float(scale),
+                          PATCH_TARGET_LANES], outputs=[tgt, tp], device=device)
+    return _patch_pairs(src, m, tgt[: int(out_start[-1])], tp[: int(out_start[-1])], n_out, device)
+
+
+def _upload_targets(tgt: np.ndarray, n: np.ndarray, device: str):
+    """Targets (U, 3) float32 in patches of n (P,) on the device: (tgt (U,) vec3, their patch (U,) int32)."""
+    tp = np.repeat(np.arange(len(n), dtype=np.int32), n)
+    return wp.array(tgt, dtype=wp.vec3, device=device), wp.array(tp, dtype=wp.int32, device=device)
 
 
 def _one_row(a: np.ndarray, counts: np.ndarray, bad: np.ndarray, fill: float):
@@ -87,7 +110,8 @@ def _one_row(a: np.ndarray, counts: np.ndarray, bad: np.ndarray, fill: float):
     return out, new
 
 
-def _patch_pairs(src: np.ndarray, m: np.ndarray, tgt: np.ndarray, n: np.ndarray, device: str) -> PatchPairs:
+def _patch_pairs(src: np.ndarray, m: np.ndarray, tgt: wp.array, tgt_patch: wp.array, n: np.ndarray,
+                 device: str) -> PatchPairs:
     P = len(m)
     sp = np.repeat(np.arange(P, dtype=np.int32), m)
     ts = np.concatenate([[0], np.cumsum(n)]).astype(np.int32)
@@ -96,10 +120,8 @@ def _patch_pairs(src: np.ndarray, m: np.ndarray, tgt: np.ndarray, n: np.ndarray,
     src_sum = np.stack([np.bincount(sp, s64[:, i], minlength=P) for i in range(3)], 1)
     src_outer = np.stack([np.bincount(sp, s64[:, i] * s64[:, j], minlength=P) for i in range(3) for j in range(3)],
                          1).reshape(P, 3, 3)
-    tp = np.repeat(np.arange(len(n), dtype=np.int32), n)
     return PatchPairs(wp.array(src, dtype=wp.vec3, device=device), wp.array(sp, dtype=wp.int32, device=device),
-                      wp.array(tgt, dtype=wp.vec3, device=device), wp.array(ts, dtype=wp.int32, device=device), m, n,
-                      src_sum, src_outer, wp.array(tp, dtype=wp.int32, device=device),
+                      tgt, wp.array(ts, dtype=wp.int32, device=device), m, n, src_sum, src_outer, tgt_patch,
                       wp.array(np.concatenate([[0], np.cumsum(m)]).astype(np.int32), dtype=wp.int32, device=device))
 
 

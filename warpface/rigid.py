@@ -7,7 +7,9 @@ landmarks. Shapes: T frames; rotations (T, 3, 3), translations (T, 3), x_t = R_t
 from __future__ import annotations
 
 import numpy as np
+import warp as wp
 
+from .kernels import rigid as _k
 from .nearest import spatial_order
 
 __all__ = ["kabsch", "rotation", "head_motion", "landmark_head_motion"]
@@ -73,6 +75,67 @@ def rotation(w: np.ndarray) -> np.ndarray:
     return out
 
 
+class _Placement:
+    """The samples (n, 3) placed in frames (F,) of a FrameIndex, chunk by chunk on its device: the per-sample
+    point-to-plane terms (warpface.kernels.rigid) stay there between ``residuals`` and ``normal_equations``.
+    """
+
+    def __init__(self, scan_index, samples: np.ndarray, frames: np.ndarray):
+        self.index, self.frames, self.n = scan_index, frames, len(samples)
+        dev = scan_index.device
+        self.src = wp.array(samples, dtype=wp.vec3d, device=dev)
+        self.chunks = []
+        for a, b in scan_index.ranges():
+            rows = np.flatnonzero((frames >= a) & (frames < b))
+            if len(rows) == 0:
+                continue
+            m = len(rows) * self.n
+            self.chunks.append(dict(
+                a=a, rows=rows,
+                groups=wp.array(np.repeat(frames[rows] - a, self.n).astype(np.int32), dtype=wp.int32, device=dev),
+                # the samples in spatial order in every frame's query block (speed only)
+                order=wp.array(spatial_order(samples, scan_index.cell, frames=len(rows)), dtype=wp.int32, device=dev),
+                z=wp.empty(m, dtype=wp.vec3d, device=dev), query=wp.empty(m, dtype=wp.vec3, device=dev),
+                normal=wp.empty(m, dtype=wp.vec3d, device=dev), r=wp.empty(m, dtype=wp.float64, device=dev),
+                dist=wp.empty(m, dtype=wp.float64, device=dev)))
+
+    def residuals(self, R: np.ndarray, t: np.ndarray):
+        """Place the samples by R (T, 3, 3), t (T, 3) and find each one's nearest scan point in its frame: the
+        point-to-plane residuals and the distances (F, n) float64 (0 and inf where a frame has no point).
+        """
+        dev, n = self.index.device, self.n
+        r = np.empty((len(self.frames), n))
+        dist = np.empty((len(self.frames), n))
+        for c in self.chunks:
+            f = self.frames[c["rows"]]
+            Rw = wp.array(np.ascontiguousarray(R[f], np.float64), dtype=wp.mat33d, device=dev)
+            tw = wp.array(np.ascontiguousarray(t[f], np.float64), dtype=wp.vec3d, device=dev)
+            wp.launch(_k.place_samples, dim=(len(f), n), inputs=[self.src, Rw, tw], outputs=[c["z"], c["query"]],
+                      device=dev)
+            chunk = self.index.index(c["a"])
+            _, idx = chunk.nearest(c["query"], c["groups"], order=c["order"])
+            wp.launch(_k.plane_residuals, dim=c["z"].shape[0],
+                      inputs=[c["z"], idx, chunk.points, self.index.chunk_normals(c["a"])],
+                      outputs=[c["r"], c["dist"], c["normal"]], device=dev)
+            r[c["rows"]], dist[c["rows"]] = c["r"].numpy().reshape(-1, n), c["dist"].numpy().reshape(-1, n)
+        return r, dist
+
+    def normal_equations(self, w: np.ndarray):
+        """The Gauss-Newton normal equations of the last ``residuals`` with sample weights w (F, n): A (F, 6, 6)
+        and b (F, 6) float64, J^T W J and J^T W r in (omega, tau).
+        """
+        dev, n = self.index.device, self.n
+        out = np.empty((len(self.frames), 42))
+        for c in self.chunks:
+            rows = c["rows"]
+            ww = wp.array(np.ascontiguousarray(w[rows], np.float64).reshape(-1), dtype=wp.float64, device=dev)
+            o = wp.empty((len(rows), 42), dtype=wp.float64, device=dev)
+            wp.launch(_k.plane_normal_equations, dim=len(rows), inputs=[c["z"], c["normal"], c["r"], ww, n],
+                      outputs=[o], device=dev)
+            out[rows] = o.numpy()
+        return out[:, :36].reshape(-1, 6, 6), out[:, 36:]
+
+
 def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
                 valid: np.ndarray, *, samples: int = 4000, iterations: int = 12, seed: int = 0,
                 keypoint_reach: float = 0.0, shared_after: int | None = SHARED_AFTER):
@@ -99,35 +162,27 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
         if len(k0):
             d = np.sqrt(((src[:, None, :] - k0[None]) ** 2).sum(-1).min(1))
             far = 1.0 - np.exp(-((d / keypoint_reach) ** 2))
-    normals = scan_index.normals_np()
     R = np.tile(np.eye(3), (T, 1, 1))
     t = np.zeros((T, 3))
     for f in range(T):
         ok = valid[f] & valid[ref]
         if f != ref and ok.sum() >= 3:
             R[f], t[f] = kabsch(keypoints[ref, ok].astype(np.float64), keypoints[f, ok].astype(np.float64))
-    frames = np.array([f for f in range(T) if f != ref])
-    groups = np.repeat(frames.astype(np.int32), n)
-    # the samples in spatial order in every frame's query block (speed only)
-    order = spatial_order(src, scan_index.cell, frames=len(frames))
+    frames = np.array([f for f in range(T) if f != ref], np.int64)
+    if len(frames) == 0:
+        return R, t
+    place = _Placement(scan_index, src, frames)
     shared = np.ones(n)
     for it in range(iterations):
-        z = np.einsum("fij,nj->fni", R[frames], src) + t[frames][:, None]          # (F, n, 3)
-        _, idx = scan_index.nearest(z.reshape(-1, 3), groups, order=order)
-        y = scan_index.points_np[idx].reshape(len(frames), n, 3).astype(np.float64)
-        nn = normals[idx].reshape(len(frames), n, 3).astype(np.float64)
-        r = np.einsum("fni,fni->fn", z - y, nn)
-        dist = np.linalg.norm(z - y, axis=2)
+        r, dist = place.residuals(R, t)                                     # (F, n) each
         # Geman-McClure: expression is an outlier
         robust = 1.0 / (1.0 + (r / (2.0 * (np.median(np.abs(r), axis=1, keepdims=True) + 1e-9))) ** 2) ** 2
         if shared_after is not None and it >= shared_after:
             shared = robust.mean(0)
         # one Gauss-Newton step of every frame at once: (F, 6) increments from (F, 6, 6) normal equations
         gate = dist <= 4.0 * (np.median(dist, axis=1, keepdims=True) + 1e-9)
-        w = far * gate * shared * robust
-        J = np.concatenate([_cross(z, nn), nn], 2)                          # (F, n, 6): d r / d (omega, tau)
-        Jw = (J * w[..., None]).transpose(0, 2, 1)
-        x = np.linalg.solve(Jw @ J + 1e-9 * np.eye(6), -(Jw @ r[..., None]))[..., 0]
+        A, b = place.normal_equations(far * gate * shared * robust)
+        x = np.linalg.solve(A + 1e-9 * np.eye(6), -b[..., None])[..., 0]
         dR = rotation(x[:, :3])
         R[frames] = dR @ R[frames]
         t[frames] = (dR @ t[frames][..., None])[..., 0] + x[:, 3:]

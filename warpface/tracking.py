@@ -19,9 +19,9 @@ import warp as wp
 
 from . import temporal
 from .capture import Capture
-from .device import resolve_device
+from .device import copy_to_host, resolve_device
 from .errors import WarpfaceError
-from .geometry import Topology, UVSet, surface_spacing
+from .geometry import Topology, UVSet, frame_sums, surface_spacing
 from .insertion import inlier_mask, prune, refine_candidates, select_candidates
 from .kernels import nearest as _nk
 from .keypoints import KeyPointSet
@@ -374,16 +374,19 @@ class Tracker:
         P = np.empty((self.T, self.N, 3), np.float32)
         d = np.empty((self.T, self.N), np.float32)
         e = d if not plane else np.empty((self.T, self.N), np.float32)
+        sums = np.empty((self.T, 2))
         for a, b in self.scan_index.ranges():
             idx_c = self.scan_index.index(a)
             Pc = deform(self.F0_wp, frames_of(model, a, b), device=self.device, point_lip=self.F0_lip)
             flat = Pc.flatten()
             dist, idx = idx_c.nearest(flat, self._groups(b - a, self.N), order=self._order(b - a, self.F0))
-            d[a:b] = dist.numpy().reshape(b - a, self.N)
+            copy_to_host(dist, d[a:b])
             if plane:
-                e[a:b] = idx_c.point_to_plane(flat, idx, self.scan_index.chunk_normals(a)).numpy().reshape(b - a, self.N)
-            P[a:b] = Pc.numpy()
-        mean, rmse = self.stats(e)
+                dist = idx_c.point_to_plane(flat, idx, self.scan_index.chunk_normals(a))
+                copy_to_host(dist, e[a:b])
+            sums[a:b] = frame_sums(dist, b - a)
+            copy_to_host(Pc, P[a:b])
+        mean, rmse = self.stats(sums)
         return Estimate(kp, model, P, d, e, mean, rmse)
 
     def fit(self, kp: KeyPointSet, r=None, leave_one_out: bool = False):
@@ -537,8 +540,8 @@ class Tracker:
         removes the off-surface residual the key-point RBF leaves between key points.
         """
         t0 = time.perf_counter()
-        P, dist = self.project(est.points)
-        mean, rmse = self.stats(dist)
+        P, dist, sums = self.project(est.points)
+        mean, rmse = self.stats(sums)
         log.append(IterationRecord(iteration=log[-1].iteration + 1, stage="surface projection",
                                    mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=est.keypoints.count,
                                    seconds=round(time.perf_counter() - t0, 3)))
@@ -602,13 +605,15 @@ class Tracker:
         return self._group_cache[key]
 
     def project(self, P: np.ndarray, reference: np.ndarray | None = None):
-        """Snap tracked points (T, n, 3) onto the scan's tangent planes; returns them and the new nearest distance.
+        """Snap tracked points (T, n, 3) onto the scan's tangent planes; returns them, the new nearest distance
+        (T, n) and its per-frame sums (T, 2) (see ``stats``).
 
         reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan).
         """
         n = P.shape[1]
         Pn = np.empty_like(P, dtype=np.float32)
         d = np.empty((self.T, n), np.float32)
+        sums = np.empty((self.T, 2))
         for a, b in self.scan_index.ranges():
             idx_c = self.scan_index.index(a)
             groups = self._groups(b - a, n)
@@ -619,22 +624,25 @@ class Tracker:
             wp.launch(_nk.project_to_plane, dim=flat.shape[0],
                       inputs=[flat, idx, idx_c.points, self.scan_index.chunk_normals(a),
                               float(PROJECTION_MM / self.mmu)], outputs=[out], device=self.device)
-            Pn[a:b] = out.numpy().reshape(b - a, n, 3)
+            copy_to_host(out, Pn[a:b])
             dd, _ = idx_c.nearest(out, groups, order=order)
-            d[a:b] = dd.numpy().reshape(b - a, n)
+            copy_to_host(dd, d[a:b])
+            sums[a:b] = frame_sums(dd, b - a)
         Pn[self.ref] = self.F0 if reference is None else reference
         d[self.ref] = 0.0
-        return Pn, d
+        return Pn, d, sums
 
     def distance(self, P: np.ndarray) -> np.ndarray:
         """(T, n) distance from points (T, n, 3) to the nearest scan point of their frame."""
         T, n, _ = P.shape
         return self.scan_index.nearest(P.reshape(-1, 3), np.repeat(np.arange(T), n))[0].reshape(T, n)
 
-    def stats(self, e: np.ndarray) -> tuple[float, float]:
-        """Mean and RMS (mm) of an error field (T, N) over the non-reference frames."""
-        x = e[self.others].astype(np.float64) * self.mmu
-        return float(x.mean()), float(np.sqrt((x * x).mean()))
+    def stats(self, sums: np.ndarray) -> tuple[float, float]:
+        """Mean and RMS (mm) of an error field over the non-reference frames, from its per-frame sums and sums of
+        squares (T, 2) (warpface.geometry.frame_sums) over the N points of each frame.
+        """
+        s = sums[self.others].sum(0) / max(len(self.others) * self.N, 1)
+        return float(s[0] * self.mmu), float(np.sqrt(s[1]) * self.mmu)
 
     def keypoint_error(self, kp: KeyPointSet) -> np.ndarray:
         """(M,) mean distance from each key point's frame positions to that frame's scan, over valid frames."""
@@ -659,7 +667,7 @@ class Tracker:
         Pc = np.concatenate([deform(Cw, frames_of(model, a, b), device=self.device, point_lip=c_lip).numpy()
                              for a, b in self.scan_index.ranges()])
         if self.settings.surface_projection:
-            Pc, err = self.project(Pc, reference=C)
+            Pc, err, _ = self.project(Pc, reference=C)
         else:
             err = self.distance(Pc)
         Pc[self.ref] = C
