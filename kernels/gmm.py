@@ -253,6 +253,72 @@ def gather_within(
 
 
 @wp.kernel
+def patch_sources(
+    points: wp.array2d(dtype=wp.vec3),
+    frames: wp.array(dtype=wp.int32),
+    index: wp.array(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    picked: wp.array(dtype=wp.int32),
+    rotation: wp.array(dtype=wp.mat33d),
+    turned: int,
+    bad: wp.array(dtype=wp.int32),
+    out_start: wp.array(dtype=wp.int32),
+    scale: wp.float64,
+    lanes: int,
+    out: wp.array(dtype=wp.vec3),
+    out_patch: wp.array(dtype=wp.int32),
+):
+    """Launch dim (F * K, lanes): the source of patch p = f K + k, pick k's reference neighbourhood
+    index[start[k]:start[k + 1]] carried into frame frames[f] (points (T, N), the deformed reference points), less
+    the pick's own point picked[k], in the patches' common frame: d / scale in float32, or with turned != 0
+    (rotation[p] d) / scale in float64, rounded once to float32. Row i goes to out[out_start[p] + i], lane l
+    writing every lanes-th; out_patch the patch of each row. A bad patch (bad[p] != 0, one output row) gets one
+    row at the origin instead.
+    """
+    p, lane = wp.tid()
+    K = picked.shape[0]
+    f = frames[p // K]
+    k = p % K
+    o = out_start[p]
+    if bad[p] != 0:
+        if lane == 0:
+            out[o] = wp.vec3(0.0)
+            out_patch[o] = p
+        return
+    c = points[f, picked[k]]
+    lo = start[k]
+    s32 = float(scale)
+    for i in range(lane, start[k + 1] - lo, lanes):
+        d = points[f, index[lo + i]] - c
+        if turned != 0:
+            out[o + i] = wp.vec3(rotation[p] * wp.vec3d(d) / scale)
+        else:
+            out[o + i] = d / s32
+        out_patch[o + i] = p
+
+
+@wp.kernel
+def patch_moments(
+    src: wp.array(dtype=wp.vec3),
+    start: wp.array(dtype=wp.int32),
+    out_sum: wp.array(dtype=wp.vec3d),
+    out_outer: wp.array(dtype=wp.mat33d),
+):
+    """Launch dim (P,): the sum of patch p's source points src[start[p]:start[p + 1]] and of their outer products,
+    in float64, added in row order (the stiffness prior's moments).
+    """
+    p = wp.tid()
+    s = wp.vec3d(wp.float64(0.0))
+    o = wp.mat33d(wp.float64(0.0))
+    for r in range(start[p], start[p + 1]):
+        x = wp.vec3d(src[r])
+        s += x
+        o += wp.outer(x, x)
+    out_sum[p] = s
+    out_outer[p] = o
+
+
+@wp.kernel
 def patch_targets(
     points: wp.array(dtype=wp.vec3),
     index: wp.array(dtype=wp.int32),

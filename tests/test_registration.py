@@ -143,7 +143,7 @@ def _numpy_register(pp, sigmas, iterations, accel, stiffness, reach=3.0):
 
     P = pp.count
     m = np.maximum(pp.m, 1).astype(np.float64)
-    S, s_sum = pp.src_outer, pp.src_sum
+    S, s_sum = pp.src_outer.numpy(), pp.src_sum.numpy()
 
     def objective(W, R, t, a, sig):
         rss = (2 * np.trace(S, axis1=1, axis2=2) - 2 * np.einsum("pij,pji->p", R, S)

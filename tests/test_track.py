@@ -199,13 +199,14 @@ def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypa
     ref, scans = PointIndex(F0, device=device), FrameIndex(cap.scans, device=device)
     picked = np.arange(5) * (len(F0) // 5)
     seen = {}
-    make = ins.patch_pairs_gathered
+    make = ins.patch_pairs
 
-    def spy(src, m, points, index, start, centres, scale, ok, *, device):
-        seen["m"], seen["n"] = int(np.max(m)), int(np.max(np.diff(start)))
-        return make(src, m, points, index, start, centres, scale, ok, device=device)
+    def spy(src, src_patch, m, tgt, tgt_patch, n):
+        seen["m"], seen["n"] = int(np.max(m)), int(np.max(n))
+        assert src.shape[0] == m.sum() and tgt.shape[0] == n.sum()
+        return make(src, src_patch, m, tgt, tgt_patch, n)
 
-    monkeypatch.setattr(ins, "patch_pairs_gathered", spy)
+    monkeypatch.setattr(ins, "patch_pairs", spy)
     s = RegistrationSettings(patch_points=(10, 20))
     pos, valid = refine_candidates(picked, ref, scans, np.stack([F0] * cap.frames), 0, InsertionSettings(), s,
                                    0.3 * float(np.ptp(F0, 0).max()))

@@ -11,7 +11,7 @@ from .kernels import gmm as _g
 from .kernels import nearest as _n
 from .keypoints import KeyPointSet
 from .nearest import PointIndex
-from .registration import patch_pairs_gathered, register_rigid
+from .registration import patch_pairs, register_rigid
 from .settings import InsertionSettings, RegistrationSettings
 
 __all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune"]
@@ -38,10 +38,12 @@ def inlier_mask(ref_index: PointIndex, spacing: float, min_neighbours: int = 5) 
 
 
 def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.ndarray, ref_frame: int,
-                      s: InsertionSettings, radius: float, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+                      s: InsertionSettings, radius: float, rng: np.random.Generator, *,
+                      device_error: wp.array | None = None) -> tuple[np.ndarray, dict]:
     """Reference-point indices (K,) of new key points, and counts of each stage.
 
-    error: (T, N) error field. eligible: (N,) bool. Sections 5.2 (neighbourhood error sum above the mean, a local
+    error: (T, N) error field (device_error: the same as a Warp array (T * N,) on the index's device, where it is
+    there already). eligible: (N,) bool. Sections 5.2 (neighbourhood error sum above the mean, a local
     maximum of the smoothed error among candidates) and 5.3 (temporal correlation with neighbours above the mean).
     """
     T, N = error.shape
@@ -74,8 +76,9 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.nda
     if s.temporal_filter and len(sel) > 1 and len(frames) > 2:
         dev = ref_index.device
         series = wp.empty((N, len(frames)), dtype=float, device=dev)      # each point's, standardised
-        wp.launch(_n.standardise_series, dim=N, inputs=[wp.array(np.ascontiguousarray(error, np.float32), dtype=float,
-                                                                 device=dev),
+        values = device_error if device_error is not None else wp.array(np.ascontiguousarray(error, np.float32),
+                                                                          dtype=float, device=dev)
+        wp.launch(_n.standardise_series, dim=N, inputs=[values.reshape((T, N)),
                                                         wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev)],
                   outputs=[series], device=dev)
         corr = wp.zeros(len(sel), dtype=float, device=dev)
@@ -115,11 +118,13 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
 
 
 def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, deformed: np.ndarray,
-                      ref_frame: int, s: InsertionSettings, rs: RegistrationSettings, radius: float):
+                      ref_frame: int, s: InsertionSettings, rs: RegistrationSettings, radius: float, *,
+                      device_points: wp.array | None = None):
     """Place each picked reference point in every frame (section 5.4).
 
     picked (K,) reference indices; scan_index: the FrameIndex of every frame's scan; deformed (T, N, 3) current
-    D(F^0 -> F^t) of the reference points.
+    D(F^0 -> F^t) of the reference points; device_points: the same as a Warp array (T, N) on the index's device,
+    where it is there already (the patches are then built from it).
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
     overlap: occlusion, holes, parted lips).
     """
@@ -139,15 +144,16 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
         pos[frames] = scan_index.points_np[idx].reshape(len(frames), K, 3)
         return pos, valid
     rot = None
+    source = deformed if device_points is None else device_points
     if rs.coarse > 0:
         # a wider patch sees more of the face's shape (the chin's curve under skin that slides), and starts the
         # R patch where it lands
-        shift_c, rot_c, good_c = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot,
+        shift_c, rot_c, good_c = _register_level(picked, ref_index, scan_index, source, frames, flat_c, rot,
                                                  rs.coarse * radius, rs, iterations=2 * rs.iterations)
         # a coarse patch that found too little overlap leaves its key point's estimate as it was
         flat_c = flat_c + np.where(good_c[:, None], shift_c, 0.0)
         rot = np.where(good_c[:, None, None], rot_c, np.eye(3))
-    shift, _, good = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs)
+    shift, _, good = _register_level(picked, ref_index, scan_index, source, frames, flat_c, rot, radius, rs)
     pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)
     valid[frames] = good.reshape(len(frames), K)
     return pos, valid
@@ -156,34 +162,82 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
 def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs, iterations=None):
     """One patch scale of section 5.4: (shift (P, 3), rotation (P, 3, 3), good (P,)) of every frame x pick pair,
     P = frames x picks, centred at flat_c (P, 3) with the deformed source patch turned by rot (P, 3, 3), or not
-    turned where rot is None.
+    turned where rot is None. deformed: the deformed reference points, (T, N, 3) numpy or a Warp array (T, N).
     """
     K = len(picked)
     src_cap, tgt_cap = rs.patch_points
     flat_g = np.repeat(frames, K)
     # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
-    src_idx, src_start, _ = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap)
+    src_idx, src_start, _ = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap,
+                                    on_device=True)
     # target: the scan of that frame within 2R of the current estimate (gathered, and moved to the patch frame, on
     # the device)
     tgt_points, tgt_idx, tgt_start = scan_index.gather_points(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
     # patch p = f K + k: frame frames[f], pick k; its points are contiguous, patches in order
-    m_k = np.diff(src_start).astype(np.int64)                                  # (K,) source points of each pick
-    rows = frames[:, None]                                     # gathers (F, S, 3) of deformed (T, N, 3) only
-    src = (deformed[rows, src_idx[None, : src_start[-1]]] - deformed[rows, np.repeat(picked, m_k)[None]]).reshape(-1, 3)
-    m = np.tile(m_k, len(frames))
-    if rot is not None:
-        first = np.concatenate([[0], np.cumsum(m)])
-        src = np.concatenate([src[first[p]:first[p + 1]] @ rot[p].T for p in range(len(m))]) if len(src) else src
-    src = src / radius
+    m = np.tile(np.diff(src_start).astype(np.int64), len(frames))
     n = np.diff(tgt_start).astype(np.int64)
     ok = (m >= 8) & (n >= 8)
-    pp = patch_pairs_gathered(src, m, tgt_points, tgt_idx, tgt_start, flat_c, radius, ok, device=ref_index.device)
+    # a patch with too little overlap keeps one source point at its centre and one target far away: it finds none
+    m_out, n_out = np.where(ok, m, 1), np.where(ok, n, 1)
+    dev = ref_index.device
+    bad = wp.array((~ok).astype(np.int32), dtype=wp.int32, device=dev)
+    src, src_patch = _patch_sources(deformed, frames, src_idx, src_start, picked, rot, radius, bad, m_out, dev)
+    tgt, tgt_patch = _launch_rows(_g.patch_targets, n_out, dev, [
+        tgt_points, tgt_idx, wp.array(tgt_start.astype(np.int32), dtype=wp.int32, device=dev),
+        wp.array(_starts(n_out), dtype=wp.int32, device=dev),
+        wp.array(np.ascontiguousarray(flat_c, np.float64), dtype=wp.vec3d, device=dev), bad, float(radius)])
+    pp = patch_pairs(src, src_patch, m_out, tgt, tgt_patch, n_out)
     # sigma never drops below the spacing of the subsampled patches (in units of R), where the mixture breaks up
     spacing = max(scan_index.cell / 3.0 / radius, np.sqrt(np.pi * 4.0 / tgt_cap), np.sqrt(np.pi / src_cap))
     sig = tuple(max(x, 0.5 * spacing) for x in rs.sigmas)
     R, tr, inl = register_rigid(pp, sig, iterations=iterations or rs.iterations, accel=rs.accel, stiffness=rs.stiffness)
     good = ok & (inl >= rs.min_inliers) & (np.linalg.norm(tr, axis=1) <= 0.5)
     return tr * radius, R if rot is None else np.einsum("pij,pjk->pik", R, rot), good
+
+
+# threads that move one patch's rows to its common frame (patch_sources, patch_targets): neighbouring rows, a warp
+PATCH_LANES = 32
+
+
+def _starts(counts: np.ndarray) -> np.ndarray:
+    """(P + 1,) int32 offsets of segments of counts (P,)."""
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+
+
+def _launch_rows(kernel, counts: np.ndarray, dev: str, inputs: list):
+    """Rows (sum counts,) vec3 and their patch (sum counts,) int32 written by a patch kernel over (P, PATCH_LANES)
+    whose last inputs are the output offsets and the scale (see kernels.gmm.patch_targets).
+    """
+    total = int(np.sum(counts))
+    out = wp.empty(max(total, 1), dtype=wp.vec3, device=dev)
+    patch = wp.empty(max(total, 1), dtype=wp.int32, device=dev)
+    if len(counts):
+        wp.launch(kernel, dim=(len(counts), PATCH_LANES), inputs=inputs + [PATCH_LANES], outputs=[out, patch],
+                  device=dev)
+    return out[:total], patch[:total]
+
+
+def _patch_sources(deformed, frames, src_idx, src_start, picked, rot, radius, bad, m_out, dev):
+    """The source rows of every frame x pick patch (kernels.gmm.patch_sources), from the deformed reference points
+    (T, N, 3): on the device where they are a Warp array (T, N) already, else only the points the patches use are
+    copied there.
+    """
+    start = np.asarray(src_start, np.int64)
+    if isinstance(deformed, wp.array):
+        points, index, pick = deformed, src_idx, np.asarray(picked, np.int32)
+    else:
+        idx = src_idx.numpy() if isinstance(src_idx, wp.array) else np.asarray(src_idx)
+        used, inverse = np.unique(np.concatenate([idx[: start[-1]], picked]), return_inverse=True)
+        points = wp.array(np.ascontiguousarray(deformed[:, used], np.float32), dtype=wp.vec3, device=dev)
+        index, pick = inverse[: start[-1]].astype(np.int32), inverse[start[-1]:].astype(np.int32)
+        index = wp.array(index if len(index) else np.zeros(1, np.int32), dtype=wp.int32, device=dev)
+    turned = rot is not None
+    rotation = wp.array(np.ascontiguousarray(rot, np.float64) if turned else np.zeros((1, 3, 3)), dtype=wp.mat33d,
+                        device=dev)
+    return _launch_rows(_g.patch_sources, m_out, dev, [
+        points, wp.array(np.asarray(frames, np.int32), dtype=wp.int32, device=dev), index,
+        wp.array(start.astype(np.int32), dtype=wp.int32, device=dev), wp.array(pick, dtype=wp.int32, device=dev),
+        rotation, int(turned), bad, wp.array(_starts(m_out), dtype=wp.int32, device=dev), float(radius)])
 
 
 def prune(new: KeyPointSet, previous_count: int, error: np.ndarray, *, keep_landmarks: bool) -> tuple[KeyPointSet, int]:

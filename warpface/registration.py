@@ -16,11 +16,8 @@ import warp as wp
 from .device import run_split
 from .kernels import gmm as _k
 
-__all__ = ["PatchPairs", "make_patch_pairs", "patch_pairs_gathered", "register_rigid",
+__all__ = ["PatchPairs", "make_patch_pairs", "patch_pairs", "register_rigid",
            "rigid_cost_and_gradient"]
-
-# threads a patch's targets are moved to the common frame by (patch_pairs_gathered): neighbouring rows, one warp
-PATCH_TARGET_LANES = 32
 
 
 @dataclass
@@ -33,8 +30,8 @@ class PatchPairs:
     tgt_start: wp.array
     m: np.ndarray
     n: np.ndarray
-    src_sum: np.ndarray | None = None
-    src_outer: np.ndarray | None = None
+    src_sum: wp.array | None = None         # (P,) vec3d: each patch's sum of source points (float64)
+    src_outer: wp.array | None = None       # (P,) mat33d: and of their outer products
     tgt_patch: wp.array | None = None
     src_start: wp.array | None = None       # (P + 1,) int32 patch ranges of src
     _grids: dict | None = None
@@ -61,68 +58,31 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
     n = np.array([len(t) for t in targets], np.int64)
     src = np.concatenate([np.asarray(s, np.float32).reshape(-1, 3) for s in sources])
     tgt = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets])
-    return _patch_pairs(src, m, *_upload_targets(tgt, n, device), n, device)
+
+    def up(a, counts):
+        return (wp.array(a, dtype=wp.vec3, device=device),
+                wp.array(np.repeat(np.arange(len(counts), dtype=np.int32), counts), dtype=wp.int32, device=device))
+
+    return patch_pairs(*up(src, m), m, *up(tgt, n), n)
 
 
-def patch_pairs_gathered(src: np.ndarray, m: np.ndarray, points: wp.array, index: wp.array, start: np.ndarray,
-                         centres: np.ndarray, scale: float, ok: np.ndarray, *, device: str) -> PatchPairs:
-    """PatchPairs of sources src (sum m, 3) float32 in patches of m (P,), already in the common frame, and targets
-    gathered on the device: patch p's are points[index[start[p]:start[p + 1]]] (points (X,) vec3, index (U,)
-    int32, start (P + 1,)), moved to the common frame as (x - centres[p]) / scale (centres (P, 3) float64;
-    float64 arithmetic, one rounding to float32). A patch not ``ok`` (P,) gets one source point at the origin and
-    one target far from it: it finds no overlap.
+def patch_pairs(src: wp.array, src_patch: wp.array, m: np.ndarray, tgt: wp.array, tgt_patch: wp.array,
+                n: np.ndarray) -> PatchPairs:
+    """PatchPairs of points already on the device and in each pair's common frame: sources src (sum m,) vec3 in
+    patches of m (P,) points, in patch order, src_patch (sum m,) int32 the patch of each; targets tgt (sum n,) and
+    tgt_patch likewise. Sums the sources' moments (the stiffness prior's) on the device.
     """
-    src = np.asarray(src, np.float32).reshape(-1, 3)
-    m, bad = np.asarray(m, np.int64), ~np.asarray(ok, bool)
-    n = np.diff(np.asarray(start, np.int64))
-    if bad.any():
-        src, m = _one_row(src, m, bad, 0.0)
-    n_out = np.where(bad, 1, n)
-    out_start = np.concatenate([[0], np.cumsum(n_out)]).astype(np.int32)
-    tgt = wp.empty(max(int(out_start[-1]), 1), dtype=wp.vec3, device=device)
-    tp = wp.empty(tgt.shape[0], dtype=wp.int32, device=device)
-    if len(n):
-        wp.launch(_k.patch_targets, dim=(len(n), PATCH_TARGET_LANES),
-                  inputs=[points, index, wp.array(np.asarray(start, np.int32), dtype=wp.int32, device=device),
-                          wp.array(out_start, dtype=wp.int32, device=device),
-                          wp.array(np.ascontiguousarray(centres, np.float64), dtype=wp.vec3d, device=device),
-                          wp.array(bad.astype(np.int32), dtype=wp.int32, device=device), float(scale),
-                          PATCH_TARGET_LANES], outputs=[tgt, tp], device=device)
-    return _patch_pairs(src, m, tgt[: int(out_start[-1])], tp[: int(out_start[-1])], n_out, device)
-
-
-def _upload_targets(tgt: np.ndarray, n: np.ndarray, device: str):
-    """Targets (U, 3) float32 in patches of n (P,) on the device: (tgt (U,) vec3, their patch (U,) int32)."""
-    tp = np.repeat(np.arange(len(n), dtype=np.int32), n)
-    return wp.array(tgt, dtype=wp.vec3, device=device), wp.array(tp, dtype=wp.int32, device=device)
-
-
-def _one_row(a: np.ndarray, counts: np.ndarray, bad: np.ndarray, fill: float):
-    """Rows a (sum counts, 3) in segments of counts (P,), each ``bad`` segment replaced by one row of ``fill``."""
-    seg = np.repeat(np.arange(len(counts)), counts)
-    new = np.where(bad, 1, counts)
-    start = np.concatenate([[0], np.cumsum(new)[:-1]])
-    within = np.arange(len(a)) - np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
-    out = np.empty((int(new.sum()), 3), a.dtype)
-    keep = ~bad[seg]
-    out[(start[seg] + within)[keep]] = a[keep]
-    out[start[bad]] = fill
-    return out, new
-
-
-def _patch_pairs(src: np.ndarray, m: np.ndarray, tgt: wp.array, tgt_patch: wp.array, n: np.ndarray,
-                 device: str) -> PatchPairs:
+    device = str(src.device)
+    m, n = np.asarray(m, np.int64), np.asarray(n, np.int64)
     P = len(m)
-    sp = np.repeat(np.arange(P, dtype=np.int32), m)
-    ts = np.concatenate([[0], np.cumsum(n)]).astype(np.int32)
-    s64 = src.astype(np.float64)
-    # per-patch sums in row order (bincount adds sequentially, as a loop would)
-    src_sum = np.stack([np.bincount(sp, s64[:, i], minlength=P) for i in range(3)], 1)
-    src_outer = np.stack([np.bincount(sp, s64[:, i] * s64[:, j], minlength=P) for i in range(3) for j in range(3)],
-                         1).reshape(P, 3, 3)
-    return PatchPairs(wp.array(src, dtype=wp.vec3, device=device), wp.array(sp, dtype=wp.int32, device=device),
-                      tgt, wp.array(ts, dtype=wp.int32, device=device), m, n, src_sum, src_outer, tgt_patch,
-                      wp.array(np.concatenate([[0], np.cumsum(m)]).astype(np.int32), dtype=wp.int32, device=device))
+    src_start = wp.array(np.concatenate([[0], np.cumsum(m)]).astype(np.int32), dtype=wp.int32, device=device)
+    src_sum = wp.empty(P, dtype=wp.vec3d, device=device)
+    src_outer = wp.empty(P, dtype=wp.mat33d, device=device)
+    if P:
+        wp.launch(_k.patch_moments, dim=P, inputs=[src, src_start], outputs=[src_sum, src_outer], device=device)
+    return PatchPairs(src, src_patch, tgt, wp.array(np.concatenate([[0], np.cumsum(n)]).astype(np.int32),
+                                                    dtype=wp.int32, device=device),
+                      m, n, src_sum, src_outer, tgt_patch, src_start)
 
 
 def _moments(n: int, dev: str) -> _k.Moments:
@@ -215,8 +175,8 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
     prior.mu = wp.float64(stiffness if use_prior else 0.0)
     prior.m = wp.array(np.maximum(pp.m, 1).astype(np.float64), dtype=wp.float64, device=dev)
     zeros = np.zeros((P, 3))
-    prior.src_sum = wp.array(pp.src_sum if use_prior else zeros, dtype=wp.vec3d, device=dev)
-    prior.src_outer = wp.array(pp.src_outer if use_prior else np.zeros((P, 3, 3)), dtype=wp.mat33d, device=dev)
+    prior.src_sum = pp.src_sum if use_prior else wp.array(zeros, dtype=wp.vec3d, device=dev)
+    prior.src_outer = pp.src_outer if use_prior else wp.array(np.zeros((P, 3, 3)), dtype=wp.mat33d, device=dev)
     # the state on the device: transforms in float64 (and float32 for the Gauss transforms), moments, objective
     Rd, td = wp.array(R, dtype=wp.mat33d, device=dev), wp.array(t, dtype=wp.vec3d, device=dev)
     R32, t32 = wp.array(R.astype(np.float32), dtype=wp.mat33, device=dev), \

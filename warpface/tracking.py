@@ -159,6 +159,10 @@ class Estimate:
     error: np.ndarray
     mean_mm: float
     rmse_mm: float
+    # the points and error field where they were computed, when every frame is resident on the device: Warp arrays
+    # (T, N) vec3 and (T * N,) float, for the next iteration's patches and candidates; None when streaming
+    device_points: wp.array | None = None
+    device_error: wp.array | None = None
 
 
 class Tracker:
@@ -387,7 +391,8 @@ class Tracker:
             sums[a:b] = frame_sums(dist, b - a)
             copy_to_host(Pc, P[a:b])
         mean, rmse = self.stats(sums)
-        return Estimate(kp, model, P, d, e, mean, rmse)
+        resident = not self.scan_index.streaming
+        return Estimate(kp, model, P, d, e, mean, rmse, Pc if resident else None, dist if resident else None)
 
     def fit(self, kp: KeyPointSet, r=None, leave_one_out: bool = False):
         """The per-frame RBF maps of section 4 through the key points (RBF settings r, default the run's); in
@@ -486,13 +491,14 @@ class Tracker:
         if kp.count:
             _, kidx = self.ref_index.nearest(kp.ref)
             near_kp[kidx.numpy()] = True
-        picked, info = select_candidates(self.ref_index, est.error, eligible & ~near_kp, self.ref, ins, radius, rng)
+        picked, info = select_candidates(self.ref_index, est.error, eligible & ~near_kp, self.ref, ins, radius, rng,
+                                         device_error=est.device_error)
         t_cand = time.perf_counter()
         if len(picked) == 0:
             self.report.info(f"iteration {it}: no candidates left; stopping")
             return None
         pos, valid = refine_candidates(picked, self.ref_index, self.scan_index, est.points, self.ref, ins,
-                                       self.settings.registration, radius)
+                                       self.settings.registration, radius, device_points=est.device_points)
         t_ref = time.perf_counter()
         placed = valid[self.others].mean(0) >= MIN_PLACED if len(self.others) else np.ones(len(picked), bool)
         picked, pos, valid = picked[placed], pos[:, placed], valid[:, placed]
@@ -545,7 +551,7 @@ class Tracker:
         log.append(IterationRecord(iteration=log[-1].iteration + 1, stage="surface projection",
                                    mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=est.keypoints.count,
                                    seconds=round(time.perf_counter() - t0, 3)))
-        return dataclasses.replace(est, points=P, distance=dist)
+        return dataclasses.replace(est, points=P, distance=dist, device_points=None, device_error=None)
 
     def result(self, est: Estimate, landmarks: KeyPointSet, log: list, seconds: float) -> TrackResult:
         """The result record: points, error, every key point (landmarks pruned on the way stay in, marked unused,
