@@ -202,21 +202,28 @@ def count_within(
     centres: wp.array(dtype=wp.vec3),
     groups: wp.array(dtype=wp.int32),
     radius: float,
-    out_count: wp.array(dtype=wp.int32),
+    out_count: wp.array2d(dtype=wp.int32),
 ):
-    """Launch dim (P,): how many points lie within radius of each centre (in the centre's group if >= 0)."""
-    p = wp.tid()
+    """Launch dim (P, L): how many points lie within radius of each centre (in the centre's group if >= 0), lane l
+    testing every L-th point the grid query visits (out_count (P, L): the caller sums the lanes). The lanes of a
+    centre walk its cells together, so the walk's reads are shared and only the distance tests are split.
+    """
+    p, lane = wp.tid()
     c = centres[p]
     g = groups[p]
     q = wp.hash_grid_query(grid, c, radius)
     if g >= 0:
         q = wp.hash_grid_query(grid, c, radius, g)
+    lanes = out_count.shape[1]
     j = int(0)
+    w = int(0)
     n = int(0)
     while wp.hash_grid_query_next(q, j):
-        if wp.length(points[j] - c) <= radius:
-            n += 1
-    out_count[p] = n
+        if w % lanes == lane:
+            if wp.length(points[j] - c) <= radius:
+                n += 1
+        w += 1
+    out_count[p, lane] = n
 
 
 @wp.kernel

@@ -308,30 +308,35 @@ def neighbourhood_correlation(
     series: wp.array2d(dtype=float),
     queries: wp.array(dtype=wp.int32),
     radius: float,
-    out_corr: wp.array(dtype=float),
+    out_sum: wp.array2d(dtype=float),
+    out_count: wp.array2d(dtype=float),
 ):
-    """Launch dim (C,): mean Pearson correlation between the (standardised) time series of query point
-    ``queries[c]`` and those of its neighbours within radius. series (N, T), each row zero-mean unit-norm.
+    """Launch dim (C, L): the Pearson correlations between the (standardised) time series of query point
+    ``queries[c]`` and those of its neighbours within radius, summed (out_sum (C, L)) and counted (out_count), lane
+    l taking every L-th point the grid query visits; the caller's sum over lanes over their count is the mean.
+    series (N, T), each row zero-mean unit-norm. The lanes of a query walk its cells together (shared reads).
     """
-    c = wp.tid()
+    c, lane = wp.tid()
     i = queries[c]
     p = points[i]
     T = series.shape[1]
+    lanes = out_sum.shape[1]
     query = wp.hash_grid_query(grid, p, radius)
     j = int(0)
+    w = int(0)
     acc = float(0.0)
     k = float(0.0)
     while wp.hash_grid_query_next(query, j):
-        if j != i and wp.length(points[j] - p) <= radius:
-            dot = float(0.0)
-            for t in range(T):
-                dot += series[i, t] * series[j, t]
-            acc += dot
-            k += 1.0
-    if k > 0.0:
-        out_corr[c] = acc / k
-    else:
-        out_corr[c] = 0.0
+        if w % lanes == lane:
+            if j != i and wp.length(points[j] - p) <= radius:
+                dot = float(0.0)
+                for t in range(T):
+                    dot += series[i, t] * series[j, t]
+                acc += dot
+                k += 1.0
+        w += 1
+    out_sum[c, lane] = acc
+    out_count[c, lane] = k
 
 
 @wp.kernel

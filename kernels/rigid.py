@@ -57,16 +57,18 @@ def plane_normal_equations(
     residual: wp.array(dtype=wp.float64),
     weight: wp.array(dtype=wp.float64),
     samples: int,
-    out: wp.array2d(dtype=wp.float64),
+    out: wp.array3d(dtype=wp.float64),
 ):
-    """Launch dim (F,): frame f's weighted normal equations of one Gauss-Newton step in (omega, tau), the
-    rotation vector and translation increments: J_i = (z_i x n_i, n_i), out[f] = (J^T W J (36, row-major),
-    J^T W r (6,)), summed over the frame's samples in order (deterministic). Samples of weight 0 are skipped.
+    """Launch dim (F, L): lane l's share (every L-th sample, from the l-th) of frame f's weighted normal equations
+    of one Gauss-Newton step in (omega, tau), the rotation vector and translation increments: J_i = (z_i x n_i,
+    n_i), out[f, l] = (J^T W J (36, row-major), J^T W r (6,)), summed in sample order; the caller sums the lanes.
+    Samples of weight 0 are skipped.
     """
-    f = wp.tid()
+    f, lane = wp.tid()
+    lanes = out.shape[1]
     a = wp.vector(length=6, dtype=wp.float64)
     m = wp.matrix(shape=(6, 6), dtype=wp.float64)
-    for i in range(samples):
+    for i in range(lane, samples, lanes):
         k = f * samples + i
         w = weight[k]
         if w == wp.float64(0.0):
@@ -78,5 +80,5 @@ def plane_normal_equations(
         a += (w * residual[k]) * jac
     for r in range(6):
         for c in range(6):
-            out[f, r * 6 + c] = m[r, c]
-        out[f, 36 + r] = a[r]
+            out[f, lane, r * 6 + c] = m[r, c]
+        out[f, lane, 36 + r] = a[r]

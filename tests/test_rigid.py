@@ -39,7 +39,7 @@ def test_weighting_the_skin_beyond_the_landmarks_keeps_an_expression_out_of_the_
     assert far < 0.01
 
 
-def test_a_step_follows_the_numpy_gauss_newton_step_in_every_chunking(device):
+def test_a_step_follows_the_numpy_gauss_newton_step_in_every_chunking(device, monkeypatch):
     # the point-to-plane terms and normal equations are summed on the device; one step must be the float64
     # Gauss-Newton step written out in numpy, and streaming the frames chunk by chunk must change nothing
     rng = np.random.default_rng(11)
@@ -56,6 +56,11 @@ def test_a_step_follows_the_numpy_gauss_newton_step_in_every_chunking(device):
         runs.append(head_motion(index, F0.astype(np.float32), 0, K, valid, samples=800, iterations=1,
                                 shared_after=None))
     assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
+    # a GPU splits each frame's sums over lanes: any split gives the same step to rounding
+    import warpface.rigid as rigid
+    monkeypatch.setattr(rigid, "_sum_lanes", lambda dev: 7)
+    split = head_motion(index, F0.astype(np.float32), 0, K, valid, samples=800, iterations=1, shared_after=None)
+    assert np.abs(split[0] - runs[0][0]).max() < 1e-14 and np.abs(split[1] - runs[0][1]).max() < 1e-13
 
     src = F0.astype(np.float32)[np.random.default_rng(0).choice(len(F0), 800, replace=False)].astype(np.float64)
     normals = index.normals_np()

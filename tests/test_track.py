@@ -21,7 +21,7 @@ def _true_error(res, cap_dict, ref):
     return np.linalg.norm(res.points[1:, :n] - truth[1:], axis=2).mean()
 
 
-def test_candidate_selection_finds_planted_error_peaks(device):
+def test_candidate_selection_finds_planted_error_peaks(device, monkeypatch):
     rng = np.random.default_rng(0)
     g = np.linspace(-10, 10, 120)
     X, Y = np.meshgrid(g, g)
@@ -38,6 +38,18 @@ def test_candidate_selection_finds_planted_error_peaks(device):
     for p in peaks:
         assert np.linalg.norm(found - p, axis=1).min() < 1.0, (p, found)
     assert len(picked) <= 10
+    # a GPU walks each neighbourhood with several lanes; any lane count finds the same neighbours and picks
+    import warpface.insertion as ins
+    runs = {}
+    for lanes in (1, 5):
+        monkeypatch.setattr(ins, "_lanes", lambda dev, k=lanes: k)
+        got, start, _ = ins._gather(idx, pts[:50], np.full(50, -1), 2.5, 40)
+        again, info_l = select_candidates(idx, err.astype(np.float32), np.ones(len(pts), bool), 0, s, 2.5,
+                                          np.random.default_rng(1))
+        runs[lanes] = (got, start, again, info_l)
+    for a, b in zip(runs[1], runs[5]):
+        assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
+    assert runs[1][3]["temporal"] < runs[1][3]["local_maxima"]     # the temporal filter ran and dropped some
 
 
 @pytest.mark.parametrize("mode", ["error", "random"])

@@ -16,6 +16,18 @@ from .settings import InsertionSettings, RegistrationSettings
 
 __all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune"]
 
+# GPU threads that share one centre's neighbours (count_within, neighbourhood_correlation): they walk its cells
+# together, so a warp holds one centre's lanes instead of 32 centres' walks; one on a CPU, where the lanes would
+# only repeat the walk
+COUNT_LANES = 32
+# threads that move one patch's rows to its common frame (patch_sources, patch_targets): neighbouring rows, a warp
+PATCH_LANES = 32
+
+
+def _lanes(dev: str) -> int:
+    """Threads per centre of the neighbourhood walks (COUNT_LANES on a GPU, 1 on a CPU)."""
+    return COUNT_LANES if wp.get_device(dev).is_cuda else 1
+
 
 def _neighbourhood(index: PointIndex, values: np.ndarray, queries: np.ndarray, radius: float):
     dev = index.device
@@ -81,12 +93,15 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.nda
         wp.launch(_n.standardise_series, dim=N, inputs=[values.reshape((T, N)),
                                                         wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev)],
                   outputs=[series], device=dev)
-        corr = wp.zeros(len(sel), dtype=float, device=dev)
-        wp.launch(_n.neighbourhood_correlation, dim=len(sel),
+        lanes = _lanes(dev)
+        acc = wp.zeros((len(sel), lanes), dtype=float, device=dev)
+        k = wp.zeros((len(sel), lanes), dtype=float, device=dev)
+        wp.launch(_n.neighbourhood_correlation, dim=(len(sel), lanes),
                   inputs=[ref_index.grid_for(radius).id, ref_index.points, series,
                           wp.array(cand[sel].astype(np.int32), dtype=wp.int32, device=dev), float(radius)],
-                  outputs=[corr], device=dev)
-        c = corr.numpy()
+                  outputs=[acc, k], device=dev)
+        acc, k = acc.numpy().sum(1), k.numpy().sum(1)
+        c = np.where(k > 0, acc / np.maximum(k, 1), np.float32(0.0))
         sel = sel[c >= c.mean()]
         info["temporal"] = int(len(sel))
     sel = sel[np.argsort(-total[sel])][: s.max_new]
@@ -104,9 +119,11 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
     c = wp.array(centres.astype(np.float32), dtype=wp.vec3, device=dev)
     g = wp.array(groups.astype(np.int32), dtype=wp.int32, device=dev)
     grid = index.grid_for(radius)
-    count = wp.zeros(P, dtype=wp.int32, device=dev)
-    wp.launch(_g.count_within, dim=P, inputs=[grid.id, index.points, c, g, float(radius)], outputs=[count], device=dev)
-    n = count.numpy().astype(np.int64)
+    lanes = _lanes(dev)
+    count = wp.zeros((P, lanes), dtype=wp.int32, device=dev)
+    wp.launch(_g.count_within, dim=(P, lanes), inputs=[grid.id, index.points, c, g, float(radius)],
+              outputs=[count], device=dev)
+    n = count.numpy().sum(1, dtype=np.int64)
     stride = np.maximum(1, -(-n // cap))
     take = np.where(n > 0, -(-n // stride), 0)
     start = np.concatenate([[0], np.cumsum(take)]).astype(np.int32)
@@ -195,8 +212,6 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     return tr * radius, R if rot is None else np.einsum("pij,pjk->pik", R, rot), good
 
 
-# threads that move one patch's rows to its common frame (patch_sources, patch_targets): neighbouring rows, a warp
-PATCH_LANES = 32
 
 
 def _starts(counts: np.ndarray) -> np.ndarray:

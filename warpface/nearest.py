@@ -29,9 +29,12 @@ NEAREST_SPAN = 0.5
 # doubling quadruples it. A GPU compares a frame's every target with them faster than it walks such boxes (the
 # targets are read once per warp, by broadcast); a CPU core does not, so there the grid search goes on.
 NEAREST_EXHAUSTIVE_SPACINGS = 4.0
-# Each such query is split over this many neighbouring threads (a GPU keeps them busy and reads the frame coalesced),
-# in launches of at most NEAREST_EXHAUSTIVE_SLOTS query-lanes
+# Few such queries leave a GPU idle: each is split over up to this many neighbouring threads (coalesced reads of
+# its frame) while queries x lanes stay within NEAREST_EXHAUSTIVE_THREADS, about what fills one; many are one thread
+# each, where a warp's 32 queries share every target read (a broadcast). Launches hold at most
+# NEAREST_EXHAUSTIVE_SLOTS query-lanes.
 NEAREST_EXHAUSTIVE_LANES = 64
+NEAREST_EXHAUSTIVE_THREADS = 1 << 18
 NEAREST_EXHAUSTIVE_SLOTS = 1 << 21
 
 
@@ -188,12 +191,13 @@ class PointIndex:
 
     def _nearest_exhaustive(self, q, g, active, qn, tn, min_cos: float, facing: bool, r: float, dist, index):
         """Answer the queries ``active`` by comparing every target of their group (nearest_exhaustive over
-        ``exhaustive_lanes`` lanes a query, then nearest_exhaustive_reduce), in slices that bound the lanes' buffer.
+        up to ``exhaustive_lanes`` lanes a query, fewer when the queries fill the device themselves, then
+        nearest_exhaustive_reduce), in slices that bound the lanes' buffer.
         """
         offsets = self._group_offsets
         if offsets is None:
             offsets = self._group_offsets = wp.array(self.offsets.astype(np.int32), dtype=wp.int32, device=self.device)
-        lanes = max(1, int(self.exhaustive_lanes))
+        lanes = max(1, min(int(self.exhaustive_lanes), NEAREST_EXHAUSTIVE_THREADS // max(active.shape[0], 1)))
         step = max(1, NEAREST_EXHAUSTIVE_SLOTS // lanes)
         n = active.shape[0]
         part_d = wp.empty((min(n, step), lanes), dtype=float, device=self.device)

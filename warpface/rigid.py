@@ -15,6 +15,8 @@ from .nearest import spatial_order
 __all__ = ["kabsch", "rotation", "head_motion", "landmark_head_motion"]
 
 SHARED_AFTER = 4        # per-frame iterations before the robust weights are shared over frames
+# GPU threads that sum one frame's normal equations (then added in lane order); one on a CPU
+SUM_LANES = 64
 
 
 def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None):
@@ -75,6 +77,11 @@ def rotation(w: np.ndarray) -> np.ndarray:
     return out
 
 
+def _sum_lanes(dev: str) -> int:
+    """Threads per frame of the normal equations' sums (SUM_LANES on a GPU, 1 on a CPU)."""
+    return SUM_LANES if wp.get_device(dev).is_cuda else 1
+
+
 class _Placement:
     """The samples (n, 3) placed in frames (F,) of a FrameIndex, chunk by chunk on its device: the per-sample
     point-to-plane terms (warpface.kernels.rigid) stay there between ``residuals`` and ``normal_equations``.
@@ -129,10 +136,11 @@ class _Placement:
         for c in self.chunks:
             rows = c["rows"]
             ww = wp.array(np.ascontiguousarray(w[rows], np.float64).reshape(-1), dtype=wp.float64, device=dev)
-            o = wp.empty((len(rows), 42), dtype=wp.float64, device=dev)
-            wp.launch(_k.plane_normal_equations, dim=len(rows), inputs=[c["z"], c["normal"], c["r"], ww, n],
+            lanes = _sum_lanes(dev)
+            o = wp.empty((len(rows), lanes, 42), dtype=wp.float64, device=dev)
+            wp.launch(_k.plane_normal_equations, dim=(len(rows), lanes), inputs=[c["z"], c["normal"], c["r"], ww, n],
                       outputs=[o], device=dev)
-            out[rows] = o.numpy()
+            out[rows] = o.numpy().sum(1)
         return out[:, :36].reshape(-1, 6, 6), out[:, 36:]
 
 
