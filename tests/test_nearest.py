@@ -39,6 +39,12 @@ def test_grouped_frames_only_see_their_own_points(device):
     d2, i2 = cKDTree(frames[2]).query(q)
     assert np.allclose(d.numpy(), d2, atol=1e-5)
     assert (i.numpy() - idx.offsets[2] == i2).all()
+    # the same frames handed over already concatenated, with their offsets
+    joined = PointIndex(np.concatenate(frames), device=device, group_offsets=idx.offsets)
+    dj, ij = joined.nearest(q, g)
+    assert np.array_equal(ij.numpy(), i.numpy()) and np.array_equal(dj.numpy(), d.numpy())
+    with pytest.raises(ValueError, match="offsets end at"):
+        PointIndex(np.concatenate(frames), device=device, group_offsets=[0, 500, 1000])
 
 
 def test_point_to_plane_on_a_plane(device):

@@ -54,12 +54,20 @@ def spatial_order(points: np.ndarray, cell: float, *, frames: int = 1) -> np.nda
 class PointIndex:
     """A hash grid over target points, optionally split into groups (frames).
 
-    targets: (P, 3) float32 points, or a list of per-frame arrays (n_t, 3) that become groups 0..T-1.
-    ``offsets`` (T + 1,) gives each group's slice of the concatenated targets.
+    targets: (P, 3) float32 points, or a list of per-frame arrays (n_t, 3) that become groups 0..T-1, or (P, 3)
+    already concatenated with ``group_offsets`` (T + 1,). ``offsets`` (T + 1,) gives each group's slice of the
+    concatenated targets.
     """
 
-    def __init__(self, targets, *, device: str, cell: float | None = None, dims: int = 128):
-        if isinstance(targets, (list, tuple)):
+    def __init__(self, targets, *, device: str, cell: float | None = None, dims: int = 128,
+                 group_offsets: np.ndarray | None = None):
+        if group_offsets is not None:
+            pts = np.ascontiguousarray(targets, np.float32).reshape(-1, 3)
+            self.offsets = np.asarray(group_offsets, np.int64)
+            if self.offsets[-1] != len(pts):
+                raise ValueError(f"PointIndex: group offsets end at {self.offsets[-1]} for {len(pts)} targets")
+            groups = np.repeat(np.arange(len(self.offsets) - 1, dtype=np.int32), np.diff(self.offsets))
+        elif isinstance(targets, (list, tuple)):
             counts = np.array([len(t) for t in targets], np.int64)
             pts = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets]) if len(targets) else np.zeros((0, 3), np.float32)
             groups = np.repeat(np.arange(len(targets), dtype=np.int32), counts)
@@ -77,7 +85,8 @@ class PointIndex:
         if cell:
             self.cell = float(cell)
         elif groups is not None:
-            self.cell = 3.0 * float(np.median([surface_spacing(np.asarray(t)) for t in targets if len(t)]))
+            parts = [pts[a:b] for a, b in zip(self.offsets[:-1], self.offsets[1:]) if b > a]
+            self.cell = 3.0 * float(np.median([surface_spacing(t) for t in parts]))
         else:
             self.cell = 3.0 * surface_spacing(pts)
         # on a GPU, the queries still unanswered when the search radius reaches this many point spacings compare
@@ -353,7 +362,11 @@ class FrameIndex:
             if self.streaming:
                 self._resident.clear()           # one chunk on the device at a time
             b = min(a + self.chunk, self.T)
-            self._resident[a] = PointIndex(self.scans[a:b], device=self.device, cell=self.cell)
+            if a == 0 and b == self.T:      # every frame: the concatenation is made already
+                self._resident[a] = PointIndex(self.points_np, device=self.device, cell=self.cell,
+                                               group_offsets=self.offsets)
+            else:
+                self._resident[a] = PointIndex(self.scans[a:b], device=self.device, cell=self.cell)
         return self._resident[a]
 
     def normals_np(self) -> np.ndarray:
