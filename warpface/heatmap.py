@@ -16,9 +16,11 @@ def heat_colors(values: np.ndarray, vmax: float) -> np.ndarray:
     """
     v = np.asarray(values, np.float32)
     known = np.isfinite(v)
-    x = np.clip(np.where(known, v, 0.0) / np.float32(max(vmax, 1e-12)), 0.0, 1.0) * (len(_STOPS) - 1)
-    i = np.minimum(x.astype(np.int64), len(_STOPS) - 2)
-    f = x - i
+    # float32 throughout (the colours are float32): an int64 index would make every later product float64
+    x = np.clip(np.where(known, v, np.float32(0.0)) / np.float32(max(vmax, 1e-12)), np.float32(0.0),
+                np.float32(1.0)) * np.float32(len(_STOPS) - 1)
+    i = np.minimum(x.astype(np.int32), len(_STOPS) - 2)
+    f = x - i.astype(np.float32)
     out = np.empty(v.shape + (3,), np.float32)
     for c in range(3):      # channel by channel: three flat gathers instead of one of (..., 3) rows
         s = _STOPS[:, c]
