@@ -80,6 +80,40 @@ def test_a_step_follows_the_numpy_gauss_newton_step_in_every_chunking(device, mo
         assert np.abs(x[:3]).max() > 1e-4          # the step moved: a test of the terms, not of the start
 
 
+def _open_jaw(p):
+    """The test's open jaw: the front of the face below y = -2.5 moves down and forward, fading in over 2 units."""
+    w = (np.clip((-2.5 - p[:, 1]) / 2.0, 0.0, 1.0) * np.clip(p[:, 2] / 2.0, 0.0, 1.0))[:, None]
+    return p + w * np.array([0.0, -0.4, 0.3])
+
+
+def test_the_skin_below_the_lip_stays_out_of_the_head_motion_without_the_jaw_contour(device):
+    # landmarks without the jaw contour: the open jaw is far from all of them, so their distance weighting counts
+    # it as skull; left out below the lower lip (jaw_plane), the fit follows the skull again
+    rng = np.random.default_rng(4)
+
+    def mask(p):                    # a face mask (no scalp, neck or ears): little rigid skin to outweigh the jaw
+        return p[p[:, 2] > 1.0]
+
+    F0 = mask(_head(rng, 40000))
+    R = rotation(np.radians([1.0, 3.0, 0.5]))
+    t = np.array([0.2, -0.1, 0.15])
+    F1 = mask(_open_jaw(_head(rng, 40000))) @ R.T + t
+    F1 = F1 + rng.normal(0, 0.03, F1.shape)                    # sensor noise
+    face = F0[F0[:, 1] > -1.0]
+    lm = face[rng.choice(len(face), 40, replace=False)]        # 40 landmarks above the lip: no contour
+    K = np.stack([lm, lm @ R.T + t])
+    index = FrameIndex([F0.astype(np.float32), F1.astype(np.float32)], device=device)
+    upper = F0[F0[:, 1] > 0.0]
+
+    def err(**kw):
+        Rh, th = head_motion(index, F0.astype(np.float32), 0, K, np.ones(K.shape[:2], bool), keypoint_reach=6.0,
+                             **kw)
+        return np.linalg.norm(upper @ Rh[1].T + th[1] - (upper @ R.T + t), axis=1).mean()
+
+    reach, plane = err(), err(jaw_plane=([0.0, -2.5, 0.0], [0.0, 1.0, 0.0], 1.0))
+    assert plane < 0.25 * reach and plane < 0.05, (reach, plane)
+
+
 def _scalp(p, amp):
     """The test's scalp: the top of the head (y > 5) bulges up and slides back by amp units, fading in over 3."""
     w = np.clip((p[:, 1] - 5.0) / 3.0, 0.0, 1.0)[:, None]

@@ -301,3 +301,23 @@ def test_automatic_head_motion_keeps_the_estimate_that_fits_the_scans_best(small
     chosen = re.match(r"deformation: head motion (\w+)", note).group(1)
     assert errs[chosen] == min(errs.values())
     assert (r.head is None) == (chosen == "off")
+
+
+def test_the_jaw_plane_lies_at_the_lower_lip_and_faces_the_brows(small_capture):
+    # --head-motion-jaw-fade-mm: landmarks without the jaw contour leave the skin below the lower lip out of the
+    # head-motion fit; the plane comes from the iBUG lower lip, mouth and brows, and not from another numbering
+    from warpface.keypoints import KeyPointSet
+    from warpface.tracking import Tracker
+    cap = warpface.read_capture(small_capture[0])
+    tracker = Tracker(cap, TrackSettings(device="cpu"))
+    ids = np.arange(17, 68)                                   # the inner 51: no contour
+    ref = np.zeros((len(ids), 3))
+    ref[(ids >= 17) & (ids <= 26), 1] = 5.0                   # brows
+    ref[ids >= 48, 1] = -3.0                                  # mouth
+    ref[(ids >= 55) & (ids <= 59), 1] = -4.0                  # lower outer lip
+    ref[:, 0] = np.where(ids % 2, 1.0, -1.0)                  # each group centred on x = 0
+    kp = KeyPointSet.from_landmarks(np.repeat(ref[None], cap.frames, 0), ids, cap.reference)
+    origin, up, fade = tracker.jaw_plane(kp, 1.5)
+    assert np.isclose(origin[1], -4.0) and np.allclose(up, [0.0, 1.0, 0.0]) and fade == 1.5
+    assert tracker.jaw_plane(KeyPointSet.from_landmarks(np.repeat(ref[None], cap.frames, 0), ids + 100,
+                                                        cap.reference), 1.5) is None

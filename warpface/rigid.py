@@ -146,7 +146,7 @@ class _Placement:
 
 def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndarray,
                 valid: np.ndarray, *, samples: int = 4000, iterations: int = 12, seed: int = 0,
-                keypoint_reach: float = 0.0, shared_after: int | None = SHARED_AFTER):
+                keypoint_reach: float = 0.0, shared_after: int | None = SHARED_AFTER, jaw_plane=None):
     """Rigid motion of the reference scan onto each frame.
 
     scan_index: the :class:`warpface.nearest.FrameIndex` of every frame's scan (its normals are used).
@@ -158,6 +158,10 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
     by its mean robust weight over all frames: skin that moves with the expression in some frames (a scalp the
     brows pull, a neck the jaw stretches) is not the skull in any, and in the frames where it moves little it
     would otherwise pull the fit by its small, expression-correlated residuals. None: per-frame weights only.
+    jaw_plane: optional (origin (3,), up (3,) unit, fade) in stage units: samples below the plane through origin
+    normal to up get no weight and those within fade above it a growing one (the skin below the lower lip rides on
+    the jaw; for landmarks without the jaw contour, whose distance weighting would otherwise count the jaw as far
+    skin).
     Returns R (T, 3, 3), t (T, 3) float64; the reference frame gets the identity.
     """
     T = keypoints.shape[0]
@@ -170,6 +174,10 @@ def head_motion(scan_index, ref_points: np.ndarray, ref: int, keypoints: np.ndar
         if len(k0):
             d = np.sqrt(((src[:, None, :] - k0[None]) ** 2).sum(-1).min(1))
             far = 1.0 - np.exp(-((d / keypoint_reach) ** 2))
+    if jaw_plane is not None:
+        origin, up, fade = jaw_plane
+        h = (src - np.asarray(origin, np.float64)) @ np.asarray(up, np.float64)
+        far = far * np.clip(h / max(float(fade), 1e-12), 0.0, 1.0)
     R = np.tile(np.eye(3), (T, 1, 1))
     t = np.zeros((T, 3))
     for f in range(T):

@@ -155,8 +155,15 @@ class HeadMotionSettings(_Validated):
                         choices=HEAD_ESTIMATES)
     reach_mm: float = opt(20.0, "the fit weighs each sample by 1 - exp(-(d/MM)^2), d its distance to the nearest "
                           "landmark: the skin beyond the landmarks is what follows the skull, and a raised brow or an "
-                          "open jaw biases it less; 0 = equal weights. Needs the jaw-contour landmarks (iBUG 0-16)",
+                          "open jaw biases it less; 0 = equal weights. Needs the jaw-contour landmarks (iBUG 0-16), "
+                          "or see --head-motion-jaw-fade-mm",
                           flag="--head-motion-reach-mm", metavar="MM", ge=0.0)
+    jaw_fade_mm: float = opt(0.0, "without the jaw-contour landmarks (detected landmarks leave them out; an "
+                             "inner-51 scheme has none), weigh the samples by their distance to the landmarks all "
+                             "the same, leaving out the skin below the lower lip (iBUG 55-59), which rides on the "
+                             "jaw, and fading it in over MM above it, along the mouth-to-brows direction; 0 = equal "
+                             "weights for such landmarks. 15 helps a capture whose jaw opens wide and hurts others "
+                             "(benchmarks/RESULTS.md)", flag="--head-motion-jaw-fade-mm", metavar="MM", ge=0.0)
     shared: bool = opt(True, "weigh the fit's samples frame by frame only (default: after four per-frame "
                        "iterations each sample's robust weight is scaled by its mean over all frames, so skin that "
                        "moves with the expression in any frame counts less in every frame)",

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from . import temporal
+from . import ibug, temporal
 from .capture import Capture
 from .device import copy_to_host, resolve_device
 from .errors import WarpfaceError
@@ -328,16 +328,43 @@ class Tracker:
         """The per-frame rigid head motion from the whole scans (warpface.rigid.head_motion)."""
         hm = self.settings.head_motion
         reach = hm.reach_mm / self.mmu
+        fade = hm.jaw_fade_mm / self.mmu
+        jaw = self.jaw_plane(kp, fade) if reach > 0 and fade > 0 and not kp.has_contour() else None
         if reach > 0 and not kp.has_contour():
-            # without the jaw contour the open jaw is 'far from every landmark' too: the weights would fit it
-            self.report.info("head motion: equal sample weights (weighting by the distance to the landmarks "
-                             "needs the jaw-contour landmarks, iBUG 0-16)")
-            reach = 0.0
+            if jaw is None:
+                # without the jaw contour the open jaw is 'far from every landmark' too: the weights would fit it
+                self.report.info("head motion: equal sample weights (weighting by the distance to the landmarks "
+                                 "needs the jaw-contour landmarks, iBUG 0-16, or --head-motion-jaw-fade-mm)")
+                reach = 0.0
+            else:
+                self.report.info("head motion: no jaw-contour landmarks; the skin below the lower lip is left out "
+                                 "of the fit (it rides on the jaw)")
         with self.report.bar(1, "head motion") as bar:
             R, t = head_motion(self.scan_index, self.F0, self.ref, kp.frames, kp.valid, seed=self.settings.seed,
-                               keypoint_reach=reach, shared_after=SHARED_AFTER if hm.shared else None)
+                               keypoint_reach=reach, shared_after=SHARED_AFTER if hm.shared else None,
+                               jaw_plane=jaw)
             bar.update()
         return HeadMotion(R, t)
+
+    def jaw_plane(self, kp: KeyPointSet, fade: float):
+        """(origin (3,), up (3,), fade) for rigid.head_motion's jaw_plane: the reference frame's lower outer lip
+        (iBUG 55-59), the unit direction from the mouth's landmarks to the brows', and the fade (stage units);
+        None without iBUG numbering or those landmarks.
+        """
+        lm = ibug.numbered_as_ibug(kp.ids, kp.is_landmark()) if kp.ibug else None
+        if lm is None:
+            return None
+        seen = lm & kp.valid[self.ref]
+        ids = np.asarray(kp.ids)
+        parts = [seen & np.isin(ids, sel) for sel in (ibug.LOWER_OUTER_LIP, ibug.MOUTH, ibug.BROWS)]
+        if not all(p.any() for p in parts):
+            return None
+        lip, mouth, brows = (kp.ref[p].astype(np.float64).mean(0) for p in parts)
+        up = brows - mouth
+        norm = np.linalg.norm(up)
+        if norm <= 0:
+            return None
+        return lip, up / norm, fade
 
     def _head(self):
         """(R, t) of the head motion, or (None, None) without one."""
