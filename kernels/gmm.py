@@ -259,6 +259,15 @@ def gather_within(
             k += 1
 
 
+@wp.func
+def _placeholder_row(out: wp.array(dtype=wp.vec3), out_patch: wp.array(dtype=wp.int32), o: int, p: int, lane: int,
+                     value: float):
+    """A bad patch's single row (all coordinates ``value``), written by its lane 0."""
+    if lane == 0:
+        out[o] = wp.vec3(value)
+        out_patch[o] = p
+
+
 @wp.kernel
 def patch_sources(
     points: wp.array2d(dtype=wp.vec3),
@@ -288,9 +297,7 @@ def patch_sources(
     k = p % K
     o = out_start[p]
     if bad[p] != 0:
-        if lane == 0:
-            out[o] = wp.vec3(0.0)
-            out_patch[o] = p
+        _placeholder_row(out, out_patch, o, p, lane, 0.0)
         return
     c = points[f, picked[k]]
     lo = start[k]
@@ -347,9 +354,7 @@ def patch_targets(
     n = start[p + 1] - start[p]
     o = out_start[p]
     if bad[p] != 0:
-        if lane == 0:
-            out[o] = wp.vec3(1.0e3)
-            out_patch[o] = p
+        _placeholder_row(out, out_patch, o, p, lane, 1.0e3)
         return
     c = centre[p]
     for i in range(lane, n, lanes):

@@ -8,7 +8,7 @@ import warp as wp
 
 from .errors import WarpfaceError
 
-__all__ = ["resolve_device", "host_threads", "run_split", "peak_device_bytes", "copy_to_host"]
+__all__ = ["resolve_device", "host_threads", "run_split", "peak_device_bytes", "copy_to_host", "gpu_lanes"]
 
 _initialised = False
 
@@ -56,6 +56,13 @@ def peak_device_bytes(device: str) -> int | None:
         return int(wp.get_mempool_used_mem_high(device))
     except Exception:   # older Warp without the query: report nothing rather than fail a finished run
         return None
+
+
+def gpu_lanes(device: str, lanes: int) -> int:
+    """Threads a kernel splits one item's loop over: ``lanes`` on a GPU, where one thread an item leaves it idle,
+    and 1 on a CPU, where the lanes would only repeat the work on the same cores.
+    """
+    return int(lanes) if wp.get_device(device).is_cuda else 1
 
 
 _STAGES: dict = {}

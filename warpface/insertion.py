@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .device import gpu_lanes
 from .kernels import gmm as _g
 from .kernels import nearest as _n
 from .keypoints import KeyPointSet
@@ -17,16 +18,15 @@ from .settings import InsertionSettings, RegistrationSettings
 __all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune"]
 
 # GPU threads that share one centre's neighbours (count_within, neighbourhood_correlation): they walk its cells
-# together, so a warp holds one centre's lanes instead of 32 centres' walks; one on a CPU, where the lanes would
-# only repeat the walk
+# together, so a warp holds one centre's lanes instead of 32 centres' walks
 COUNT_LANES = 32
 # threads that move one patch's rows to its common frame (patch_sources, patch_targets): neighbouring rows, a warp
 PATCH_LANES = 32
 
 
 def _lanes(dev: str) -> int:
-    """Threads per centre of the neighbourhood walks (COUNT_LANES on a GPU, 1 on a CPU)."""
-    return COUNT_LANES if wp.get_device(dev).is_cuda else 1
+    """Threads per centre of the neighbourhood walks (warpface.device.gpu_lanes)."""
+    return gpu_lanes(dev, COUNT_LANES)
 
 
 def _neighbourhood(index: PointIndex, values: np.ndarray, queries: np.ndarray, radius: float):
@@ -126,7 +126,7 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
     n = count.numpy().sum(1, dtype=np.int64)
     stride = np.maximum(1, -(-n // cap))
     take = np.where(n > 0, -(-n // stride), 0)
-    start = np.concatenate([[0], np.cumsum(take)]).astype(np.int32)
+    start = _starts(take)
     out = wp.zeros(max(int(start[-1]), 1), dtype=wp.int32, device=dev)
     wp.launch(_g.gather_within, dim=P, inputs=[grid.id, index.points, c, g, float(radius),
                                                wp.array(stride.astype(np.int32), dtype=wp.int32, device=dev),
@@ -212,16 +212,14 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     return tr * radius, R if rot is None else np.einsum("pij,pjk->pik", R, rot), good
 
 
-
-
 def _starts(counts: np.ndarray) -> np.ndarray:
     """(P + 1,) int32 offsets of segments of counts (P,)."""
     return np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
 
 
 def _launch_rows(kernel, counts: np.ndarray, dev: str, inputs: list):
-    """Rows (sum counts,) vec3 and their patch (sum counts,) int32 written by a patch kernel over (P, PATCH_LANES)
-    whose last inputs are the output offsets and the scale (see kernels.gmm.patch_targets).
+    """Rows (sum counts,) vec3 and their patch (sum counts,) int32 written by a patch kernel (kernels.gmm
+    patch_sources, patch_targets) launched over (P, PATCH_LANES) with ``inputs`` and the lane count.
     """
     total = int(np.sum(counts))
     out = wp.empty(max(total, 1), dtype=wp.vec3, device=dev)
@@ -241,7 +239,7 @@ def _patch_sources(deformed, frames, src_idx, src_start, picked, rot, radius, ba
     if isinstance(deformed, wp.array):
         points, index, pick = deformed, src_idx, np.asarray(picked, np.int32)
     else:
-        idx = src_idx.numpy() if isinstance(src_idx, wp.array) else np.asarray(src_idx)
+        idx = src_idx.numpy()
         used, inverse = np.unique(np.concatenate([idx[: start[-1]], picked]), return_inverse=True)
         points = wp.array(np.ascontiguousarray(deformed[:, used], np.float32), dtype=wp.vec3, device=dev)
         index, pick = inverse[: start[-1]].astype(np.int32), inverse[start[-1]:].astype(np.int32)

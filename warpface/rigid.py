@@ -9,13 +9,14 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .device import gpu_lanes
 from .kernels import rigid as _k
 from .nearest import spatial_order
 
 __all__ = ["kabsch", "rotation", "head_motion", "landmark_head_motion"]
 
 SHARED_AFTER = 4        # per-frame iterations before the robust weights are shared over frames
-# GPU threads that sum one frame's normal equations (then added in lane order); one on a CPU
+# GPU threads that sum one frame's normal equations (then added in lane order)
 SUM_LANES = 64
 
 
@@ -78,8 +79,8 @@ def rotation(w: np.ndarray) -> np.ndarray:
 
 
 def _sum_lanes(dev: str) -> int:
-    """Threads per frame of the normal equations' sums (SUM_LANES on a GPU, 1 on a CPU)."""
-    return SUM_LANES if wp.get_device(dev).is_cuda else 1
+    """Threads per frame of the normal equations' sums (warpface.device.gpu_lanes)."""
+    return gpu_lanes(dev, SUM_LANES)
 
 
 class _Placement:
