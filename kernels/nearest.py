@@ -423,3 +423,34 @@ def surface_edges(
                     k += 1
     if write == 0:
         out_count[i] = k
+
+
+@wp.kernel
+def group_bounds(
+    points: wp.array(dtype=wp.vec3),
+    offsets: wp.array(dtype=wp.int32),
+    lo: wp.array2d(dtype=wp.vec3),
+    hi: wp.array2d(dtype=wp.vec3),
+    total: wp.array2d(dtype=wp.vec3d),
+    groups: wp.array(dtype=wp.int32),
+):
+    """Launch dim (G, L): lane l of group g walks every L-th point of the group's slice offsets[g]:offsets[g + 1],
+    from the l-th, for its bounding box lo, hi (G, L) and float64 sum total (G, L) (finite points only; an empty
+    lane keeps +/-1e38 and 0), and writes g to groups (P,) at each of those points where groups has P entries.
+    """
+    g, lane = wp.tid()
+    lanes = lo.shape[1]
+    a = wp.vec3(1.0e38)
+    b = wp.vec3(-1.0e38)
+    s = wp.vec3d(0.0)
+    for j in range(offsets[g] + lane, offsets[g + 1], lanes):
+        p = points[j]
+        if wp.isfinite(p):
+            a = wp.min(a, p)
+            b = wp.max(b, p)
+            s += wp.vec3d(p)
+        if groups.shape[0] > 0:
+            groups[j] = g
+    lo[g, lane] = a
+    hi[g, lane] = b
+    total[g, lane] = s

@@ -166,7 +166,7 @@ def test_oriented_normals_part_touching_sheets_by_their_motion(device):
 
 
 def test_the_exhaustive_tail_gives_the_grid_search_answers(device):
-    # a GPU answers the queries still open at NEAREST_EXHAUSTIVE_SPACINGS by comparing every target of their frame;
+    # a GPU answers the queries still open at sqrt(n / NEAREST_EXHAUSTIVE_WORK) spacings by comparing every target of their frame;
     # forced on here (any device), it must give the grid search's answers bit for bit: far queries, a frame with no
     # points, a query that is not finite, and the facing test; split over any number of lanes a query
     rng = np.random.default_rng(6)
@@ -201,3 +201,18 @@ def test_the_exhaustive_tail_gives_the_grid_search_answers(device):
         facing.append((d.numpy(), i.numpy()))
     assert np.array_equal(facing[0][1], facing[1][1]) and np.array_equal(facing[0][0], facing[1][0])
     assert (facing[0][1] % 2 == 1).all()                       # only the targets that face +z
+
+
+def test_an_index_measures_its_frames_as_numpy_does(device):
+    from warpface.geometry import bounds, surface_spacing
+    rng = np.random.default_rng(12)
+    frames = [(rng.normal(size=(n, 3)) * [4, 3, 1] + f).astype(np.float32) for f, n in enumerate((3000, 0, 1, 2500))]
+    idx = PointIndex(frames, device=device)
+    every = np.concatenate(frames)
+    assert idx.cell == 3.0 * float(np.median([surface_spacing(f) for f in frames if len(f)]))
+    lo, hi = bounds(every)
+    assert idx.diagonal == float(np.linalg.norm(hi - lo))
+    np.testing.assert_allclose(idx.centre, every.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(idx._groups.numpy(), np.repeat([0, 1, 2, 3], [3000, 0, 1, 2500]))
+    one = PointIndex(frames[0], device=device)
+    assert one.cell == 3.0 * surface_spacing(frames[0]) and one._groups is None

@@ -11,7 +11,7 @@ import warp as wp
 
 from .kernels import geometry as _geo
 
-__all__ = ["Topology", "UVSet", "bounds", "frame_sums", "surface_spacing", "vertex_normals"]
+__all__ = ["Topology", "UVSet", "bounds", "frame_sums", "spacing_from_bounds", "surface_spacing", "vertex_normals"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,10 +61,16 @@ def surface_spacing(points: np.ndarray) -> float:
     """
     if len(points) < 2:
         return 1.0
-    lo, hi = bounds(points)
-    ext = np.sort(hi - lo)[::-1]
+    return spacing_from_bounds(*bounds(points), len(points))
+
+
+def spacing_from_bounds(lo: np.ndarray, hi: np.ndarray, n: int) -> float:
+    """``surface_spacing`` of n points whose bounding box is lo, hi (3,)."""
+    if n < 2:
+        return 1.0
+    ext = np.sort(np.asarray(hi) - np.asarray(lo))[::-1]
     area = max(ext[0] * max(ext[1], 1e-9), 1e-12)
-    return float(np.sqrt(area / len(points)))
+    return float(np.sqrt(area / int(n)))
 
 
 def vertex_normals(points: np.ndarray, triangles: np.ndarray, *, device: str) -> np.ndarray:

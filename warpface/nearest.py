@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .device import run_split
-from .geometry import bounds, surface_spacing
+from .device import gpu_lanes, run_split
+from .geometry import spacing_from_bounds, surface_spacing
 from .kernels import nearest as _k
 
 __all__ = ["PointIndex", "FrameIndex", "nearest", "spatial_order"]
@@ -24,11 +24,13 @@ ORIENT_ACROSS_WEIGHT = 3.0
 # query's box touches at most 2 x 2 x 2 cells, near the surface or far from it.
 NEAREST_FIRST_SPACINGS = 1.0
 NEAREST_SPAN = 0.5
-# The few queries left once the radius reaches this many spacings (points beyond a scan's border or in its holes)
-# are far from their surface: a box that reaches its nearest point holds a growing share of the frame, and each
-# doubling quadruples it. A GPU compares a frame's every target with them faster than it walks such boxes (the
-# targets are read once per warp, by broadcast); a CPU core does not, so there the grid search goes on.
-NEAREST_EXHAUSTIVE_SPACINGS = 4.0
+# A query still unanswered at radius r (r/s point spacings) is far from its surface (past a scan's border, over a hole,
+# or an outlier): the next round's box, its 2 x 2 x 2 cells up to 4 r wide cut by the surface, holds about
+# 32 (r/s)^2 targets, each doubling quadruples it, and walking a cell costs about three times a target of a plain
+# pass. So on a GPU the queries left once 96 (r/s)^2 reaches a frame's size compare every target of their frame
+# instead (read once per warp, by broadcast; sqrt(n / NEAREST_EXHAUSTIVE_WORK) spacings, 40 for 150k points); a
+# CPU core gains nothing from that, so there the grid search goes on.
+NEAREST_EXHAUSTIVE_WORK = 96.0
 # Few such queries leave a GPU idle: each is split over up to this many neighbouring threads (coalesced reads of
 # its frame) while queries x lanes stay within NEAREST_EXHAUSTIVE_THREADS, about what fills one; many are one thread
 # each, where a warp's 32 queries share every target read (a broadcast). Launches hold at most
@@ -36,6 +38,8 @@ NEAREST_EXHAUSTIVE_SPACINGS = 4.0
 NEAREST_EXHAUSTIVE_LANES = 64
 NEAREST_EXHAUSTIVE_THREADS = 1 << 18
 NEAREST_EXHAUSTIVE_SLOTS = 1 << 21
+# lanes a group's bounding box is reduced over on a GPU (group_bounds)
+BOUNDS_LANES = 256
 
 
 def spatial_order(points: np.ndarray, cell: float, *, frames: int = 1) -> np.ndarray:
@@ -66,42 +70,58 @@ class PointIndex:
             self.offsets = np.asarray(group_offsets, np.int64)
             if self.offsets[-1] != len(pts):
                 raise ValueError(f"PointIndex: group offsets end at {self.offsets[-1]} for {len(pts)} targets")
-            groups = np.repeat(np.arange(len(self.offsets) - 1, dtype=np.int32), np.diff(self.offsets))
         elif isinstance(targets, (list, tuple)):
             counts = np.array([len(t) for t in targets], np.int64)
             pts = np.concatenate([np.asarray(t, np.float32).reshape(-1, 3) for t in targets]) if len(targets) else np.zeros((0, 3), np.float32)
-            groups = np.repeat(np.arange(len(targets), dtype=np.int32), counts)
             self.offsets = np.concatenate([[0], np.cumsum(counts)])
         else:
             pts = np.asarray(targets, np.float32).reshape(-1, 3)
-            groups = None
-            self.offsets = np.array([0, len(pts)])
+            self.offsets = None
         if len(pts) == 0:
             raise ValueError("PointIndex needs at least one target point")
         self.device = device
-        self.grouped = groups is not None
+        self.grouped = self.offsets is not None
+        if not self.grouped:
+            self.offsets = np.array([0, len(pts)])
         self.points_np = pts
         self.points = wp.array(pts, dtype=wp.vec3, device=device)
+        self._group_offsets = wp.array(self.offsets.astype(np.int32), dtype=wp.int32, device=device)
+        lo, hi, total, self._groups = self._bounds()
+        counts = np.diff(self.offsets)
+        filled = counts > 0
         if cell:
             self.cell = float(cell)
-        elif groups is not None:
-            parts = [pts[a:b] for a, b in zip(self.offsets[:-1], self.offsets[1:]) if b > a]
-            self.cell = 3.0 * float(np.median([surface_spacing(t) for t in parts]))
         else:
-            self.cell = 3.0 * surface_spacing(pts)
+            spacings = [spacing_from_bounds(lo[g], hi[g], counts[g]) for g in np.flatnonzero(filled)]
+            self.cell = 3.0 * float(np.median(spacings) if self.grouped else spacings[0])
         # on a GPU, the queries still unanswered when the search radius reaches this many point spacings compare
-        # every target of their frame (see NEAREST_EXHAUSTIVE_SPACINGS); None searches the grid to the end
-        self.exhaustive_spacings = NEAREST_EXHAUSTIVE_SPACINGS if wp.get_device(device).is_cuda else None
+        # every target of their frame (see NEAREST_EXHAUSTIVE_WORK); None searches the grid to the end
+        frame = float(np.mean(counts[filled]))
+        self.exhaustive_spacings = float(np.sqrt(frame / NEAREST_EXHAUSTIVE_WORK)) \
+            if wp.get_device(device).is_cuda else None
         self.exhaustive_lanes = NEAREST_EXHAUSTIVE_LANES
-        self._group_offsets = None
-        lo, hi = bounds(pts)
-        self.diagonal = float(np.linalg.norm(hi - lo))
-        self.centre = np.array([pts[:, i].mean() for i in range(3)], np.float32)   # (3,), see geometry.bounds
+        self.diagonal = float(np.linalg.norm(hi[filled].max(0) - lo[filled].min(0)))
+        self.centre = (total.sum(0) / len(pts)).astype(np.float32)      # (3,)
         self._dims = dims
-        self._groups = None if groups is None else wp.array(groups, dtype=wp.int32, device=device)
         self._levels: dict[int, tuple[float, wp.HashGrid]] = {}
         self.grid = self._level(0)[1]
         self._no_normals = wp.empty(0, dtype=wp.vec3, device=device)   # nearest() without facing= reads none
+
+    def _bounds(self):
+        """Each group's bounding box lo, hi (G, 3) float32 and float64 sum (G, 3) of its finite points, and the
+        group of every point (P,) int32 on the device (None for an ungrouped index), from one launch of
+        ``group_bounds`` (BOUNDS_LANES lanes a group on a GPU), not from numpy passes over the (P, 3) array.
+        """
+        G = len(self.offsets) - 1
+        lanes = gpu_lanes(self.device, BOUNDS_LANES)
+        lo = wp.empty((G, lanes), dtype=wp.vec3, device=self.device)
+        hi = wp.empty((G, lanes), dtype=wp.vec3, device=self.device)
+        total = wp.empty((G, lanes), dtype=wp.vec3d, device=self.device)
+        groups = wp.empty(self.points.shape[0] if self.grouped else 0, dtype=wp.int32, device=self.device)
+        wp.launch(_k.group_bounds, dim=(G, lanes), inputs=[self.points, self._group_offsets],
+                  outputs=[lo, hi, total, groups], device=self.device)
+        return (lo.numpy().min(1), hi.numpy().max(1), total.numpy().sum(1),
+                groups if self.grouped else None)
 
     def _level(self, k: int):
         """Grid k has cells 2^k times the base cell (made when first needed)."""
@@ -204,8 +224,6 @@ class PointIndex:
         nearest_exhaustive_reduce), in slices that bound the lanes' buffer.
         """
         offsets = self._group_offsets
-        if offsets is None:
-            offsets = self._group_offsets = wp.array(self.offsets.astype(np.int32), dtype=wp.int32, device=self.device)
         lanes = max(1, min(int(self.exhaustive_lanes), NEAREST_EXHAUSTIVE_THREADS // max(active.shape[0], 1)))
         step = max(1, NEAREST_EXHAUSTIVE_SLOTS // lanes)
         n = active.shape[0]
@@ -224,10 +242,8 @@ class PointIndex:
         about 20 neighbours: enough for a stable plane, few enough for 100k x 40 points).
         """
         r = float(radius) if radius else 2.5 * self.cell / 3.0
-        groups = np.repeat(np.arange(len(self.offsets) - 1, dtype=np.int32), np.diff(self.offsets)) if self.grouped \
-            else np.full(len(self.points_np), -1, np.int32)
         out = wp.empty(self.points.shape[0], dtype=wp.vec3, device=self.device)
-        gw = wp.array(groups, dtype=wp.int32, device=self.device)
+        gw = self._groups if self.grouped else wp.full(out.shape[0], -1, dtype=wp.int32, device=self.device)
 
         def chunk(a, b):
             wp.launch(_k.estimate_normals, dim=b - a, inputs=[self.grid.id, self.points, gw, r, int(a)],
