@@ -2,6 +2,7 @@
 
     python benchmarks/bench_nearest.py [--n 150000] [--frames 40]
 
+The build is the index's construction and the coarser grids its queries need (made when a round first needs one).
 Queries: the deformed reference of every frame (N x T points, a few mm off the surface, some far outliers)
 against that frame's scan (N points), all frames in one grouped launch. cKDTree builds one tree per frame.
 """
@@ -39,10 +40,20 @@ def measure(a):
         q = np.concatenate([face_like(a.n, rng) + rng.normal(scale=0.2, size=(a.n, 3)).astype(np.float32) for _ in range(T)])
         q[:: 5000] += np.float32(30.0)
         g = np.repeat(np.arange(T, dtype=np.int32), a.n)
+        import warp as wp
+        wp.load_module("warpface.kernels.nearest", device=dev)
         t0 = time.perf_counter()
         idx = PointIndex(scans, device=dev)
+        wp.synchronize_device(dev)
         t_build = time.perf_counter() - t0
-        t_q = timeit(lambda: idx.nearest(q, g), dev, repeat=3)
+        # the coarser grids are built when a round first needs one: the first query's time beyond a later one's
+        # counts as building
+        t0 = time.perf_counter()
+        idx.nearest(q, g)
+        wp.synchronize_device(dev)
+        t_first = time.perf_counter() - t0
+        t_q = timeit(lambda: idx.nearest(q, g), dev, repeat=3, warmup=0)
+        t_build += max(t_first - t_q, 0.0)
         d, _ = idx.nearest(q, g)
         d = d.numpy()
         t0 = time.perf_counter()

@@ -126,6 +126,19 @@ def rigid_stats(
     store_moments(k * src.shape[0] + s, x, w_sum, sy, best, sigma[p], rows)
 
 
+@wp.func
+def _walk_box(z0: wp.vec3, z1: wp.vec3, r: float, two: int):
+    """Centre and half-width of a query box that holds z0 +/- r and, where ``two`` != 0, z1 +/- r (with a little
+    slack for rounding); z0 +/- r itself otherwise.
+    """
+    c = z0
+    h = r
+    if two != 0:
+        c = 0.5 * (z0 + z1)
+        h = (r + 0.5 * wp.length(z1 - z0)) * 1.0001
+    return c, h
+
+
 @wp.kernel
 def rigid_stats_cutoff(
     grid: wp.uint64,
@@ -136,38 +149,58 @@ def rigid_stats_cutoff(
     trans: wp.array(dtype=wp.vec3),
     sigma: wp.array(dtype=float),
     reach: float,
+    sets: int,
     rows: Moments,
 ):
-    """Launch dim (K, S): the rows of :func:`rigid_stats` (P = sigma's length), summed only over targets within
-    reach * 2 sigma.
+    """Launch dim (H, S), H = ceil(K / 2) for K = ``sets`` transform sets: the rows of :func:`rigid_stats`
+    (P = sigma's length) for sets 2h and 2h + 1 (where K has it), summed only over targets within reach * 2 sigma.
 
     grid: a HashGrid over ``tgt`` whose groups are the patch indices. Pairs beyond the reach weigh at most
     exp(-reach^2) each (1.2e-4 at reach 3), so the fine scales, where almost every pair is negligible, cost a
-    small fraction of the full double sum.
+    small fraction of the full double sum. The two sets share one walk of the grid, over a box that holds both
+    of their boxes: the grid visits cells in x, y, z order, so each set meets its own pairs in the order its own
+    box gives, and its sums are the same floats as from a walk of its own.
     """
-    k, s = wp.tid()
+    h, s = wp.tid()
+    k0 = 2 * h
+    k1 = wp.min(k0 + 1, sets - 1)
+    P = sigma.shape[0]
     p = src_patch[s]
-    kp = k * sigma.shape[0] + p
     x = src[s]
-    z = rot[kp] * x + trans[kp]
+    z0 = rot[k0 * P + p] * x + trans[k0 * P + p]
+    z1 = rot[k1 * P + p] * x + trans[k1 * P + p]
     sg = sigma[p]
     inv = 1.0 / (4.0 * sg * sg)
     r = reach * 2.0 * sg
     r2 = r * r
-    w_sum = float(0.0)
-    sy = wp.vec3(0.0)
-    best = float(1.0e30)
-    q = wp.hash_grid_query(grid, z, r, p)
+    w0 = float(0.0)
+    w1 = float(0.0)
+    sy0 = wp.vec3(0.0)
+    sy1 = wp.vec3(0.0)
+    best0 = float(1.0e30)
+    best1 = float(1.0e30)
+    two = int(k1 != k0)
+    c, half = _walk_box(z0, z1, r, two)
+    q = wp.hash_grid_query(grid, c, half, p)
     j = int(0)
     while wp.hash_grid_query_next(q, j):
         y = tgt[j]
-        d2 = wp.length_sq(z - y)
+        d2 = wp.length_sq(z0 - y)
         if d2 <= r2:
             w = wp.exp(-d2 * inv)
-            w_sum += w
-            sy += w * y
-            best = wp.min(best, d2)
-    store_moments(k * src.shape[0] + s, x, w_sum, sy, best, sg, rows)
+            w0 += w
+            sy0 += w * y
+            best0 = wp.min(best0, d2)
+        if two != 0:
+            e2 = wp.length_sq(z1 - y)
+            if e2 <= r2:
+                v = wp.exp(-e2 * inv)
+                w1 += v
+                sy1 += v * y
+                best1 = wp.min(best1, e2)
+    store_moments(k0 * src.shape[0] + s, x, w0, sy0, best0, sg, rows)
+    if two != 0:
+        store_moments(k1 * src.shape[0] + s, x, w1, sy1, best1, sg, rows)
 
 
 @wp.kernel

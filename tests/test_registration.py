@@ -193,3 +193,21 @@ def test_the_device_loop_follows_the_numpy_loop(device):
     np.testing.assert_allclose(t, t_ref, atol=1e-9)
     tz = np.array([tr[1][2] for tr in truth])
     assert np.abs(t[:, 2] - tz).mean() < 0.5 * np.abs(tz).mean()     # and it registers (along the normal)
+
+
+def test_transform_sets_sharing_a_grid_walk_get_their_own_walks_sums(device):
+    # the over-relaxed trials are summed two sets to a walk of the patch grid; each set's moments must be the
+    # floats of a walk of its own (an odd set count leaves the last one alone)
+    from warpface.registration import _stats
+    rng = np.random.default_rng(8)
+    src, tgt, _ = _pairs(rng, P=4)
+    pp = make_patch_pairs(src, tgt, device=device)
+    R = np.stack([[rotation(rng.normal(size=3) * 0.2) for _ in range(4)] for _ in range(3)])
+    t = rng.normal(size=(3, 4, 3)) * 0.1
+    sigma = np.full(4, 0.06)
+    together = _stats(pp, R, t, sigma, reach=3.0)
+    for k in range(3):
+        alone = _stats(pp, R[k], t[k], sigma, reach=3.0)
+        for a, b in zip(together, alone):
+            np.testing.assert_array_equal(a[k], b)
+    assert together[0].min() > 0 and not np.array_equal(together[0][0], together[0][1])

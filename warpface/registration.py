@@ -123,8 +123,9 @@ def _device_stats(pp: PatchPairs, Rw: wp.array, tw: wp.array, sw: wp.array, reac
             wp.launch(_k.rigid_stats, dim=(K, n), inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw,
                                                           tw, sw], outputs=[rows], device=dev)
         else:
-            wp.launch(_k.rigid_stats_cutoff, dim=(K, n), inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b], pp.tgt, Rw,
-                                                               tw, sw, float(reach)], outputs=[rows], device=dev)
+            wp.launch(_k.rigid_stats_cutoff, dim=(-(-K // 2), n), inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b],
+                                                                         pp.tgt, Rw, tw, sw, float(reach), K],
+                      outputs=[rows], device=dev)
         parts[a] = _moments(K * P, dev)
         wp.launch(_k.sum_rows, dim=(K, P), inputs=[pp.src_start, int(a), int(n), rows], outputs=[parts[a]],
                   device=dev)
