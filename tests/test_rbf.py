@@ -194,28 +194,3 @@ def test_moving_centres_are_not_shared():
     inverse = fit_rbf(Kt, np.broadcast_to(K0, Kt.shape), np.ones(Kt.shape[:2], bool),
                       RBFSettings(kernel="linear", mode="displacement", affine=True), mm_per_unit=10.0)
     assert rbf.shared_centres(inverse) is None
-
-
-@pytest.mark.parametrize("kernel", ["gaussian", "linear"])
-def test_tiled_kernels_give_the_per_point_kernels_result_bit_for_bit(device, kernel, monkeypatch):
-    import warpface.rbf as rbf
-    rng = np.random.default_rng(9)
-    K0, Kt, X = _data(rng, M=70, N=1300, T=11)        # 70 centres: a full tile and a partial one; 1300 points: 3 blocks
-    valid = rng.random(Kt.shape[:2]) > 0.15
-    s = RBFSettings(kernel=kernel, mode="displacement", affine=True, width_mm=25.0)
-    model = fit_rbf(K0, Kt, valid, s, mm_per_unit=10.0, src_lip=rng.normal(size=70),
-                    width_scale=rng.uniform(0.5, 1.5, 70) if kernel == "gaussian" else None)
-    inverse = fit_rbf(Kt, np.broadcast_to(K0, Kt.shape), valid, s, mm_per_unit=10.0)
-    lip = rng.normal(size=len(X))
-    # points frame by frame, as the tracker passes them, but with some in another frame's run
-    frame = np.sort(rng.integers(0, 11, len(X))).astype(np.int32)
-    frame[rng.choice(len(X), 40, replace=False)] = rng.integers(0, 11, 40)
-    results = {}
-    for use in (True, False):
-        monkeypatch.setattr(rbf, "_tiled", lambda d, use=use: use)
-        results[use] = (deform(X, model, device=device, point_lip=lip).numpy(),
-                        deform_framed(X, frame, inverse, device=device).numpy())
-    np.testing.assert_array_equal(results[True][0], results[False][0])
-    np.testing.assert_array_equal(results[True][1], results[False][1])
-    ref = evaluate_numpy(inverse, X[frame == 4], 4)
-    assert np.abs(results[True][1][frame == 4] - ref).max() <= 1e-4 * np.abs(ref).max()

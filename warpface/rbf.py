@@ -320,11 +320,6 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) ->
     if rows is not None:
         shared = _shared_maps(model, rows, device)
         B = -(-T // _k.FRAME_BLOCK)
-        if _tiled(device):
-            weights = wp.array(shared.coeffs.numpy().reshape(-1, B, _k.FRAME_BLOCK, 3), dtype=_k.mat83, device=device)
-            wp.launch(_k.deform_shared_centres_tiled, dim=(B, _tile_threads(N)), inputs=[pts, pl, 0, N, shared, weights],
-                      outputs=[out], block_dim=_k.TILE_THREADS, device=device)
-            return out
 
         def block(a, b):
             wp.launch(_k.deform_shared_centres, dim=(B, b - a), inputs=[pts, pl, int(a), shared], outputs=[out],
@@ -349,24 +344,7 @@ def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_li
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
     out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
-    inputs = [pts, pf, _point_lip(point_lip, pts.shape[0], device), _device_maps(model, device)]
-    if _tiled(device):
-        wp.launch(_k.deform_framed_points_tiled, dim=_tile_threads(pts.shape[0]), inputs=inputs, outputs=[out],
-                  block_dim=_k.TILE_THREADS, device=device)
-    else:
-        wp.launch(_k.deform_framed_points, dim=pts.shape[0], inputs=inputs, outputs=[out], device=device)
+    wp.launch(_k.deform_framed_points, dim=pts.shape[0],
+              inputs=[pts, pf, _point_lip(point_lip, pts.shape[0], device), _device_maps(model, device)],
+              outputs=[out], device=device)
     return out
-
-
-def _tiled(device: str) -> bool:
-    """Whether ``deform`` and ``deform_framed`` use the tiled kernels: on a GPU, where a block shares each centre
-    it stages in shared memory over its threads' points; a CPU thread runs alone, so there the per-point kernels are
-    as fast and split over the cores.
-    """
-    return wp.get_device(device).is_cuda
-
-
-def _tile_threads(n: int) -> int:
-    """Threads of a tiled launch over n points: TILE_POINTS a thread, in whole blocks."""
-    per_block = _k.TILE_THREADS * _k.TILE_POINTS
-    return max(1, -(-n // per_block)) * _k.TILE_THREADS
