@@ -27,9 +27,8 @@ NEAREST_SPAN = 0.5
 # A query still unanswered at radius r (r/s point spacings) is far from its surface (past a scan's border, over a hole,
 # or an outlier): the next round's box, its 2 x 2 x 2 cells up to 4 r wide cut by the surface, holds about
 # 32 (r/s)^2 targets, each doubling quadruples it, and walking a cell costs about three times a target of a plain
-# pass. So on a GPU the queries left once 96 (r/s)^2 reaches a frame's size compare every target of their frame
-# instead (read once per warp, by broadcast; sqrt(n / NEAREST_EXHAUSTIVE_WORK) spacings, 40 for 150k points); a
-# CPU core gains nothing from that, so there the grid search goes on.
+# pass. So the queries left once 96 (r/s)^2 reaches a frame's size compare every target of their frame instead
+# (sqrt(n / NEAREST_EXHAUSTIVE_WORK) spacings, 40 for 150k points; on a GPU read once per warp, by broadcast).
 NEAREST_EXHAUSTIVE_WORK = 96.0
 # Few such queries leave a GPU idle: each is split over up to this many neighbouring threads (coalesced reads of
 # its frame) while queries x lanes stay within NEAREST_EXHAUSTIVE_THREADS, about what fills one; many are one thread
@@ -94,12 +93,11 @@ class PointIndex:
         else:
             spacings = [spacing_from_bounds(lo[g], hi[g], counts[g]) for g in np.flatnonzero(filled)]
             self.cell = 3.0 * float(np.median(spacings) if self.grouped else spacings[0])
-        # on a GPU, the queries still unanswered when the search radius reaches this many point spacings compare
-        # every target of their frame (see NEAREST_EXHAUSTIVE_WORK); None searches the grid to the end
+        # the queries still unanswered when the search radius reaches this many point spacings compare every target
+        # of their frame (see NEAREST_EXHAUSTIVE_WORK); None searches the grid to the end
         frame = float(np.mean(counts[filled]))
-        self.exhaustive_spacings = float(np.sqrt(frame / NEAREST_EXHAUSTIVE_WORK)) \
-            if wp.get_device(device).is_cuda else None
-        self.exhaustive_lanes = NEAREST_EXHAUSTIVE_LANES
+        self.exhaustive_spacings = float(np.sqrt(frame / NEAREST_EXHAUSTIVE_WORK))
+        self.exhaustive_lanes = gpu_lanes(device, NEAREST_EXHAUSTIVE_LANES)
         self.diagonal = float(np.linalg.norm(hi[filled].max(0) - lo[filled].min(0)))
         self.centre = (total.sum(0) / len(pts)).astype(np.float32)      # (3,)
         self._dims = dims
@@ -220,8 +218,8 @@ class PointIndex:
 
     def _nearest_exhaustive(self, q, g, active, qn, tn, min_cos: float, facing: bool, r: float, dist, index):
         """Answer the queries ``active`` by comparing every target of their group (nearest_exhaustive over
-        up to ``exhaustive_lanes`` lanes a query, fewer when the queries fill the device themselves, then
-        nearest_exhaustive_reduce), in slices that bound the lanes' buffer.
+        up to ``exhaustive_lanes`` lanes a query on a GPU, fewer when the queries fill it themselves, one on a CPU,
+        split over its threads; then nearest_exhaustive_reduce), in slices that bound the lanes' buffer.
         """
         offsets = self._group_offsets
         lanes = max(1, min(int(self.exhaustive_lanes), NEAREST_EXHAUSTIVE_THREADS // max(active.shape[0], 1)))
@@ -231,9 +229,13 @@ class PointIndex:
         part_i = wp.empty((min(n, step), lanes), dtype=wp.int32, device=self.device)
         for a in range(0, n, step):
             b = min(a + step, n)
-            wp.launch(_k.nearest_exhaustive, dim=(b - a, lanes),
-                      inputs=[q, g, active[a:b], self.points, offsets, qn, tn, min_cos, int(facing)],
-                      outputs=[part_d, part_i], device=self.device)
+
+            def chunk(c0, c1, a=a):
+                wp.launch(_k.nearest_exhaustive, dim=(c1 - c0, lanes),
+                          inputs=[q, g, active[a + c0:a + c1], self.points, offsets, qn, tn, min_cos, int(facing)],
+                          outputs=[part_d[c0:c1], part_i[c0:c1]], device=self.device)
+
+            run_split(self.device, b - a, chunk, min_chunk=16, module=_k)
             wp.launch(_k.nearest_exhaustive_reduce, dim=b - a, inputs=[active[a:b], part_d, part_i, r],
                       outputs=[dist, index], device=self.device)
 
