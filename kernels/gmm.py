@@ -139,6 +139,16 @@ def _walk_box(z0: wp.vec3, z1: wp.vec3, r: float, two: int):
     return c, h
 
 
+@wp.func
+def _gauss_pair(z: wp.vec3, y: wp.vec3, r2: float, inv: float, w_sum: float, sy: wp.vec3, best: float):
+    """One target y's terms of a row's sums (w_sum, sy, best) for transformed source z, where |z - y|^2 <= r2."""
+    d2 = wp.length_sq(z - y)
+    if d2 <= r2:
+        w = wp.exp(-d2 * inv)
+        return w_sum + w, sy + w * y, wp.min(best, d2)
+    return w_sum, sy, best
+
+
 @wp.kernel
 def rigid_stats_cutoff(
     grid: wp.uint64,
@@ -185,19 +195,9 @@ def rigid_stats_cutoff(
     j = int(0)
     while wp.hash_grid_query_next(q, j):
         y = tgt[j]
-        d2 = wp.length_sq(z0 - y)
-        if d2 <= r2:
-            w = wp.exp(-d2 * inv)
-            w0 += w
-            sy0 += w * y
-            best0 = wp.min(best0, d2)
+        w0, sy0, best0 = _gauss_pair(z0, y, r2, inv, w0, sy0, best0)
         if two != 0:
-            e2 = wp.length_sq(z1 - y)
-            if e2 <= r2:
-                v = wp.exp(-e2 * inv)
-                w1 += v
-                sy1 += v * y
-                best1 = wp.min(best1, e2)
+            w1, sy1, best1 = _gauss_pair(z1, y, r2, inv, w1, sy1, best1)
     store_moments(k0 * src.shape[0] + s, x, w0, sy0, best0, sg, rows)
     if two != 0:
         store_moments(k1 * src.shape[0] + s, x, w1, sy1, best1, sg, rows)
