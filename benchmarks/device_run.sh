@@ -4,7 +4,9 @@
 # streaming and peak memory), STEP=profile the whole 150k x 40 run's profile (profile_run.py: stages, functions,
 # kernels; once more with blocking launches), STEP=compare the 150k x 40 sample tracked by this tree and by the
 # reference tree REF_TREE (a `git archive REV warpface kernels` extracted in a carried folder), each twice, with
-# the wall times and benchmarks/compare_usd.py's verdict. PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects
+# the wall times and benchmarks/compare_usd.py's verdict; STEP=essentials, for a short lease, the CUDA tests of the
+# RBF, nearest-point and registration modules, then compare, then the RBF and nearest-point stage rows alone (about
+# 4 minutes). PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects
 # warp-lang/usd-core and friends on PYTHONPATH (carried wheels; pycpd from .whl when carried); imports warpface
 # from the tree. Each step has its own time limit.
 set -uo pipefail
@@ -30,6 +32,14 @@ case "${STEP:-all}" in
       > "$OUT/profile_cuda.txt" 2>&1
     CUDA_LAUNCH_BLOCKING=1 timeout ${T_PROFILE:-240} python3 benchmarks/profile_run.py --device cuda:0 --top 50 \
       > "$OUT/profile_cuda_blocking.txt" 2>&1 ;;
+esac
+case "${STEP:-all}" in
+  essentials)
+    (time timeout 90 python3 -m pytest -q -x -p no:cacheprovider tests/test_rbf.py tests/test_nearest.py \
+        tests/test_registration.py -k cuda) > "$OUT/pytest_cuda.txt" 2>&1
+    STEP=compare bash "$0"
+    timeout 60 python3 benchmarks/bench_rbf.py --devices cuda:0 --centres 500 > "$OUT/bench_rbf.txt" 2>&1
+    timeout 60 python3 benchmarks/bench_nearest.py --devices cuda:0 > "$OUT/bench_nearest.txt" 2>&1 ;;
 esac
 case "${STEP:-all}" in
   compare)
