@@ -12,6 +12,7 @@ import sys
 import time
 
 import numpy as np
+import warp as wp
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -40,7 +41,6 @@ def measure(a):
         q = np.concatenate([face_like(a.n, rng) + rng.normal(scale=0.2, size=(a.n, 3)).astype(np.float32) for _ in range(T)])
         q[:: 5000] += np.float32(30.0)
         g = np.repeat(np.arange(T, dtype=np.int32), a.n)
-        import warp as wp
         wp.load_module("warpface.kernels.nearest", device=dev)
         t0 = time.perf_counter()
         idx = PointIndex(scans, device=dev)

@@ -87,7 +87,7 @@ class PointIndex:
         self._group_offsets = wp.array(self.offsets.astype(np.int32), dtype=wp.int32, device=device)
         lo, hi, total, self._groups = self._bounds()
         counts = np.diff(self.offsets)
-        filled = counts > 0
+        filled = (counts > 0) & (lo <= hi).all(1)         # groups with a finite point
         if cell:
             self.cell = float(cell)
         else:
