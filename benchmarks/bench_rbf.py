@@ -27,6 +27,7 @@ def parser():
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--centres", type=int, nargs="+", default=[68, 200, 500])
     ap.add_argument("--cpu-frames", type=int, default=4, help="frames timed on the CPU backend (scaled to --frames)")
+    ap.add_argument("--devices", nargs="+", default=None, help="default: the CPU and every GPU")
     return ap
 
 
