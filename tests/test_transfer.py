@@ -4,6 +4,7 @@ from pxr import Usd, UsdGeom
 from support import run_cli, tracked_scene, write_face
 
 import warpface
+from warpface.geometry import Topology
 from warpface.settings import TransferSettings
 from warpface.transfer import transfer_motion
 from warpface.usd.validate import usd_validation_errors
@@ -126,3 +127,33 @@ def test_point_cloud_source_on_ict_beats_the_landmark_reference(shared_dir):
     surface = _relative_error(src, T0, lm, truth, tris, TransferSettings(device="cpu", refine=2))
     landmarks = _relative_error(src, T0, lm, truth, tris, TransferSettings(device="cpu", correspondence="landmarks"))
     assert surface < 0.6 * landmarks, (surface, landmarks)
+
+
+def test_displacement_smoothing_denoises_a_point_cloud_source_and_leaves_a_mesh_source_alone(device, sample):
+    """A point-cloud source's copied displacements carry its sampling; the umbrella passes on the target mesh
+    lower that noise (here: 0.02 per point on the source's motion) and leave a constant part of the field as it is.
+    A mesh source is copied vertex for vertex: the setting does not touch it.
+    """
+    src, T0, lm, truth, (counts, idx) = _pair(sample)
+    tris = Topology(np.asarray(counts), np.asarray(idx)).triangles()
+    rng = np.random.default_rng(3)
+    noisy = src.points + np.concatenate([np.zeros((1,) + src.points.shape[1:]),
+                                         rng.normal(scale=0.02, size=(len(src.points) - 1,) + src.points.shape[1:])]
+                                        ).astype(np.float32)
+    pts = tracked_scene(noisy, src.keypoints.positions)
+
+    def err(scene, n):
+        pred = transfer_motion(scene, T0, lm, np.arange(len(lm)), TransferSettings(device=device,
+                               displacement_smoothing=n), target_triangles=tris)
+        return pred, float(np.linalg.norm(pred - truth, axis=2).mean())
+
+    (_, e0), (p2, e2) = err(pts, 0), err(pts, 2)
+    assert e2 < 0.8 * e0, (e0, e2)
+    # a uniform shift of every source point in every frame after the first reaches the target unchanged
+    shift = np.array([0.3, -0.2, 0.1], np.float32)
+    later = (np.arange(len(noisy)) > 0).astype(np.float32)[:, None, None] * shift
+    moved = tracked_scene(noisy + later, src.keypoints.positions + later)
+    p2s, _ = err(moved, 2)
+    np.testing.assert_allclose(p2s[1:] - p2[1:], np.broadcast_to(shift, p2[1:].shape), atol=2e-4)
+    meshed = tracked_scene(src.points, src.keypoints.positions, triangles=tris)
+    assert np.array_equal(err(meshed, 0)[0], err(meshed, 3)[0])

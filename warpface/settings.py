@@ -446,6 +446,9 @@ class TransferSettings(_Validated):
                                ge=1.0, cli=False)
     facing_cos: float = opt(0.5, "least cosine between a target point's mapped normal and its match's (keeps a "
                             "lip from matching the facing lip)", ge=-1.0, le=1.0, cli=False)
+    displacement_smoothing: int = opt(1, "from a point-cloud source onto a mesh target: umbrella passes over the "
+                                      "target's edges, each moving a copied displacement halfway to its "
+                                      "neighbours' mean (0: none)", ge=0)
     seed: int = opt(0, "seed of the ICP's steering points", cli=False)
     device: str | None = opt(None, "cpu, cuda or cuda:N (default: cuda when available)")
 

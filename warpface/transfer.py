@@ -7,7 +7,7 @@ Methods:
   'displacement' (default): a dense map from each target point to a point of the source's reference face (a
       landmark thin-plate map, the nearest source point facing the same way, refined by a stiff-to-soft
       non-rigid ICP), and each frame's source displacement copied across (optionally in the source head's frame
-      and through the map's local Jacobian).
+      and through the map's local Jacobian); from a point-cloud source onto a mesh, smoothed over the mesh.
   'paper': sections 6.1-6.4 as written: deform every source frame into the target's space with the landmark
       RBF (eq. 6), sample key points on the target, pair them with the nearest deformed source points, and
       move the target's key points along eq. 7's directions with eq. 8's weights (eq. 9).
@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import WarpfaceError
-from .geometry import surface_spacing, vertex_normals
+from .geometry import ring_average, surface_spacing, vertex_normals
 from .nearest import PointIndex
 from .rbf import deform, deform_framed, evaluate_numpy, fit_rbf
 from .rigid import kabsch
@@ -198,11 +198,21 @@ def transfer_motion(source: TrackedScene, target_points: np.ndarray, target_land
             e[c] = h
             Jt[:, :, c] = (evaluate_numpy(m, T0 + e, 0) - evaluate_numpy(m, T0 - e, 0)) / (2 * h)
         J = np.linalg.inv(Jt)
+    # from a point cloud, each copied displacement is that of one sample near the matched skin, so the copies
+    # carry the source's sampling as noise (a mesh source's vertices are the skin itself): half-steps towards the
+    # 1-ring mean on the target mesh low-pass it (lips and lids part along the mesh's open seams, so no step
+    # averages across them)
+    smooth = s.displacement_smoothing if source.triangles() is None else 0
+    if target_triangles is None or len(target_triangles) == 0:
+        smooth = 0
+    ring = ring_average(target_triangles, len(T0)) if smooth else None
     out = np.empty((T, len(T0), 3), np.float32)
     for f in range(T):
         disp = (local[f] - S[ref])[nn].mean(1)
         if J is not None:
             disp = np.einsum("nij,nj->ni", J, disp)
+        for _ in range(smooth):
+            disp = 0.5 * (disp + ring @ disp)
         y = T0 + s.alpha * disp
         if s.head_motion:
             # the target turns about its own centre as the source head turned, and travels as the source's centre did
