@@ -79,7 +79,7 @@ def main():
     views = [View(name=c.name, prim="", cameras=[c], images=[None], image_arrays=[im]) for c, im in zip(cams, images)]
     cap = Capture(path="james", scan_prim="", keypoints_prim="", times=np.zeros(1), scans=[P.astype(np.float32)],
                   keypoints=None, keypoint_ids=None, views=views, meters_per_unit=0.001)
-    out, rep = detect_keypoints(cap, LandmarkSettings(backend="dlib", contour=True,
+    out, rep = detect_keypoints(cap, LandmarkSettings(backend="dlib", contour=True, inner_lip=True,
                                                                     lift=LiftSettings(combine=a.lift)), device="cpu")
     K = out.keypoints[0].astype(np.float64)
     order = np.zeros(68, int)

@@ -117,10 +117,16 @@ def test_dlib_finds_the_ict_face_and_lifts_it(ict_images):
     assert cap.keypoints is None                    # the capture it was given is left as it was
     cap = found
     assert rep.detected.all()
-    err = np.linalg.norm(cap.keypoints - syn.landmarks, axis=-1)[:, INNER_51] * 10.0
+    # the jaw contour and the inner lip (silhouette and opening edges) are left out, the other 43 lifted
+    skin = np.setdiff1d(INNER_51, np.arange(60, 68))
+    err = np.linalg.norm(cap.keypoints - syn.landmarks, axis=-1)[:, skin] * 10.0
     assert np.nanmedian(err) < 7.0                  # mm, uncalibrated (bench: about 4.7)
-    assert np.isfinite(cap.keypoints[:, INNER_51]).all()
+    assert np.isfinite(cap.keypoints[:, skin]).all()
+    assert np.isnan(cap.keypoints[:, :17]).all() and np.isnan(cap.keypoints[:, 60:]).all()
     assert rep.jitter_px[1] <= rep.jitter_px[0] + 1e-9
+    every, _ = detect_keypoints(cap, LandmarkSettings(backend="dlib", contour=True, inner_lip=True), device="cpu")
+    assert np.isfinite(every.keypoints).all()
+    np.testing.assert_array_equal(every.keypoints[:, skin], cap.keypoints[:, skin])
 
 
 def test_mediapipe_when_installed(shared_dir):
@@ -157,7 +163,8 @@ def test_usd_detects_reports_bad_frames_and_goes_on(ict_images, tmp_path):
     st = Usd.Stage.Open(out)
     kp = UsdGeom.Points(st.GetPrimAtPath("/Tracked/keypoints"))
     ids = np.asarray(kp.GetIdsAttr().Get())
-    assert len(ids) >= 51 and set(range(17, 68)) <= set(ids.tolist()) and not set(range(17)) & set(ids.tolist())
+    # the jaw contour and the inner lip are left out by default (--contour, --inner-lip)
+    assert set(range(17, 60)) <= set(ids.tolist()) and not (set(range(17)) | set(range(60, 68))) & set(ids.tolist())
     conf = np.asarray(UsdGeom.PrimvarsAPI(kp.GetPrim()).GetPrimvar("confidence").Get(0))
     assert ((conf >= 0) & (conf <= 1)).all() and conf.mean() > 0.5     # the lifting's confidence, not just 0/1
     assert "(detected: dlib)" in st.GetRootLayer().customLayerData["warpface"]["keypointsSource"]

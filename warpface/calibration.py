@@ -127,7 +127,7 @@ def calibrate_capture(path: str, out: str, *, backend: str | None, combine: str,
         if 0 <= i < ibug.COUNT:
             wanted[:, i] = wanted_cap.keypoints[:, c]
     report = Reporter(quiet)
-    ls = LandmarkSettings(backend=backend, lift=LiftSettings(combine=combine), contour=True)
+    ls = LandmarkSettings(backend=backend, lift=LiftSettings(combine=combine), contour=True, inner_lip=True)
     cap, rep = detect_keypoints(read_capture(path, sel, detect=True), ls, device=resolve_device(device),
                                 report=report)
     for w in rep.warnings:

@@ -106,7 +106,7 @@ def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
     out = dataclasses.replace(capture, keypoints=kp, keypoint_ids=np.arange(ibug.COUNT, dtype=np.int64),
                               keypoint_names=list(ibug.NAMES), keypoint_confidence=kconf,
                               keypoints_prim=f"(detected: {det.name})", warnings=list(capture.warnings) + warnings)
-    out.check_keypoints(ignore=None if s.contour else ibug.CONTOUR)
+    out.check_keypoints(ignore=_left_out(s))
     return out, LandmarkReport(pixels=refined, detected=detected, confidence=kconf,
                                jitter_px=(_jitter(pixels), _jitter(refined)),
                                jitter_mm=_jitter(kp.astype(np.float64)) * capture.mm_per_unit, warnings=warnings)
@@ -201,7 +201,15 @@ def _lift(capture, s, views, pixels, images, conf, detected, offsets, device, re
         kconf[spikes] = 0.0
     if offsets is not None:
         kp = apply_calibration(kp, offsets, capture.scans, device=device).astype(np.float32)
-    if not s.contour:
-        kp[:, ibug.CONTOUR] = np.nan
-        kconf[:, ibug.CONTOUR] = 0.0
+    out = _left_out(s)
+    kp[:, out] = np.nan
+    kconf[:, out] = 0.0
     return refined, kp, kconf
+
+
+def _left_out(s: LandmarkSettings) -> np.ndarray:
+    """The iBUG ids (int64) a detector's landmarks leave out: the points that mark a silhouette or an opening's
+    edge rather than a point of skin (the jaw contour, the inner lip), unless asked for.
+    """
+    return np.concatenate([np.zeros(0, np.int64), [] if s.contour else ibug.CONTOUR,
+                           [] if s.inner_lip else ibug.INNER_LIP]).astype(np.int64)

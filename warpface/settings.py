@@ -357,6 +357,8 @@ class LandmarkSettings(_Validated):
                             cli=False)
     contour: bool = opt(False, "also use the 17 jaw-contour landmarks (silhouette points that slide over the "
                         "skin; left out by default)")
+    inner_lip: bool = opt(False, "also use the 8 inner-lip landmarks (iBUG 60-67: the edge of the mouth's "
+                          "opening, which slides over the lips as the jaw opens; left out by default)")
     calibration: str | None = opt(None, "per-landmark offsets from `warpface calibrate`, mapping the detector's "
                                   "landmark definitions onto your template's", flag="--landmark-calibration",
                                   metavar="FILE.json")
