@@ -30,6 +30,11 @@ NEAREST_SPAN = 0.5
 # pass. So the queries left once 96 (r/s)^2 reaches a frame's size compare every target of their frame instead
 # (sqrt(n / NEAREST_EXHAUSTIVE_WORK) spacings, 40 for 150k points; on a GPU read once per warp, by broadcast).
 NEAREST_EXHAUSTIVE_WORK = 96.0
+# On a GPU a warp's 32 queries share each target read of the whole-frame comparison while the grid rounds' walks
+# diverge, so the switch comes sooner there: at most this many spacings, which the rounds' doubling radii (1, 2,
+# 4, 8, 16 spacings) turn into "after the round at 8": queries over a scan's holes or past its border, which no
+# round of a few spacings answers, go to the comparison, those up to 8 spacings off the surface stay in the grid.
+NEAREST_EXHAUSTIVE_SPACINGS_GPU = 12.0
 # Few such queries leave a GPU idle: each is split over up to this many neighbouring threads (coalesced reads of
 # its frame) while queries x lanes stay within NEAREST_EXHAUSTIVE_THREADS, about what fills one; many are one thread
 # each, where a warp's 32 queries share every target read (a broadcast). Launches hold at most
@@ -97,6 +102,8 @@ class PointIndex:
         # of their frame (see NEAREST_EXHAUSTIVE_WORK); None searches the grid to the end
         frame = float(np.mean(counts[filled]))
         self.exhaustive_spacings = float(np.sqrt(frame / NEAREST_EXHAUSTIVE_WORK))
+        if wp.get_device(device).is_cuda:
+            self.exhaustive_spacings = min(self.exhaustive_spacings, NEAREST_EXHAUSTIVE_SPACINGS_GPU)
         self.exhaustive_lanes = gpu_lanes(device, NEAREST_EXHAUSTIVE_LANES)
         self.diagonal = float(np.linalg.norm(hi[filled].max(0) - lo[filled].min(0)))
         self.centre = (total.sum(0) / len(pts)).astype(np.float32)      # (3,)
