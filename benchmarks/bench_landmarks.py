@@ -29,6 +29,8 @@ from warpface.scanviews import scan_views  # noqa: E402
 from warpface.settings import LandmarkSettings, LiftSettings, ScannerSettings  # noqa: E402
 from warpface.synth import synthesize  # noqa: E402
 
+# every landmark is scored, the jaw contour and the inner lip too (tracking leaves both out)
+ALL_68 = dict(contour=True, inner_lip=True)
 NPZ = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "ict-face", "ict_face_light.npz")
 SEQUENCES = [
     {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0, "cheekSquint_L": 0.5, "cheekSquint_R": 0.5},
@@ -110,7 +112,7 @@ def main():
     for f in range(a.train_faces):
         syn, views = scan_face(face, 300 + f, a.frames, SEQUENCES[f % len(SEQUENCES)], a.points, a.device, 50 + f)
         cap = capture_of(syn, views, f"train-{f}", a.views, a.device)
-        cap, _ = detect_keypoints(cap, LandmarkSettings(contour=True, inner_lip=True), device=a.device, detector=det)
+        cap, _ = detect_keypoints(cap, LandmarkSettings(**ALL_68), device=a.device, detector=det)
         lifted.append(cap.keypoints.astype(np.float64))
         wanted.append(syn.landmarks.astype(np.float64))
     calib = fit_calibration(np.concatenate(lifted), np.concatenate(wanted)) if lifted else None
@@ -118,13 +120,13 @@ def main():
     if calib is not None:
         save_calibration(calib_path, calib, {"detector": det.name, "source": "ICT renders, bench_landmarks.py",
                                              "train_faces": a.train_faces})
-    variants = [("triangulate, flow, despike", LandmarkSettings(contour=True, inner_lip=True)),
-                ("triangulate, flow, no despike", LandmarkSettings(contour=True, inner_lip=True, despike_mm=0.0)),
-                ("triangulate, no flow", LandmarkSettings(contour=True, inner_lip=True, optical_flow=False)),
-                ("mean of views, flow", LandmarkSettings(contour=True, inner_lip=True, lift=LiftSettings(combine="mean"))),
-                ("best view, flow", LandmarkSettings(contour=True, inner_lip=True, lift=LiftSettings(combine="best")))]
+    variants = [("triangulate, flow, despike", LandmarkSettings(**ALL_68)),
+                ("triangulate, flow, no despike", LandmarkSettings(**ALL_68, despike_mm=0.0)),
+                ("triangulate, no flow", LandmarkSettings(**ALL_68, optical_flow=False)),
+                ("mean of views, flow", LandmarkSettings(**ALL_68, lift=LiftSettings(combine="mean"))),
+                ("best view, flow", LandmarkSettings(**ALL_68, lift=LiftSettings(combine="best")))]
     if calib is not None:
-        variants.append(("triangulate, flow, despike, calibrated", LandmarkSettings(contour=True, inner_lip=True, calibration=calib_path)))
+        variants.append(("triangulate, flow, despike, calibrated", LandmarkSettings(**ALL_68, calibration=calib_path)))
     rows, pooled = [], {}
     for f in range(a.faces):
         t0 = time.perf_counter()

@@ -211,5 +211,5 @@ def _left_out(s: LandmarkSettings) -> np.ndarray:
     """The iBUG ids (int64) a detector's landmarks leave out: the points that mark a silhouette or an opening's
     edge rather than a point of skin (the jaw contour, the inner lip), unless asked for.
     """
-    return np.concatenate([np.zeros(0, np.int64), [] if s.contour else ibug.CONTOUR,
-                           [] if s.inner_lip else ibug.INNER_LIP]).astype(np.int64)
+    out = ([] if s.contour else list(ibug.CONTOUR)) + ([] if s.inner_lip else list(ibug.INNER_LIP))
+    return np.array(out, np.int64)

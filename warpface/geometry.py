@@ -11,8 +11,8 @@ import warp as wp
 
 from .kernels import geometry as _geo
 
-__all__ = ["Topology", "UVSet", "bounds", "frame_sums", "ring_average", "spacing_from_bounds", "surface_spacing",
-           "vertex_normals"]
+__all__ = ["Topology", "UVSet", "bounds", "frame_sums", "mesh_edges", "ring_average", "spacing_from_bounds",
+           "surface_spacing", "vertex_normals"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,14 +74,19 @@ def spacing_from_bounds(lo: np.ndarray, hi: np.ndarray, n: int) -> float:
     return float(np.sqrt(area / int(n)))
 
 
+def mesh_edges(triangles: np.ndarray) -> np.ndarray:
+    """The edges (E, 2) int64 of triangles (F, 3), each once, lower vertex first, sorted."""
+    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
+    return np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1), axis=0)
+
+
 def ring_average(triangles: np.ndarray, n: int):
     """The (n, n) scipy CSR matrix that takes per-vertex values (n, ...) to the mean over each vertex's 1-ring on
     triangles (F, 3): one umbrella operator, each neighbour weighed equally. A vertex on no triangle keeps its
     own value.
     """
     from scipy import sparse
-    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
-    e = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1), axis=0)
+    e = mesh_edges(triangles)
     e = e[e[:, 0] != e[:, 1]]
     i, j = np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]]
     deg = np.bincount(i, minlength=n).astype(np.float64)

@@ -15,6 +15,7 @@ import heapq
 import numpy as np
 
 from . import ibug
+from .geometry import mesh_edges
 
 __all__ = ["LipSplit", "lip_labels"]
 
@@ -105,7 +106,7 @@ def lip_labels(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray,
         return None
     P = np.asarray(points, np.float64)
     tri = np.asarray(triangles, np.int64).reshape(-1, 3)
-    edges = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1), axis=0)
+    edges = mesh_edges(tri)
     length = np.linalg.norm(P[edges[:, 0]] - P[edges[:, 1]], axis=1)
     # adjacency in CSR form: both directions of every edge, sorted by source vertex
     src = np.concatenate([edges[:, 0], edges[:, 1]])

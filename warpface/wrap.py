@@ -74,7 +74,7 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     from scipy import sparse
     from scipy.sparse.linalg import splu
 
-    from .geometry import vertex_normals
+    from .geometry import mesh_edges, vertex_normals
     from .insertion import inlier_mask
     from .nearest import PointIndex
 
@@ -98,7 +98,7 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     limit = (float(reach) if reach else 10.0 * index.cell / 3.0)
 
     n = len(P)
-    edges = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1), axis=0)
+    edges = mesh_edges(tri)
     M = sparse.csr_matrix((np.r_[np.ones(len(edges)), -np.ones(len(edges))],
                            (np.r_[np.arange(len(edges)), np.arange(len(edges))], np.r_[edges[:, 0], edges[:, 1]])),
                           shape=(len(edges), n))
