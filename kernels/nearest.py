@@ -154,6 +154,34 @@ def nearest_exhaustive_reduce(
 
 
 @wp.kernel
+def query_cell_keys(
+    queries: wp.array(dtype=wp.vec3),
+    groups: wp.array(dtype=wp.int32),
+    lo: wp.vec3,
+    inv_cell: float,
+    cells: int,
+    keys: wp.array(dtype=wp.int64),
+    values: wp.array(dtype=wp.int32),
+):
+    """Launch dim (Q,): keys[q] = the query's group, then the plane, row and column of the cells x cells x cells
+    grid of cells 1 / inv_cell wide from ``lo`` that holds it (clamped to the grid; a negative group counts as 0, a
+    query that is not finite sorts after its group's cells), and values[q] = q: the pairs a radix sort turns into a spatial order.
+    """
+    q = wp.tid()
+    p = queries[q]
+    n = wp.int64(cells)
+    key = (wp.int64(wp.max(groups[q], 0)) + wp.int64(1)) * n * n * n
+    if wp.isfinite(p):
+        c = (p - lo) * inv_cell
+        x = wp.int64(wp.clamp(int(wp.floor(c[0])), 0, cells - 1))
+        y = wp.int64(wp.clamp(int(wp.floor(c[1])), 0, cells - 1))
+        z = wp.int64(wp.clamp(int(wp.floor(c[2])), 0, cells - 1))
+        key = ((wp.int64(wp.max(groups[q], 0)) * n + z) * n + y) * n + x
+    keys[q] = key
+    values[q] = q
+
+
+@wp.kernel
 def flag_unresolved(
     active: wp.array(dtype=wp.int32),
     index: wp.array(dtype=wp.int32),

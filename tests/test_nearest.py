@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import warp as wp
 from scipy.spatial import cKDTree
 
 from warpface.nearest import PointIndex, nearest
@@ -124,6 +125,33 @@ def test_query_order_changes_nothing_but_speed(device):
     d0, i0 = idx.nearest(q)
     d1, i1 = idx.nearest(q, order=order)
     assert np.array_equal(d0.numpy(), d1.numpy()) and np.array_equal(i0.numpy(), i1.numpy())
+
+
+def test_unordered_queries_are_taken_by_frame_and_cell_with_the_same_answers(device):
+    from warpface.nearest import NEAREST_ORDER_MIN
+    rng = np.random.default_rng(14)
+    frames = [rng.random((3000, 3)).astype(np.float32) for _ in range(3)]
+    idx = PointIndex(frames, device=device)
+    n = NEAREST_ORDER_MIN + 500
+    q = rng.random((n, 3)).astype(np.float32) * 1.2 - 0.1
+    q[7] = np.nan
+    q[11] += 40.0
+    g = rng.integers(0, 3, n).astype(np.int32)
+    qa, ga = wp.array(q, dtype=wp.vec3, device=device), wp.array(g, dtype=wp.int32, device=device)
+    order = idx.query_order(qa, ga).numpy()
+    assert np.array_equal(np.sort(order), np.arange(n))
+    # frame by frame, and inside a frame by plane, row and column of the base cell (clamped to the targets' box)
+    cells = int(np.floor((idx.hi - idx.lo).max() / idx.cell) + 1)
+    c = np.clip(np.floor((q - idx.lo) * np.float32(1.0 / idx.cell)), 0, cells - 1)
+    key = np.lexsort((c[:, 0], c[:, 1], c[:, 2], g))
+    finite = np.isfinite(q).all(1)
+    assert np.array_equal(g[order], np.sort(g))
+    ok = finite[order]
+    assert np.array_equal(order[ok], key[np.isin(key, np.flatnonzero(finite))])
+    d0, i0 = idx.nearest(q, g)                                    # sorted on the device
+    d1, i1 = idx.nearest(q, g, order=np.arange(n, dtype=np.int32))  # as given
+    assert np.array_equal(d0.numpy(), d1.numpy(), equal_nan=True) and np.array_equal(i0.numpy(), i1.numpy())
+    assert i0.numpy()[7] == -1 and np.isfinite(d0.numpy()[11])
 
 
 def test_a_query_that_is_not_finite_finds_nothing_and_stops_nothing(device):

@@ -42,6 +42,11 @@ NEAREST_EXHAUSTIVE_SPACINGS_GPU = 12.0
 NEAREST_EXHAUSTIVE_LANES = 64
 NEAREST_EXHAUSTIVE_THREADS = 1 << 18
 NEAREST_EXHAUSTIVE_SLOTS = 1 << 21
+# Queries given in no particular order are sorted by their frame and the base-grid cell that holds them (at most
+# NEAREST_ORDER_CELLS cells a side) before the search when there are at least NEAREST_ORDER_MIN: neighbouring
+# threads then walk the same cells, which the CPU's cache and a GPU's warps reward; the answers do not change.
+NEAREST_ORDER_MIN = 4096
+NEAREST_ORDER_CELLS = 1024
 # lanes a group's bounding box is reduced over on a GPU (group_bounds)
 BOUNDS_LANES = 256
 
@@ -105,7 +110,8 @@ class PointIndex:
         if wp.get_device(device).is_cuda:
             self.exhaustive_spacings = min(self.exhaustive_spacings, NEAREST_EXHAUSTIVE_SPACINGS_GPU)
         self.exhaustive_lanes = gpu_lanes(device, NEAREST_EXHAUSTIVE_LANES)
-        self.diagonal = float(np.linalg.norm(hi[filled].max(0) - lo[filled].min(0)))
+        self.lo, self.hi = lo[filled].min(0).astype(np.float32), hi[filled].max(0).astype(np.float32)     # (3,)
+        self.diagonal = float(np.linalg.norm(self.hi - self.lo))
         self.centre = (total.sum(0) / len(pts)).astype(np.float32)      # (3,)
         self._dims = dims
         self._levels: dict[int, tuple[float, wp.HashGrid]] = {}
@@ -153,7 +159,8 @@ class PointIndex:
         """Distance to, and global index of, the nearest target of each query.
 
         queries: (Q, 3) numpy or a Warp vec3 array. groups: (Q,) int32 frame of each query (grouped index only).
-        order: optional (Q,) int32 permutation the queries are taken in (``spatial_order``): speed only.
+        order: optional (Q,) int32 permutation the queries are taken in (``spatial_order``): speed only; without
+        one, Q >= NEAREST_ORDER_MIN queries are taken in the order of their frame and grid cell (``query_order``).
         facing: optional (query_normals (Q, 3), target_normals (P, 3), min_cos): only targets whose unit normal
         is within acos(min_cos) of the query's count (ungrouped indexes only); a query with no such target anywhere
         gets index -1, as does a query that is not finite.
@@ -179,6 +186,8 @@ class PointIndex:
             g = groups if isinstance(groups, wp.array) else wp.array(np.ascontiguousarray(groups, np.int32), dtype=wp.int32, device=dev)
         dist = wp.empty(n, dtype=float, device=dev)
         index = wp.empty(n, dtype=wp.int32, device=dev)
+        if order is None and n >= NEAREST_ORDER_MIN:
+            order = self.query_order(q, g)
         if not isinstance(order, wp.array):
             order = np.arange(n, dtype=np.int32) if order is None else np.ascontiguousarray(order, np.int32)
             order = wp.array(order, dtype=wp.int32, device=dev)
@@ -205,6 +214,24 @@ class PointIndex:
                 break   # nothing to find at all: an empty group
             r *= 2.0
         return dist, index
+
+    def query_order(self, queries: wp.array, groups: wp.array) -> wp.array:
+        """(Q,) int32 order of the queries (Q,) vec3 with their groups (Q,) int32 (-1: ungrouped) by group, then
+        by the cell of a grid over the targets' bounding box that holds them (the base cell, or the box's longest
+        side over NEAREST_ORDER_CELLS if coarser): one key launch and a radix sort on the device.
+        """
+        n, dev = queries.shape[0], self.device
+        side = float(max((self.hi - self.lo).max(), 1e-30))
+        cell = max(self.cell, side / NEAREST_ORDER_CELLS)
+        cells = int(min(NEAREST_ORDER_CELLS, np.floor(side / cell) + 1))
+        keys = wp.empty(2 * n, dtype=wp.int64, device=dev)
+        values = wp.empty(2 * n, dtype=wp.int32, device=dev)
+        wp.launch(_k.query_cell_keys, dim=n, inputs=[queries, groups, wp.vec3(*self.lo), 1.0 / cell, cells],
+                  outputs=[keys, values], device=dev)
+        groups_n = len(self.offsets) - 1
+        end_bit = int(np.ceil(np.log2((groups_n + 1) * float(cells) ** 3 + 1)))
+        wp.utils.radix_sort_pairs(keys, values, n, end_bit=min(end_bit, 63))
+        return values[:n]
 
     def _unresolved(self, active: wp.array, q: wp.array, index: wp.array):
         """The finite queries of ``active`` that found no target, in their order (on the device), and their largest
