@@ -368,16 +368,49 @@ def neighbourhood_correlation(
 
 
 @wp.kernel
+def plane_offsets(
+    grid: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    point_group: wp.array(dtype=wp.int32),
+    normals: wp.array(dtype=wp.vec3),
+    radius: float,
+    first: int,
+    out_offsets: wp.array(dtype=float),
+):
+    """Launch dim (n,): the mean offset along its normal of the neighbours within radius of each point first ..
+    first + n - 1 in the grid's cell order: the fitted plane's distance from the point (its sensor noise).
+    """
+    i = wp.hash_grid_point_id(grid, first + wp.tid())
+    p = points[i]
+    nrm = normals[i]
+    query = _query(grid, p, radius, point_group[i])
+    j = int(0)
+    n = float(0.0)
+    s = float(0.0)
+    while wp.hash_grid_query_next(query, j):
+        d = points[j] - p
+        if wp.length(d) <= radius:
+            n += 1.0
+            s += wp.dot(d, nrm)
+    off = float(0.0)
+    if n >= 3.0:
+        off = s / n
+    out_offsets[i] = off
+
+
+@wp.kernel
 def project_to_plane(
     queries: wp.array(dtype=wp.vec3),
     nearest: wp.array(dtype=wp.int32),
     targets: wp.array(dtype=wp.vec3),
     target_normals: wp.array(dtype=wp.vec3),
+    target_offsets: wp.array(dtype=float),
     max_step: float,
     out: wp.array(dtype=wp.vec3),
 ):
-    """Launch dim (Q,): move each query along its nearest target's normal onto that target's tangent plane,
-    by at most max_step (a larger gap is an occlusion or a hole, not surface noise).
+    """Launch dim (Q,): move each query along its nearest target's normal onto that target's fitted plane (through
+    the target moved by target_offsets along its normal; none given: the target's own tangent plane), by at most
+    max_step (a larger gap is an occlusion or a hole, not surface noise).
     """
     i = wp.tid()
     q = queries[i]
@@ -385,6 +418,8 @@ def project_to_plane(
     if j >= 0:
         n = target_normals[j]
         d = wp.dot(q - targets[j], n)
+        if target_offsets.shape[0] > 0:
+            d = d - target_offsets[j]
         if wp.abs(d) <= max_step:
             q = q - d * n
     out[i] = q

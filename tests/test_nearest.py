@@ -244,3 +244,21 @@ def test_an_index_measures_its_frames_as_numpy_does(device):
     np.testing.assert_array_equal(idx._groups.numpy(), np.repeat([0, 1, 2, 3], [3000, 0, 1, 2500]))
     one = PointIndex(frames[0], device=device)
     assert one.cell == 3.0 * surface_spacing(frames[0]) and one._groups is None
+
+
+def test_plane_offsets_find_each_points_noise_along_its_normal(device):
+    # a sheet z = 0 scanned with 0.1-unit noise along z: the plane fitted to each point's neighbours lies near
+    # z = 0, so the point moved back by its offset along its normal is several times closer to the sheet
+    rng = np.random.default_rng(21)
+    noise = 0.1 * rng.normal(size=20000)
+    t = np.c_[rng.uniform(-20, 20, (20000, 2)), noise].astype(np.float32)
+    idx = PointIndex(t, device=device)
+    normals = idx.normals()
+    off = idx.plane_offsets(normals).numpy()
+    n = normals.numpy()
+    inner = (np.abs(t[:, :2]) < 18).all(1)
+    fitted = t[:, 2] + off * n[:, 2]
+    assert np.abs(fitted[inner]).mean() < 0.3 * np.abs(noise[inner]).mean()
+    # the offset is along the point's own normal, whichever way that points
+    flipped = wp.array(-n, dtype=wp.vec3, device=device)
+    assert np.allclose(idx.plane_offsets(flipped).numpy(), -off, atol=1e-6)

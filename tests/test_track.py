@@ -321,3 +321,21 @@ def test_the_jaw_plane_lies_at_the_lower_lip_and_faces_the_brows(small_capture):
     assert np.isclose(origin[1], -4.0) and np.allclose(up, [0.0, 1.0, 0.0]) and fade == 1.5
     assert tracker.jaw_plane(KeyPointSet.from_landmarks(np.repeat(ref[None], cap.frames, 0), ids + 100,
                                                         cap.reference), 1.5) is None
+
+
+def test_the_final_snap_onto_fitted_planes_leaves_the_scanner_noise_behind(device, sample, tmp_path):
+    # a noisy scan (0.05 units, 0.5 mm, of noise): snapped onto the nearest scan point's own tangent plane a tracked
+    # point takes that point's noise; onto the plane fitted to its neighbours it lands nearer the skin itself,
+    # measured as the distance to a dense noise-free sampling of each frame's surface (the same motion)
+    from scipy.spatial import cKDTree
+    cap_dict = sample.build_capture(points=6000, frames=4, seed=11, noise_cm=0.05, outliers=0.0)
+    clean = sample.build_capture(points=200000, frames=4, seed=12, noise_cm=0.0, outliers=0.0)["scans"]
+    p = str(tmp_path / "noisy.usdc")
+    sample.write_capture(p, cap_dict)
+    cap = warpface.read_capture(p)
+    off_surface = {}
+    for plane in ("fitted", "nearest"):
+        s = TrackSettings(device=device, projection_plane=plane, insertion=InsertionSettings(iterations=0))
+        res = warpface.track(cap, s)
+        off_surface[plane] = np.mean([np.median(cKDTree(clean[t]).query(res.points[t])[0]) for t in (1, 2, 3)])
+    assert off_surface["fitted"] < 0.75 * off_surface["nearest"], off_surface

@@ -288,6 +288,21 @@ class PointIndex:
         run_split(self.device, out.shape[0], chunk, module=_k)
         return out
 
+    def plane_offsets(self, normals: wp.array, radius: float | None = None) -> wp.array:
+        """(P,) float offsets along the normals (P,) of the planes fitted to each target's neighbours within radius
+        (default 2.5 point spacings, as for the normals): the targets' own noise along their normal.
+        """
+        r = float(radius) if radius else 2.5 * self.cell / 3.0
+        out = wp.empty(self.points.shape[0], dtype=float, device=self.device)
+        gw = self._groups if self.grouped else wp.full(out.shape[0], -1, dtype=wp.int32, device=self.device)
+
+        def chunk(a, b):
+            wp.launch(_k.plane_offsets, dim=b - a, inputs=[self.grid.id, self.points, gw, normals, r, int(a)],
+                      outputs=[out], device=self.device)
+
+        run_split(self.device, out.shape[0], chunk, module=_k)
+        return out
+
     def oriented_normals(self, seed: np.ndarray, *, motion: np.ndarray | None = None) -> np.ndarray:
         """(P, 3) float32 unit normals, oriented consistently over the surface (an ungrouped index).
 
@@ -444,6 +459,16 @@ class FrameIndex:
                                                        dtype=wp.vec3, device=self.device)
             else:
                 self._resident_normals[key] = self.index(a).normals()
+        return self._resident_normals[key]
+
+    def chunk_plane_offsets(self, a: int) -> wp.array:
+        """The plane offsets (``PointIndex.plane_offsets``) of the chunk starting at frame ``a`` along its normals,
+        on the device, kept while the chunk is resident (each chunk's index finds the same neighbours).
+        """
+        key = ("offsets", a)
+        if key not in self._resident_normals:
+            normals = self.chunk_normals(a)      # streaming, a new chunk's normals drop the last chunk's offsets
+            self._resident_normals[key] = self.index(a).plane_offsets(normals)
         return self._resident_normals[key]
 
     def nearest(self, queries: np.ndarray, groups: np.ndarray, order: np.ndarray | None = None):

@@ -29,6 +29,7 @@ RBF_SELECTIONS = ("auto", "fixed")
 SELECTIONS = ("error", "random")
 REFINERS = ("gmm", "nearest")
 ERROR_METRICS = ("point", "plane")
+PROJECTION_PLANES = ("fitted", "nearest")
 LIFT_COMBINE = ("triangulate", "mean", "best")
 TEMPLATE_LIPS = ("mesh", "normals")
 TEMPLATE_FITS = ("wrap", "track", "landmarks")
@@ -306,6 +307,10 @@ class TrackSettings(_Validated):
                                                "GMM L2 placement of new key points (paper section 5.4)")
     surface_projection: bool = opt(True, "skip the final snap of tracked points onto the scan's tangent planes "
                                    "(at most 2 mm)", flag="--no-surface-projection")
+    projection_plane: str = opt("fitted", "the plane the final snap puts a tracked point on: fitted (the plane of "
+                                "its nearest scan point's neighbours within 2.5 point spacings, which averages out "
+                                "the scanner's noise) or nearest (that scan point's own tangent plane)",
+                                choices=PROJECTION_PLANES)
     frames_per_chunk: int | None = opt(None, "stream long captures: index, deform and measure N frames at a time, "
                                        "so only one chunk of scans is on the device (same result)", metavar="N",
                                        ge=1)

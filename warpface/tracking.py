@@ -569,8 +569,10 @@ class Tracker:
         return max(sigma, own) if own is not None else sigma
 
     def project_to_surface(self, est: Estimate, log: list) -> Estimate:
-        """Move each tracked point along the scan normal onto the scan's tangent plane (at most PROJECTION_MM):
-        removes the off-surface residual the key-point RBF leaves between key points.
+        """Move each tracked point along the scan normal onto the scan's surface (at most PROJECTION_MM): removes
+        the off-surface residual the key-point RBF leaves between key points. The plane is the one fitted to the
+        nearest scan point's neighbours (``projection_plane`` fitted), whose offset from that point is its sensor
+        noise, or the point's own tangent plane (nearest).
         """
         t0 = time.perf_counter()
         P, dist, sums = self.project(est.points)
@@ -638,8 +640,8 @@ class Tracker:
         return self._group_cache[key]
 
     def project(self, P: np.ndarray, reference: np.ndarray | None = None):
-        """Snap tracked points (T, n, 3) onto the scan's tangent planes; returns them, the new nearest distance
-        (T, n) and its per-frame sums (T, 2) (see ``stats``).
+        """Snap tracked points (T, n, 3) onto the scan's planes (``project_to_surface``); returns them, the new
+        nearest distance (T, n) and its per-frame sums (T, 2) (see ``stats``).
 
         reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan).
         """
@@ -654,8 +656,10 @@ class Tracker:
             flat = wp.array(np.ascontiguousarray(P[a:b].reshape(-1, 3), np.float32), dtype=wp.vec3, device=self.device)
             _, idx = idx_c.nearest(flat, groups, order=order)
             out = wp.empty_like(flat)
+            offsets = (self.scan_index.chunk_plane_offsets(a) if self.settings.projection_plane == "fitted"
+                       else wp.empty(0, dtype=float, device=self.device))
             wp.launch(_nk.project_to_plane, dim=flat.shape[0],
-                      inputs=[flat, idx, idx_c.points, self.scan_index.chunk_normals(a),
+                      inputs=[flat, idx, idx_c.points, self.scan_index.chunk_normals(a), offsets,
                               float(PROJECTION_MM / self.mmu)], outputs=[out], device=self.device)
             copy_to_host(out, Pn[a:b])
             dd, _ = idx_c.nearest(out, groups, order=order)
