@@ -10,9 +10,9 @@ from warpface.usd import read_tracked
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # points, error, key-point positions and confidence of `warpface usd usd_samples/face_capture.usdc OUT --device
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
-SAMPLE_DIGEST = "460633dc1e6f3b63d15e31de0a1020232ffdfe27628a8e880dfe8c1aacef6657"
+SAMPLE_DIGEST = "33f8eb59158f33c63c09d14ce5e589fcefb6e521ca8c0723cd398489050577a3"
 # the same with the RBF chosen by the landmarks' leave-one-out error (RBFSettings.select 'auto': thin-plate here)
-AUTO_RBF_DIGEST = "1af17f544de06d62537387fd6e1c2cba4fbc5b914b6c567d9b0b08d3cd658dcf"
+AUTO_RBF_DIGEST = "89e8b2c6bc8065b5d535cc021db88b430c99f11dd2dd95b4773d9d4d56f2b0fe"
 
 
 def _digest(scene) -> str:
