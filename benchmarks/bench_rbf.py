@@ -3,7 +3,10 @@
     python benchmarks/bench_rbf.py [--n 150000] [--frames 40] [--centres 68 200 500]
 
 Both directions: forward D(F^0 -> F^t) (shared centres, one launch for all frames) and inverse D(F^t -> F^0)
-(new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first.
+(new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first. The
+forward is timed both ways deform evaluates shared centres (``--products``): the block GEMM (``matmul``, the CUDA
+default) and each point's loop over the centres (``loop``, the CPU default), so each is the other's reference.
+``--sweep`` times the block GEMM's frames a block, tile sizes and block size on each GPU.
 """
 import argparse
 import os
@@ -28,6 +31,7 @@ def parser():
     ap.add_argument("--centres", type=int, nargs="+", default=[68, 200, 500])
     ap.add_argument("--cpu-frames", type=int, default=4, help="frames timed on the CPU backend (scaled to --frames)")
     ap.add_argument("--devices", nargs="+", default=None, help="default: the CPU and every GPU")
+    ap.add_argument("--sweep", action="store_true", help="also time the block GEMM's shapes (GPUs only)")
     return ap
 
 
@@ -53,7 +57,11 @@ def measure(a):
             import warp as wp
             Xd = wp.array(X, dtype=wp.vec3, device=dev)
             out = wp.empty((T, a.n), dtype=wp.vec3, device=dev)
-            t_fwd = timeit(lambda: deform(Xd, sub, device=dev, out=out), dev, repeat=3 if dev == "cpu" else 10) * a.frames / T
+            rep = 3 if dev == "cpu" else 10
+            t_fwd = timeit(lambda: deform(Xd, sub, device=dev, out=out), dev, repeat=rep) * a.frames / T
+            other = "matmul" if dev == "cpu" else "loop"
+            t_other = (timeit(lambda: deform(Xd, sub, device=dev, out=out, product=other), dev, repeat=rep) * a.frames / T
+                       if dev != "cpu" or M <= 68 else float("nan"))
             inv = fit_rbf(Kt[:T], np.broadcast_to(K0, (T, M, 3)), np.ones((T, M), bool), s, mm_per_unit=10.0)
             pf = wp.array(np.repeat(np.arange(T, dtype=np.int32), a.n), dtype=wp.int32, device=dev)
             Pd = wp.array(np.tile(X, (T, 1)), dtype=wp.vec3, device=dev)
@@ -66,15 +74,106 @@ def measure(a):
             f_fwd = r.seconds(dists=a.n * M, madds=pairs, nbytes=12 * a.n * (a.frames + 1))
             f_inv = r.seconds(dists=pairs, madds=pairs, nbytes=24 * a.n * a.frames)
             rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", fwd_floor_ms=f"{f_fwd * 1e3:.3g}",
-                             fwd_x_floor=f"{t_fwd / f_fwd:.1f}", inv_ms=f"{t_inv * 1e3:.2f}",
+                             fwd_x_floor=f"{t_fwd / f_fwd:.1f}", fwd_other=f"{other} {t_other * 1e3:.2f}",
+                             fwd_vs_other=f"{t_other / t_fwd:.2f}x", inv_ms=f"{t_inv * 1e3:.2f}",
                              inv_floor_ms=f"{f_inv * 1e3:.3g}", inv_x_floor=f"{t_inv / f_inv:.1f}",
                              scipy_ms=f"{t_scipy * 1e3:.0f}", speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x",
                              max_rel_err=f"{rel:.1e}", rates=describe(r)))
     return (f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T); floors: "
             "forward N x M kernel values + N x M x T multiply-adds, inverse N x M x T of both", rows,
-            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "inv_ms", "inv_floor_ms", "inv_x_floor",
+            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_other", "fwd_vs_other", "inv_ms", "inv_floor_ms", "inv_x_floor",
              "scipy_ms", "speedup_vs_scipy", "max_rel_err", "rates"])
+
+
+def _gemm_alone(cols: int, tp: int, tm: int, tf32: bool):
+    """The block GEMM of the forward product with its kernel values read from memory: its multiply-adds alone."""
+    import warp as wp
+
+    @wp.kernel(name=f"bench_gemm_alone_{cols}_{tp}_{tm}_{int(tf32)}", module="unique", enable_backward=False)
+    def gemm(phi: wp.array2d(dtype=float), weights: wp.array2d(dtype=float), out: wp.array2d(dtype=float)):
+        i = wp.tid()
+        acc = wp.tile_zeros(shape=(tp, cols), dtype=float)
+        for m in range(phi.shape[1] // tm):
+            p = wp.tile_load(phi, shape=(tp, tm), offset=(i * tp, m * tm))
+            w = wp.tile_load(weights, shape=(tm, cols), offset=(m * tm, 0))
+            if wp.static(tf32):
+                wp.tile_matmul(p, w, acc, precision="tf32")
+            else:
+                wp.tile_matmul(p, w, acc)
+        wp.tile_store(out, acc, offset=(i * tp, 0))
+
+    return gemm
+
+
+def sweep(a):
+    """(title, rows, columns): the block GEMM's forward time over its shapes, the largest --centres, each GPU; and
+    the GEMM alone (kernel values read from memory), float32 and TF32.
+    """
+    import warp as wp
+
+    import warpface.rbf as rbf
+    rng = np.random.default_rng(0)
+    X = face_like(a.n, rng)
+    M = max(a.centres)
+    K0 = X[rng.choice(a.n, M, replace=False)].astype(np.float64)
+    Kt = K0[None] + rng.normal(scale=0.2, size=(a.frames, M, 3))
+    model = fit_rbf(K0, Kt, np.ones((a.frames, M), bool), RBFSettings(kernel="linear", affine=True, smoothing=0.0),
+                    mm_per_unit=10.0)
+    rows_of = rbf.shared_centres(model)
+    ref = np.stack([rbf.evaluate_numpy(model, X[:4096], t) for t in (0, a.frames - 1)])
+    scale = np.abs(ref).max()
+    # (frames a block, points a tile, centres a tile, threads a block, TF32)
+    shapes = [(40, 64, 32, 128, False), (40, 64, 64, 128, False), (40, 128, 32, 256, False), (16, 64, 32, 128, False),
+              (40, 64, 32, 128, True)]
+    rows = []
+    for dev in a.devices or [d for d in devices() if d != "cpu"]:
+        Xd = wp.array(X, dtype=wp.vec3, device=dev)
+        pl = wp.zeros(a.n, dtype=float, device=dev)
+        out = wp.empty((a.frames, a.n), dtype=wp.vec3, device=dev)
+        for frames, tp, tm, bd, tf32 in shapes:
+            def run():
+                rbf._deform_product(Xd, pl, model, rows_of, out, dev, frames=frames, tile_points=tp, tile_centres=tm,
+                                    block_dim=bd, tf32=tf32)
+            row = dict(device=dev, what="product", frames=frames, tile=f"{tp} x {tm}", block=bd,
+                       precision="tf32" if tf32 else "float32")
+            c0 = time.perf_counter()
+            try:
+                run()
+                wp.synchronize_device(dev)
+                compile_s = time.perf_counter() - c0
+                t = timeit(run, dev, repeat=5)
+            except Exception as e:  # a shape cuBLASDx or shared memory cannot take
+                rows.append(dict(row, ms=f"failed: {str(e)[:60]}"))
+                continue
+            got = out.numpy()[[0, a.frames - 1], :4096]
+            rows.append(dict(row, ms=f"{t * 1e3:.3f}", first_call_s=f"{compile_s:.1f}",
+                             max_rel_err=f"{np.abs(got - ref).max() / scale:.1e}"))
+        # the GEMM alone, its operands in memory: the multiply-adds' own time at these tile shapes
+        Mp, cols = -(-M // 32) * 32, 3 * a.frames
+        phi = wp.array(rng.uniform(-1, 1, (a.n, Mp)).astype(np.float32), dtype=float, device=dev)
+        w = wp.array(rng.uniform(-1, 1, (Mp, cols)).astype(np.float32), dtype=float, device=dev)
+        prod = wp.empty((a.n, cols), dtype=float, device=dev)
+        for tf32 in (False, True):
+            g = _gemm_alone(cols, 64, 32, tf32)
+            def run():
+                wp.launch_tiled(g, dim=-(-a.n // 64), inputs=[phi, w], outputs=[prod], block_dim=128, device=dev)
+            c0 = time.perf_counter()
+            run()
+            wp.synchronize_device(dev)
+            compile_s = time.perf_counter() - c0
+            t = timeit(run, dev, repeat=5)
+            sub = phi.numpy()[:2048].astype(np.float64) @ w.numpy().astype(np.float64)
+            err = np.abs(prod.numpy()[:2048] - sub).max() / np.abs(sub).max()
+            rows.append(dict(device=dev, what=f"GEMM alone {a.n} x {Mp} x {cols}", frames=a.frames, tile="64 x 32",
+                             block=128, precision="tf32" if tf32 else "float32", ms=f"{t * 1e3:.3f}",
+                             first_call_s=f"{compile_s:.1f}", max_rel_err=f"{err:.1e}",
+                             rate=f"{a.n * Mp * cols / t / 1e12:.1f} T multiply-adds/s"))
+    return (f"RBF forward as a block GEMM, N={a.n}, M={M}, T={a.frames}, linear kernel: frames a block, tile "
+            "(points x centres), threads a block; the first call includes compiling", rows,
+            ["device", "what", "frames", "tile", "block", "precision", "ms", "first_call_s", "max_rel_err", "rate"])
 
 
 if __name__ == "__main__":
     print_measurement(measure, parser)
+    if parser().parse_args().sweep:
+        print_measurement(sweep, parser)

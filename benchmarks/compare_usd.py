@@ -2,8 +2,10 @@
 
     python benchmarks/compare_usd.py A.usdc B.usdc
 
-Prints how many arrays were compared, how many differ and the largest difference; exits 1 if any differ. Used to
-check that a change which should not move the output (a faster kernel, another device) does not.
+Prints how many arrays were compared, how many differ and the largest difference, and where they differ, each
+file's mean per-point tracking error (primvars:trackingError over every frame, the scan units); exits 1 if any
+differ. Used to check that a change which should not move the output (a faster kernel, another device) does not,
+and how far one that does moves its accuracy.
 """
 import sys
 
@@ -43,12 +45,27 @@ def compare(path_a: str, path_b: str) -> tuple[int, int, float]:
     return n, differ, worst
 
 
+def mean_error(path: str) -> float:
+    """The mean of every finite primvars:trackingError value at every time sample of the file."""
+    total, count = 0.0, 0
+    stage = Usd.Stage.Open(path)
+    for prim in stage.Traverse():
+        attr = prim.GetAttribute("primvars:trackingError")
+        for t in (_samples(attr) if attr else []):
+            v = np.asarray(attr.Get(t), dtype=np.float64)
+            v = v[np.isfinite(v)]
+            total, count = total + float(v.sum()), count + v.size
+    return total / count if count else float("nan")
+
+
 def main() -> int:
     if len(sys.argv) != 3:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
     n, differ, worst = compare(sys.argv[1], sys.argv[2])
     print(f"compared {n} arrays: {differ} differ, largest difference {worst:g}")
+    if differ:
+        print(f"mean tracking error: {mean_error(sys.argv[1]):.5f} and {mean_error(sys.argv[2]):.5f}")
     return 1 if differ else 0
 
 

@@ -6,7 +6,8 @@
 # reference tree REF_TREE (a `git archive REV warpface kernels` extracted in a carried folder), each twice, with
 # the wall times and benchmarks/compare_usd.py's verdict; STEP=essentials, for a short lease, the CUDA tests of the
 # RBF, nearest-point and registration modules, then compare, then the RBF and nearest-point stage rows alone (about
-# 4 minutes). PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects
+# 4 minutes); STEP=rbf the CUDA tests of the RBF module, then bench_rbf.py with its sweep of the block GEMM's shapes.
+# PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects
 # warp-lang/usd-core and friends on PYTHONPATH (carried wheels; pycpd from .whl when carried); imports warpface
 # from the tree. Each step has its own time limit.
 set -uo pipefail
@@ -40,6 +41,12 @@ case "${STEP:-all}" in
     STEP=compare bash "$0"
     timeout 60 python3 benchmarks/bench_rbf.py --devices cuda:0 --centres 500 > "$OUT/bench_rbf.txt" 2>&1
     timeout 60 python3 benchmarks/bench_nearest.py --devices cuda:0 > "$OUT/bench_nearest.txt" 2>&1 ;;
+esac
+case "${STEP:-all}" in
+  rbf)
+    (time timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_rbf.py -k cuda) > "$OUT/pytest_rbf.txt" 2>&1
+    timeout ${T_RBF:-240} python3 benchmarks/bench_rbf.py --devices cuda:0 --centres 68 200 500 --sweep \
+      > "$OUT/bench_rbf.txt" 2>&1 ;;
 esac
 case "${STEP:-all}" in
   compare)

@@ -116,6 +116,80 @@ def deform_framed_points(
     out[p] = rbf_map(maps, point_frame[p], points[p], point_lip[p])
 
 
+# points per thread of the framed evaluation: four points of one frame share each centre's loads
+FRAMED_BLOCK = wp.constant(4)
+
+
+@wp.func
+def _term(maps: RBFMaps, t: int, j: int, x: wp.vec3, lip: float, c: wp.vec3, cl: float, e: float, w: wp.vec3,
+          acc: wp.vec3):
+    # rbf_map's step for centre j, with the centre's values loaded once for the block's points
+    dl = lip - cl
+    r = wp.sqrt(wp.length_sq(x - c) + dl * dl)
+    if rbf_negligible(r, maps.kind, e):
+        return acc
+    return acc + rbf_phi(r, maps.kind, e) * w
+
+
+@wp.kernel
+def deform_framed_blocks(
+    points: wp.array(dtype=wp.vec3),
+    point_frame: wp.array(dtype=wp.int32),
+    point_lip: wp.array(dtype=float),
+    maps: RBFMaps,
+    out: wp.array(dtype=wp.vec3),
+):
+    """Launch dim (ceil(P / 4),): points 4 q .. 4 q + 3, each deformed by the map of its own frame, the same
+    arithmetic, term by term, as ``deform_framed_points``; four points of one frame load each centre once.
+    points, point_frame, point_lip, out (P,).
+    """
+    q = wp.tid()
+    p0 = q * FRAMED_BLOCK
+    n = points.shape[0]
+    t = point_frame[p0]
+    same = p0 + FRAMED_BLOCK <= n
+    if same:
+        same = point_frame[p0 + 1] == t and point_frame[p0 + 2] == t and point_frame[p0 + 3] == t
+    if not same:
+        for p in range(p0, wp.min(p0 + FRAMED_BLOCK, n)):
+            out[p] = rbf_map(maps, point_frame[p], points[p], point_lip[p])
+        return
+    x0 = points[p0]
+    x1 = points[p0 + 1]
+    x2 = points[p0 + 2]
+    x3 = points[p0 + 3]
+    l0 = point_lip[p0]
+    l1 = point_lip[p0 + 1]
+    l2 = point_lip[p0 + 2]
+    l3 = point_lip[p0 + 3]
+    b = maps.affine[t, 0]
+    ax = maps.affine[t, 1]
+    ay = maps.affine[t, 2]
+    az = maps.affine[t, 3]
+    a0 = b + x0[0] * ax + x0[1] * ay + x0[2] * az
+    a1 = b + x1[0] * ax + x1[1] * ay + x1[2] * az
+    a2 = b + x2[0] * ax + x2[1] * ay + x2[2] * az
+    a3 = b + x3[0] * ax + x3[1] * ay + x3[2] * az
+    for j in range(maps.centres.shape[1]):
+        c = maps.centres[t, j]
+        cl = maps.centre_lip[t, j]
+        e = maps.eps * maps.scales[t, j]
+        w = maps.coeffs[t, j]
+        a0 = _term(maps, t, j, x0, l0, c, cl, e, w, a0)
+        a1 = _term(maps, t, j, x1, l1, c, cl, e, w, a1)
+        a2 = _term(maps, t, j, x2, l2, c, cl, e, w, a2)
+        a3 = _term(maps, t, j, x3, l3, c, cl, e, w, a3)
+    if maps.add_input != 0:
+        a0 = a0 + x0
+        a1 = a1 + x1
+        a2 = a2 + x2
+        a3 = a3 + x3
+    out[p0] = a0
+    out[p0 + 1] = a1
+    out[p0 + 2] = a2
+    out[p0 + 3] = a3
+
+
 # frames per thread of the shared-centre evaluation: each kernel value serves this many frames' weights
 FRAME_BLOCK = wp.constant(8)
 
@@ -203,3 +277,119 @@ def deform_shared_centres(
     _store(maps, t + 5, i, x, a5, out)
     _store(maps, t + 6, i, x, a6, out)
     _store(maps, t + 7, i, x, a7, out)
+
+
+# The forward direction as a matrix product (CUDA): out (TILE_POINTS x 3F) = Phi (TILE_POINTS x M) W (M x 3F)
+# + [1 x] A (4 x 3F), one block per TILE_POINTS points and F frames, Phi built a TILE_CENTRES slab at a time in
+# shared memory and multiplied by cuBLASDx (wp.tile_matmul). Each kernel value is computed once per block and
+# weights 3F output columns, which moves the work from the kernel values to the multiply-adds of a GEMM.
+TILE_POINTS = 64
+TILE_CENTRES = 32
+TILE_BLOCK_DIM = 128
+
+
+@wp.func
+def _pair_distance(p: wp.vec4, c: wp.vec4):
+    d = p - c
+    return wp.sqrt(wp.dot(d, d))
+
+
+@wp.func
+def _phi_gaussian(r: float, e: float):
+    s = e * r
+    if s * s > NEGLIGIBLE:
+        return 0.0
+    return wp.exp(-s * s)
+
+
+@wp.func
+def _phi_paper(r: float, e: float):
+    if e * r > NEGLIGIBLE:
+        return 0.0
+    return wp.exp(-e * r) * e * 0.3989422804014327
+
+
+@wp.func
+def _phi_thin_plate(r: float, e: float):
+    if r > 1.0e-20:
+        return r * r * wp.log(r)
+    return 0.0
+
+
+@wp.func
+def _phi_linear(r: float, e: float):
+    return -r
+
+
+@wp.func
+def _phi_cubic(r: float, e: float):
+    return r * r * r
+
+
+# by kernel id (the table at the top): the kernel value at distance r, shape parameter e, zero where negligible
+_PHI_OF_KIND = (_phi_gaussian, _phi_paper, _phi_thin_plate, _phi_linear, _phi_cubic)
+_PRODUCT_KERNELS = {}
+
+
+def shared_centres_product(kind: int, frames: int, tile_points: int = TILE_POINTS, tile_centres: int = TILE_CENTRES,
+                           tf32: bool = False):
+    """The tiled forward kernel for kernel id ``kind``, ``frames`` frames a block, tiles of ``tile_points`` points
+    and ``tile_centres`` centres (compile-time shapes); ``tf32``: the kernel values times the weights on Tensor
+    Cores in TF32 (10-bit mantissas, float32 sums), for measuring; the default multiplies in float32.
+
+    Launch tiled, dim (ceil(N / tile_points), B), block_dim TILE_BLOCK_DIM or any other, with
+    ``points4`` (N, 1) vec4 (x, y, z, lip); ``aug`` (N, 4) float rows (1, x, y, z); ``centres4`` (Mp,) vec4 and
+    ``eps`` (Mp,) per-centre shape parameters, Mp a multiple of tile_centres (padding: zero weights);
+    ``weights`` (Mp, 3 B frames) float, column 3 (frames b + f) + k component k of frame (frames b + f)'s weight;
+    ``affine`` (4, 3 B frames) float the same columns of the rows (b, a_x, a_y, a_z), the identity added in
+    displacement mode; ``out`` (T, N, 3) float.
+    """
+    key = (kind, frames, tile_points, tile_centres, tf32)
+    if key in _PRODUCT_KERNELS:
+        return _PRODUCT_KERNELS[key]
+    cols, tp, tm = 3 * frames, tile_points, tile_centres
+    phi_of = _PHI_OF_KIND[kind]
+
+    @wp.kernel(name=f"rbf_shared_centres_product_k{kind}_f{frames}_p{tp}_c{tm}{'_tf32' if tf32 else ''}", module="unique",
+               enable_backward=False)
+    def product(points4: wp.array2d(dtype=wp.vec4), aug: wp.array2d(dtype=float), centres4: wp.array(dtype=wp.vec4),
+                eps: wp.array(dtype=float), weights: wp.array2d(dtype=float), affine: wp.array2d(dtype=float),
+                out: wp.array3d(dtype=float)):
+        i, b = wp.tid()
+        p0 = i * tp
+        p = wp.tile_broadcast(wp.tile_load(points4, shape=(tp, 1), offset=(p0, 0)),
+                              shape=(tp, tm))
+        acc = wp.tile_zeros(shape=(tp, cols), dtype=float)
+        for m in range(centres4.shape[0] // tm):
+            c = wp.tile_load(centres4, shape=tm, offset=m * tm)
+            e = wp.tile_load(eps, shape=tm, offset=m * tm)
+            r = wp.tile_map(_pair_distance, p, wp.tile_broadcast(c, shape=(tp, tm)))
+            phi = wp.tile_map(phi_of, r, wp.tile_broadcast(e, shape=(tp, tm)))
+            w = wp.tile_load(weights, shape=(tm, cols), offset=(m * tm, b * cols))
+            if wp.static(tf32):
+                wp.tile_matmul(phi, w, acc, precision="tf32")
+            else:
+                wp.tile_matmul(phi, w, acc)
+        x = wp.tile_load(aug, shape=(tp, 4), offset=(p0, 0))
+        a = wp.tile_load(affine, shape=(4, cols), offset=(0, b * cols))
+        wp.tile_matmul(x, a, acc)
+        for f in range(frames):
+            t = b * frames + f
+            if t < out.shape[0]:
+                wp.tile_store(out[t], wp.tile_view(acc, offset=(0, 3 * f), shape=(tp, 3)), offset=(p0, 0))
+
+    _PRODUCT_KERNELS[key] = product
+    return product
+
+
+@wp.kernel
+def pack_points(points: wp.array(dtype=wp.vec3), point_lip: wp.array(dtype=float),
+                points4: wp.array2d(dtype=wp.vec4), aug: wp.array2d(dtype=float)):
+    """Launch dim (N,): points4[i, 0] = (x, y, z, lip) and aug[i] = (1, x, y, z), the product kernel's inputs."""
+    i = wp.tid()
+    x = points[i]
+    points4[i, 0] = wp.vec4(x[0], x[1], x[2], point_lip[i])
+    aug[i, 0] = 1.0
+    aug[i, 1] = x[0]
+    aug[i, 2] = x[1]
+    aug[i, 3] = x[2]

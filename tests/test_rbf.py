@@ -83,6 +83,27 @@ def test_inverse_direction_with_per_frame_centres(device):
     assert np.abs(back - np.tile(K0, (3, 1))).max() < 1e-3
 
 
+@pytest.mark.parametrize("kernel", ["gaussian", "linear"])
+def test_framed_points_in_any_order_give_each_frames_map_bit_for_bit(device, kernel):
+    # runs of one frame that do not start or end on a block of four, then points in random frame order: each point
+    # gets exactly the floats of its own frame's map evaluated alone
+    from warpface.rbf import frames_of
+    rng = np.random.default_rng(8)
+    K0, Kt, _ = _data(rng, M=45, T=3)
+    s = RBFSettings(kernel=kernel, affine=True, smoothing=0.0, width_mm=30.0)
+    inv = fit_rbf(Kt, np.broadcast_to(K0, Kt.shape), np.ones(Kt.shape[:2], bool), s, mm_per_unit=10.0,
+                  width_scale=rng.uniform(0.6, 1.4, 45) if kernel == "gaussian" else None)
+    frame = np.concatenate([np.full(n, t, np.int32) for t, n in enumerate((101, 250, 70))]
+                           + [rng.integers(0, 3, 63).astype(np.int32)])
+    X = rng.uniform(-5, 5, (len(frame), 3))
+    got = deform_framed(X, frame, inv, device=device).numpy()
+    for t in range(3):
+        alone = deform(X[frame == t], frames_of(inv, t, t + 1), device=device).numpy()[0]
+        np.testing.assert_array_equal(got[frame == t], alone)
+    ref = np.concatenate([evaluate_numpy(inv, X[frame == t], t) for t in range(3)])
+    assert np.abs(np.concatenate([got[frame == t] for t in range(3)]) - ref).max() <= 1e-4 * np.abs(ref).max()
+
+
 def test_compose_rigid_is_exact(device):
     rng = np.random.default_rng(6)
     K0, Kt, X = _data(rng, M=20, T=2)
@@ -179,12 +200,34 @@ def test_shared_centres_give_the_general_kernels_result_bit_for_bit(device, kern
                     width_scale=rng.uniform(0.5, 1.5, 30) if kernel == "gaussian" else None)
     assert rbf.shared_centres(model) is not None
     lip = rng.normal(size=len(X))
-    shared = deform(X, model, device=device, point_lip=lip).numpy()
+    shared = deform(X, model, device=device, point_lip=lip, product="loop").numpy()
     monkeypatch.setattr(rbf, "shared_centres", lambda m: None)     # the per-frame kernel
-    general = deform(X, model, device=device, point_lip=lip).numpy()
+    general = deform(X, model, device=device, point_lip=lip, product="loop").numpy()
     np.testing.assert_array_equal(shared, general)
     ref = evaluate_numpy(model, X, 7, point_lip=lip)
     assert np.abs(shared[7] - ref).max() <= 1e-4 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("kernel, T", [("gaussian", 11), ("thin_plate", 20), ("linear", 4), ("cubic", 17)])
+def test_the_block_product_matches_the_float64_reference(device, kernel, T):
+    # the forward maps as a block GEMM: partial point tiles (2050 = 32 x 64 + 2), partial centre tiles (70 key
+    # points), partial frame blocks, missing key points, lip coordinates and per-centre widths all reach it
+    rng = np.random.default_rng(7)
+    K0, Kt, X = _data(rng, M=70, N=2050, T=T)
+    valid = rng.random(Kt.shape[:2]) > 0.15
+    s = RBFSettings(kernel=kernel, mode="displacement", affine=True, width_mm=25.0)
+    model = fit_rbf(K0, Kt, valid, s, mm_per_unit=10.0, src_lip=rng.normal(size=70),
+                    width_scale=rng.uniform(0.5, 1.5, 70) if kernel == "gaussian" else None)
+    lip = rng.normal(size=len(X))
+    got = deform(X, model, device=device, point_lip=lip, product="matmul").numpy()
+    loop = deform(X, model, device=device, point_lip=lip, product="loop").numpy()
+    for t in (0, T // 2, T - 1):
+        ref = evaluate_numpy(model, X, t, point_lip=lip)
+        scale = np.abs(ref).max()
+        # no less accurate than the loop, both float32
+        assert np.abs(got[t] - ref).max() <= max(2 * np.abs(loop[t] - ref).max(), 1e-5 * scale), (kernel, t)
+    with pytest.raises(ValueError, match="product"):
+        deform(X, model, device=device, product="gemm")
 
 
 def test_moving_centres_are_not_shared():

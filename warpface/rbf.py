@@ -15,7 +15,7 @@ from .errors import WarpfaceError
 from .kernels import rbf as _k
 from .settings import RBFSettings
 
-__all__ = ["RBFModel", "fit_rbf", "compose_rigid", "deform", "shared_centres", "frames_of", "deform_framed", "evaluate_numpy", "phi_numpy", "default_width"]
+__all__ = ["RBFModel", "fit_rbf", "compose_rigid", "deform", "PRODUCTS", "shared_centres", "frames_of", "deform_framed", "evaluate_numpy", "phi_numpy", "default_width"]
 
 _KIND = {"gaussian": 0, "paper": 1, "thin_plate": 2, "linear": 3, "cubic": 4}
 
@@ -304,19 +304,78 @@ def _shared_maps(model: RBFModel, rows, device) -> _k.SharedMaps:
     return maps
 
 
-def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) -> wp.array:
+# how deform evaluates maps that share their centres: "loop", each point's loop over the centres with every kernel
+# value weighting FRAME_BLOCK frames; "matmul", the kernel values a tile at a time times the frames' weights as a
+# block GEMM (wp.tile_matmul, cuBLASDx on CUDA); "auto": matmul on CUDA from _MATMUL_FROM key points, else loop
+PRODUCTS = ("auto", "loop", "matmul")
+_MATMUL_FROM = 128
+_PRODUCT_FRAMES = (8, 16, 40)
+
+
+def _product_maps(model: RBFModel, rows, frames: int, tile_centres: int, device):
+    """The product kernel's centres4 (Mp,), eps (Mp,), weights (Mp, 3 B frames), affine (4, 3 B frames), float32."""
+    c, s, lip = rows
+    T, M = model.centres.shape[:2]
+    B = -(-T // frames)
+    Mp = max(1, -(-M // tile_centres)) * tile_centres
+    c4 = np.zeros((Mp, 4), np.float32)
+    c4[:M, :3], c4[:M, 3] = c, lip
+    eps = np.zeros(Mp, np.float32)
+    eps[:M] = model.eps * s
+    w = np.zeros((Mp, B * frames, 3), np.float32)
+    w[:M, :T] = model.coeffs.transpose(1, 0, 2)
+    aff = model.affine.copy()
+    if model.add_input:
+        aff[:, 1:] += np.eye(3)                   # x + affine(x): the identity joins the linear rows
+    a = np.zeros((4, B * frames, 3), np.float32)
+    a[:, :T] = aff.transpose(1, 0, 2)
+    arr = lambda v, dt: wp.array(np.ascontiguousarray(v), dtype=dt, device=device)  # noqa: E731
+    return (arr(c4, wp.vec4), arr(eps, float), arr(w.reshape(Mp, -1), float), arr(a.reshape(4, -1), float)), B
+
+
+def _deform_product(pts: wp.array, pl: wp.array, model: RBFModel, rows, out: wp.array, device, *, frames=None,
+                    tile_points=_k.TILE_POINTS, tile_centres=_k.TILE_CENTRES, block_dim=_k.TILE_BLOCK_DIM,
+                    tf32=False) -> None:
+    """Fill out (T, N) vec3 with every frame's map of pts (N,), by the block GEMM of ``_k.shared_centres_product``.
+
+    frames: frames a block (default: the first of 8, 16 and 40 that holds T, else 40; each block computes its
+    points' kernel values once for that many frames, and one kernel is compiled for each of the three); the tile
+    sizes, block_dim and tf32 as in the kernel module.
+    """
+    T, N = model.frames, pts.shape[0]
+    frames = frames or next((f for f in _PRODUCT_FRAMES if T <= f), _PRODUCT_FRAMES[-1])
+    (c4, eps, w, a), B = _product_maps(model, rows, frames, tile_centres, device)
+    points4 = wp.empty((N, 1), dtype=wp.vec4, device=device)
+    aug = wp.empty((N, 4), dtype=float, device=device)
+    wp.launch(_k.pack_points, dim=N, inputs=[pts, pl], outputs=[points4, aug], device=device)
+    # the (T, N) vec3 output seen as (T, N, 3) floats: the kernel stores a frame's three columns at once
+    flat = wp.array(ptr=out.ptr, dtype=float, shape=(T, N, 3), device=out.device)
+    kernel = _k.shared_centres_product(_KIND[model.kernel], frames, tile_points, tile_centres, tf32)
+    wp.launch_tiled(kernel, dim=(-(-N // tile_points), B), inputs=[points4, aug, c4, eps, w, a],
+                    outputs=[flat], block_dim=block_dim, device=device)
+
+
+def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None, product: str = "auto") -> wp.array:
     """Deform one point set (N, 3) by every frame's map. Returns a Warp array (T, N) of vec3 on ``device``.
 
     point_lip: (N,) fourth coordinates of the points (warpface.lips) for a model with lip coordinates on its centres; None: 0.
-    Maps that share their centres (the forward direction) evaluate each kernel value once for FRAME_BLOCK frames.
+    Maps that share their centres (the forward direction) evaluate each kernel value once for many frames, by
+    ``product`` (one of ``PRODUCTS``); other maps, one kernel value per point, centre and frame.
     """
+    if product not in PRODUCTS:
+        raise ValueError(f"product must be one of {PRODUCTS}, got {product!r}")
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     T, N = model.frames, pts.shape[0]
     pl = _point_lip(point_lip, N, device)
     if out is None:
         out = wp.empty((T, N), dtype=wp.vec3, device=device)
+    if product == "auto":
+        product = "matmul" if wp.get_device(device).is_cuda and model.centres.shape[1] >= _MATMUL_FROM else "loop"
     # a block of FRAME_BLOCK frames costs about as much as one frame of the general kernel: worth it from half a block
-    rows = shared_centres(model) if 2 * T >= _k.FRAME_BLOCK else None
+    rows = shared_centres(model) if 2 * T >= _k.FRAME_BLOCK and N > 0 else None
+    if rows is not None and product == "matmul" and out.is_contiguous:
+        _deform_product(pts, pl, model, rows, out, device)
+        return out
     if rows is not None:
         shared = _shared_maps(model, rows, device)
         B = -(-T // _k.FRAME_BLOCK)
@@ -339,12 +398,13 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None) ->
 
 def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_lip=None) -> wp.array:
     """Deform P points, each by the map of its frame. points (P, 3), point_frame (P,) int32, point_lip (P,) or
-    None. Returns (P,) vec3.
+    None. Returns (P,) vec3. Fastest with the points grouped by frame.
     """
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
     out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
-    wp.launch(_k.deform_framed_points, dim=pts.shape[0],
+    # points given frame by frame (the usual order) share each centre's loads four at a time
+    wp.launch(_k.deform_framed_blocks, dim=-(-pts.shape[0] // _k.FRAMED_BLOCK),
               inputs=[pts, pf, _point_lip(point_lip, pts.shape[0], device), _device_maps(model, device)],
               outputs=[out], device=device)
     return out
