@@ -4,8 +4,9 @@
 
 Both directions: forward D(F^0 -> F^t) (shared centres, one launch for all frames) and inverse D(F^t -> F^0)
 (new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first. The
-forward is timed both ways deform evaluates shared centres (``--products``): the block GEMM (``matmul``, the CUDA
-default) and each point's loop over the centres (``loop``, the CPU default), so each is the other's reference.
+forward is timed both ways deform evaluates shared centres: the block GEMM (``matmul``, the CUDA default from 128
+key points) and each point's loop over the centres (``loop``), each the other's reference; the inverse's kernel
+alone both ways, four points of a frame a thread (the default) and one.
 ``--sweep`` times the block GEMM's frames a block, tile sizes and block size on each GPU.
 """
 import argparse
@@ -19,7 +20,9 @@ from scipy.interpolate import RBFInterpolator
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import devices, face_like, print_measurement, timeit  # noqa: E402
 from floors import describe, rates  # noqa: E402
+from warpface.kernels import rbf as _kr  # noqa: E402
 
+import warpface.rbf as _rbf  # noqa: E402
 from warpface.rbf import deform, deform_framed, fit_rbf  # noqa: E402
 from warpface.settings import RBFSettings  # noqa: E402
 
@@ -65,7 +68,15 @@ def measure(a):
             inv = fit_rbf(Kt[:T], np.broadcast_to(K0, (T, M, 3)), np.ones((T, M), bool), s, mm_per_unit=10.0)
             pf = wp.array(np.repeat(np.arange(T, dtype=np.int32), a.n), dtype=wp.int32, device=dev)
             Pd = wp.array(np.tile(X, (T, 1)), dtype=wp.vec3, device=dev)
-            t_inv = timeit(lambda: deform_framed(Pd, pf, inv, device=dev), dev, repeat=3 if dev == "cpu" else 10) * a.frames / T
+            t_inv = timeit(lambda: deform_framed(Pd, pf, inv, device=dev), dev, repeat=rep) * a.frames / T
+            # the inverse's kernels alone, the maps already on the device: four points of a frame a thread (the
+            # default) against one point a thread (the reference)
+            maps, zero, res = _rbf._device_maps(inv, dev), wp.zeros(T * a.n, dtype=float, device=dev), wp.empty_like(Pd)
+            kern = {}
+            for name, k, dim in (("blocks", _kr.deform_framed_blocks, -(-T * a.n // _kr.FRAMED_BLOCK)),
+                                 ("points", _kr.deform_framed_points, T * a.n)):
+                kern[name] = timeit(lambda k=k, dim=dim: wp.launch(k, dim=dim, inputs=[Pd, pf, zero, maps], outputs=[res],
+                                                                   device=dev), dev, repeat=rep) * a.frames / T
             pairs = a.n * M * a.frames
             # forward: the kernel matrix once (N x M values), then a product with T frames' coefficients (N x M x T
             # 3-vector multiply-adds), T frames of points written; inverse: N x M x T kernel values, each with its
@@ -76,12 +87,14 @@ def measure(a):
             rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", fwd_floor_ms=f"{f_fwd * 1e3:.3g}",
                              fwd_x_floor=f"{t_fwd / f_fwd:.1f}", fwd_other=f"{other} {t_other * 1e3:.2f}",
                              fwd_vs_other=f"{t_other / t_fwd:.2f}x", inv_ms=f"{t_inv * 1e3:.2f}",
+                             inv_kernel_ms=f"{kern['blocks'] * 1e3:.2f}", inv_kernel_1pt_ms=f"{kern['points'] * 1e3:.2f}",
                              inv_floor_ms=f"{f_inv * 1e3:.3g}", inv_x_floor=f"{t_inv / f_inv:.1f}",
                              scipy_ms=f"{t_scipy * 1e3:.0f}", speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x",
                              max_rel_err=f"{rel:.1e}", rates=describe(r)))
     return (f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T); floors: "
             "forward N x M kernel values + N x M x T multiply-adds, inverse N x M x T of both", rows,
-            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_other", "fwd_vs_other", "inv_ms", "inv_floor_ms", "inv_x_floor",
+            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_other", "fwd_vs_other", "inv_ms",
+             "inv_kernel_ms", "inv_kernel_1pt_ms", "inv_floor_ms", "inv_x_floor",
              "scipy_ms", "speedup_vs_scipy", "max_rel_err", "rates"])
 
 

@@ -260,8 +260,9 @@ def _frame_range(maps: _k.RBFMaps, f0: int, f1: int) -> _k.RBFMaps:
 def _point_lip(point_lip, n: int, device) -> wp.array:
     if isinstance(point_lip, wp.array):
         return point_lip
-    v = np.zeros(n, np.float32) if point_lip is None else np.ascontiguousarray(point_lip, np.float32).reshape(n)
-    return wp.array(v, dtype=float, device=device)
+    if point_lip is None:
+        return wp.zeros(n, dtype=float, device=device)       # set on the device: no host array, no copy
+    return wp.array(np.ascontiguousarray(point_lip, np.float32).reshape(n), dtype=float, device=device)
 
 
 def frames_of(model: RBFModel, a: int, b: int) -> RBFModel:
@@ -278,10 +279,12 @@ def shared_centres(model: RBFModel):
     T, M = model.centres.shape[:2]
     if T == 0 or M == 0:
         return None
+    sc, lp = model.scale_array(), model.lip_array()
+    if (model.centres == model.centres[:1]).all() and (sc == sc[:1]).all() and (lp == lp[:1]).all():
+        return model.centres[0], sc[0], lp[0]          # the usual forward model: every frame the same centres
     used = (model.coeffs != 0).any(-1)                                   # (T, M)
     first = np.where(used.any(0), used.argmax(0), 0)
     j = np.arange(M)
-    sc, lp = model.scale_array(), model.lip_array()
     c, s, lip = model.centres[first, j], sc[first, j], lp[first, j]
     same = (model.centres == c[None]).all(-1) & (sc == s[None]) & (lp == lip[None])
     return (c, s, lip) if bool((same | ~used).all()) else None
