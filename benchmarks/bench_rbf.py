@@ -4,9 +4,9 @@
 
 Both directions: forward D(F^0 -> F^t) (shared centres, one launch for all frames) and inverse D(F^t -> F^0)
 (new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first. The
-forward is timed both ways deform evaluates shared centres: the block GEMM (``matmul``, the CUDA default from 128
-key points) and each point's loop over the centres (``loop``), each the other's reference; the inverse's kernel
-alone both ways, four points of a frame a thread (the default) and one.
+forward is timed both ways deform evaluates shared centres: each point's loop over the centres (``loop``, the
+default) and the block GEMM (``product="matmul"``); the inverse's kernel alone both ways, four points of a frame a
+thread (the default) and one.
 ``--sweep`` times the block GEMM's frames a block, tile sizes and block size on each GPU.
 """
 import argparse
@@ -62,9 +62,9 @@ def measure(a):
             out = wp.empty((T, a.n), dtype=wp.vec3, device=dev)
             rep = 3 if dev == "cpu" else 10
             t_fwd = timeit(lambda: deform(Xd, sub, device=dev, out=out), dev, repeat=rep) * a.frames / T
-            other = "matmul" if dev == "cpu" else "loop"
-            t_other = (timeit(lambda: deform(Xd, sub, device=dev, out=out, product=other), dev, repeat=rep) * a.frames / T
-                       if dev != "cpu" or M <= 68 else float("nan"))
+            # the block GEMM, opt-in (on the CPU only for the smallest size: it is no faster there)
+            t_mm = (timeit(lambda: deform(Xd, sub, device=dev, out=out, product="matmul"), dev, repeat=rep) * a.frames / T
+                    if dev != "cpu" or M <= 68 else float("nan"))
             inv = fit_rbf(Kt[:T], np.broadcast_to(K0, (T, M, 3)), np.ones((T, M), bool), s, mm_per_unit=10.0)
             pf = wp.array(np.repeat(np.arange(T, dtype=np.int32), a.n), dtype=wp.int32, device=dev)
             Pd = wp.array(np.tile(X, (T, 1)), dtype=wp.vec3, device=dev)
@@ -85,15 +85,15 @@ def measure(a):
             f_fwd = r.seconds(dists=a.n * M, madds=pairs, nbytes=12 * a.n * (a.frames + 1))
             f_inv = r.seconds(dists=pairs, madds=pairs, nbytes=24 * a.n * a.frames)
             rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", fwd_floor_ms=f"{f_fwd * 1e3:.3g}",
-                             fwd_x_floor=f"{t_fwd / f_fwd:.1f}", fwd_other=f"{other} {t_other * 1e3:.2f}",
-                             fwd_vs_other=f"{t_other / t_fwd:.2f}x", inv_ms=f"{t_inv * 1e3:.2f}",
+                             fwd_x_floor=f"{t_fwd / f_fwd:.1f}", fwd_matmul_ms=f"{t_mm * 1e3:.2f}",
+                             matmul_x_floor=f"{t_mm / f_fwd:.1f}", inv_ms=f"{t_inv * 1e3:.2f}",
                              inv_kernel_ms=f"{kern['blocks'] * 1e3:.2f}", inv_kernel_1pt_ms=f"{kern['points'] * 1e3:.2f}",
                              inv_floor_ms=f"{f_inv * 1e3:.3g}", inv_x_floor=f"{t_inv / f_inv:.1f}",
                              scipy_ms=f"{t_scipy * 1e3:.0f}", speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x",
                              max_rel_err=f"{rel:.1e}", rates=describe(r)))
     return (f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T); floors: "
             "forward N x M kernel values + N x M x T multiply-adds, inverse N x M x T of both", rows,
-            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_other", "fwd_vs_other", "inv_ms",
+            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_matmul_ms", "matmul_x_floor", "inv_ms",
              "inv_kernel_ms", "inv_kernel_1pt_ms", "inv_floor_ms", "inv_x_floor",
              "scipy_ms", "speedup_vs_scipy", "max_rel_err", "rates"])
 

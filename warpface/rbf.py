@@ -308,10 +308,10 @@ def _shared_maps(model: RBFModel, rows, device) -> _k.SharedMaps:
 
 
 # how deform evaluates maps that share their centres: "loop", each point's loop over the centres with every kernel
-# value weighting FRAME_BLOCK frames; "matmul", the kernel values a tile at a time times the frames' weights as a
-# block GEMM (wp.tile_matmul, cuBLASDx on CUDA); "auto": matmul on CUDA from _MATMUL_FROM key points, else loop
-PRODUCTS = ("auto", "loop", "matmul")
-_MATMUL_FROM = 128
+# value weighting FRAME_BLOCK frames (the default); "matmul", the kernel values a tile at a time times the frames'
+# weights as a block GEMM (wp.tile_matmul: cuBLASDx on CUDA, where it is about twice as fast from 200 key points,
+# but each kernel kind and frame block compiles for 10-30 s on a machine's first use)
+PRODUCTS = ("loop", "matmul")
 _PRODUCT_FRAMES = (8, 16, 40)
 
 
@@ -358,7 +358,7 @@ def _deform_product(pts: wp.array, pl: wp.array, model: RBFModel, rows, out: wp.
                     outputs=[flat], block_dim=block_dim, device=device)
 
 
-def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None, product: str = "auto") -> wp.array:
+def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None, product: str = "loop") -> wp.array:
     """Deform one point set (N, 3) by every frame's map. Returns a Warp array (T, N) of vec3 on ``device``.
 
     point_lip: (N,) fourth coordinates of the points (warpface.lips) for a model with lip coordinates on its centres; None: 0.
@@ -372,8 +372,6 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None, pr
     pl = _point_lip(point_lip, N, device)
     if out is None:
         out = wp.empty((T, N), dtype=wp.vec3, device=device)
-    if product == "auto":
-        product = "matmul" if wp.get_device(device).is_cuda and model.centres.shape[1] >= _MATMUL_FROM else "loop"
     # a block of FRAME_BLOCK frames costs about as much as one frame of the general kernel: worth it from half a block
     rows = shared_centres(model) if 2 * T >= _k.FRAME_BLOCK and N > 0 else None
     if rows is not None and product == "matmul" and out.is_contiguous:
