@@ -2,6 +2,7 @@
 ground truth kept; and their scores against the simplest references.
 
     python benchmarks/realistic.py [--set tune|holdout] [--only NAME] [--tracker-args "--no-head-motion"]
+                                   [--landmark-noise-mm MM]
 
 What makes them unlike the shared bench's captures, as a registered 4D face dataset is:
 - a face mask only (cheek to cheek, brows to chin: no scalp, neck or ears), sampled afresh every frame;
@@ -14,11 +15,13 @@ Scores, mm over the non-reference frames: true (distance to where that skin went
 (tangential = sqrt(true^2 - normal^2) per point), for warpface and for two references measured in the same run:
 no motion, and a landmark thin-plate RBF with an affine term in the world frame (scipy; the paper's initial step).
 The "tune" cases may be used to choose methods; the "holdout" cases (other identities, motions and seeds) are for
-reporting only.
+reporting only. --landmark-noise-mm gives every case that landmark noise instead of its own (0: exact landmarks),
+to tell how much of an error the landmarks' noise is.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -279,6 +282,8 @@ def main():
     ap.add_argument("--only", action="append", help="only this case (repeatable)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--tracker-args", default="", help="warpface usd options, e.g. '--no-head-motion'")
+    ap.add_argument("--landmark-noise-mm", type=float, default=None,
+                    help="every case's landmark noise instead of its own (0: the true landmark vertices)")
     a = ap.parse_args()
     import shlex
 
@@ -291,6 +296,8 @@ def main():
     for case in TUNE if a.set == "tune" else HOLDOUT:
         if a.only and case.name not in a.only:
             continue
+        if a.landmark_noise_mm is not None:
+            case = dataclasses.replace(case, landmark_noise_mm=a.landmark_noise_mm)
         rows += run(case, face, settings, a.device)
         table(rows[-3:], ["case", "method", "true", "normal", "tangential", "s", "notes"])
         sys.stdout.flush()

@@ -339,3 +339,28 @@ def test_the_final_snap_onto_fitted_planes_leaves_the_scanner_noise_behind(devic
         res = warpface.track(cap, s)
         off_surface[plane] = np.mean([np.median(cKDTree(clean[t]).query(res.points[t])[0]) for t in (1, 2, 3)])
     assert off_surface["fitted"] < 0.75 * off_surface["nearest"], off_surface
+
+
+def test_noisy_landmarks_lean_on_their_patches_registration_and_exact_ones_stay(device, sample, tmp_path):
+    # 3 mm of detector noise on every landmark: blended with the registration of its reference patch, each
+    # landmark follows the skin better and the tracking error falls; exact landmarks keep most of their weight
+    errors, notes = {}, {}
+    for noise in (0.3, 0.0):
+        cap_dict = sample.build_capture(points=5000, frames=6, seed=21, keypoint_noise_cm=noise, outliers=0.0)
+        p = str(tmp_path / f"lm{noise}.usdc")
+        sample.write_capture(p, cap_dict)
+        cap = warpface.read_capture(p)
+        for mode in ("auto", "off"):
+            s = TrackSettings(device=device, insertion=InsertionSettings(iterations=0, landmark_registration=mode))
+            res = warpface.track(cap, s)
+            errors[noise, mode] = _true_error(res, cap_dict, 0)
+            notes[noise, mode] = [n for n in res.notes if n.startswith("landmarks")]
+    assert errors[0.3, "auto"] < 0.9 * errors[0.3, "off"], errors
+    assert errors[0.0, "auto"] < 1.05 * errors[0.0, "off"], errors
+    assert notes[0.3, "off"] == [] and len(notes[0.3, "auto"]) == 1
+    import re
+    weight = {n: float(re.search(r"weight (\d\.\d+)", notes[n, "auto"][0]).group(1)) for n in (0.3, 0.0)}
+    assert weight[0.3] > 0.7 and weight[0.0] < weight[0.3], (weight, notes)
+    with pytest.raises(ValueError, match="weight"):
+        InsertionSettings(landmark_registration=1.5)
+    assert InsertionSettings(landmark_registration="off").landmark_registration == 0.0

@@ -82,6 +82,21 @@ def parse_sigma(text):
     return v if isinstance(text, str) else text
 
 
+def parse_weight(text):
+    """'auto', 'off' (0) or a weight in [0, 1]."""
+    if text == "auto":
+        return text
+    if text == "off":
+        return 0.0
+    try:
+        v = float(text) if not isinstance(text, bool) else None
+    except (TypeError, ValueError):
+        v = None
+    if v is None or not 0.0 <= v <= 1.0:
+        raise ValueError(f"expected 'auto', 'off' or a weight from 0 to 1, got {text!r}")
+    return v if isinstance(text, str) else text
+
+
 def parse_patch_points(text) -> tuple:
     """'SRC[,TGT]' (TGT defaults to 4 x SRC) or a pair -> (source points, target points)."""
     try:
@@ -255,6 +270,13 @@ class InsertionSettings(_Validated):
                                "in the output with confidence 0)")
     error_metric: str = opt("point", "error field: point (distance to the nearest scan point, the paper) or plane "
                             "(point-to-plane)", choices=ERROR_METRICS)
+    landmark_registration: float | str = opt(
+        0.0, "before the insertion, blend each landmark's position in every frame with the registration of its "
+        "reference patch into that frame (the GMM of 5.4), for noisy landmarks on small motion (speech): auto = "
+        "per landmark, weighted by the two tracks' frame-to-frame jitter, so a noisy detector leans on the scan "
+        "and exact landmarks stay; a number = the registration's weight from 0 to 1; off (0) = the given positions "
+        "(the paper, the default: on large expressions a rigid patch's registration slides)",
+        metavar="auto|off|W", parse=parse_weight)
     holdout: float = opt(0.0, "share of the landmarks held back to judge each iteration: one is undone when the "
                          "deformation fitted without them misses them by more than before (key points that slid, "
                          "which the nearest-point error cannot see); 0 = off. Off by default: noisy landmarks also "

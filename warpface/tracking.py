@@ -211,7 +211,10 @@ class Tracker:
         # the head motion first (from the raw landmarks and the whole scans), then the landmarks' low-pass runs in
         # the head's frame, so a turning head does not lag behind; which head motion and which RBF, the landmarks'
         # own motion decides (leave-one-out)
+        raw = landmarks
         sigma, landmarks, est = self.choose_deformation(landmarks)
+        if self.settings.insertion.landmark_registration != 0.0 and len(self.others) and landmarks.count:
+            est = self.register_landmarks(est, raw, sigma)
         log = [IterationRecord(iteration=0, mean_mm=round(est.mean_mm, 4), rmse_mm=round(est.rmse_mm, 4),
                                keypoints=landmarks.count, seconds=round(time.perf_counter() - t_start, 3),
                                lip_split=self.lips is not None, smoothing_frames=float(np.median(sigma)))]
@@ -222,6 +225,60 @@ class Tracker:
             est = self.project_to_surface(est, log)
         self.final = est
         return self.result(est, landmarks, log, time.perf_counter() - t_start)
+
+    def register_landmarks(self, est: Estimate, raw: KeyPointSet, sigma) -> Estimate:
+        """Each landmark's position in every frame, blended with the registration of its reference patch into that
+        frame (the GMM of section 5.4, started from the landmarks' deformation ``est``), then low-passed again;
+        raw: the landmarks as given. With 'auto' each landmark's weight is the share of the two tracks' jitter
+        (mean squared distance from their own low-pass) that is the given track's: a detector's noise leans on the
+        scan, exact landmarks stay. Kept only where it lowers the scan error.
+        """
+        w = self.settings.insertion.landmark_registration
+        kp = est.keypoints
+        lm = np.flatnonzero(kp.is_landmark())
+        _, idx = self.ref_index.nearest(kp.ref[lm])
+        idx = idx.numpy()
+        ins = self.settings.insertion
+        pos, valid = refine_candidates(idx, self.ref_index, self.scan_index, est.points, self.ref, ins,
+                                       self.settings.registration, ins.radius_mm / self.mmu,
+                                       device_points=est.device_points)
+        ok = valid & raw.valid[:, lm]
+        ok[self.ref] = False                          # the reference frame defines the landmarks: it stays
+        given = raw.frames[:, lm]
+        # the patch is registered at the reference point nearest the landmark; the landmark keeps its offset
+        registered = np.where(ok[..., None], pos + (kp.ref[lm] - self.F0[idx])[None], given)
+        if w == "auto":
+            weight = self._registration_weights(raw, lm, given, registered, ok, sigma)[None, :, None]
+        else:
+            weight = float(w)
+        frames = raw.frames.copy()
+        frames[:, lm] = np.where(ok[..., None], (1.0 - weight) * given + weight * registered, given)
+        new = self.evaluate(self.lowpass(dataclasses.replace(raw, frames=frames), sigma))
+        share = f"median weight {float(np.median(weight)):.2f}" if w == "auto" else f"weight {w:g}"
+        if new.mean_mm >= est.mean_mm:
+            self.note(f"landmarks kept as given: their patches' registration ({share}) raised the scan error "
+                      f"{est.mean_mm:.3f} -> {new.mean_mm:.3f} mm")
+            return est
+        self.note(f"landmarks blended with their patches' registration ({share}, {ok[self.others].mean():.0%} of "
+                  f"the frames placed): scan error {est.mean_mm:.3f} -> {new.mean_mm:.3f} mm")
+        return new
+
+    def _smooth(self, raw: KeyPointSet, lm: np.ndarray, track: np.ndarray, sigma) -> np.ndarray:
+        """The landmark tracks ``track`` (T, L, 3) low-passed as the landmarks are (in the head's frame)."""
+        frames = raw.frames.copy()
+        frames[:, lm] = track
+        return self.lowpass(dataclasses.replace(raw, frames=frames), sigma).frames[:, lm]
+
+    def _registration_weights(self, raw, lm, given, registered, ok, sigma) -> np.ndarray:
+        """(L,) weights of the registered tracks: the given track's share of the two tracks' jitter (each one's
+        mean squared distance from its own low-pass, over the frames where both are known).
+        """
+        def jitter(track):
+            d2 = np.sum((track - self._smooth(raw, lm, track, sigma)) ** 2, -1)
+            return np.where(ok, d2, 0.0).sum(0) / np.maximum(ok.sum(0), 1)
+
+        noise, slip = jitter(given), jitter(registered)
+        return noise / np.maximum(noise + slip, 1e-30)
 
     def initial_keypoints(self) -> KeyPointSet:
         """The capture's landmarks as a key-point set (those missing at the reference frame left out)."""
