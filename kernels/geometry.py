@@ -1,6 +1,10 @@
 """Mesh geometry on time-sampled points."""
 import warp as wp
 
+# forward code only: warpface differentiates nothing through these kernels, and without the adjoints each module
+# compiles in about half the time and loads a smaller binary
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def vertex_normals(

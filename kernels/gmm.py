@@ -9,6 +9,10 @@ C = -1/(m n) sum_ij exp(-|R x_i + t - y_j|^2 / (4 sigma^2)) (both mixtures isotr
 """
 import warp as wp
 
+# forward code only: warpface differentiates nothing through these kernels, and without the adjoints each module
+# compiles in about half the time and loads a smaller binary
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def gauss_row(z: wp.vec3, tgt: wp.array(dtype=wp.vec3), start: int, end: int, inv: float):
@@ -203,7 +207,7 @@ def rigid_stats_cutoff(
         store_moments(k1 * src.shape[0] + s, x, w1, sy1, best1, sg, rows)
 
 
-@wp.kernel
+@wp.kernel(enable_backward=True)
 def rigid_cost(
     src: wp.array(dtype=wp.vec3),
     src_patch: wp.array(dtype=wp.int32),

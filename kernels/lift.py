@@ -5,6 +5,10 @@ The scan's points are projected into the image first (raycast.project_points) an
 """
 import warp as wp
 
+# forward code only: warpface differentiates nothing through these kernels, and without the adjoints each module
+# compiles in about half the time and loads a smaller binary
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def _min_depth(grid: wp.uint64, pixel3: wp.array(dtype=wp.vec3), depth: wp.array(dtype=wp.float32), q3: wp.vec3,

@@ -6,6 +6,10 @@ A negative group queries every point of the grid.
 """
 import warp as wp
 
+# forward code only: warpface differentiates nothing through these kernels, and without the adjoints each module
+# compiles in about half the time and loads a smaller binary
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def _query(grid: wp.uint64, p: wp.vec3, radius: float, group: int):

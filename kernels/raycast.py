@@ -4,6 +4,10 @@ Cameras use OpenCV's frame (see warpface/cameras.py): a pixel (u, v) looks along
 """
 import warp as wp
 
+# forward code only: warpface differentiates nothing through these kernels, and without the adjoints each module
+# compiles in about half the time and loads a smaller binary
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def cast_pixels(mesh: wp.uint64, Kinv: wp.mat33, Rcw: wp.mat33, C: wp.vec3, stride: int, u0: float, v0: float,

@@ -15,6 +15,10 @@ The affine part is stored as four vec3 rows ``(b, a_x, a_y, a_z)`` so that
 """
 import warp as wp
 
+# forward code only: warpface differentiates nothing through these kernels, and without the adjoints each module
+# compiles in about half the time and loads a smaller binary
+wp.set_module_options({"enable_backward": False})
+
 GAUSSIAN = wp.constant(0)
 PAPER = wp.constant(1)
 THIN_PLATE = wp.constant(2)

@@ -5,6 +5,10 @@ Layout: F frames x n samples, flattened frame-major (row f * n + i).
 """
 import warp as wp
 
+# forward code only: warpface differentiates nothing through these kernels, and without the adjoints each module
+# compiles in about half the time and loads a smaller binary
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def place_samples(
