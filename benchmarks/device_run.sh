@@ -7,9 +7,9 @@
 # the wall times and benchmarks/compare_usd.py's verdict; STEP=essentials, for a short lease, the CUDA tests of the
 # RBF, nearest-point and registration modules, then compare, then the RBF and nearest-point stage rows alone (about
 # 4 minutes); STEP=rbf the CUDA tests of the RBF module, then bench_rbf.py with its sweep of the block GEMM's shapes.
-# PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects
-# warp-lang/usd-core and friends on PYTHONPATH (carried wheels; pycpd from .whl when carried); imports warpface
-# from the tree. Each step has its own time limit.
+# PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects warp-lang/usd-core and friends on PYTHONPATH (carried
+# wheels; pycpd and trimesh, which the tests need, from .whl when carried); imports warpface from the tree. Each
+# step has its own time limit.
 set -uo pipefail
 ln -sfn ../kernels warpface/kernels          # the source tree's stand-in for setuptools' package-dir mapping
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
