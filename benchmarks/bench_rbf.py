@@ -73,7 +73,7 @@ def measure(a):
             # default) against one point a thread (the reference)
             maps, zero, res = _rbf._device_maps(inv, dev), wp.zeros(T * a.n, dtype=float, device=dev), wp.empty_like(Pd)
             kern = {}
-            for name, k, dim in (("blocks", _kr.deform_framed_blocks, -(-T * a.n // _kr.FRAMED_BLOCK)),
+            for name, k, dim in (("blocks", _kr.framed_blocks(3), -(-T * a.n // _kr.FRAMED_BLOCK)),
                                  ("points", _kr.deform_framed_points, T * a.n)):
                 kern[name] = timeit(lambda k=k, dim=dim: wp.launch(k, dim=dim, inputs=[Pd, pf, zero, maps], outputs=[res],
                                                                    device=dev), dev, repeat=rep) * a.frames / T

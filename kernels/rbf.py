@@ -124,76 +124,6 @@ def deform_framed_points(
 FRAMED_BLOCK = wp.constant(4)
 
 
-@wp.func
-def _term(maps: RBFMaps, t: int, j: int, x: wp.vec3, lip: float, c: wp.vec3, cl: float, e: float, w: wp.vec3,
-          acc: wp.vec3):
-    # rbf_map's step for centre j, with the centre's values loaded once for the block's points
-    dl = lip - cl
-    r = wp.sqrt(wp.length_sq(x - c) + dl * dl)
-    if rbf_negligible(r, maps.kind, e):
-        return acc
-    return acc + rbf_phi(r, maps.kind, e) * w
-
-
-@wp.kernel
-def deform_framed_blocks(
-    points: wp.array(dtype=wp.vec3),
-    point_frame: wp.array(dtype=wp.int32),
-    point_lip: wp.array(dtype=float),
-    maps: RBFMaps,
-    out: wp.array(dtype=wp.vec3),
-):
-    """Launch dim (ceil(P / 4),): points 4 q .. 4 q + 3, each deformed by the map of its own frame, the same
-    arithmetic, term by term, as ``deform_framed_points``; four points of one frame load each centre once.
-    points, point_frame, point_lip, out (P,).
-    """
-    q = wp.tid()
-    p0 = q * FRAMED_BLOCK
-    n = points.shape[0]
-    t = point_frame[p0]
-    same = p0 + FRAMED_BLOCK <= n
-    if same:
-        same = point_frame[p0 + 1] == t and point_frame[p0 + 2] == t and point_frame[p0 + 3] == t
-    if not same:
-        for p in range(p0, wp.min(p0 + FRAMED_BLOCK, n)):
-            out[p] = rbf_map(maps, point_frame[p], points[p], point_lip[p])
-        return
-    x0 = points[p0]
-    x1 = points[p0 + 1]
-    x2 = points[p0 + 2]
-    x3 = points[p0 + 3]
-    l0 = point_lip[p0]
-    l1 = point_lip[p0 + 1]
-    l2 = point_lip[p0 + 2]
-    l3 = point_lip[p0 + 3]
-    b = maps.affine[t, 0]
-    ax = maps.affine[t, 1]
-    ay = maps.affine[t, 2]
-    az = maps.affine[t, 3]
-    a0 = b + x0[0] * ax + x0[1] * ay + x0[2] * az
-    a1 = b + x1[0] * ax + x1[1] * ay + x1[2] * az
-    a2 = b + x2[0] * ax + x2[1] * ay + x2[2] * az
-    a3 = b + x3[0] * ax + x3[1] * ay + x3[2] * az
-    for j in range(maps.centres.shape[1]):
-        c = maps.centres[t, j]
-        cl = maps.centre_lip[t, j]
-        e = maps.eps * maps.scales[t, j]
-        w = maps.coeffs[t, j]
-        a0 = _term(maps, t, j, x0, l0, c, cl, e, w, a0)
-        a1 = _term(maps, t, j, x1, l1, c, cl, e, w, a1)
-        a2 = _term(maps, t, j, x2, l2, c, cl, e, w, a2)
-        a3 = _term(maps, t, j, x3, l3, c, cl, e, w, a3)
-    if maps.add_input != 0:
-        a0 = a0 + x0
-        a1 = a1 + x1
-        a2 = a2 + x2
-        a3 = a3 + x3
-    out[p0] = a0
-    out[p0 + 1] = a1
-    out[p0 + 2] = a2
-    out[p0 + 3] = a3
-
-
 # frames per thread of the shared-centre evaluation: each kernel value serves this many frames' weights
 FRAME_BLOCK = wp.constant(8)
 
@@ -333,6 +263,79 @@ def _phi_cubic(r: float, e: float):
 # by kernel id (the table at the top): the kernel value at distance r, shape parameter e, zero where negligible
 _PHI_OF_KIND = (_phi_gaussian, _phi_paper, _phi_thin_plate, _phi_linear, _phi_cubic)
 _PRODUCT_KERNELS = {}
+
+
+_FRAMED_KERNELS = {}
+
+
+def framed_blocks(kind: int):
+    """The framed evaluation for kernel id ``kind`` (compile-time, so no per-term switch on the kernel).
+
+    Launch dim (ceil(P / 4),): points 4 q .. 4 q + 3, each deformed by the map of its own frame, the same
+    arithmetic, term by term, as ``deform_framed_points``; four points of one frame load each centre once.
+    points, point_frame, point_lip, out (P,); maps an RBFMaps of this kind.
+    """
+    if kind in _FRAMED_KERNELS:
+        return _FRAMED_KERNELS[kind]
+    phi_of = _PHI_OF_KIND[kind]
+
+    @wp.func
+    def term(x: wp.vec3, lip: float, c: wp.vec3, cl: float, e: float, w: wp.vec3, acc: wp.vec3):
+        # rbf_map's step for one centre, its values loaded once for the block's points; a negligible term is zero
+        dl = lip - cl
+        return acc + phi_of(wp.sqrt(wp.length_sq(x - c) + dl * dl), e) * w
+
+    @wp.kernel(name=f"rbf_framed_blocks_k{kind}", module="unique", enable_backward=False)
+    def blocks(points: wp.array(dtype=wp.vec3), point_frame: wp.array(dtype=wp.int32),
+               point_lip: wp.array(dtype=float), maps: RBFMaps, out: wp.array(dtype=wp.vec3)):
+        q = wp.tid()
+        p0 = q * FRAMED_BLOCK
+        n = points.shape[0]
+        t = point_frame[p0]
+        same = p0 + FRAMED_BLOCK <= n
+        if same:
+            same = point_frame[p0 + 1] == t and point_frame[p0 + 2] == t and point_frame[p0 + 3] == t
+        if not same:
+            for p in range(p0, wp.min(p0 + FRAMED_BLOCK, n)):
+                out[p] = rbf_map(maps, point_frame[p], points[p], point_lip[p])
+            return
+        x0 = points[p0]
+        x1 = points[p0 + 1]
+        x2 = points[p0 + 2]
+        x3 = points[p0 + 3]
+        l0 = point_lip[p0]
+        l1 = point_lip[p0 + 1]
+        l2 = point_lip[p0 + 2]
+        l3 = point_lip[p0 + 3]
+        b = maps.affine[t, 0]
+        ax = maps.affine[t, 1]
+        ay = maps.affine[t, 2]
+        az = maps.affine[t, 3]
+        a0 = b + x0[0] * ax + x0[1] * ay + x0[2] * az
+        a1 = b + x1[0] * ax + x1[1] * ay + x1[2] * az
+        a2 = b + x2[0] * ax + x2[1] * ay + x2[2] * az
+        a3 = b + x3[0] * ax + x3[1] * ay + x3[2] * az
+        for j in range(maps.centres.shape[1]):
+            c = maps.centres[t, j]
+            cl = maps.centre_lip[t, j]
+            e = maps.eps * maps.scales[t, j]
+            w = maps.coeffs[t, j]
+            a0 = term(x0, l0, c, cl, e, w, a0)
+            a1 = term(x1, l1, c, cl, e, w, a1)
+            a2 = term(x2, l2, c, cl, e, w, a2)
+            a3 = term(x3, l3, c, cl, e, w, a3)
+        if maps.add_input != 0:
+            a0 = a0 + x0
+            a1 = a1 + x1
+            a2 = a2 + x2
+            a3 = a3 + x3
+        out[p0] = a0
+        out[p0 + 1] = a1
+        out[p0 + 2] = a2
+        out[p0 + 3] = a3
+
+    _FRAMED_KERNELS[kind] = blocks
+    return blocks
 
 
 def shared_centres_product(kind: int, frames: int, tile_points: int = TILE_POINTS, tile_centres: int = TILE_CENTRES,
