@@ -120,8 +120,8 @@ def deform_framed_points(
     out[p] = rbf_map(maps, point_frame[p], points[p], point_lip[p])
 
 
-# points per thread of the framed evaluation: four points of one frame share each centre's loads
-FRAMED_BLOCK = wp.constant(4)
+# points per thread of the framed evaluation: the points of one frame in a block share each centre's loads
+FRAMED_BLOCK = wp.constant(8)
 
 
 # frames per thread of the shared-centre evaluation: each kernel value serves this many frames' weights
@@ -268,16 +268,20 @@ _PRODUCT_KERNELS = {}
 _FRAMED_KERNELS = {}
 
 
-def framed_blocks(kind: int):
-    """The framed evaluation for kernel id ``kind`` (compile-time, so no per-term switch on the kernel).
+def framed_blocks(kind: int, block: int = FRAMED_BLOCK):
+    """The framed evaluation for kernel id ``kind`` (compile-time, so no per-term switch on the kernel), ``block``
+    points a thread.
 
-    Launch dim (ceil(P / 4),): points 4 q .. 4 q + 3, each deformed by the map of its own frame, the same
-    arithmetic, term by term, as ``deform_framed_points``; four points of one frame load each centre once.
-    points, point_frame, point_lip, out (P,); maps an RBFMaps of this kind.
+    Launch dim (ceil(P / block),): points block q .. block q + block - 1, each deformed by the map of its own
+    frame, the same arithmetic, term by term, as ``deform_framed_points``; the points of one frame in a block load
+    each centre once. points, point_frame, point_lip, out (P,); maps an RBFMaps of this kind.
     """
-    if kind in _FRAMED_KERNELS:
-        return _FRAMED_KERNELS[kind]
+    key = (kind, block)
+    if key in _FRAMED_KERNELS:
+        return _FRAMED_KERNELS[key]
     phi_of = _PHI_OF_KIND[kind]
+    rows = wp.types.matrix(shape=(block, 3), dtype=float)
+    column = wp.types.vector(length=block, dtype=float)
 
     @wp.func
     def term(x: wp.vec3, lip: float, c: wp.vec3, cl: float, e: float, w: wp.vec3, acc: wp.vec3):
@@ -285,56 +289,49 @@ def framed_blocks(kind: int):
         dl = lip - cl
         return acc + phi_of(wp.sqrt(wp.length_sq(x - c) + dl * dl), e) * w
 
-    @wp.kernel(name=f"rbf_framed_blocks_k{kind}", module="unique", enable_backward=False)
+    @wp.kernel(name=f"rbf_framed_blocks_k{kind}_b{block}", module="unique", enable_backward=False)
     def blocks(points: wp.array(dtype=wp.vec3), point_frame: wp.array(dtype=wp.int32),
                point_lip: wp.array(dtype=float), maps: RBFMaps, out: wp.array(dtype=wp.vec3)):
         q = wp.tid()
-        p0 = q * FRAMED_BLOCK
+        p0 = q * block
         n = points.shape[0]
         t = point_frame[p0]
-        same = p0 + FRAMED_BLOCK <= n
-        if same:
-            same = point_frame[p0 + 1] == t and point_frame[p0 + 2] == t and point_frame[p0 + 3] == t
-        if not same:
-            for p in range(p0, wp.min(p0 + FRAMED_BLOCK, n)):
+        same = int(0)
+        if p0 + block <= n:
+            same = int(1)
+            for k in range(1, block):
+                if point_frame[p0 + k] != t:
+                    same = 0
+        if same == 0:
+            for p in range(p0, wp.min(p0 + block, n)):
                 out[p] = rbf_map(maps, point_frame[p], points[p], point_lip[p])
             return
-        x0 = points[p0]
-        x1 = points[p0 + 1]
-        x2 = points[p0 + 2]
-        x3 = points[p0 + 3]
-        l0 = point_lip[p0]
-        l1 = point_lip[p0 + 1]
-        l2 = point_lip[p0 + 2]
-        l3 = point_lip[p0 + 3]
+        X = rows()
+        lips = column()
+        acc = rows()
         b = maps.affine[t, 0]
         ax = maps.affine[t, 1]
         ay = maps.affine[t, 2]
         az = maps.affine[t, 3]
-        a0 = b + x0[0] * ax + x0[1] * ay + x0[2] * az
-        a1 = b + x1[0] * ax + x1[1] * ay + x1[2] * az
-        a2 = b + x2[0] * ax + x2[1] * ay + x2[2] * az
-        a3 = b + x3[0] * ax + x3[1] * ay + x3[2] * az
+        for k in range(block):
+            x = points[p0 + k]
+            X[k] = x
+            lips[k] = point_lip[p0 + k]
+            acc[k] = b + x[0] * ax + x[1] * ay + x[2] * az
         for j in range(maps.centres.shape[1]):
             c = maps.centres[t, j]
             cl = maps.centre_lip[t, j]
             e = maps.eps * maps.scales[t, j]
             w = maps.coeffs[t, j]
-            a0 = term(x0, l0, c, cl, e, w, a0)
-            a1 = term(x1, l1, c, cl, e, w, a1)
-            a2 = term(x2, l2, c, cl, e, w, a2)
-            a3 = term(x3, l3, c, cl, e, w, a3)
-        if maps.add_input != 0:
-            a0 = a0 + x0
-            a1 = a1 + x1
-            a2 = a2 + x2
-            a3 = a3 + x3
-        out[p0] = a0
-        out[p0 + 1] = a1
-        out[p0 + 2] = a2
-        out[p0 + 3] = a3
+            for k in range(block):
+                acc[k] = term(X[k], lips[k], c, cl, e, w, acc[k])
+        for k in range(block):
+            y = acc[k]
+            if maps.add_input != 0:
+                y = y + X[k]
+            out[p0 + k] = y
 
-    _FRAMED_KERNELS[kind] = blocks
+    _FRAMED_KERNELS[key] = blocks
     return blocks
 
 

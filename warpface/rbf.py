@@ -404,7 +404,7 @@ def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_li
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
     out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
-    # points given frame by frame (the usual order) share each centre's loads four at a time
+    # points given frame by frame (the usual order) share each centre's loads, FRAMED_BLOCK at a time
     wp.launch(_k.framed_blocks(_KIND[model.kernel]), dim=-(-pts.shape[0] // _k.FRAMED_BLOCK),
               inputs=[pts, pf, _point_lip(point_lip, pts.shape[0], device), _device_maps(model, device)],
               outputs=[out], device=device)
