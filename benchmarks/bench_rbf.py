@@ -5,8 +5,8 @@
 Both directions: forward D(F^0 -> F^t) (shared centres, one launch for all frames) and inverse D(F^t -> F^0)
 (new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first. The
 forward is timed both ways deform evaluates shared centres: each point's loop over the centres (``loop``, the
-default) and the block GEMM (``product="matmul"``); the inverse's kernel alone with eight points of a frame a thread
-(the default), four and one.
+default) and the block GEMM (``product="matmul"``); the inverse's kernel alone with four points of a frame a thread
+(the default), eight and one.
 ``--sweep`` times the block GEMM's frames a block, tile sizes and block size on each GPU.
 """
 import argparse
@@ -70,11 +70,11 @@ def measure(a):
             Pd = wp.array(np.tile(X, (T, 1)), dtype=wp.vec3, device=dev)
             t_inv = timeit(lambda: deform_framed(Pd, pf, inv, device=dev), dev, repeat=rep) * a.frames / T
             # the inverse's kernels alone, the maps already on the device: FRAMED_BLOCK points of a frame a thread (the
-            # default), four, and one point a thread (the reference)
+            # default), eight, and one point a thread (the reference)
             maps, zero, res = _rbf._device_maps(inv, dev), wp.zeros(T * a.n, dtype=float, device=dev), wp.empty_like(Pd)
             kern = {}
             for name, k, dim in (("blocks", _kr.framed_blocks(3), -(-T * a.n // _kr.FRAMED_BLOCK)),
-                                 ("blocks4", _kr.framed_blocks(3, 4), -(-T * a.n // 4)),
+                                 ("blocks8", _kr.framed_blocks(3, 8), -(-T * a.n // 8)),
                                  ("points", _kr.deform_framed_points, T * a.n)):
                 kern[name] = timeit(lambda k=k, dim=dim: wp.launch(k, dim=dim, inputs=[Pd, pf, zero, maps], outputs=[res],
                                                                    device=dev), dev, repeat=rep) * a.frames / T
@@ -88,14 +88,14 @@ def measure(a):
             rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", fwd_floor_ms=f"{f_fwd * 1e3:.3g}",
                              fwd_x_floor=f"{t_fwd / f_fwd:.1f}", fwd_matmul_ms=f"{t_mm * 1e3:.2f}",
                              matmul_x_floor=f"{t_mm / f_fwd:.1f}", inv_ms=f"{t_inv * 1e3:.2f}",
-                             inv_kernel_ms=f"{kern['blocks'] * 1e3:.2f}", inv_kernel_4pt_ms=f"{kern['blocks4'] * 1e3:.2f}", inv_kernel_1pt_ms=f"{kern['points'] * 1e3:.2f}",
+                             inv_kernel_ms=f"{kern['blocks'] * 1e3:.2f}", inv_kernel_8pt_ms=f"{kern['blocks8'] * 1e3:.2f}", inv_kernel_1pt_ms=f"{kern['points'] * 1e3:.2f}",
                              inv_floor_ms=f"{f_inv * 1e3:.3g}", inv_x_floor=f"{t_inv / f_inv:.1f}",
                              scipy_ms=f"{t_scipy * 1e3:.0f}", speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x",
                              max_rel_err=f"{rel:.1e}", rates=describe(r)))
     return (f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T); floors: "
             "forward N x M kernel values + N x M x T multiply-adds, inverse N x M x T of both", rows,
             ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_matmul_ms", "matmul_x_floor", "inv_ms",
-             "inv_kernel_ms", "inv_kernel_4pt_ms", "inv_kernel_1pt_ms", "inv_floor_ms", "inv_x_floor",
+             "inv_kernel_ms", "inv_kernel_8pt_ms", "inv_kernel_1pt_ms", "inv_floor_ms", "inv_x_floor",
              "scipy_ms", "speedup_vs_scipy", "max_rel_err", "rates"])
 
 

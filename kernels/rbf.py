@@ -121,7 +121,7 @@ def deform_framed_points(
 
 
 # points per thread of the framed evaluation: the points of one frame in a block share each centre's loads
-FRAMED_BLOCK = wp.constant(8)
+FRAMED_BLOCK = wp.constant(4)
 
 
 # frames per thread of the shared-centre evaluation: each kernel value serves this many frames' weights

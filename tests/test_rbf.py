@@ -102,6 +102,17 @@ def test_framed_points_in_any_order_give_each_frames_map_bit_for_bit(device, ker
         np.testing.assert_array_equal(got[frame == t], alone)
     ref = np.concatenate([evaluate_numpy(inv, X[frame == t], t) for t in range(3)])
     assert np.abs(np.concatenate([got[frame == t] for t in range(3)]) - ref).max() <= 1e-4 * np.abs(ref).max()
+    # the same floats with eight points a thread
+    import warp as wp
+    from warpface.kernels import rbf as k
+
+    import warpface.rbf as rbf
+    pts, pf = wp.array(X, dtype=wp.vec3, device=device), wp.array(frame, dtype=wp.int32, device=device)
+    eight = wp.empty_like(pts)
+    wp.launch(k.framed_blocks(rbf._KIND[kernel], 8), dim=-(-len(X) // 8),
+              inputs=[pts, pf, wp.zeros(len(X), dtype=float, device=device), rbf._device_maps(inv, device)],
+              outputs=[eight], device=device)
+    np.testing.assert_array_equal(eight.numpy(), got)
 
 
 def test_compose_rigid_is_exact(device):
