@@ -309,7 +309,7 @@ def _shared_maps(model: RBFModel, rows, device) -> _k.SharedMaps:
 
 # how deform evaluates maps that share their centres: "loop", each point's loop over the centres with every kernel
 # value weighting FRAME_BLOCK frames (the default); "matmul", the kernel values a tile at a time times the frames'
-# weights as a block GEMM (wp.tile_matmul: cuBLASDx on CUDA, where it is about twice as fast from 200 key points,
+# weights as a block GEMM (wp.tile_matmul: cuBLASDx on CUDA, where it is 1.5x as fast at 200 key points and 2x at 500,
 # but each kernel kind and frame block compiles for 10-30 s on a machine's first use)
 PRODUCTS = ("loop", "matmul")
 _PRODUCT_FRAMES = (8, 16, 40)
