@@ -248,7 +248,8 @@ class Tracker:
         # the patch is registered at the reference point nearest the landmark; the landmark keeps its offset
         registered = np.where(ok[..., None], pos + (kp.ref[lm] - self.F0[idx])[None], given)
         if w == "auto":
-            weight = self._registration_weights(raw, lm, given, registered, ok, sigma)[None, :, None]
+            # the given tracks' low-pass is the landmarks' deformation's own (est.keypoints)
+            weight = self._registration_weights(raw, lm, given, kp.frames[:, lm], registered, ok, sigma)[None, :, None]
         else:
             weight = float(w)
         frames = raw.frames.copy()
@@ -269,15 +270,16 @@ class Tracker:
         frames[:, lm] = track
         return self.lowpass(dataclasses.replace(raw, frames=frames), sigma).frames[:, lm]
 
-    def _registration_weights(self, raw, lm, given, registered, ok, sigma) -> np.ndarray:
+    def _registration_weights(self, raw, lm, given, given_smooth, registered, ok, sigma) -> np.ndarray:
         """(L,) weights of the registered tracks: the given track's share of the two tracks' jitter (each one's
-        mean squared distance from its own low-pass, over the frames where both are known).
+        mean squared distance from its own low-pass, over the frames where both are known). given_smooth: the
+        given tracks (T, L, 3) low-passed.
         """
-        def jitter(track):
-            d2 = np.sum((track - self._smooth(raw, lm, track, sigma)) ** 2, -1)
+        def jitter(track, smooth):
+            d2 = np.sum((track - smooth) ** 2, -1)
             return np.where(ok, d2, 0.0).sum(0) / np.maximum(ok.sum(0), 1)
 
-        noise, slip = jitter(given), jitter(registered)
+        noise, slip = jitter(given, given_smooth), jitter(registered, self._smooth(raw, lm, registered, sigma))
         return noise / np.maximum(noise + slip, 1e-30)
 
     def initial_keypoints(self) -> KeyPointSet:
