@@ -1,6 +1,6 @@
 """Exact nearest-point queries: Warp hash grid (CPU, CUDA) against scipy's cKDTree.
 
-    python benchmarks/bench_nearest.py [--n 150000] [--frames 40]
+    python benchmarks/bench_nearest.py [--n 150000] [--frames 40] [--span S]
 
 The build is the index's construction and the coarser grids its queries need (made when a round first needs one).
 Queries: the deformed reference of every frame (N x T points, a few mm off the surface, some far outliers)
@@ -28,6 +28,8 @@ def parser():
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--cpu-frames", type=int, default=4)
     ap.add_argument("--devices", nargs="+", default=None, help="default: the CPU and every GPU")
+    ap.add_argument("--span", type=float, default=None,
+                    help="a round at radius r searches cells at least r / SPAN wide (default: the index's own choice)")
     return ap
 
 
@@ -44,6 +46,8 @@ def measure(a):
         wp.load_module("warpface.kernels.nearest", device=dev)
         t0 = time.perf_counter()
         idx = PointIndex(scans, device=dev)
+        if getattr(a, "span", None):
+            idx.span = a.span
         wp.synchronize_device(dev)
         t_build = time.perf_counter() - t0
         # the coarser grids are built when a round first needs one: the first query's time beyond a later one's
@@ -68,14 +72,14 @@ def measure(a):
         r = rates(dev)
         f_q = r.seconds(dists=len(q) * near, nbytes=len(q) * 20 + 12 * a.n * T)
         f_b = r.seconds(nbytes=a.n * T * (12 + 8 + 4 * 16))
-        rows.append(dict(device=dev, frames=T, build_ms=f"{t_build * 1e3:.0f}", build_floor_ms=f"{f_b * 1e3:.3g}",
+        rows.append(dict(device=dev, frames=T, span=idx.span, levels=len(idx._levels), build_ms=f"{t_build * 1e3:.0f}", build_floor_ms=f"{f_b * 1e3:.3g}",
                          query_ms=f"{t_q * 1e3:.1f}", query_floor_ms=f"{f_q * 1e3:.3g}",
                          query_x_floor=f"{t_q / f_q:.1f}", per_frame_ms=f"{t_q / T * 1e3:.2f}",
                          ckdtree_ms=f"{t_kd * 1e3:.0f}", speedup_vs_ckdtree=f"{t_kd / t_q:.1f}x",
                          max_abs_err=f"{np.abs(d - ref).max():.1e}", rates=describe(r)))
     return (f"nearest point, N={a.n} queries and targets per frame (cKDTree: build + query, one core); query floor: "
             f"the targets within twice each answer's distance ({near:.1f} a query here)", rows,
-            ["device", "frames", "build_ms", "build_floor_ms", "query_ms", "query_floor_ms", "query_x_floor",
+            ["device", "frames", "span", "levels", "build_ms", "build_floor_ms", "query_ms", "query_floor_ms", "query_x_floor",
              "per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err", "rates"])
 
 

@@ -51,6 +51,8 @@ def nearest_within(
     target_normals: wp.array(dtype=wp.vec3),
     min_cos: float,
     facing: int,
+    seen_dist: wp.array(dtype=float),
+    seen_index: wp.array(dtype=wp.int32),
     out_dist: wp.array(dtype=float),
     out_index: wp.array(dtype=wp.int32),
 ):
@@ -59,17 +61,25 @@ def nearest_within(
     With ``facing`` != 0, only targets whose normal is within acos(min_cos) of the query's count (normals (Q,) and
     (P,)); that keeps a match from crossing to a facing surface, the lower lip for the upper. Otherwise the normal
     arrays are not read (pass empty ones).
-    Writes out_index[q] = -1 where no target lies within radius; the caller retries those with a larger one.
-    The answer is exact whenever it is found, since every target within radius is visited.
+    seen_dist, seen_index (Q,): the squared distance and index of the nearest target an earlier round of this
+    query saw beyond its radius (a grid cell reaches past the radius; 1e38 and -1 before any). A target that near
+    exists, so the search needs to look no farther: the radius shrinks to it and the answer is then certain.
+    Writes out_index[q] = -1 where no target lies within the radius, with the nearest one seen beyond it in
+    seen_dist, seen_index; the caller retries those with a larger radius. The answer is exact whenever it is
+    found, since every target within the radius is visited.
     """
     a = wp.tid()
     q = active[a]
     p = queries[q]
     nq = _query_normal(query_normals, q, facing)
     # squared distances: one square root per query, not per target visited
-    best = radius * radius
-    best_i = int(-1)
-    query = _query(grid, p, radius, query_group[q])
+    best = seen_dist[q]
+    best_i = seen_index[q]
+    reach = radius * radius
+    if best <= reach:
+        reach = best
+    # widened by a float32 rounding or two, so the box holds every target that ties with the one seen
+    query = _query(grid, p, wp.sqrt(reach) * 1.000001, query_group[q])
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         if not _faces(target_normals, j, nq, min_cos, facing):
@@ -78,8 +88,14 @@ def nearest_within(
         if d < best or (d == best and (best_i < 0 or j < best_i)):
             best = d
             best_i = j
-    out_dist[q] = wp.sqrt(best)
-    out_index[q] = best_i
+    if best_i >= 0 and best <= reach:
+        out_dist[q] = wp.sqrt(best)
+        out_index[q] = best_i
+    else:
+        seen_dist[q] = best
+        seen_index[q] = best_i
+        out_dist[q] = radius
+        out_index[q] = -1
 
 
 @wp.kernel

@@ -20,10 +20,15 @@ ORIENT_SPACINGS = 2.5
 ORIENT_MAX_STRAIN = 0.5
 ORIENT_ACROSS_WEIGHT = 3.0
 # A nearest-point query first looks one point spacing out (most tracked points lie within it of their scan), then
-# doubles its radius r where it found nothing; each round searches the grid whose cells are at least 2 r wide, so a
-# query's box touches at most 2 x 2 x 2 cells, near the surface or far from it.
+# doubles its radius r where it found nothing, or shrinks it to the nearest target an earlier round saw beyond its
+# radius (a cell reaches past it), which then settles the query. Each round searches the grid whose cells are at
+# least r / NEAREST_SPAN wide (the base grid at the least): on a surface, a box 2 r wide over cells w wide holds
+# about (2 r + w)^2 / s^2 targets in (2 r / w + 1)^3 cells, and cells of about 2 r / 3 balance the two on a CPU (cells
+# of 2 r, at most 2 x 2 x 2 of them, would walk about twice the targets). A GPU's warps wait on their slowest query
+# either way, and there cells of r walk as fast as cells of 2 r and need one coarse grid fewer.
 NEAREST_FIRST_SPACINGS = 1.0
-NEAREST_SPAN = 0.5
+NEAREST_SPAN = 1.5
+NEAREST_SPAN_GPU = 1.0
 # A query still unanswered at radius r (r/s point spacings) is far from its surface (past a scan's border, over a hole,
 # or an outlier): the next round's box, its 2 x 2 x 2 cells up to 4 r wide cut by the surface, holds about
 # 32 (r/s)^2 targets, each doubling quadruples it, and walking a cell costs about three times a target of a plain
@@ -110,6 +115,7 @@ class PointIndex:
         if wp.get_device(device).is_cuda:
             self.exhaustive_spacings = min(self.exhaustive_spacings, NEAREST_EXHAUSTIVE_SPACINGS_GPU)
         self.exhaustive_lanes = gpu_lanes(device, NEAREST_EXHAUSTIVE_LANES)
+        self.span = NEAREST_SPAN_GPU if wp.get_device(device).is_cuda else NEAREST_SPAN
         self.lo, self.hi = lo[filled].min(0).astype(np.float32), hi[filled].max(0).astype(np.float32)     # (3,)
         self.diagonal = float(np.linalg.norm(self.hi - self.lo))
         self.centre = (total.sum(0) / len(pts)).astype(np.float32)      # (3,)
@@ -192,19 +198,22 @@ class PointIndex:
             order = np.arange(n, dtype=np.int32) if order is None else np.ascontiguousarray(order, np.int32)
             order = wp.array(order, dtype=wp.int32, device=dev)
         active = order
+        # the nearest target each query has seen beyond its radius so far (see nearest_within)
+        seen_d = wp.full(n, 1.0e38, dtype=float, device=dev)
+        seen_i = wp.full(n, -1, dtype=wp.int32, device=dev)
         r = float(radius) if radius else NEAREST_FIRST_SPACINGS * self.cell / 3.0
         exhaustive = self.exhaustive_spacings
         while active.shape[0] > 0:
             if exhaustive is not None and r >= exhaustive * self.cell / 3.0:
                 self._nearest_exhaustive(q, g, active, qn, tn, min_cos, facing is not None, r, dist, index)
                 break
-            level = int(np.ceil(np.log2(r / (NEAREST_SPAN * self.cell)) - 1e-9))
+            level = max(int(np.ceil(np.log2(r / (self.span * self.cell)) - 1e-9)), 0)
             grid = self._level(level)[1]
 
             def chunk(a, b, grid=grid, act=active, r=r):
                 wp.launch(_k.nearest_within, dim=b - a,
-                          inputs=[grid.id, q, g, act[a:b], self.points, r, qn, tn, min_cos, int(facing is not None)],
-                          outputs=[dist, index], device=dev)
+                          inputs=[grid.id, q, g, act[a:b], self.points, r, qn, tn, min_cos, int(facing is not None),
+                                  seen_d, seen_i], outputs=[dist, index], device=dev)
 
             run_split(dev, active.shape[0], chunk, module=_k)
             active, far = self._unresolved(active, q, index)
