@@ -208,3 +208,27 @@ def test_the_wrap_puts_each_vertex_on_its_counterpart(sample, tmp_path, device):
     with pytest.raises(warpface.WarpfaceError, match="at least 4 landmarks seen"):
         fit_template(dataclasses.replace(cap, keypoints=kp), tmpl, warpface.TemplateSettings(fit="landmarks"),
                      device=device)
+
+
+def test_held_landmarks_keep_their_pull_and_the_mouth_fades(sample, tmp_path, device):
+    # the wrap's landmark weight falls with its stiffness, except for held landmarks: at the end those sit closer
+    # to their targets. With iBUG ids every landmark but the mouth's is held; another numbering holds none
+    from warpface.template import held_landmarks
+    from warpface.wrap import surface_landmarks, wrap_to_scan
+    ids = np.arange(68)
+    held = held_landmarks(ids)
+    assert held[:48].all() and not held[48:].any()
+    assert held_landmarks(np.arange(100, 167)) is None
+    cap, _, _, tmpl = _case(sample, tmp_path, 2, 7)
+    pos = {int(i): k for k, i in enumerate(cap.keypoint_ids)}
+    shared = [k for k, i in enumerate(tmpl.ids) if int(i) in pos]
+    tl = tmpl.landmarks[shared].astype(np.float64)
+    ck = cap.keypoints[cap.reference][[pos[int(tmpl.ids[k])] for k in shared]].astype(np.float64)
+    tri = tmpl.topology.triangles()
+    corners, bary = surface_landmarks(tmpl.points, tri, tl, device=device)
+    miss = {}
+    for name, h in (("faded", None), ("held", np.ones(len(tl), bool))):
+        w = wrap_to_scan(tmpl.points, tri, tl, ck, cap.scans[cap.reference], device=device, held=h,
+                         stiffness=(100.0, 10.0, 1.5), iterations=2)
+        miss[name] = np.linalg.norm((bary[:, :, None] * w[corners]).sum(1) - ck, axis=1).mean()
+    assert miss["held"] < 0.2 * miss["faded"], miss

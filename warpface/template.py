@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from . import ibug
 from .capture import Capture
 from .errors import WarpfaceError
 from .geometry import Topology, UVSet
@@ -35,7 +36,7 @@ from .settings import (
 )
 from .tracking import Tracker, TrackResult, track
 
-__all__ = ["FittedTemplate", "fit_to_scan", "conform", "fit_template", "carry_template", "track_template"]
+__all__ = ["FittedTemplate", "fit_to_scan", "conform", "fit_template", "held_landmarks", "carry_template", "track_template"]
 
 # at the reference the scan is the template's only data: the fit's conform reaches at least this far (mm), with
 # lighter smoothing and more rounds than the per-frame one (a dense scan's 8 spacings left the top of a forehead
@@ -133,6 +134,16 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
     return P
 
 
+def held_landmarks(ids: np.ndarray) -> np.ndarray | None:
+    """(L,) bool of the template landmarks with ids (L,) whose weight the wrap holds through its schedule
+    (warpface.wrap.HELD_WEIGHT): every landmark numbered as iBUG but the mouth's (48-67), whose noise would bend the
+    lips' vertices across the opening; None for another numbering (no landmark held: the mouth cannot be told).
+    """
+    ids = np.asarray(ids)
+    lm = ibug.numbered_as_ibug(ids, np.ones(len(ids), bool))
+    return None if lm is None else ~np.isin(ids, ibug.MOUTH)
+
+
 def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSettings | None = None, *, device: str,
                  seed: int = 0, report: Reporter | None = None) -> FittedTemplate:
     """The template (in the capture's units) fitted to the capture's reference frame, with its lip labels."""
@@ -154,7 +165,8 @@ def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSetting
         rounds = 3
         with (report or Reporter(True)).bar(len(STIFFNESS) * rounds, "wrapping the template") as bar:
             fitted = wrap_to_scan(template.points, tri, tl, ck, capture.scans[capture.reference], device=device,
-                                  iterations=rounds, progress=bar.update)
+                                  iterations=rounds, held=held_landmarks(template.ids[shared]),
+                                  progress=bar.update)
     elif s.fit == "landmarks":
         # a thin-plate spline with an affine term reproduces any affine difference of proportions exactly, and
         # bends no more than the landmarks ask

@@ -23,11 +23,16 @@ import numpy as np
 
 from .errors import WarpfaceError
 
-__all__ = ["wrap_to_scan", "surface_landmarks", "STIFFNESS"]
+__all__ = ["wrap_to_scan", "surface_landmarks", "STIFFNESS", "HELD_WEIGHT"]
 
 # alpha, from an almost affine map to a soft one, in the normalised frame (unit RMS radius); the landmark weight
 # falls with it so that, once the scan holds the shape, the landmarks' noise does not bend it
 STIFFNESS = (100.0, 50.0, 25.0, 12.0, 6.0, 3.0, 1.5)
+# ... except for the held landmarks, which keep HELD_WEIGHT times the first weight through the whole schedule: the
+# data term pulls only along the scan's normal, so on smooth skin the landmarks are all that says where along the
+# surface a vertex belongs, and faded they let it slide back towards the stiff map's placement. Lip landmarks are
+# better faded (warpface.template): held, their noise bends the lips' vertices across the mouth's opening.
+HELD_WEIGHT = 4.0
 GAMMA = 0.1                 # translation against the linear part of each map (normalised units): a map may move
                             # freely, but not change its shape, which is what keeps neighbours corresponding
 MIN_COS = 0.5               # a scan point counts only if its normal is within 60 degrees of the vertex's
@@ -60,7 +65,7 @@ def _affine_rows(weights: np.ndarray, corners: np.ndarray, V4: np.ndarray, n_ver
 def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray, targets: np.ndarray,
                  scan: np.ndarray, *, device: str, stiffness=STIFFNESS, landmark_weight: float = 1.0,
                  gamma: float | None = None, iterations: int = 3, reach: float | None = None,
-                 progress=None) -> np.ndarray:
+                 held: np.ndarray | None = None, progress=None) -> np.ndarray:
     """Wrap a template onto a scan: points (V, 3) and triangles (F, 3) of the template, its landmarks (L, 3) and
     where they are on the scan, targets (L, 3) (NaN: not seen), scan (N, 3) points, all in the same units.
 
@@ -68,6 +73,8 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     iterations: correspondence rounds per stiffness; reach: a
     vertex farther than this from its nearest scan point has no data term (default: 10 scan spacings), so where the
     scan has nothing (beyond its border, inside the mouth) the stiffness carries the vertex with its neighbours.
+    held: optional (L,) bool, the landmarks whose weight stays HELD_WEIGHT x landmark_weight through the schedule
+    (default none: every landmark's weight falls with the stiffness).
     progress: optional callable, advanced once per round.
     Returns (V, 3) float64, the wrapped vertices.
     """
@@ -117,8 +124,12 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     _, k = PointIndex(Q.astype(np.float32), device=device).nearest(Sn.astype(np.float32))
     scan_n = index.oriented_normals(vertex_normals(Q[None], tri, device=device)[0][k.numpy()]).astype(np.float64)
     scan_n32 = scan_n.astype(np.float32)
-    LtL, LtU = DL.T @ DL, DL.T @ UL                                            # the landmark term, fixed
+    keep = np.zeros(int(ok.sum()), bool) if held is None else np.asarray(held, bool).reshape(-1)[ok]
+    fade, hold = np.flatnonzero(~keep), np.flatnonzero(keep)
+    LtL, LtU = DL[fade].T @ DL[fade], DL[fade].T @ UL[fade]                    # the landmark terms, fixed
+    HtH, HtU = DL[hold].T @ DL[hold], DL[hold].T @ UL[hold]
     beta0 = landmark_weight * np.sqrt(n / max(int(ok.sum()), 1))               # landmarks weigh as much as the data
+    held_beta2 = (HELD_WEIGHT * beta0) ** 2
     for alpha in stiffness:
         beta = beta0 * alpha / stiffness[0]
         for _ in range(iterations):
@@ -133,8 +144,8 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
             foot = Q - ((Q - Sn[jj]) * nrm).sum(1, keepdims=True) * nrm
             w = hit.astype(np.float64)
             W = sparse.diags(w)
-            K = (alpha ** 2) * smooth + D.T @ W @ D + (beta ** 2) * LtL
-            rhs = D.T @ (w[:, None] * foot) + (beta ** 2) * LtU
+            K = (alpha ** 2) * smooth + D.T @ W @ D + (beta ** 2) * LtL + held_beta2 * HtH
+            rhs = D.T @ (w[:, None] * foot) + (beta ** 2) * LtU + held_beta2 * HtU
             X = splu(K.tocsc()).solve(rhs)
             if progress is not None:
                 progress()
