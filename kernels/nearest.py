@@ -51,6 +51,7 @@ def nearest_within(
     target_normals: wp.array(dtype=wp.vec3),
     min_cos: float,
     facing: int,
+    target_ids: wp.array(dtype=wp.int32),
     seen_dist: wp.array(dtype=float),
     seen_index: wp.array(dtype=wp.int32),
     out_dist: wp.array(dtype=float),
@@ -61,7 +62,9 @@ def nearest_within(
     With ``facing`` != 0, only targets whose normal is within acos(min_cos) of the query's count (normals (Q,) and
     (P,)); that keeps a match from crossing to a facing surface, the lower lip for the upper. Otherwise the normal
     arrays are not read (pass empty ones).
-    seen_dist, seen_index (Q,): the squared distance and index of the nearest target an earlier round of this
+    targets (P,) are in the grid's cell order, so a cell's walk reads consecutive memory; target_ids (P,) gives
+    each one's index in the caller's order, which the answers use (and a tie goes to the lower of them).
+    seen_dist, seen_index (Q,): the squared distance and (cell-order) index of the nearest target an earlier round of this
     query saw beyond its radius (a grid cell reaches past the radius; 1e38 and -1 before any). A target that near
     exists, so the search needs to look no farther: the radius shrinks to it and the answer is then certain.
     Writes out_index[q] = -1 where no target lies within the radius, with the nearest one seen beyond it in
@@ -80,17 +83,22 @@ def nearest_within(
         reach = best
     # widened by a float32 rounding or two, so the box holds every target that ties with the one seen
     query = _query(grid, p, wp.sqrt(reach) * 1.000001, query_group[q])
+    best_id = int(-1)
+    if best_i >= 0:
+        best_id = target_ids[best_i]
     j = int(0)
     while wp.hash_grid_query_next(query, j):
-        if not _faces(target_normals, j, nq, min_cos, facing):
-            continue
         d = wp.length_sq(targets[j] - p)
-        if d < best or (d == best and (best_i < 0 or j < best_i)):
-            best = d
-            best_i = j
+        if d <= best:
+            jid = target_ids[j]
+            if _faces(target_normals, jid, nq, min_cos, facing):
+                if d < best or best_id < 0 or jid < best_id:
+                    best = d
+                    best_i = j
+                    best_id = jid
     if best_i >= 0 and best <= reach:
         out_dist[q] = wp.sqrt(best)
-        out_index[q] = best_i
+        out_index[q] = best_id
     else:
         seen_dist[q] = best
         seen_index[q] = best_i
@@ -537,3 +545,23 @@ def group_bounds(
     lo[g, lane] = a
     hi[g, lane] = b
     total[g, lane] = s
+
+
+@wp.kernel
+def cell_order(
+    grid: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    groups: wp.array(dtype=wp.int32),
+    ids: wp.array(dtype=wp.int32),
+    sorted_points: wp.array(dtype=wp.vec3),
+    sorted_groups: wp.array(dtype=wp.int32),
+):
+    """Launch dim (P,): the points (P,) and their groups (P,; empty for none) in the cell order of the grid built
+    over them, with each one's index in ``points``.
+    """
+    i = wp.tid()
+    j = wp.hash_grid_point_id(grid, i)
+    ids[i] = j
+    sorted_points[i] = points[j]
+    if groups.shape[0] > 0:
+        sorted_groups[i] = groups[j]

@@ -122,6 +122,10 @@ class PointIndex:
         self._dims = dims
         self._levels: dict[int, tuple[float, wp.HashGrid]] = {}
         self.grid = self._level(0)[1]
+        # the nearest-point search's own copy of the targets in the base grid's cell order, and its grids over it
+        # (made when first needed): a cell's walk then reads consecutive targets instead of scattered ones
+        self._sorted = None
+        self._sorted_levels: dict[int, wp.HashGrid] = {}
         self._no_normals = wp.empty(0, dtype=wp.vec3, device=device)   # nearest() without facing= reads none
 
     def _bounds(self):
@@ -151,6 +155,27 @@ class PointIndex:
                 grid.build(self.points, cell)
             self._levels[k] = (cell, grid)
         return self._levels[k]
+
+    def _sorted_level(self, k: int):
+        """(grid k over the targets in cell order, their indices (P,) int32, the sorted targets (P,) vec3)."""
+        if self._sorted is None:
+            P = self.points.shape[0]
+            ids = wp.empty(P, dtype=wp.int32, device=self.device)
+            pts = wp.empty(P, dtype=wp.vec3, device=self.device)
+            groups = wp.empty(P if self._groups is not None else 0, dtype=wp.int32, device=self.device)
+            wp.launch(_k.cell_order, dim=P, inputs=[self.grid.id, self.points,
+                      self._groups if self._groups is not None else groups], outputs=[ids, pts, groups],
+                      device=self.device)
+            self._sorted = (ids, pts, groups if self._groups is not None else None)
+        if k not in self._sorted_levels:
+            ids, pts, groups = self._sorted
+            grid = wp.HashGrid(self._dims, self._dims, self._dims, device=self.device)
+            if groups is not None:
+                grid.build(pts, self.cell * 2.0 ** k, groups=groups)
+            else:
+                grid.build(pts, self.cell * 2.0 ** k)
+            self._sorted_levels[k] = grid
+        return self._sorted_levels[k], self._sorted[0], self._sorted[1]
 
     def grid_for(self, radius: float) -> wp.HashGrid:
         """The grid whose cell best suits a radius query (sums over every point within ``radius``): cells 8^m times
@@ -208,12 +233,12 @@ class PointIndex:
                 self._nearest_exhaustive(q, g, active, qn, tn, min_cos, facing is not None, r, dist, index)
                 break
             level = max(int(np.ceil(np.log2(r / (self.span * self.cell)) - 1e-9)), 0)
-            grid = self._level(level)[1]
+            grid, ids, pts = self._sorted_level(level)
 
             def chunk(a, b, grid=grid, act=active, r=r):
                 wp.launch(_k.nearest_within, dim=b - a,
-                          inputs=[grid.id, q, g, act[a:b], self.points, r, qn, tn, min_cos, int(facing is not None),
-                                  seen_d, seen_i], outputs=[dist, index], device=dev)
+                          inputs=[grid.id, q, g, act[a:b], pts, r, qn, tn, min_cos, int(facing is not None),
+                                  ids, seen_d, seen_i], outputs=[dist, index], device=dev)
 
             run_split(dev, active.shape[0], chunk, module=_k)
             active, far = self._unresolved(active, q, index)
