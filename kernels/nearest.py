@@ -64,9 +64,10 @@ def nearest_within(
     arrays are not read (pass empty ones).
     targets (P,) are in the grid's cell order, so a cell's walk reads consecutive memory; target_ids (P,) gives
     each one's index in the caller's order, which the answers use (and a tie goes to the lower of them).
-    seen_dist, seen_index (Q,): the squared distance and (cell-order) index of the nearest target an earlier round of this
-    query saw beyond its radius (a grid cell reaches past the radius; 1e38 and -1 before any). A target that near
-    exists, so the search needs to look no farther: the radius shrinks to it and the answer is then certain.
+    seen_dist, seen_index (Q,): the squared distance and (cell-order) index of the nearest target an earlier round
+    of this query saw beyond its radius (a grid cell reaches past the radius; 1e38 and -1 before any). A target
+    that near exists, so the search needs to look no farther: the radius shrinks to it and the answer is then
+    certain.
     Writes out_index[q] = -1 where no target lies within the radius, with the nearest one seen beyond it in
     seen_dist, seen_index; the caller retries those with a larger radius. The answer is exact whenever it is
     found, since every target within the radius is visited.

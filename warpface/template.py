@@ -36,7 +36,8 @@ from .settings import (
 )
 from .tracking import Tracker, TrackResult, track
 
-__all__ = ["FittedTemplate", "fit_to_scan", "conform", "fit_template", "held_landmarks", "carry_template", "track_template"]
+__all__ = ["FittedTemplate", "fit_to_scan", "conform", "fit_template", "held_landmarks", "carry_template",
+           "track_template"]
 
 # at the reference the scan is the template's only data: the fit's conform reaches at least this far (mm), with
 # lighter smoothing and more rounds than the per-frame one (a dense scan's 8 spacings left the top of a forehead
