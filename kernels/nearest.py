@@ -41,7 +41,8 @@ def _faces(target_normals: wp.array(dtype=wp.vec3), j: int, nq: wp.vec3, min_cos
 
 @wp.kernel
 def nearest_within(
-    grid: wp.uint64,
+    grids: wp.array(dtype=wp.uint64),
+    grid_starts: wp.array(dtype=wp.int32),
     queries: wp.array(dtype=wp.vec3),
     query_group: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
@@ -58,6 +59,11 @@ def nearest_within(
     out_index: wp.array(dtype=wp.int32),
 ):
     """Launch dim (A,): for query ``q = active[a]``, the nearest target within ``radius``.
+
+    grids (G,), grid_starts (G,): with one grid, it holds every target (grouped or not) and a query searches its
+    own group there; with G > 1, grid g holds group g's targets alone, targets[grid_starts[g]:] on, so a query walks
+    only its frame's points without picking its group out of each cell (a query of no such group, or of an empty
+    one, finds nothing here: the whole-frame comparison answers it).
 
     With ``facing`` != 0, only targets whose normal is within acos(min_cos) of the query's count (normals (Q,) and
     (P,)); that keeps a match from crossing to a facing surface, the lower lip for the upper. Otherwise the normal
@@ -82,21 +88,32 @@ def nearest_within(
     reach = radius * radius
     if best <= reach:
         reach = best
-    # widened by a float32 rounding or two, so the box holds every target that ties with the one seen
-    query = _query(grid, p, wp.sqrt(reach) * 1.000001, query_group[q])
+    group = query_group[q]
+    grid = grids[0]
+    base = int(0)
+    if grids.shape[0] > 1:
+        grid = wp.uint64(0)
+        if group >= 0 and group < grids.shape[0]:
+            grid = grids[group]
+            base = grid_starts[group]
+        group = -1
     best_id = int(-1)
     if best_i >= 0:
         best_id = target_ids[best_i]
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        d = wp.length_sq(targets[j] - p)
-        if d <= best:
-            jid = target_ids[j]
-            if _faces(target_normals, jid, nq, min_cos, facing):
-                if d < best or best_id < 0 or jid < best_id:
-                    best = d
-                    best_i = j
-                    best_id = jid
+    if grid != wp.uint64(0):
+        # widened by a float32 rounding or two, so the box holds every target that ties with the one seen
+        query = _query(grid, p, wp.sqrt(reach) * 1.000001, group)
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            k = base + j
+            d = wp.length_sq(targets[k] - p)
+            if d <= best:
+                jid = target_ids[k]
+                if _faces(target_normals, jid, nq, min_cos, facing):
+                    if d < best or best_id < 0 or jid < best_id:
+                        best = d
+                        best_i = k
+                        best_id = jid
     if best_i >= 0 and best <= reach:
         out_dist[q] = wp.sqrt(best)
         out_index[q] = best_id
@@ -549,20 +566,16 @@ def group_bounds(
 
 
 @wp.kernel
-def cell_order(
-    grid: wp.uint64,
+def gather_targets(
     points: wp.array(dtype=wp.vec3),
     groups: wp.array(dtype=wp.int32),
-    ids: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int32),
     sorted_points: wp.array(dtype=wp.vec3),
     sorted_groups: wp.array(dtype=wp.int32),
 ):
-    """Launch dim (P,): the points (P,) and their groups (P,; empty for none) in the cell order of the grid built
-    over them, with each one's index in ``points``.
-    """
+    """Launch dim (P,): the points (P,) and their groups (P,; empty for none) taken in ``order`` (P,)."""
     i = wp.tid()
-    j = wp.hash_grid_point_id(grid, i)
-    ids[i] = j
+    j = order[i]
     sorted_points[i] = points[j]
     if groups.shape[0] > 0:
         sorted_groups[i] = groups[j]

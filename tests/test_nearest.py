@@ -46,6 +46,21 @@ def test_grouped_frames_only_see_their_own_points(device):
     assert np.array_equal(ij.numpy(), i.numpy()) and np.array_equal(dj.numpy(), d.numpy())
     with pytest.raises(ValueError, match="offsets end at"):
         PointIndex(np.concatenate(frames), device=device, group_offsets=[0, 500, 1000])
+    # each frame searched in its own grid: an empty frame among them finds nothing, the others stay exact, and
+    # queries without groups still search every frame
+    frames.insert(1, np.zeros((0, 3), np.float32))
+    idx = PointIndex(frames, device=device)
+    q = rng.random((300, 3)).astype(np.float32) * 12.0
+    g = np.arange(300, dtype=np.int32) % 4
+    d, i = idx.nearest(q, g)
+    d, i = d.numpy(), i.numpy()
+    assert (i[g == 1] == -1).all()
+    for f in (0, 2, 3):
+        d2, i2 = cKDTree(frames[f]).query(q[g == f])
+        assert np.allclose(d[g == f], d2, atol=1e-5) and (i[g == f] - idx.offsets[f] == i2).all()
+    da, ia = idx.nearest(q)
+    d2, i2 = cKDTree(np.concatenate(frames)).query(q)
+    assert np.allclose(da.numpy(), d2, atol=1e-5) and (ia.numpy() == i2).all()
 
 
 def test_point_to_plane_on_a_plane(device):

@@ -29,6 +29,10 @@ ORIENT_ACROSS_WEIGHT = 3.0
 NEAREST_FIRST_SPACINGS = 1.0
 NEAREST_SPAN = 1.5
 NEAREST_SPAN_GPU = 1.0
+# A grouped index searches each group (frame) in a grid of its own, this many cells a side at most: a grid shared by
+# the frames would make each cell visit pick the query's frame out of every frame's points there (two binary
+# searches a cell), and a frame's surface fills few of these cells, so their hashes rarely meet.
+NEAREST_GROUP_DIMS = 64
 # A query still unanswered at radius r (r/s point spacings) is far from its surface (past a scan's border, over a hole,
 # or an outlier): the next round's box, its 2 x 2 x 2 cells up to 4 r wide cut by the surface, holds about
 # 32 (r/s)^2 targets, each doubling quadruples it, and walking a cell costs about three times a target of a plain
@@ -122,10 +126,10 @@ class PointIndex:
         self._dims = dims
         self._levels: dict[int, tuple[float, wp.HashGrid]] = {}
         self.grid = self._level(0)[1]
-        # the nearest-point search's own copy of the targets in the base grid's cell order, and its grids over it
-        # (made when first needed): a cell's walk then reads consecutive targets instead of scattered ones
+        # the nearest-point search's own copy of the targets, by group and cell, and its grids over it (made when
+        # first needed): a cell's walk then reads consecutive targets instead of scattered ones
         self._sorted = None
-        self._sorted_levels: dict[int, wp.HashGrid] = {}
+        self._search: dict[tuple[int, bool], tuple] = {}
         self._no_normals = wp.empty(0, dtype=wp.vec3, device=device)   # nearest() without facing= reads none
 
     def _bounds(self):
@@ -156,26 +160,54 @@ class PointIndex:
             self._levels[k] = (cell, grid)
         return self._levels[k]
 
-    def _sorted_level(self, k: int):
-        """(grid k over the targets in cell order, their indices (P,) int32, the sorted targets (P,) vec3)."""
+    def _sorted_targets(self):
+        """(the targets' indices (P,) int32 in the search's order, the targets (P,) vec3 and their groups (P,) int32
+        or None in that order): by group, then by base-grid cell, so each group is one slice (``offsets``) and a
+        cell's targets lie side by side in memory.
+        """
         if self._sorted is None:
             P = self.points.shape[0]
-            ids = wp.empty(P, dtype=wp.int32, device=self.device)
+            gw = self._groups if self._groups is not None else wp.full(P, -1, dtype=wp.int32, device=self.device)
+            ids = wp.clone(self.query_order(self.points, gw))
             pts = wp.empty(P, dtype=wp.vec3, device=self.device)
             groups = wp.empty(P if self._groups is not None else 0, dtype=wp.int32, device=self.device)
-            wp.launch(_k.cell_order, dim=P, inputs=[self.grid.id, self.points,
-                      self._groups if self._groups is not None else groups], outputs=[ids, pts, groups],
-                      device=self.device)
+            wp.launch(_k.gather_targets, dim=P, inputs=[self.points, groups if self._groups is None else self._groups,
+                      ids], outputs=[pts, groups], device=self.device)
             self._sorted = (ids, pts, groups if self._groups is not None else None)
-        if k not in self._sorted_levels:
-            ids, pts, groups = self._sorted
-            grid = wp.HashGrid(self._dims, self._dims, self._dims, device=self.device)
-            if groups is not None:
-                grid.build(pts, self.cell * 2.0 ** k, groups=groups)
+        return self._sorted
+
+    def _search_grids(self, k: int, per_group: bool):
+        """(grid ids (G,) uint64, each grid's first target (G,) int32) of level k for nearest_within: one grid over
+        every sorted target, or with per_group one grid a group over its slice (NEAREST_GROUP_DIMS cells a side;
+        an empty group gets id 0).
+        """
+        key = (k, per_group)
+        if key not in self._search:
+            ids, pts, groups = self._sorted_targets()
+            cell = self.cell * 2.0 ** k
+            grids, starts = [], []
+            if per_group:
+                dims = min(self._dims, NEAREST_GROUP_DIMS)
+                for g in range(len(self.offsets) - 1):
+                    a, b = int(self.offsets[g]), int(self.offsets[g + 1])
+                    grid = None
+                    if b > a:
+                        grid = wp.HashGrid(dims, dims, dims, device=self.device)
+                        grid.build(pts[a:b], cell)
+                    grids.append(grid)
+                    starts.append(a)
             else:
-                grid.build(pts, self.cell * 2.0 ** k)
-            self._sorted_levels[k] = grid
-        return self._sorted_levels[k], self._sorted[0], self._sorted[1]
+                grid = wp.HashGrid(self._dims, self._dims, self._dims, device=self.device)
+                if groups is not None:
+                    grid.build(pts, cell, groups=groups)
+                else:
+                    grid.build(pts, cell)
+                grids, starts = [grid], [0]
+            id_array = wp.array(np.array([g.id if g is not None else 0 for g in grids], np.uint64), dtype=wp.uint64,
+                                device=self.device)
+            start_array = wp.array(np.array(starts, np.int32), dtype=wp.int32, device=self.device)
+            self._search[key] = (grids, id_array, start_array)     # the grids kept alive with their ids
+        return self._search[key][1], self._search[key][2]
 
     def grid_for(self, radius: float) -> wp.HashGrid:
         """The grid whose cell best suits a radius query (sums over every point within ``radius``): cells 8^m times
@@ -228,16 +260,19 @@ class PointIndex:
         seen_i = wp.full(n, -1, dtype=wp.int32, device=dev)
         r = float(radius) if radius else NEAREST_FIRST_SPACINGS * self.cell / 3.0
         exhaustive = self.exhaustive_spacings
+        ids, pts, _ = self._sorted_targets()
+        # queries that name their group walk that group's own grid; without groups, every target's grid
+        per_group = self.grouped and groups is not None
         while active.shape[0] > 0:
             if exhaustive is not None and r >= exhaustive * self.cell / 3.0:
                 self._nearest_exhaustive(q, g, active, qn, tn, min_cos, facing is not None, r, dist, index)
                 break
             level = max(int(np.ceil(np.log2(r / (self.span * self.cell)) - 1e-9)), 0)
-            grid, ids, pts = self._sorted_level(level)
+            grids, starts = self._search_grids(level, per_group)
 
-            def chunk(a, b, grid=grid, act=active, r=r):
+            def chunk(a, b, grids=grids, starts=starts, act=active, r=r):
                 wp.launch(_k.nearest_within, dim=b - a,
-                          inputs=[grid.id, q, g, act[a:b], pts, r, qn, tn, min_cos, int(facing is not None),
+                          inputs=[grids, starts, q, g, act[a:b], pts, r, qn, tn, min_cos, int(facing is not None),
                                   ids, seen_d, seen_i], outputs=[dist, index], device=dev)
 
             run_split(dev, active.shape[0], chunk, module=_k)
