@@ -41,9 +41,10 @@ NEAREST_GROUP_DIMS = 64
 NEAREST_EXHAUSTIVE_WORK = 96.0
 # On a GPU a warp's 32 queries share each target read of the whole-frame comparison while the grid rounds' walks
 # diverge, so the switch comes sooner there: at most this many spacings, which the rounds' doubling radii (1, 2,
-# 4, 8, 16 spacings) turn into "after the round at 8": queries over a scan's holes or past its border, which no
-# round of a few spacings answers, go to the comparison, those up to 8 spacings off the surface stay in the grid.
-NEAREST_EXHAUSTIVE_SPACINGS_GPU = 12.0
+# 4, 8, 16, 32 spacings) turn into "after the round at 16": queries over a scan's holes or past its border, which
+# no round of a few spacings answers, go to the comparison, those up to 16 spacings off the surface stay in the
+# grid (a comparison costs a frame's worth of distances a query, a round at 16 spacings a few hundred).
+NEAREST_EXHAUSTIVE_SPACINGS_GPU = 24.0
 # Few such queries leave a GPU idle: each is split over up to this many neighbouring threads (coalesced reads of
 # its frame) while queries x lanes stay within NEAREST_EXHAUSTIVE_THREADS, about what fills one; many are one thread
 # each, where a warp's 32 queries share every target read (a broadcast). Launches hold at most
