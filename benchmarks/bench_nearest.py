@@ -72,7 +72,8 @@ def measure(a):
         r = rates(dev)
         f_q = r.seconds(dists=len(q) * near, nbytes=len(q) * 20 + 12 * a.n * T)
         f_b = r.seconds(nbytes=a.n * T * (12 + 8 + 4 * 16))
-        rows.append(dict(device=dev, frames=T, span=idx.span, levels=len(idx._levels), build_ms=f"{t_build * 1e3:.0f}", build_floor_ms=f"{f_b * 1e3:.3g}",
+        rows.append(dict(device=dev, frames=T, span=idx.span, levels=len({k for k, _ in idx._search}),
+                         build_ms=f"{t_build * 1e3:.0f}", build_floor_ms=f"{f_b * 1e3:.3g}",
                          query_ms=f"{t_q * 1e3:.1f}", query_floor_ms=f"{f_q * 1e3:.3g}",
                          query_x_floor=f"{t_q / f_q:.1f}", per_frame_ms=f"{t_q / T * 1e3:.2f}",
                          ckdtree_ms=f"{t_kd * 1e3:.0f}", speedup_vs_ckdtree=f"{t_kd / t_q:.1f}x",
