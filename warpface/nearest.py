@@ -167,14 +167,14 @@ class PointIndex:
         cell's targets lie side by side in memory.
         """
         if self._sorted is None:
-            P = self.points.shape[0]
-            gw = self._groups if self._groups is not None else wp.full(P, -1, dtype=wp.int32, device=self.device)
+            P, grouped = self.points.shape[0], self._groups is not None
+            gw = self._groups if grouped else wp.full(P, -1, dtype=wp.int32, device=self.device)
             ids = wp.clone(self.query_order(self.points, gw))
             pts = wp.empty(P, dtype=wp.vec3, device=self.device)
-            groups = wp.empty(P if self._groups is not None else 0, dtype=wp.int32, device=self.device)
-            wp.launch(_k.gather_targets, dim=P, inputs=[self.points, groups if self._groups is None else self._groups,
-                      ids], outputs=[pts, groups], device=self.device)
-            self._sorted = (ids, pts, groups if self._groups is not None else None)
+            groups = wp.empty(P if grouped else 0, dtype=wp.int32, device=self.device)
+            wp.launch(_k.gather_targets, dim=P, inputs=[self.points, gw if grouped else groups, ids],
+                      outputs=[pts, groups], device=self.device)
+            self._sorted = (ids, pts, groups if grouped else None)
         return self._sorted
 
     def _search_grids(self, k: int, per_group: bool):
