@@ -39,10 +39,75 @@ def _faces(target_normals: wp.array(dtype=wp.vec3), j: int, nq: wp.vec3, min_cos
     return ok
 
 
+@wp.func
+def _cell(x: float, inv_cell: float):
+    """The cell coordinate of x on a line of cells 1 / inv_cell wide (clamped far beyond any grid)."""
+    return int(wp.clamp(wp.floor(x * inv_cell), -1.0e9, 1.0e9))
+
+
+@wp.func
+def _wrap(c: int, dims: int):
+    """The cell coordinate c modulo dims, in [0, dims)."""
+    return ((c % dims) + dims) % dims
+
+
+@wp.kernel
+def search_cell_keys(
+    points: wp.array(dtype=wp.vec3),
+    groups: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    dims: int,
+    grids: int,
+    keys: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.int32),
+):
+    """Launch dim (P,): keys[i] = the slot of point i in a stack of ``grids`` hash grids of dims^3 cells 1 / inv_cell
+    wide (group g's grid from g * dims^3 on; with an empty ``groups`` every point in grid 0; cells wrap modulo
+    dims), or grids * dims^3 for a point that is not finite (it sorts last and no cell holds it); values[i] = i:
+    the pairs a radix sort turns into cell order.
+    """
+    i = wp.tid()
+    p = points[i]
+    cells = dims * dims * dims
+    key = grids * cells
+    if wp.isfinite(p):
+        g = int(0)
+        if groups.shape[0] > 0:
+            g = groups[i]
+        x = _wrap(_cell(p[0], inv_cell), dims)
+        y = _wrap(_cell(p[1], inv_cell), dims)
+        z = _wrap(_cell(p[2], inv_cell), dims)
+        key = g * cells + (z * dims + y) * dims + x
+    keys[i] = key
+    values[i] = i
+
+
+@wp.kernel
+def search_cell_ranges(
+    keys: wp.array(dtype=wp.int32),
+    count: int,
+    cell_start: wp.array(dtype=wp.int32),
+    cell_end: wp.array(dtype=wp.int32),
+):
+    """Launch dim (count,): over the sorted keys (count,), cell_start[c] and cell_end[c] bound the run of key c
+    (cell_start, cell_end zeroed before; a key past their end, a point that is not finite, has none).
+    """
+    i = wp.tid()
+    k = keys[i]
+    if k < cell_start.shape[0]:
+        if i == 0 or keys[i - 1] != k:
+            cell_start[k] = i
+        if i == count - 1 or keys[i + 1] != k:
+            cell_end[k] = i + 1
+
+
 @wp.kernel
 def nearest_within(
-    grids: wp.array(dtype=wp.uint64),
-    grid_starts: wp.array(dtype=wp.int32),
+    cell_points: wp.array(dtype=wp.int32),
+    cell_start: wp.array(dtype=wp.int32),
+    cell_end: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    dims: int,
     queries: wp.array(dtype=wp.vec3),
     query_group: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
@@ -60,20 +125,22 @@ def nearest_within(
 ):
     """Launch dim (A,): for query ``q = active[a]``, the nearest target within ``radius``.
 
-    grids (G,), grid_starts (G,): with one grid, it holds every target (grouped or not) and a query searches its
-    own group there; with G > 1, grid g holds group g's targets alone, targets[grid_starts[g]:] on, so a query walks
-    only its frame's points without picking its group out of each cell (a query of no such group, or of an empty
-    one, finds nothing here: the whole-frame comparison answers it).
+    The grids (``search_cell_keys``): G = cell_start.shape[0] / dims^3 hash grids of dims^3 cells 1 / inv_cell
+    wide, cell c's targets being targets[cell_points[cell_start[c]:cell_end[c]]]. With one grid, it holds every
+    target and a query searches all of them; with G > 1, grid g holds group g's targets alone, so a query walks only
+    its frame's points (a query of no such group, or of an empty one, finds nothing here: the whole-frame
+    comparison answers it).
 
     With ``facing`` != 0, only targets whose normal is within acos(min_cos) of the query's count (normals (Q,) and
     (P,)); that keeps a match from crossing to a facing surface, the lower lip for the upper. Otherwise the normal
     arrays are not read (pass empty ones).
-    targets (P,) are in the grid's cell order, so a cell's walk reads consecutive memory; target_ids (P,) gives
-    each one's index in the caller's order, which the answers use (and a tie goes to the lower of them).
-    seen_dist, seen_index (Q,): the squared distance and (cell-order) index of the nearest target an earlier round
-    of this query saw beyond its radius (a grid cell reaches past the radius; 1e38 and -1 before any). A target
-    that near exists, so the search needs to look no farther: the radius shrinks to it and the answer is then
-    certain.
+    targets (P,) are in the search's order (by group and base cell), so a cell's walk reads nearby memory;
+    target_ids (P,) gives each one's index in the caller's order, which the answers use (and a tie goes to the
+    lower of them).
+    seen_dist, seen_index (Q,): the squared distance and (search-order) index of the nearest target an earlier
+    round of this query saw beyond its radius (a grid cell reaches past the radius; 1e38 and -1 before any). A
+    target that near exists, so the search needs to look no farther: the radius shrinks to it and the answer is
+    then certain.
     Writes out_index[q] = -1 where no target lies within the radius, with the nearest one seen beyond it in
     seen_dist, seen_index; the caller retries those with a larger radius. The answer is exact whenever it is
     found, since every target within the radius is visited.
@@ -88,32 +155,45 @@ def nearest_within(
     reach = radius * radius
     if best <= reach:
         reach = best
-    group = query_group[q]
-    grid = grids[0]
+    cells = dims * dims * dims
+    grids = cell_start.shape[0] // cells
     base = int(0)
-    if grids.shape[0] > 1:
-        grid = wp.uint64(0)
-        if group >= 0 and group < grids.shape[0]:
-            grid = grids[group]
-            base = grid_starts[group]
-        group = -1
+    walk = wp.isfinite(p)
+    if grids > 1:
+        group = query_group[q]
+        if group < 0 or group >= grids:
+            walk = False
+        else:
+            base = group * cells
     best_id = int(-1)
     if best_i >= 0:
         best_id = target_ids[best_i]
-    if grid != wp.uint64(0):
+    if walk:
         # widened by a float32 rounding or two, so the box holds every target that ties with the one seen
-        query = _query(grid, p, wp.sqrt(reach) * 1.000001, group)
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
-            k = base + j
-            d = wp.length_sq(targets[k] - p)
-            if d <= best:
-                jid = target_ids[k]
-                if _faces(target_normals, jid, nq, min_cos, facing):
-                    if d < best or best_id < 0 or jid < best_id:
-                        best = d
-                        best_i = k
-                        best_id = jid
+        r = wp.sqrt(reach) * 1.000001
+        x0 = _cell(p[0] - r, inv_cell)
+        y0 = _cell(p[1] - r, inv_cell)
+        z0 = _cell(p[2] - r, inv_cell)
+        # a box wider than the grid would visit a wrapped cell twice
+        x1 = wp.min(_cell(p[0] + r, inv_cell), x0 + dims - 1)
+        y1 = wp.min(_cell(p[1] + r, inv_cell), y0 + dims - 1)
+        z1 = wp.min(_cell(p[2] + r, inv_cell), z0 + dims - 1)
+        for z in range(z0, z1 + 1):
+            zc = base + _wrap(z, dims) * dims * dims
+            for y in range(y0, y1 + 1):
+                yc = zc + _wrap(y, dims) * dims
+                for x in range(x0, x1 + 1):
+                    c = yc + _wrap(x, dims)
+                    for s in range(cell_start[c], cell_end[c]):
+                        k = cell_points[s]
+                        d = wp.length_sq(targets[k] - p)
+                        if d <= best:
+                            jid = target_ids[k]
+                            if _faces(target_normals, jid, nq, min_cos, facing):
+                                if d < best or best_id < 0 or jid < best_id:
+                                    best = d
+                                    best_i = k
+                                    best_id = jid
     if best_i >= 0 and best <= reach:
         out_dist[q] = wp.sqrt(best)
         out_index[q] = best_id

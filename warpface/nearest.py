@@ -178,37 +178,32 @@ class PointIndex:
         return self._sorted
 
     def _search_grids(self, k: int, per_group: bool):
-        """(grid ids (G,) uint64, each grid's first target (G,) int32) of level k for nearest_within: one grid over
-        every sorted target, or with per_group one grid a group over its slice (NEAREST_GROUP_DIMS cells a side;
-        an empty group gets id 0).
+        """Level k of the nearest-point search's grids, cells 2^k base cells wide: (cell_points (P,) int32,
+        cell_start, cell_end (G * D^3,) int32, inv_cell, D) for nearest_within. One grid of D = dims cells a side
+        over every sorted target, or with per_group one grid a group over its own targets (D = NEAREST_GROUP_DIMS),
+        all of them built together: one key launch and one radix sort over every target, not a build a group.
         """
         key = (k, per_group)
         if key not in self._search:
-            ids, pts, groups = self._sorted_targets()
-            cell = self.cell * 2.0 ** k
-            grids, starts = [], []
-            if per_group:
-                dims = min(self._dims, NEAREST_GROUP_DIMS)
-                for g in range(len(self.offsets) - 1):
-                    a, b = int(self.offsets[g]), int(self.offsets[g + 1])
-                    grid = None
-                    if b > a:
-                        grid = wp.HashGrid(dims, dims, dims, device=self.device)
-                        grid.build(pts[a:b], cell)
-                    grids.append(grid)
-                    starts.append(a)
-            else:
-                grid = wp.HashGrid(self._dims, self._dims, self._dims, device=self.device)
-                if groups is not None:
-                    grid.build(pts, cell, groups=groups)
-                else:
-                    grid.build(pts, cell)
-                grids, starts = [grid], [0]
-            id_array = wp.array(np.array([g.id if g is not None else 0 for g in grids], np.uint64), dtype=wp.uint64,
-                                device=self.device)
-            start_array = wp.array(np.array(starts, np.int32), dtype=wp.int32, device=self.device)
-            self._search[key] = (grids, id_array, start_array)     # the grids kept alive with their ids
-        return self._search[key][1], self._search[key][2]
+            _, pts, groups = self._sorted_targets()
+            P, dev = pts.shape[0], self.device
+            per_group = per_group and groups is not None
+            dims = min(self._dims, NEAREST_GROUP_DIMS) if per_group else self._dims
+            G = len(self.offsets) - 1 if per_group else 1
+            if G * dims ** 3 >= 2 ** 31 - 1:
+                raise ValueError(f"PointIndex: {G} groups of {dims}^3 cells overflow the search grids' int32 keys")
+            inv_cell = float(np.float32(1.0 / (self.cell * 2.0 ** k)))
+            keys = wp.empty(2 * P, dtype=wp.int32, device=dev)
+            values = wp.empty(2 * P, dtype=wp.int32, device=dev)
+            no_groups = wp.empty(0, dtype=wp.int32, device=dev)
+            wp.launch(_k.search_cell_keys, dim=P, inputs=[pts, groups if per_group else no_groups, inv_cell, dims, G],
+                      outputs=[keys, values], device=dev)
+            wp.utils.radix_sort_pairs(keys, values, P)
+            start = wp.zeros(G * dims ** 3, dtype=wp.int32, device=dev)
+            end = wp.zeros(G * dims ** 3, dtype=wp.int32, device=dev)
+            wp.launch(_k.search_cell_ranges, dim=P, inputs=[keys, P], outputs=[start, end], device=dev)
+            self._search[key] = (values[:P], start, end, inv_cell, dims)
+        return self._search[key]
 
     def grid_for(self, radius: float) -> wp.HashGrid:
         """The grid whose cell best suits a radius query (sums over every point within ``radius``): cells 8^m times
@@ -269,11 +264,11 @@ class PointIndex:
                 self._nearest_exhaustive(q, g, active, qn, tn, min_cos, facing is not None, r, dist, index)
                 break
             level = max(int(np.ceil(np.log2(r / (self.span * self.cell)) - 1e-9)), 0)
-            grids, starts = self._search_grids(level, per_group)
+            cell_points, cell_start, cell_end, inv_cell, dims = self._search_grids(level, per_group)
 
-            def chunk(a, b, grids=grids, starts=starts, act=active, r=r):
+            def chunk(a, b, grid=(cell_points, cell_start, cell_end, inv_cell, dims), act=active, r=r):
                 wp.launch(_k.nearest_within, dim=b - a,
-                          inputs=[grids, starts, q, g, act[a:b], pts, r, qn, tn, min_cos, int(facing is not None),
+                          inputs=[*grid, q, g, act[a:b], pts, r, qn, tn, min_cos, int(facing is not None),
                                   ids, seen_d, seen_i], outputs=[dist, index], device=dev)
 
             run_split(dev, active.shape[0], chunk, module=_k)
