@@ -126,7 +126,6 @@ class PointIndex:
         self.centre = (total.sum(0) / len(pts)).astype(np.float32)      # (3,)
         self._dims = dims
         self._levels: dict[int, tuple[float, wp.HashGrid]] = {}
-        self.grid = self._level(0)[1]
         # the nearest-point search's own copy of the targets, by group and cell, and its grids over it (made when
         # first needed): a cell's walk then reads consecutive targets instead of scattered ones
         self._sorted = None
@@ -148,6 +147,13 @@ class PointIndex:
                   outputs=[lo, hi, total, groups], device=self.device)
         return (lo.numpy().min(1), hi.numpy().max(1), total.numpy().sum(1),
                 groups if self.grouped else None)
+
+    @property
+    def grid(self) -> wp.HashGrid:
+        """The base hash grid over the targets (grouped as they are), for radius queries; made when first needed:
+        the nearest-point search walks grids of its own (``_search_grids``).
+        """
+        return self._level(0)[1]
 
     def _level(self, k: int):
         """Grid k has cells 2^k times the base cell (made when first needed)."""
@@ -345,9 +351,10 @@ class PointIndex:
         r = float(radius) if radius else 2.5 * self.cell / 3.0
         out = wp.empty(self.points.shape[0], dtype=wp.vec3, device=self.device)
         gw = self._groups if self.grouped else wp.full(out.shape[0], -1, dtype=wp.int32, device=self.device)
+        grid = self.grid        # made here, not by the threads of run_split
 
         def chunk(a, b):
-            wp.launch(_k.estimate_normals, dim=b - a, inputs=[self.grid.id, self.points, gw, r, int(a)],
+            wp.launch(_k.estimate_normals, dim=b - a, inputs=[grid.id, self.points, gw, r, int(a)],
                       outputs=[out], device=self.device)
 
         run_split(self.device, out.shape[0], chunk, module=_k)
@@ -360,9 +367,10 @@ class PointIndex:
         r = float(radius) if radius else 2.5 * self.cell / 3.0
         out = wp.empty(self.points.shape[0], dtype=float, device=self.device)
         gw = self._groups if self.grouped else wp.full(out.shape[0], -1, dtype=wp.int32, device=self.device)
+        grid = self.grid        # made here, not by the threads of run_split
 
         def chunk(a, b):
-            wp.launch(_k.plane_offsets, dim=b - a, inputs=[self.grid.id, self.points, gw, normals, r, int(a)],
+            wp.launch(_k.plane_offsets, dim=b - a, inputs=[grid.id, self.points, gw, normals, r, int(a)],
                       outputs=[out], device=self.device)
 
         run_split(self.device, out.shape[0], chunk, module=_k)
