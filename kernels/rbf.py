@@ -59,22 +59,23 @@ def rbf_negligible(r: float, kind: int, eps: float):
     return False
 
 
+# one centre of a frame's map, read as one record: (c_x, c_y, c_z, lip, w_x, w_y, w_z, eps s)
+centre_record = wp.types.vector(length=8, dtype=float)
+
+
 @wp.struct
 class RBFMaps:
-    """T per-frame maps x -> [x +] affine_t(x) + sum_j phi(|(x, lip) - (c_tj, lip_tj)|; eps s_tj) w_tj.
+    """T per-frame maps x -> [x +] affine_t(x) + sum_j phi(|(x, lip) - (c_tj, lip_tj)|; e_tj) w_tj.
 
-    centres, coeffs (T, M) vec3; affine (T, 4) vec3 rows (b, a_x, a_y, a_z); scales (T, M) per-centre multipliers of
-    eps (all ones for one width); centre_lip (T, M) the centres' lip coordinate (warpface.lips; zeros for plain 3-D
-    distances); kind: the kernel id; add_input: 1 in displacement mode (the map adds x).
+    centres (T, M) centre_record: each centre's position c_tj, lip coordinate lip_tj (warpface.lips; 0 for plain 3-D
+    distances), coefficient w_tj and shape parameter e_tj = eps s_tj (float32 product of the shape parameter and the
+    centre's multiplier); affine (T, 4) vec3 rows (b, a_x, a_y, a_z); kind: the kernel id; add_input: 1 in
+    displacement mode (the map adds x).
     """
 
-    centres: wp.array2d(dtype=wp.vec3)
-    coeffs: wp.array2d(dtype=wp.vec3)
+    centres: wp.array2d(dtype=centre_record)
     affine: wp.array2d(dtype=wp.vec3)
-    scales: wp.array2d(dtype=float)
-    centre_lip: wp.array2d(dtype=float)
     kind: int
-    eps: float
     add_input: int
 
 
@@ -84,12 +85,13 @@ def rbf_map(maps: RBFMaps, t: int, x: wp.vec3, lip: float):
     acc = maps.affine[t, 0] + x[0] * maps.affine[t, 1] + x[1] * maps.affine[t, 2] + x[2] * maps.affine[t, 3]
     m = maps.centres.shape[1]
     for j in range(m):
-        dl = lip - maps.centre_lip[t, j]
-        r = wp.sqrt(wp.length_sq(x - maps.centres[t, j]) + dl * dl)
-        e = maps.eps * maps.scales[t, j]
+        c = maps.centres[t, j]
+        dl = lip - c[3]
+        r = wp.sqrt(wp.length_sq(x - wp.vec3(c[0], c[1], c[2])) + dl * dl)
+        e = c[7]
         if rbf_negligible(r, maps.kind, e):
             continue
-        acc += rbf_phi(r, maps.kind, e) * maps.coeffs[t, j]
+        acc += rbf_phi(r, maps.kind, e) * wp.vec3(c[4], c[5], c[6])
     if maps.add_input != 0:
         acc = acc + x
     return acc
@@ -268,15 +270,17 @@ _PRODUCT_KERNELS = {}
 _FRAMED_KERNELS = {}
 
 
-def framed_blocks(kind: int, block: int = FRAMED_BLOCK):
+def framed_blocks(kind: int, block: int = FRAMED_BLOCK, lips: bool = True):
     """The framed evaluation for kernel id ``kind`` (compile-time, so no per-term switch on the kernel), ``block``
-    points a thread.
+    points a thread; ``lips`` False for maps and points without lip coordinates (all zero), which leaves the fourth
+    coordinate's two operations a pair out (the same floats: the distance adds 0 to a non-negative square).
 
     Launch dim (ceil(P / block),): points block q .. block q + block - 1, each deformed by the map of its own
     frame, the same arithmetic, term by term, as ``deform_framed_points``; the points of one frame in a block load
-    each centre once. points, point_frame, point_lip, out (P,); maps an RBFMaps of this kind.
+    each centre once. points, point_frame, point_lip, out (P,) (point_lip unread without lips); maps an RBFMaps of
+    this kind.
     """
-    key = (kind, block)
+    key = (kind, block, bool(lips))
     if key in _FRAMED_KERNELS:
         return _FRAMED_KERNELS[key]
     phi_of = _PHI_OF_KIND[kind]
@@ -284,12 +288,16 @@ def framed_blocks(kind: int, block: int = FRAMED_BLOCK):
     column = wp.types.vector(length=block, dtype=float)
 
     @wp.func
-    def term(x: wp.vec3, lip: float, c: wp.vec3, cl: float, e: float, w: wp.vec3, acc: wp.vec3):
-        # rbf_map's step for one centre, its values loaded once for the block's points; a negligible term is zero
-        dl = lip - cl
-        return acc + phi_of(wp.sqrt(wp.length_sq(x - c) + dl * dl), e) * w
+    def term(x: wp.vec3, lip: float, c: centre_record, acc: wp.vec3):
+        # rbf_map's step for one centre, its record loaded once for the block's points; a negligible term is zero
+        d = wp.length_sq(x - wp.vec3(c[0], c[1], c[2]))
+        if wp.static(lips):
+            dl = lip - c[3]
+            d = d + dl * dl
+        return acc + phi_of(wp.sqrt(d), c[7]) * wp.vec3(c[4], c[5], c[6])
 
-    @wp.kernel(name=f"rbf_framed_blocks_k{kind}_b{block}", module="unique", enable_backward=False)
+    @wp.kernel(name=f"rbf_framed_blocks_k{kind}_b{block}{'' if lips else '_nolip'}", module="unique",
+               enable_backward=False)
     def blocks(points: wp.array(dtype=wp.vec3), point_frame: wp.array(dtype=wp.int32),
                point_lip: wp.array(dtype=float), maps: RBFMaps, out: wp.array(dtype=wp.vec3)):
         q = wp.tid()
@@ -304,10 +312,13 @@ def framed_blocks(kind: int, block: int = FRAMED_BLOCK):
                     same = 0
         if same == 0:
             for p in range(p0, wp.min(p0 + block, n)):
-                out[p] = rbf_map(maps, point_frame[p], points[p], point_lip[p])
+                lp = float(0.0)
+                if wp.static(lips):
+                    lp = point_lip[p]
+                out[p] = rbf_map(maps, point_frame[p], points[p], lp)
             return
         X = rows()
-        lips = column()
+        lip_of = column()
         acc = rows()
         b = maps.affine[t, 0]
         ax = maps.affine[t, 1]
@@ -316,15 +327,13 @@ def framed_blocks(kind: int, block: int = FRAMED_BLOCK):
         for k in range(block):
             x = points[p0 + k]
             X[k] = x
-            lips[k] = point_lip[p0 + k]
+            if wp.static(lips):
+                lip_of[k] = point_lip[p0 + k]
             acc[k] = b + x[0] * ax + x[1] * ay + x[2] * az
         for j in range(maps.centres.shape[1]):
             c = maps.centres[t, j]
-            cl = maps.centre_lip[t, j]
-            e = maps.eps * maps.scales[t, j]
-            w = maps.coeffs[t, j]
             for k in range(block):
-                acc[k] = term(X[k], lips[k], c, cl, e, w, acc[k])
+                acc[k] = term(X[k], lip_of[k], c, acc[k])
         for k in range(block):
             y = acc[k]
             if maps.add_input != 0:

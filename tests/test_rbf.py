@@ -113,6 +113,12 @@ def test_framed_points_in_any_order_give_each_frames_map_bit_for_bit(device, ker
               inputs=[pts, pf, wp.zeros(len(X), dtype=float, device=device), rbf._device_maps(inv, device)],
               outputs=[eight], device=device)
     np.testing.assert_array_equal(eight.numpy(), got)
+    # deform_framed left the lip coordinate out (the model has none): the kernel with it, on zeros, agrees
+    four = wp.empty_like(pts)
+    wp.launch(k.framed_blocks(rbf._KIND[kernel], 4, lips=True), dim=-(-len(X) // 4),
+              inputs=[pts, pf, wp.zeros(len(X), dtype=float, device=device), rbf._device_maps(inv, device)],
+              outputs=[four], device=device)
+    np.testing.assert_array_equal(four.numpy(), got)
 
 
 def test_compose_rigid_is_exact(device):

@@ -238,22 +238,26 @@ def evaluate_numpy(model: RBFModel, points: np.ndarray, t: int, point_lip: np.nd
 
 
 def _device_maps(model: RBFModel, device) -> _k.RBFMaps:
-    """The model's maps on the device, float32."""
-    f3 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=wp.vec3, device=device)  # noqa: E731
-    f1 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=float, device=device)  # noqa: E731
+    """The model's maps on the device, float32: each centre one record (``_k.centre_record``), two uploads."""
+    T, M = model.centres.shape[:2]
+    rec = np.empty((T, M, 8), np.float32)
+    rec[..., 0:3] = model.centres
+    rec[..., 3] = model.lip_array()
+    rec[..., 4:7] = model.coeffs
+    # the shape parameter of each centre as the kernels took it: the float32 product of the two float32 factors
+    rec[..., 7] = np.float32(model.eps) * model.scale_array().astype(np.float32)
     maps = _k.RBFMaps()
-    maps.centres, maps.coeffs, maps.affine = f3(model.centres), f3(model.coeffs), f3(model.affine)
-    maps.scales, maps.centre_lip = f1(model.scale_array()), f1(model.lip_array())
-    maps.kind, maps.eps, maps.add_input = _KIND[model.kernel], float(model.eps), int(model.add_input)
+    maps.centres = wp.array(rec, dtype=_k.centre_record, device=device)
+    maps.affine = wp.array(np.ascontiguousarray(model.affine, np.float32), dtype=wp.vec3, device=device)
+    maps.kind, maps.add_input = _KIND[model.kernel], int(model.add_input)
     return maps
 
 
 def _frame_range(maps: _k.RBFMaps, f0: int, f1: int) -> _k.RBFMaps:
     """The maps of frames f0..f1-1 (views, no copy)."""
     part = _k.RBFMaps()
-    part.centres, part.coeffs, part.affine = maps.centres[f0:f1], maps.coeffs[f0:f1], maps.affine[f0:f1]
-    part.scales, part.centre_lip = maps.scales[f0:f1], maps.centre_lip[f0:f1]
-    part.kind, part.eps, part.add_input = maps.kind, maps.eps, maps.add_input
+    part.centres, part.affine = maps.centres[f0:f1], maps.affine[f0:f1]
+    part.kind, part.add_input = maps.kind, maps.add_input
     return part
 
 
@@ -404,8 +408,10 @@ def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_li
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
     out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
-    # points given frame by frame (the usual order) share each centre's loads, FRAMED_BLOCK at a time
-    wp.launch(_k.framed_blocks(_KIND[model.kernel]), dim=-(-pts.shape[0] // _k.FRAMED_BLOCK),
-              inputs=[pts, pf, _point_lip(point_lip, pts.shape[0], device), _device_maps(model, device)],
-              outputs=[out], device=device)
+    # points given frame by frame (the usual order) share each centre's loads, FRAMED_BLOCK at a time; without lip
+    # coordinates on either side the kernel leaves the fourth coordinate out
+    lips = point_lip is not None or model.lip is not None
+    pl = _point_lip(point_lip, pts.shape[0], device) if lips else wp.empty(0, dtype=float, device=device)
+    wp.launch(_k.framed_blocks(_KIND[model.kernel], lips=lips), dim=-(-pts.shape[0] // _k.FRAMED_BLOCK),
+              inputs=[pts, pf, pl, _device_maps(model, device)], outputs=[out], device=device)
     return out
