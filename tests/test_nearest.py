@@ -277,3 +277,22 @@ def test_plane_offsets_find_each_points_noise_along_its_normal(device):
     # the offset is along the point's own normal, whichever way that points
     flipped = wp.array(-n, dtype=wp.vec3, device=device)
     assert np.allclose(idx.plane_offsets(flipped).numpy(), -off, atol=1e-6)
+
+
+def test_wrapping_grids_and_targets_that_are_not_finite(device):
+    # grids of 4 cells a side over a cloud 30 cells wide: every cell holds points from many places (its hash) and a
+    # wide search box wraps round the grid; the answers stay exact, and a NaN target is never one
+    rng = np.random.default_rng(12)
+    t = (rng.random((6000, 3)) * 10).astype(np.float32)
+    t[::97] = np.nan
+    q = (rng.random((2000, 3)) * 12 - 1).astype(np.float32)
+    q[:5] += np.float32(40.0)
+    finite = np.isfinite(t).all(1)
+    d, i = PointIndex(t, device=device, dims=4).nearest(q)
+    d, i = d.numpy(), i.numpy()
+    tree = cKDTree(t[finite])
+    d2, i2 = tree.query(q)
+    assert np.allclose(d, d2, atol=1e-5, rtol=1e-5)
+    assert finite[i].all()
+    clear = (tree.query(q, k=2)[0][:, 1] - d2) > 1e-4
+    assert (i[clear] == np.flatnonzero(finite)[i2[clear]]).all()
