@@ -96,8 +96,17 @@ def face_boxes(image: np.ndarray) -> list[tuple]:
     return sorted(boxes, key=lambda b: -b[2] * b[3])
 
 
+# dlib's shape predictor starts from the face box and its answer moves with the box by a pixel or two: it runs on the
+# box scaled by each of these factors and shifted by each of these shares of its size along x and y, and each
+# landmark is the median of the runs (a test-time augmentation, so a frame's landmarks depend less on its box)
+DLIB_BOX_SCALES = (0.94, 1.0, 1.06)
+DLIB_BOX_SHIFTS = (-0.03, 0.0, 0.03)
+
+
 class DlibDetector(Detector):
-    """dlib's HOG face detector (Haar boxes as the fallback) and its 68-point shape predictor."""
+    """dlib's HOG face detector (Haar boxes as the fallback) and its 68-point shape predictor, run on a few boxes
+    around the face's (DLIB_BOX_SCALES x DLIB_BOX_SHIFTS^2), each landmark the median of the runs.
+    """
 
     name = "dlib"
 
@@ -129,11 +138,23 @@ class DlibDetector(Detector):
         if not boxes:
             return None
         box = nearest_box(boxes, g.shape, near)
+        return Detection(points=self.landmarks(g, box), confidence=np.ones(68), box=box)
+
+    def landmarks(self, image: np.ndarray, box: tuple, *, scales=DLIB_BOX_SCALES, shifts=DLIB_BOX_SHIFTS) -> np.ndarray:
+        """(68, 2) float64 pixels of the face in ``box`` (x, y, w, h) of a grey (H, W) uint8 image: each landmark the
+        median of the shape predictor's runs on the box scaled by ``scales`` and shifted by ``shifts`` of its size
+        (one run for scales=(1,), shifts=(0,)).
+        """
         x, y, w, h = box
-        r = self._dlib.rectangle(int(x), int(y), int(x + w), int(y + h))
-        shp = self._shape(g, r)
-        pts = np.array([[p.x, p.y] for p in shp.parts()], np.float64)
-        return Detection(points=pts, confidence=np.ones(68), box=box)
+        runs = []
+        for s in scales:
+            for dy in shifts:
+                for dx in shifts:
+                    cx, cy, hw, hh = x + (0.5 + dx) * w, y + (0.5 + dy) * h, 0.5 * s * w, 0.5 * s * h
+                    r = self._dlib.rectangle(int(round(cx - hw)), int(round(cy - hh)), int(round(cx + hw)),
+                                             int(round(cy + hh)))
+                    runs.append([[p.x, p.y] for p in self._shape(image, r).parts()])
+        return np.median(np.asarray(runs, np.float64), axis=0)
 
 
 class LBFDetector(Detector):
