@@ -120,13 +120,13 @@ def main():
     if calib is not None:
         save_calibration(calib_path, calib, {"detector": det.name, "source": "ICT renders, bench_landmarks.py",
                                              "train_faces": a.train_faces})
-    variants = [("triangulate, flow, despike", LandmarkSettings(**ALL_68)),
-                ("triangulate, flow, no despike", LandmarkSettings(**ALL_68, despike_mm=0.0)),
-                ("triangulate, no flow", LandmarkSettings(**ALL_68, optical_flow=False)),
-                ("mean of views, flow", LandmarkSettings(**ALL_68, lift=LiftSettings(combine="mean"))),
-                ("best view, flow", LandmarkSettings(**ALL_68, lift=LiftSettings(combine="best")))]
+    variants = [("triangulate, despike", LandmarkSettings(**ALL_68)),
+                ("triangulate, no despike", LandmarkSettings(**ALL_68, despike_mm=0.0)),
+                ("triangulate, flow", LandmarkSettings(**ALL_68, optical_flow=True)),
+                ("mean of views", LandmarkSettings(**ALL_68, lift=LiftSettings(combine="mean"))),
+                ("best view", LandmarkSettings(**ALL_68, lift=LiftSettings(combine="best")))]
     if calib is not None:
-        variants.append(("triangulate, flow, despike, calibrated", LandmarkSettings(**ALL_68, calibration=calib_path)))
+        variants.append(("triangulate, despike, calibrated", LandmarkSettings(**ALL_68, calibration=calib_path)))
     rows, pooled = [], {}
     for f in range(a.faces):
         t0 = time.perf_counter()

@@ -123,7 +123,9 @@ def test_dlib_finds_the_ict_face_and_lifts_it(ict_images):
     assert np.nanmedian(err) < 7.0                  # mm, uncalibrated (bench: about 4.7)
     assert np.isfinite(cap.keypoints[:, skin]).all()
     assert np.isnan(cap.keypoints[:, :17]).all() and np.isnan(cap.keypoints[:, 60:]).all()
-    assert rep.jitter_px[1] <= rep.jitter_px[0] + 1e-9
+    assert rep.jitter_px[1] == rep.jitter_px[0] and "with flow" not in rep.summary()    # no flow by default
+    _, flowed = detect_keypoints(cap, LandmarkSettings(backend="dlib", optical_flow=True), device="cpu")
+    assert flowed.jitter_px[1] < flowed.jitter_px[0] and "with flow" in flowed.summary()
     every, _ = detect_keypoints(cap, LandmarkSettings(backend="dlib", contour=True, inner_lip=True), device="cpu")
     assert np.isfinite(every.keypoints).all()
     np.testing.assert_array_equal(every.keypoints[:, skin], cap.keypoints[:, skin])

@@ -80,7 +80,7 @@ def test_every_settings_field_is_read(reads, small_capture, sample, tmp_path, mo
     cal = str(tmp_path / "cal.json")
     save_calibration(cal, np.zeros((68, 3)), {})
     bare = read_capture(small_capture[0], S.CaptureSettings(frames="0:2"), scan_only=True)
-    ensure_keypoints(bare, S.LandmarkSettings(scan_views=2, calibration=cal), device="cpu")
+    ensure_keypoints(bare, S.LandmarkSettings(scan_views=2, calibration=cal, optical_flow=True), device="cpu")
     # transfer, both methods, and the scanner
     scan_out = str(tmp_path / "scan.usdc")
     warpface.track_file(small_capture[0], scan_out, S.PipelineSettings(track=fast))

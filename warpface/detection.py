@@ -1,5 +1,5 @@
-"""Key points from images: detect 2-D landmarks in every camera's image, stabilise them over time with optical
-flow (warpface.flow), and lift them onto each frame's scan (warpface.lift); paper sections 3 and 5.1.
+"""Key points from images: detect 2-D landmarks in every camera's image, optionally stabilise them over time with
+optical flow (warpface.flow), and lift them onto each frame's scan (warpface.lift); paper sections 3 and 5.1.
 
 Shapes: T frames, V views, L = 68 iBUG landmarks. Pixels (x right, y down); 3-D points in stage units.
 """
@@ -26,8 +26,9 @@ __all__ = ["LandmarkReport", "detect_keypoints", "ensure_keypoints", "despike"]
 @dataclass
 class LandmarkReport:
     """What detection found. pixels (V, T, L, 2) NaN where not detected; detected (V, T) bool;
-    jitter_px: RMS frame-to-frame second difference of the 2-D tracks before and after flow refinement;
-    jitter_mm: the same for the lifted 3-D trajectories; warnings: one line per problem frame.
+    jitter_px: RMS frame-to-frame second difference of the 2-D tracks before and after flow refinement (the same
+    twice without it); jitter_mm: the same for the lifted 3-D trajectories; warnings: one line per problem frame;
+    flow: whether the tracks were refined with optical flow.
     """
 
     pixels: np.ndarray
@@ -36,13 +37,15 @@ class LandmarkReport:
     jitter_px: tuple
     jitter_mm: float
     warnings: list
+    flow: bool = False
 
     def summary(self) -> str:
         """One line: faces found, 2-D and 3-D jitter."""
         V, T = self.detected.shape
+        jitter = (f"{self.jitter_px[0]:.2f} px -> {self.jitter_px[1]:.2f} px with flow" if self.flow
+                  else f"{self.jitter_px[0]:.2f} px")
         return (f"landmarks: a face in {int(self.detected.sum())} of {V * T} images ({V} views x {T} frames); "
-                f"2-D jitter {self.jitter_px[0]:.2f} px -> {self.jitter_px[1]:.2f} px with flow; "
-                f"3-D jitter {self.jitter_mm:.2f} mm")
+                f"2-D jitter {jitter}; 3-D jitter {self.jitter_mm:.2f} mm")
 
 
 def _jitter(tracks: np.ndarray) -> float:
@@ -109,7 +112,8 @@ def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
     out.check_keypoints(ignore=_left_out(s))
     return out, LandmarkReport(pixels=refined, detected=detected, confidence=kconf,
                                jitter_px=(_jitter(pixels), _jitter(refined)),
-                               jitter_mm=_jitter(kp.astype(np.float64)) * capture.mm_per_unit, warnings=warnings)
+                               jitter_mm=_jitter(kp.astype(np.float64)) * capture.mm_per_unit, warnings=warnings,
+                               flow=bool(s.optical_flow))
 
 
 def ensure_keypoints(capture: Capture, settings: LandmarkSettings | None = None, *, device: str,

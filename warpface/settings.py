@@ -373,10 +373,12 @@ class LandmarkSettings(_Validated):
     backend: str | None = opt(None, "detect the key points in the images even when a key-points prim exists: "
                               "dlib, mediapipe, opencv-lbf:PATH (default when needed: the first installed)",
                               flag="--landmarks", metavar="BACKEND")
-    optical_flow: bool = opt(True, "skip the Lucas-Kanade refinement of 2-D landmarks between frames",
-                             flag="--no-flow")
-    flow_weight: float = opt(1.0, "weight of the flow-carried position against the new detection (0 = detection "
-                             "only)", ge=0.0, cli=False)
+    optical_flow: bool = opt(False, "refine the 2-D landmarks between frames with Lucas-Kanade flow (each detection "
+                             "blended with where the flow carries the last frame's; off by default: dlib's median "
+                             "over face boxes is steadier, and tracking is as good or better without it)",
+                             flag="--flow")
+    flow_weight: float = opt(1.0, "with --flow, the weight of the flow-carried position against the new detection "
+                             "(0 = detection only)", ge=0.0, cli=False)
     flow_max_error_px: float = opt(1.0, "forward-backward flow error above which the flow is not trusted",
                                    gt=0.0, cli=False)
     despike_mm: float = opt(5.0, "a lifted landmark further than this from what its trajectory predicts is a "
