@@ -6,7 +6,8 @@ Both directions: forward D(F^0 -> F^t) (shared centres, one launch for all frame
 (new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first. The
 forward is timed both ways deform evaluates shared centres: each point's loop over the centres (``loop``, the
 default) and the block GEMM (``product="matmul"``); the inverse's kernel alone with four points of a frame a thread
-(the default, here without lip coordinates), four with the lip coordinate (zeros), eight and one.
+(the default, here without lip coordinates and with CUDA's fast math), the same with the correctly rounded square
+root, four with the lip coordinate (zeros), eight and one; and the inverse's map packing and upload alone.
 ``--sweep`` times the block GEMM's frames a block, tile sizes and block size on each GPU.
 """
 import argparse
@@ -68,15 +69,19 @@ def measure(a):
             inv = fit_rbf(Kt[:T], np.broadcast_to(K0, (T, M, 3)), np.ones((T, M), bool), s, mm_per_unit=10.0)
             pf = wp.array(np.repeat(np.arange(T, dtype=np.int32), a.n), dtype=wp.int32, device=dev)
             Pd = wp.array(np.tile(X, (T, 1)), dtype=wp.vec3, device=dev)
-            t_inv = timeit(lambda: deform_framed(Pd, pf, inv, device=dev), dev, repeat=rep) * a.frames / T
+            res = wp.empty_like(Pd)
+            t_inv = timeit(lambda: deform_framed(Pd, pf, inv, device=dev, out=res), dev, repeat=rep) * a.frames / T
+            t_maps = timeit(lambda: _rbf._device_maps(inv, dev), dev, repeat=rep)
             # the inverse's kernels alone, the maps already on the device: FRAMED_BLOCK points of a frame a thread (the
             # default), eight, and one point a thread (the reference)
-            maps, zero, res = _rbf._device_maps(inv, dev), wp.zeros(T * a.n, dtype=float, device=dev), wp.empty_like(Pd)
+            maps, zero = _rbf._device_maps(inv, dev), wp.zeros(T * a.n, dtype=float, device=dev)
             none = wp.empty(0, dtype=float, device=dev)
             kern = {}
             for name, k, dim, lip in (("blocks", _kr.framed_blocks(3, lips=False), -(-T * a.n // _kr.FRAMED_BLOCK), none),
                                       ("blocks_lip", _kr.framed_blocks(3), -(-T * a.n // _kr.FRAMED_BLOCK), zero),
                                       ("blocks8", _kr.framed_blocks(3, 8, lips=False), -(-T * a.n // 8), none),
+                                      ("blocks_ieee", _kr.framed_blocks(3, lips=False, fast_math=False),
+                                       -(-T * a.n // _kr.FRAMED_BLOCK), none),
                                       ("points", _kr.deform_framed_points, T * a.n, zero)):
                 kern[name] = timeit(lambda k=k, dim=dim, lip=lip: wp.launch(k, dim=dim, inputs=[Pd, pf, lip, maps],
                                                                             outputs=[res], device=dev),
@@ -91,14 +96,15 @@ def measure(a):
             rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", fwd_floor_ms=f"{f_fwd * 1e3:.3g}",
                              fwd_x_floor=f"{t_fwd / f_fwd:.1f}", fwd_matmul_ms=f"{t_mm * 1e3:.2f}",
                              matmul_x_floor=f"{t_mm / f_fwd:.1f}", inv_ms=f"{t_inv * 1e3:.2f}",
-                             inv_kernel_ms=f"{kern['blocks'] * 1e3:.2f}", inv_kernel_lip_ms=f"{kern['blocks_lip'] * 1e3:.2f}", inv_kernel_8pt_ms=f"{kern['blocks8'] * 1e3:.2f}", inv_kernel_1pt_ms=f"{kern['points'] * 1e3:.2f}",
+                             inv_kernel_ms=f"{kern['blocks'] * 1e3:.2f}",
+                             inv_kernel_ieee_ms=f"{kern['blocks_ieee'] * 1e3:.2f}", inv_maps_ms=f"{t_maps * 1e3:.2f}", inv_kernel_lip_ms=f"{kern['blocks_lip'] * 1e3:.2f}", inv_kernel_8pt_ms=f"{kern['blocks8'] * 1e3:.2f}", inv_kernel_1pt_ms=f"{kern['points'] * 1e3:.2f}",
                              inv_floor_ms=f"{f_inv * 1e3:.3g}", inv_x_floor=f"{t_inv / f_inv:.1f}",
                              scipy_ms=f"{t_scipy * 1e3:.0f}", speedup_vs_scipy=f"{t_scipy / t_fwd:.0f}x",
                              max_rel_err=f"{rel:.1e}", rates=describe(r)))
     return (f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T); floors: "
             "forward N x M kernel values + N x M x T multiply-adds, inverse N x M x T of both", rows,
             ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_matmul_ms", "matmul_x_floor", "inv_ms",
-             "inv_kernel_ms", "inv_kernel_lip_ms", "inv_kernel_8pt_ms", "inv_kernel_1pt_ms", "inv_floor_ms", "inv_x_floor",
+             "inv_kernel_ms", "inv_kernel_ieee_ms", "inv_maps_ms", "inv_kernel_lip_ms", "inv_kernel_8pt_ms", "inv_kernel_1pt_ms", "inv_floor_ms", "inv_x_floor",
              "scipy_ms", "speedup_vs_scipy", "max_rel_err", "rates"])
 
 

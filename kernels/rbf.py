@@ -270,17 +270,21 @@ _PRODUCT_KERNELS = {}
 _FRAMED_KERNELS = {}
 
 
-def framed_blocks(kind: int, block: int = FRAMED_BLOCK, lips: bool = True):
+def framed_blocks(kind: int, block: int = FRAMED_BLOCK, lips: bool = True, fast_math: bool = True):
     """The framed evaluation for kernel id ``kind`` (compile-time, so no per-term switch on the kernel), ``block``
     points a thread; ``lips`` False for maps and points without lip coordinates (all zero), which leaves the fourth
     coordinate's two operations a pair out (the same floats: the distance adds 0 to a non-negative square).
+
+    fast_math: on CUDA, the approximate square root, exp and log (a few units in the last place) in place of the
+    correctly rounded ones; the kernel is bound by its instruction issue, and the rounded square root alone is
+    several instructions a pair. The CPU build ignores it (the same floats as ``deform_framed_points`` there).
 
     Launch dim (ceil(P / block),): points block q .. block q + block - 1, each deformed by the map of its own
     frame, the same arithmetic, term by term, as ``deform_framed_points``; the points of one frame in a block load
     each centre once. points, point_frame, point_lip, out (P,) (point_lip unread without lips); maps an RBFMaps of
     this kind.
     """
-    key = (kind, block, bool(lips))
+    key = (kind, block, bool(lips), bool(fast_math))
     if key in _FRAMED_KERNELS:
         return _FRAMED_KERNELS[key]
     phi_of = _PHI_OF_KIND[kind]
@@ -296,8 +300,8 @@ def framed_blocks(kind: int, block: int = FRAMED_BLOCK, lips: bool = True):
             d = d + dl * dl
         return acc + phi_of(wp.sqrt(d), c[7]) * wp.vec3(c[4], c[5], c[6])
 
-    @wp.kernel(name=f"rbf_framed_blocks_k{kind}_b{block}{'' if lips else '_nolip'}", module="unique",
-               enable_backward=False)
+    @wp.kernel(name=f"rbf_framed_blocks_k{kind}_b{block}{'' if lips else '_nolip'}{'_fast' if fast_math else ''}",
+               module="unique", enable_backward=False, module_options={"fast_math": bool(fast_math)})
     def blocks(points: wp.array(dtype=wp.vec3), point_frame: wp.array(dtype=wp.int32),
                point_lip: wp.array(dtype=float), maps: RBFMaps, out: wp.array(dtype=wp.vec3)):
         q = wp.tid()

@@ -401,13 +401,15 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None, pr
     return out
 
 
-def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_lip=None) -> wp.array:
+def deform_framed(points, point_frame, model: RBFModel, *, device: str, point_lip=None, out=None) -> wp.array:
     """Deform P points, each by the map of its frame. points (P, 3), point_frame (P,) int32, point_lip (P,) or
-    None. Returns (P,) vec3. Fastest with the points grouped by frame.
+    None; out: a (P,) vec3 array to write into (default: a new one). Returns (P,) vec3. Fastest with the points
+    grouped by frame. On CUDA the kernel takes the approximate square root and exp (``framed_blocks``).
     """
     pts = points if isinstance(points, wp.array) else wp.array(np.ascontiguousarray(points, np.float32), dtype=wp.vec3, device=device)
     pf = point_frame if isinstance(point_frame, wp.array) else wp.array(np.ascontiguousarray(point_frame, np.int32), dtype=wp.int32, device=device)
-    out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
+    if out is None:
+        out = wp.empty(pts.shape[0], dtype=wp.vec3, device=device)
     # points given frame by frame (the usual order) share each centre's loads, FRAMED_BLOCK at a time; without lip
     # coordinates on either side the kernel leaves the fourth coordinate out
     lips = point_lip is not None or model.lip is not None
