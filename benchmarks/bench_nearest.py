@@ -49,6 +49,8 @@ def measure(a):
         targets = np.concatenate(scans)
         offsets = np.arange(T + 1, dtype=np.int64) * a.n
         qd, gd = wp.array(q, dtype=wp.vec3, device=dev), wp.array(g, dtype=wp.int32, device=dev)
+        # the targets' upload alone (host memory to the device), a part of the build that depends on the host
+        t_up = timeit(lambda: wp.array(targets, dtype=wp.vec3, device=dev), dev, repeat=3)
         t0 = time.perf_counter()
         idx = PointIndex(targets, device=dev, group_offsets=offsets)
         if getattr(a, "span", None):
@@ -78,15 +80,16 @@ def measure(a):
         f_q = r.seconds(dists=len(q) * near, nbytes=len(q) * 20 + 12 * a.n * T)
         f_b = r.seconds(nbytes=a.n * T * (12 + 8 + 4 * 16))
         rows.append(dict(device=dev, frames=T, span=idx.span, levels=len({k for k, _ in idx._search}),
-                         build_ms=f"{t_build * 1e3:.0f}", build_floor_ms=f"{f_b * 1e3:.3g}",
+                         build_ms=f"{t_build * 1e3:.0f}", upload_ms=f"{t_up * 1e3:.0f}", build_floor_ms=f"{f_b * 1e3:.3g}",
                          query_ms=f"{t_q * 1e3:.1f}", query_floor_ms=f"{f_q * 1e3:.3g}",
                          query_x_floor=f"{t_q / f_q:.1f}", per_frame_ms=f"{t_q / T * 1e3:.2f}",
+                         build_query_per_frame_ms=f"{(t_build + t_q) / T * 1e3:.2f}",
                          ckdtree_ms=f"{t_kd * 1e3:.0f}", speedup_vs_ckdtree=f"{t_kd / t_q:.1f}x",
                          max_abs_err=f"{np.abs(d - ref).max():.1e}", rates=describe(r)))
     return (f"nearest point, N={a.n} queries and targets per frame (cKDTree: build + query, one core); query floor: "
             f"the targets within twice each answer's distance ({near:.1f} a query here)", rows,
-            ["device", "frames", "span", "levels", "build_ms", "build_floor_ms", "query_ms", "query_floor_ms", "query_x_floor",
-             "per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err", "rates"])
+            ["device", "frames", "span", "levels", "build_ms", "upload_ms", "build_floor_ms", "query_ms", "query_floor_ms", "query_x_floor",
+             "per_frame_ms", "build_query_per_frame_ms", "ckdtree_ms", "speedup_vs_ckdtree", "max_abs_err", "rates"])
 
 
 if __name__ == "__main__":
