@@ -10,7 +10,7 @@ from warpface.usd import read_tracked
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # points, error, key-point positions and confidence of `warpface usd usd_samples/face_capture.usdc OUT --device
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
-SAMPLE_DIGEST = "33f8eb59158f33c63c09d14ce5e589fcefb6e521ca8c0723cd398489050577a3"
+SAMPLE_DIGEST = "279e4e894af29a87e0ec420d3f051feab9642d5cfaf87260f160d030d1cde8cb"
 # the same with the RBF chosen by the landmarks' leave-one-out error (RBFSettings.select 'auto': thin-plate here)
 AUTO_RBF_DIGEST = "89e8b2c6bc8065b5d535cc021db88b430c99f11dd2dd95b4773d9d4d56f2b0fe"
 
@@ -31,7 +31,7 @@ def test_the_sample_tracks_to_the_pinned_output_on_the_cpu(tmp_path):
     auto = warpface.TrackSettings(device="cpu", rbf=warpface.RBFSettings(select="auto"))
     run = warpface.track_file(os.path.join(ROOT, "usd_samples", "face_capture.usdc"), out,
                               warpface.PipelineSettings(track=auto))
-    assert _digest(read_tracked(out)) == AUTO_RBF_DIGEST and "thin-plate" in run.result.notes[-1]
+    assert _digest(read_tracked(out)) == AUTO_RBF_DIGEST and any("thin-plate" in n for n in run.result.notes)
     summary = run.summary("in", out)
     assert summary["mean_mm"] == run.result.final_record().mean_mm and summary["frames"] == 10
 

@@ -341,6 +341,45 @@ def test_the_final_snap_onto_fitted_planes_leaves_the_scanner_noise_behind(devic
     assert off_surface["fitted"] < 0.75 * off_surface["nearest"], off_surface
 
 
+def test_landmarks_stay_as_given_where_their_patches_registration_slides(device, sample, tmp_path, monkeypatch):
+    # the skin slides over a still face (drawn sideways over its bones): the scan never moves, the landmarks (3 mm
+    # of noise) move with the skin. Patches whose registration sticks to the still geometry (each one's reference
+    # place in every frame) lower the scan error, but they lose the motion: the landmarks left out of the
+    # deformation see that, so 'auto' keeps the landmarks as given, while a fixed weight, judged by the scan error
+    # alone, takes the registration and tracks worse
+    import warpface.tracking as tracking
+    rng = np.random.default_rng(31)
+    ts = np.linspace(0.0, 1.0, 6)
+    shift = 0.1 * np.sin(np.pi * ts) ** 2                   # in u: up to 0.7 cm along the skin
+    scans, kps, uv0 = [], [], None
+    for f in range(len(ts)):
+        uv = rng.uniform(-1, 1, (5000, 2))
+        uv = uv[(uv[:, 0] ** 2 / 0.9 + uv[:, 1] ** 2) < 1.0]
+        uv0 = uv if uv0 is None else uv0
+        scans.append((sample.surface(uv[:, 0], uv[:, 1]) + rng.normal(scale=0.01, size=(len(uv), 3))).astype(np.float32))
+        k = sample.KEYPOINT_UV + [shift[f], 0.0]
+        kps.append((sample.surface(k[:, 0], k[:, 1]) + rng.normal(scale=0.3, size=(len(k), 3))).astype(np.float32))
+    truth = np.stack([sample.surface(uv0[:, 0] + d, uv0[:, 1]) for d in shift]).astype(np.float32)
+    cap_dict = dict(scans=scans, keypoints=np.stack(kps), truth=truth)
+    p = str(tmp_path / "slide.usdc")
+    sample.write_capture(p, cap_dict)
+    cap = warpface.read_capture(p)
+
+    def stuck(picked, ref_index, scan_index, deformed, *a, **kw):
+        F0 = ref_index.points_np[picked].astype(np.float64)
+        return np.broadcast_to(F0, (deformed.shape[0],) + F0.shape).copy(), np.ones((deformed.shape[0], len(picked)), bool)
+
+    monkeypatch.setattr(tracking, "refine_candidates", stuck)
+    res = {mode: warpface.track(cap, TrackSettings(device=device, insertion=InsertionSettings(
+        iterations=0, landmark_registration=mode))) for mode in ("auto", 1.0, "off")}
+    errors = {m: _true_error(r, cap_dict, 0) for m, r in res.items()}
+    notes = {m: [n for n in r.notes if n.startswith("landmarks")] for m, r in res.items()}
+    assert any(n.startswith("landmarks blended") for n in notes[1.0]), notes
+    assert errors[1.0] > 1.1 * errors["off"], errors
+    assert any(n.startswith("landmarks kept as given") and "left out" in n for n in notes["auto"]), notes
+    np.testing.assert_array_equal(res["auto"].points, res["off"].points)
+
+
 def test_noisy_landmarks_lean_on_their_patches_registration_and_exact_ones_stay(device, sample, tmp_path):
     # 3 mm of detector noise on every landmark: blended with the registration of its reference patch, each
     # landmark follows the skin better and the tracking error falls; exact landmarks keep most of their weight

@@ -271,12 +271,12 @@ class InsertionSettings(_Validated):
     error_metric: str = opt("point", "error field: point (distance to the nearest scan point, the paper) or plane "
                             "(point-to-plane)", choices=ERROR_METRICS)
     landmark_registration: float | str = opt(
-        0.0, "before the insertion, blend each landmark's position in every frame with the registration of its "
-        "reference patch into that frame (the GMM of 5.4), for noisy landmarks on small motion (speech): auto = "
-        "per landmark, weighted by the two tracks' frame-to-frame jitter, so a noisy detector leans on the scan "
-        "and exact landmarks stay; a number = the registration's weight from 0 to 1; off (0) = the given positions "
-        "(the paper, the default: on large expressions a rigid patch's registration slides)",
-        metavar="auto|off|W", parse=parse_weight)
+        "auto", "before the insertion, blend each landmark's position in every frame with the registration of its "
+        "reference patch into that frame (the GMM of 5.4): auto = per landmark, weighted by the two tracks' "
+        "frame-to-frame jitter (a noisy detector leans on the scan, exact landmarks stay), and kept only where the "
+        "landmarks left out of the deformation say it helps (on large expressions a rigid patch slides); a number = "
+        "the registration's weight from 0 to 1, kept where it lowers the scan error; off (0) = the given positions "
+        "(the paper)", metavar="auto|off|W", parse=parse_weight)
     holdout: float = opt(0.0, "share of the landmarks held back to judge each iteration: one is undone when the "
                          "deformation fitted without them misses them by more than before (key points that slid, "
                          "which the nearest-point error cannot see); 0 = off. Off by default: noisy landmarks also "

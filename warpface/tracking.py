@@ -40,6 +40,11 @@ MIN_PLACED = 0.5
 SELECT_MARGIN = 0.05
 # an insertion iteration is undone when the held-back landmarks' error rises by more than this share
 HELD_TOLERANCE = 0.01
+# the landmarks' registration is judged by cross-validation over this many interleaved folds of the landmarks, and
+# kept only when it lowers the landmarks' mean squared miss by this share: the miss is mostly the deformation's own
+# between landmarks, so a registration that changes nothing the landmarks can see is a coin toss, not a gain
+CV_FOLDS = 4
+CV_MARGIN = 0.02
 # the final surface projection moves a point at most this far (mm) onto the scan's tangent plane
 PROJECTION_MM = 2.0
 
@@ -260,9 +265,39 @@ class Tracker:
             self.note(f"landmarks kept as given: their patches' registration ({share}) raised the scan error "
                       f"{est.mean_mm:.3f} -> {new.mean_mm:.3f} mm")
             return est
+        if w == "auto":
+            before, after = self.landmark_cv_error(est.keypoints, raw), self.landmark_cv_error(new.keypoints, raw)
+            if after > before * (1.0 - CV_MARGIN):
+                self.note(f"landmarks kept as given: with their patches' registration ({share}) the landmarks left "
+                          f"out are missed by rms {np.sqrt(before):.3f} -> {np.sqrt(after):.3f} mm, not "
+                          f"{CV_MARGIN:.0%} less in squares (the patches slide or add nothing)")
+                return est
+        cv = f", landmarks left out missed by rms {np.sqrt(before):.3f} -> {np.sqrt(after):.3f} mm" if w == "auto" else ""
         self.note(f"landmarks blended with their patches' registration ({share}, {ok[self.others].mean():.0%} of "
-                  f"the frames placed): scan error {est.mean_mm:.3f} -> {new.mean_mm:.3f} mm")
+                  f"the frames placed): scan error {est.mean_mm:.3f} -> {new.mean_mm:.3f} mm{cv}")
         return new
+
+    def landmark_cv_error(self, kp: KeyPointSet, raw: KeyPointSet, folds: int = CV_FOLDS) -> float:
+        """Mean squared distance (mm^2) from each landmark as given (raw, not low-passed) to where the deformation
+        fitted to kp without it and its fold (every folds-th landmark in id order) puts it, over the non-reference
+        frames where it was seen. The given positions' noise is independent of a deformation fitted without them,
+        so it adds the same amount to every candidate's figure: the lower figure is the better deformation, as far
+        as the landmarks can tell, tangential sliding included (which the scan error cannot see).
+        """
+        ids = np.sort(raw.ids[raw.is_landmark()])
+        sq, count = 0.0, 0
+        for f in range(min(folds, len(ids))):
+            held = ids[f::folds]
+            model = self.fit(kp.subset(~(np.isin(kp.ids, held) & kp.is_landmark())))
+            h = np.flatnonzero(np.isin(raw.ids, held) & raw.is_landmark())
+            ref = raw.ref[h]
+            lip = self.lip_coordinate(ref)
+            for t in self.others:
+                ok = raw.valid[t, h]
+                d = evaluate_numpy(model, ref[ok], t, point_lip=None if lip is None else lip[ok]) - raw.frames[t, h[ok]]
+                sq += float((d ** 2).sum())
+                count += int(ok.sum())
+        return sq / max(count, 1) * self.mmu ** 2
 
     def _smooth(self, raw: KeyPointSet, lm: np.ndarray, track: np.ndarray, sigma) -> np.ndarray:
         """The landmark tracks ``track`` (T, L, 3) low-passed as the landmarks are (in the head's frame)."""
