@@ -236,7 +236,8 @@ class Tracker:
         frame (the GMM of section 5.4, started from the landmarks' deformation ``est``), then low-passed again;
         raw: the landmarks as given. With 'auto' each landmark's weight is the share of the two tracks' jitter
         (mean squared distance from their own low-pass) that is the given track's: a detector's noise leans on the
-        scan, exact landmarks stay. Kept only where it lowers the scan error.
+        scan, exact landmarks stay. Kept only where it lowers the scan error and, with 'auto', the landmarks'
+        cross-validated miss by CV_MARGIN (``landmark_cv_error``): the scan error cannot see a patch that slides.
         """
         w = self.settings.insertion.landmark_registration
         kp = est.keypoints
@@ -259,20 +260,23 @@ class Tracker:
             weight = float(w)
         frames = raw.frames.copy()
         frames[:, lm] = np.where(ok[..., None], (1.0 - weight) * given + weight * registered, given)
-        new = self.evaluate(self.lowpass(dataclasses.replace(raw, frames=frames), sigma))
+        blended = self.lowpass(dataclasses.replace(raw, frames=frames), sigma)
         share = f"median weight {float(np.median(weight)):.2f}" if w == "auto" else f"weight {w:g}"
-        if new.mean_mm >= est.mean_mm:
-            self.note(f"landmarks kept as given: their patches' registration ({share}) raised the scan error "
-                      f"{est.mean_mm:.3f} -> {new.mean_mm:.3f} mm")
-            return est
+        cv = ""
         if w == "auto":
-            before, after = self.landmark_cv_error(est.keypoints, raw), self.landmark_cv_error(new.keypoints, raw)
+            # the cheap test first: it needs the RBF fits at the landmarks only, not the deformed scan points
+            before, after = self.landmark_cv_error(est.keypoints, raw), self.landmark_cv_error(blended, raw)
             if after > before * (1.0 - CV_MARGIN):
                 self.note(f"landmarks kept as given: with their patches' registration ({share}) the landmarks left "
                           f"out are missed by rms {np.sqrt(before):.3f} -> {np.sqrt(after):.3f} mm, not "
                           f"{CV_MARGIN:.0%} less in squares (the patches slide or add nothing)")
                 return est
-        cv = f", landmarks left out missed by rms {np.sqrt(before):.3f} -> {np.sqrt(after):.3f} mm" if w == "auto" else ""
+            cv = f", landmarks left out missed by rms {np.sqrt(before):.3f} -> {np.sqrt(after):.3f} mm"
+        new = self.evaluate(blended)
+        if new.mean_mm >= est.mean_mm:
+            self.note(f"landmarks kept as given: their patches' registration ({share}) raised the scan error "
+                      f"{est.mean_mm:.3f} -> {new.mean_mm:.3f} mm{cv}")
+            return est
         self.note(f"landmarks blended with their patches' registration ({share}, {ok[self.others].mean():.0%} of "
                   f"the frames placed): scan error {est.mean_mm:.3f} -> {new.mean_mm:.3f} mm{cv}")
         return new
