@@ -289,19 +289,8 @@ class Tracker:
         as the landmarks can tell, tangential sliding included (which the scan error cannot see).
         """
         ids = np.sort(raw.ids[raw.is_landmark()])
-        sq, count = 0.0, 0
-        for f in range(min(folds, len(ids))):
-            held = ids[f::folds]
-            model = self.fit(kp.subset(~(np.isin(kp.ids, held) & kp.is_landmark())))
-            h = np.flatnonzero(np.isin(raw.ids, held) & raw.is_landmark())
-            ref = raw.ref[h]
-            lip = self.lip_coordinate(ref)
-            for t in self.others:
-                ok = raw.valid[t, h]
-                d = evaluate_numpy(model, ref[ok], t, point_lip=None if lip is None else lip[ok]) - raw.frames[t, h[ok]]
-                sq += float((d ** 2).sum())
-                count += int(ok.sum())
-        return sq / max(count, 1) * self.mmu ** 2
+        d = np.concatenate([self.held_misses(kp, raw, ids[f::folds]) for f in range(min(folds, len(ids)))])
+        return float((d ** 2).sum(1).mean()) * self.mmu ** 2 if len(d) else 0.0
 
     def _smooth(self, raw: KeyPointSet, lm: np.ndarray, track: np.ndarray, sigma) -> np.ndarray:
         """The landmark tracks ``track`` (T, L, 3) low-passed as the landmarks are (in the head's frame)."""
@@ -594,15 +583,20 @@ class Tracker:
         """
         if len(held) == 0:
             return 0.0
-        without = kp.subset(~(np.isin(kp.ids, held) & kp.is_landmark()))
-        model = self.fit(without)
+        d = np.linalg.norm(self.held_misses(kp, landmarks, held), axis=1)
+        return float(d.mean() * self.mmu) if len(d) else 0.0
+
+    def held_misses(self, kp: KeyPointSet, landmarks: KeyPointSet, held: np.ndarray) -> np.ndarray:
+        """(n, 3) stage units: where the deformation fitted to kp without the landmarks ``held`` (ids) puts each of
+        them, less its position in ``landmarks``, for every non-reference frame where it was seen.
+        """
+        model = self.fit(kp.subset(~(np.isin(kp.ids, held) & kp.is_landmark())))
         h = np.flatnonzero(np.isin(landmarks.ids, held) & landmarks.is_landmark())
         ref = landmarks.ref[h]
         lip = self.lip_coordinate(ref)
-        d = [np.linalg.norm(evaluate_numpy(model, ref, t, point_lip=lip) - landmarks.frames[t, h], axis=1)
-             [landmarks.valid[t, h]] for t in self.others]
-        d = np.concatenate(d) if d else np.zeros(0)
-        return float(d.mean() * self.mmu) if len(d) else 0.0
+        d = [(evaluate_numpy(model, ref, t, point_lip=lip) - landmarks.frames[t, h])[landmarks.valid[t, h]]
+             for t in self.others]
+        return np.concatenate(d) if d else np.zeros((0, 3))
 
     def insertion_step(self, it: int, est: Estimate, landmarks: KeyPointSet, sigma, eligible, rng):
         """One iteration of section 5: candidates (5.2-5.3), their registration in every frame (5.4), the new key
