@@ -366,10 +366,13 @@ def estimate_normals(
     radius: float,
     first: int,
     out_normals: wp.array(dtype=wp.vec3),
+    out_offsets: wp.array(dtype=float),
 ):
     """Launch dim (n,): unit normal of the points first .. first + n - 1 in the grid's cell order from the PCA of
     their neighbours within radius (the eigenvector of the smallest covariance eigenvalue). Sign is arbitrary.
     Taking the points in the grid's order (built over ``points``) lets neighbouring threads read the same cells.
+    out_offsets: where it has one entry per point, also the fitted plane's offset along that normal
+    (:func:`plane_offsets`, the same float from the same neighbours); empty, none.
     """
     i = wp.hash_grid_point_id(grid, first + wp.tid())
     p = points[i]
@@ -385,6 +388,7 @@ def estimate_normals(
             s += d
             c += wp.outer(d, d)
     nrm = wp.vec3(0.0, 0.0, 1.0)
+    off = float(0.0)
     if n >= 3.0:
         mean = s / n
         cov = c / n - wp.outer(mean, mean)
@@ -395,7 +399,10 @@ def estimate_normals(
         if ev[2] < ev[k]:
             k = 2
         nrm = wp.normalize(wp.vec3(Q[0, k], Q[1, k], Q[2, k]))
+        off = wp.dot(mean, nrm)
     out_normals[i] = nrm
+    if out_offsets.shape[0] == points.shape[0]:
+        out_offsets[i] = off
 
 
 @wp.kernel
@@ -504,7 +511,8 @@ def plane_offsets(
     out_offsets: wp.array(dtype=float),
 ):
     """Launch dim (n,): the mean offset along its normal of the neighbours within radius of each point first ..
-    first + n - 1 in the grid's cell order: the fitted plane's distance from the point (its sensor noise).
+    first + n - 1 in the grid's cell order: the fitted plane's distance from the point (its sensor noise). The
+    neighbours' mean is summed as :func:`estimate_normals` sums it, so for its normals the two give the same float.
     """
     i = wp.hash_grid_point_id(grid, first + wp.tid())
     p = points[i]
@@ -512,15 +520,15 @@ def plane_offsets(
     query = _query(grid, p, radius, point_group[i])
     j = int(0)
     n = float(0.0)
-    s = float(0.0)
+    s = wp.vec3(0.0)
     while wp.hash_grid_query_next(query, j):
         d = points[j] - p
         if wp.length(d) <= radius:
             n += 1.0
-            s += wp.dot(d, nrm)
+            s += d
     off = float(0.0)
     if n >= 3.0:
-        off = s / n
+        off = wp.dot(s / n, nrm)
     out_offsets[i] = off
 
 

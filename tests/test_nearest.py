@@ -277,6 +277,13 @@ def test_plane_offsets_find_each_points_noise_along_its_normal(device):
     # the offset is along the point's own normal, whichever way that points
     flipped = wp.array(-n, dtype=wp.vec3, device=device)
     assert np.allclose(idx.plane_offsets(flipped).numpy(), -off, atol=1e-6)
+    # filled in the normals' own pass, they are the same plane (to rounding: CUDA may fuse the sums differently)
+    fused = wp.empty(len(t), dtype=float, device=device)
+    again = idx.normals(offsets=fused)
+    np.testing.assert_array_equal(again.numpy(), n)
+    np.testing.assert_allclose(fused.numpy(), off, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="one entry per point"):
+        idx.normals(offsets=wp.empty(3, dtype=float, device=device))
 
 
 def test_wrapping_grids_and_targets_that_are_not_finite(device):

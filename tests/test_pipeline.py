@@ -10,9 +10,9 @@ from warpface.usd import read_tracked
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # points, error, key-point positions and confidence of `warpface usd usd_samples/face_capture.usdc OUT --device
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
-SAMPLE_DIGEST = "279e4e894af29a87e0ec420d3f051feab9642d5cfaf87260f160d030d1cde8cb"
+SAMPLE_DIGEST = "3a90db4f68b2da3a1cbb34716e3e151e1af54510b2b2c792035ba2dde18815ca"
 # the same with the RBF chosen by the landmarks' leave-one-out error (RBFSettings.select 'auto': thin-plate here)
-AUTO_RBF_DIGEST = "89e8b2c6bc8065b5d535cc021db88b430c99f11dd2dd95b4773d9d4d56f2b0fe"
+AUTO_RBF_DIGEST = "4119ceea386542d1d401e65dc7d93a18dca85b5b8d7197eb282a32130d74e4ec"
 
 
 def _digest(scene) -> str:

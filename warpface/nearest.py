@@ -344,18 +344,23 @@ class PointIndex:
             wp.launch(_k.nearest_exhaustive_reduce, dim=b - a, inputs=[active[a:b], part_d, part_i, r],
                       outputs=[dist, index], device=self.device)
 
-    def normals(self, radius: float | None = None) -> wp.array:
+    def normals(self, radius: float | None = None, *, offsets: wp.array | None = None) -> wp.array:
         """Unit normals (P,) of the targets by neighbourhood PCA within radius (default 2.5 point spacings,
         about 20 neighbours: enough for a stable plane, few enough for 100k x 40 points).
+
+        offsets: optional (P,) float array, filled in the same pass with ``plane_offsets`` of these normals.
         """
         r = float(radius) if radius else 2.5 * self.cell / 3.0
         out = wp.empty(self.points.shape[0], dtype=wp.vec3, device=self.device)
+        off = offsets if offsets is not None else wp.empty(0, dtype=float, device=self.device)
+        if offsets is not None and offsets.shape[0] != out.shape[0]:
+            raise ValueError(f"offsets must have one entry per point ({out.shape[0]}), got {offsets.shape[0]}")
         gw = self._groups if self.grouped else wp.full(out.shape[0], -1, dtype=wp.int32, device=self.device)
         grid = self.grid        # made here, not by the threads of run_split
 
         def chunk(a, b):
             wp.launch(_k.estimate_normals, dim=b - a, inputs=[grid.id, self.points, gw, r, int(a)],
-                      outputs=[out], device=self.device)
+                      outputs=[out, off], device=self.device)
 
         run_split(self.device, out.shape[0], chunk, module=_k)
         return out
@@ -486,6 +491,7 @@ class FrameIndex:
         self._resident: dict[int, PointIndex] = {}
         self._resident_normals: dict = {}
         self._normals: np.ndarray | None = None
+        self._offsets: np.ndarray | None = None     # streaming: the fitted planes' offsets beside the normals
 
     @property
     def streaming(self) -> bool:
@@ -510,13 +516,20 @@ class FrameIndex:
         return self._resident[a]
 
     def normals_np(self) -> np.ndarray:
-        """(P, 3) float32 unit normals of every scan point (PCA of its neighbourhood), computed chunk by chunk."""
+        """(P, 3) float32 unit normals of every scan point (PCA of its neighbourhood), computed chunk by chunk
+        (streaming, with their fitted planes' offsets, kept on the host beside them)."""
         if self._normals is None:
             if not self.streaming and self.T:
                 self._normals = self.chunk_normals(0).numpy()
             else:
-                parts = [self.index(a).normals().numpy() for a, _ in self.ranges()]
-                self._normals = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+                normals, offsets = [], []
+                for a, _ in self.ranges():
+                    idx = self.index(a)
+                    off = wp.empty(idx.points.shape[0], dtype=float, device=self.device)
+                    normals.append(idx.normals(offsets=off).numpy())
+                    offsets.append(off.numpy())
+                self._normals = np.concatenate(normals) if normals else np.zeros((0, 3), np.float32)
+                self._offsets = np.concatenate(offsets) if offsets else np.zeros(0, np.float32)
         return self._normals
 
     def chunk_normals(self, a: int) -> wp.array:
@@ -531,7 +544,11 @@ class FrameIndex:
                 self._resident_normals[key] = wp.array(self.normals_np()[self.offsets[a]:self.offsets[b]],
                                                        dtype=wp.vec3, device=self.device)
             else:
-                self._resident_normals[key] = self.index(a).normals()
+                # the fitted planes' offsets come from the same neighbourhoods: one pass for both
+                idx = self.index(a)
+                offsets = wp.empty(idx.points.shape[0], dtype=float, device=self.device)
+                self._resident_normals[key] = idx.normals(offsets=offsets)
+                self._resident_normals[("offsets", a)] = offsets
         return self._resident_normals[key]
 
     def chunk_plane_offsets(self, a: int) -> wp.array:
@@ -540,8 +557,13 @@ class FrameIndex:
         """
         key = ("offsets", a)
         if key not in self._resident_normals:
-            normals = self.chunk_normals(a)      # streaming, a new chunk's normals drop the last chunk's offsets
-            self._resident_normals[key] = self.index(a).plane_offsets(normals)
+            # resident, the normals' pass made them; streaming, a new chunk's normals drop the last chunk's
+            # offsets, and the host copy made beside the normals has them
+            self.chunk_normals(a)
+            if key not in self._resident_normals:
+                b = min(a + self.chunk, self.T)
+                self._resident_normals[key] = wp.array(self._offsets[self.offsets[a]:self.offsets[b]], dtype=float,
+                                                       device=self.device)
         return self._resident_normals[key]
 
     def nearest(self, queries: np.ndarray, groups: np.ndarray, order: np.ndarray | None = None):

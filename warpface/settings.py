@@ -291,13 +291,16 @@ class RegistrationSettings(_Validated):
 
     sigmas: tuple = opt((0.15, 0.08, 0.04), "coarse-to-fine Gaussian scales, as fractions of R",
                         flag="--gmm-sigmas", metavar="S,S,...", parse=parse_floats)
-    iterations: int = opt(4, "majorise-minimise steps per scale", flag="--gmm-iterations", metavar="N", ge=1)
+    iterations: int = opt(3, "majorise-minimise steps per scale", flag="--gmm-iterations", metavar="N", ge=1)
     accel: tuple = opt((1.0, 3.0), "step multipliers tried at every step (1 is the plain MM step; larger ones "
                        "over-relax along weakly constrained sliding directions); per patch the best is kept",
                        parse=parse_floats, cli=False)
     patch_points: tuple = opt((256, 1024), "points per registered patch at most: reference patch SRC, scan patch "
                               "TGT (default TGT: 4 x SRC), the same on every device; more place key points better "
                               "and cost time", metavar="SRC[,TGT]", parse=parse_patch_points)
+    reach: float = opt(2.5, "Gauss transforms sum only the pairs within REACH x 2 sigma, whose weights are above "
+                       "exp(-REACH^2) (0.2 % at 2.5): the rest change the moments by less than the scan's noise",
+                       metavar="REACH", gt=0.0, cli=False)
     min_inliers: float = opt(0.6, "reject a frame's placement when less of the patch than this finds the scan "
                              "(occlusion, holes, parted lips)", metavar="F", ge=0.0, le=1.0)
     stiffness: float = opt(0.05, "prior that keeps sliding the geometry cannot see at the current estimate; 0 = "
