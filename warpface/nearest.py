@@ -517,7 +517,8 @@ class FrameIndex:
 
     def normals_np(self) -> np.ndarray:
         """(P, 3) float32 unit normals of every scan point (PCA of its neighbourhood), computed chunk by chunk
-        (streaming, with their fitted planes' offsets, kept on the host beside them)."""
+        (streaming, with their fitted planes' offsets, kept on the host beside them).
+        """
         if self._normals is None:
             if not self.streaming and self.T:
                 self._normals = self.chunk_normals(0).numpy()
