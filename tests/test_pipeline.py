@@ -10,9 +10,9 @@ from warpface.usd import read_tracked
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # points, error, key-point positions and confidence of `warpface usd usd_samples/face_capture.usdc OUT --device
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
-SAMPLE_DIGEST = "3a90db4f68b2da3a1cbb34716e3e151e1af54510b2b2c792035ba2dde18815ca"
+SAMPLE_DIGEST = "3015f69b12b5723e55ffdd374c0342b7792188da4ece53279b5eda5544b45169"
 # the same with the RBF chosen by the landmarks' leave-one-out error (RBFSettings.select 'auto': thin-plate here)
-AUTO_RBF_DIGEST = "4119ceea386542d1d401e65dc7d93a18dca85b5b8d7197eb282a32130d74e4ec"
+AUTO_RBF_DIGEST = "f1bf1b6bcacb961f88d6a514df3fdc9f24ed4f2a019be1dfcf050465f6543136"
 
 
 def _digest(scene) -> str:

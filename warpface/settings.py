@@ -291,7 +291,7 @@ class RegistrationSettings(_Validated):
 
     sigmas: tuple = opt((0.15, 0.08, 0.04), "coarse-to-fine Gaussian scales, as fractions of R",
                         flag="--gmm-sigmas", metavar="S,S,...", parse=parse_floats)
-    iterations: int = opt(3, "majorise-minimise steps per scale", flag="--gmm-iterations", metavar="N", ge=1)
+    iterations: int = opt(4, "majorise-minimise steps per scale", flag="--gmm-iterations", metavar="N", ge=1)
     accel: tuple = opt((1.0, 3.0), "step multipliers tried at every step (1 is the plain MM step; larger ones "
                        "over-relax along weakly constrained sliding directions); per patch the best is kept",
                        parse=parse_floats, cli=False)
