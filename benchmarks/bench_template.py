@@ -280,9 +280,20 @@ def bench_cases(a):
                             ids=np.arange(68), topology=Topology(np.full(len(tris), 3, np.int32),
                                                                  remap[tris].ravel().astype(np.int32)))
         T = len(capd["scans"])
+        keypoints, ids = np.stack(capd["landmarks"]), np.arange(68)
+        if a.markers:
+            # markers painted on the ring around the face proper (forehead, temples, chin, neck), seen with the
+            # landmarks' noise in every frame; the template carries them at the same vertices (ids from 100 up)
+            ring = np.flatnonzero((used < face_end) & (used >= narrow))
+            mv = used[np.random.default_rng(spec.identity_seed).choice(ring, a.markers, replace=False)]
+            noise = np.random.default_rng(spec.seed + 1).normal(scale=spec.landmark_noise_cm, size=(T, a.markers, 3))
+            keypoints = np.concatenate([keypoints, capd["verts"][:, mv] + noise], axis=1).astype(np.float32)
+            ids = np.r_[ids, 100 + np.arange(a.markers)]
+            template = FaceMesh(points=template.points, landmarks=np.r_[template.landmarks, B[mv]].astype(np.float32),
+                                ids=ids, topology=template.topology)
         cap = Capture(path=case["name"], scan_prim="/Capture/scan", keypoints_prim="/Capture/landmarks",
-                      times=np.arange(T, dtype=np.float64), scans=capd["scans"], keypoints=np.stack(capd["landmarks"]),
-                      keypoint_ids=np.arange(68), meters_per_unit=0.01)
+                      times=np.arange(T, dtype=np.float64), scans=capd["scans"], keypoints=keypoints,
+                      keypoint_ids=ids, meters_per_unit=0.01)
         verts = capd["verts"].astype(np.float64)
         t0 = time.perf_counter()
         ts = TemplateSettings(lips=a.template_lips, fit=a.template_fit)
@@ -328,6 +339,8 @@ def main():
     ap.add_argument("--template-identity", choices=("other", "generic"), default="other",
                     help="with --bench-cases: the template is another ICT identity (identity_seed + 50) or ICT's "
                          "generic neutral head")
+    ap.add_argument("--markers", type=int, default=0, help="with --bench-cases: also this many markers on the ring "
+                    "around the face proper, in the capture and on the template (ids from 100 up)")
     ap.add_argument("--fit-only", action="store_true", help="with --bench-cases: only place the template on the "
                     "reference frame and score the placement")
     a = ap.parse_args()

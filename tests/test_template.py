@@ -219,6 +219,12 @@ def test_held_landmarks_keep_their_pull_and_the_mouth_fades(sample, tmp_path, de
     held = held_landmarks(ids)
     assert held[:48].all() and not held[48:].any()
     assert held_landmarks(np.arange(100, 167)) is None
+    # iBUG's 68 (or its inner 51) with markers numbered from 68 up: the markers are held too
+    marked = held_landmarks(np.r_[np.arange(68), 68, 69, 500])
+    assert marked[:48].all() and not marked[48:68].any() and marked[68:].all()
+    inner = held_landmarks(np.r_[np.arange(17, 68), 1000])
+    assert inner[:31].all() and not inner[31:51].any() and inner[51]
+    assert held_landmarks(np.r_[np.arange(20, 68), 1000]) is None        # not iBUG's inner 51: another numbering
     cap, _, _, tmpl = _case(sample, tmp_path, 2, 7)
     pos = {int(i): k for k, i in enumerate(cap.keypoint_ids)}
     shared = [k for k, i in enumerate(tmpl.ids) if int(i) in pos]

@@ -138,11 +138,17 @@ def conform(points: np.ndarray, triangles: np.ndarray, scan: np.ndarray, *, devi
 def held_landmarks(ids: np.ndarray) -> np.ndarray | None:
     """(L,) bool of the template landmarks with ids (L,) whose weight the wrap holds through its schedule
     (warpface.wrap.HELD_WEIGHT): every landmark numbered as iBUG but the mouth's (48-67), whose noise would bend the
-    lips' vertices across the opening; None for another numbering (no landmark held: the mouth cannot be told).
+    lips' vertices across the opening, and markers (ids from 68 up beside iBUG's inner 51, 17-67: dots on the
+    forehead, chin or neck, where nothing on smooth skin says how far the face extends); None for another
+    numbering (no landmark held: the mouth cannot be told).
     """
     ids = np.asarray(ids)
-    lm = ibug.numbered_as_ibug(ids, np.ones(len(ids), bool))
-    return None if lm is None else ~np.isin(ids, ibug.MOUTH)
+    ibug_ids = (ids >= 0) & (ids < ibug.COUNT)
+    if len(ids) and ibug_ids.all():
+        return ~np.isin(ids, ibug.MOUTH)
+    if np.isin(ibug.INNER, ids).all() and (ids[~ibug_ids] >= ibug.COUNT).all():
+        return ~np.isin(ids, ibug.MOUTH)                # the markers are outside the mouth's ids: held
+    return None
 
 
 def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSettings | None = None, *, device: str,
