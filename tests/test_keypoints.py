@@ -122,3 +122,24 @@ def test_the_contour_is_there_only_with_enough_ibug_jaw_landmarks():
     inner = KeyPointSet.from_landmarks(rng.normal(size=(2, 51, 3)), np.arange(17, 68), 0)     # a detector's default
     other = KeyPointSet.from_landmarks(rng.normal(size=(2, 20, 3)), np.arange(100, 120), 0)
     assert full.has_contour() and not inner.has_contour() and not other.has_contour()
+
+
+def test_markers_beside_ibug_landmarks_keep_the_ibug_rules_for_the_landmarks():
+    # dots painted on the forehead and chin, numbered from 68 up beside iBUG's 68: the rules read the 68, the
+    # markers are plain landmarks (one width); with another numbering the rules stay off
+    from warpface.capture import Capture
+    rng = np.random.default_rng(2)
+    ids = np.r_[np.arange(68), 100, 101, 102]
+    kp = KeyPointSet.from_landmarks(rng.normal(size=(2, 71, 3)), ids, 0)
+    w = kp.width_scale(1.5, 0.5)
+    assert (w[:17] == 1.5).all() and (w[17:27] == 0.5).all() and (w[27:] == 1.0).all() and kp.has_contour()
+
+    def capture(keypoint_ids):
+        n = len(keypoint_ids)
+        return Capture(path="c", scan_prim="s", keypoints_prim="k", times=np.arange(2.0),
+                       scans=[np.zeros((4, 3), np.float32)] * 2, keypoints=np.zeros((2, n, 3), np.float32),
+                       keypoint_ids=np.asarray(keypoint_ids, np.int64), reference=0, meters_per_unit=0.01)
+
+    assert capture(ids).ibug_numbered and capture(np.r_[np.arange(17, 68), 500]).ibug_numbered
+    assert not capture(np.arange(100, 167)).ibug_numbered
+    assert not capture(np.r_[np.arange(20, 68), 500]).ibug_numbered       # not iBUG's inner 51 beside them

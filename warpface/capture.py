@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import ibug
 from .errors import WarpfaceError
 from .geometry import Topology
 
@@ -59,11 +60,15 @@ class Capture:
     @property
     def ibug_numbered(self) -> bool:
         """Whether the key points may be read as the iBUG 68-point numbering (warpface.ibug): authored ids, all
-        within 0-67, or 68 key points without ids (in that order, as the contract says).
+        within 0-67 or iBUG's inner 51 and more with markers from 68 up beside them, or 68 key points without ids
+        (in that order, as the contract says).
         """
         ids = self.keypoint_ids
-        if ids is None or len(ids) == 0 or ((ids < 0) | (ids > 67)).any():
+        if ids is None or len(ids) == 0 or (ids < 0).any():
             return False
+        if (ids > 67).any():
+            # markers (ids from 68 up) beside iBUG's landmarks: the rules read the landmarks, the markers are plain
+            return self.keypoint_ids_authored and ibug.markers(ids).any()
         return self.keypoint_ids_authored or len(ids) == 68
 
     @property

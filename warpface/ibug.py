@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["COUNT", "NAMES", "CONTOUR", "BROWS", "INNER", "RIGHT_EYE", "LEFT_EYE", "MOUTH", "INNER_LIP",
+__all__ = ["markers", "COUNT", "NAMES", "CONTOUR", "BROWS", "INNER", "RIGHT_EYE", "LEFT_EYE", "MOUTH", "INNER_LIP",
            "UPPER_OUTER_LIP", "LOWER_OUTER_LIP", "CHIN", "NOSE_BRIDGE", "numbered_as_ibug", "has_contour",
            "width_scale"]
 
@@ -34,12 +34,24 @@ NAMES = ([f"jaw_{i:02d}" for i in range(17)] + [f"brow_r_{i}" for i in range(5)]
 
 
 def numbered_as_ibug(ids: np.ndarray, is_landmark: np.ndarray) -> np.ndarray | None:
-    """(M,) bool of the landmarks among key points with ids (M,) when every landmark id lies within 0-67, else
-    None (another numbering: the iBUG rules are off).
+    """(M,) bool of the landmarks among key points with ids (M,) that the iBUG rules read: every landmark when each
+    id lies within 0-67; those within 0-67 when they hold the inner 51 (17-67) and every other id is 68 or more
+    (markers beside them); else None (another numbering: the iBUG rules are off).
     """
     lm = np.asarray(is_landmark, bool)
-    own = np.asarray(ids)[lm]
-    return lm if len(own) and not ((own < 0) | (own > COUNT - 1)).any() else None
+    ids = np.asarray(ids)
+    own = ids[lm]
+    if not len(own) or (own < 0).any():
+        return None
+    if (own < COUNT).all():
+        return lm
+    return lm & (ids < COUNT) if np.isin(INNER, own).all() else None
+
+
+def markers(ids: np.ndarray) -> np.ndarray:
+    """(M,) bool of the ids (M,) that are markers beside iBUG's landmarks (68 or more, with the inner 51 present)."""
+    ids = np.asarray(ids)
+    return (ids >= COUNT) & bool(np.isin(INNER, ids).all()) & bool((ids >= 0).all())
 
 
 def has_contour(ids: np.ndarray, is_landmark: np.ndarray, least: int = 9) -> bool:

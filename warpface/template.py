@@ -143,12 +143,8 @@ def held_landmarks(ids: np.ndarray) -> np.ndarray | None:
     numbering (no landmark held: the mouth cannot be told).
     """
     ids = np.asarray(ids)
-    ibug_ids = (ids >= 0) & (ids < ibug.COUNT)
-    if len(ids) and ibug_ids.all():
-        return ~np.isin(ids, ibug.MOUTH)
-    if np.isin(ibug.INNER, ids).all() and (ids[~ibug_ids] >= ibug.COUNT).all():
-        return ~np.isin(ids, ibug.MOUTH)                # the markers are outside the mouth's ids: held
-    return None
+    lm = ibug.numbered_as_ibug(ids, np.ones(len(ids), bool))
+    return None if lm is None else ~np.isin(ids, ibug.MOUTH)      # markers are outside the mouth's ids: held
 
 
 def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSettings | None = None, *, device: str,
