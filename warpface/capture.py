@@ -64,11 +64,8 @@ class Capture:
         (in that order, as the contract says).
         """
         ids = self.keypoint_ids
-        if ids is None or len(ids) == 0 or (ids < 0).any():
+        if ids is None or ibug.numbered_as_ibug(ids, np.ones(len(ids), bool)) is None:
             return False
-        if (ids > 67).any():
-            # markers (ids from 68 up) beside iBUG's landmarks: the rules read the landmarks, the markers are plain
-            return self.keypoint_ids_authored and ibug.markers(ids).any()
         return self.keypoint_ids_authored or len(ids) == 68
 
     @property

@@ -49,9 +49,9 @@ def numbered_as_ibug(ids: np.ndarray, is_landmark: np.ndarray) -> np.ndarray | N
 
 
 def markers(ids: np.ndarray) -> np.ndarray:
-    """(M,) bool of the ids (M,) that are markers beside iBUG's landmarks (68 or more, with the inner 51 present)."""
-    ids = np.asarray(ids)
-    return (ids >= COUNT) & bool(np.isin(INNER, ids).all()) & bool((ids >= 0).all())
+    """(M,) bool of the landmark ids (M,) that are markers beside iBUG's landmarks (``numbered_as_ibug``)."""
+    lm = numbered_as_ibug(ids, np.ones(len(ids), bool))
+    return np.zeros(len(ids), bool) if lm is None else ~lm
 
 
 def has_contour(ids: np.ndarray, is_landmark: np.ndarray, least: int = 9) -> bool:

@@ -320,9 +320,9 @@ class Tracker:
             why = "no ids" if not cap.keypoint_ids_authored else f"ids {int(kp.ids.min())}-{int(kp.ids.max())}"
             self.note(f"landmarks: {kp.count}, not numbered as iBUG's 68 ({why}): the generic path (no lip split, "
                       f"one kernel width, equal head-motion weights)")
-        elif ibug.markers(kp.ids).any():
-            self.note(f"landmarks: {int((~ibug.markers(kp.ids)).sum())} numbered as iBUG's and "
-                      f"{int(ibug.markers(kp.ids).sum())} markers (ids from 68 up), tracked as plain landmarks")
+        elif (marked := ibug.markers(kp.ids)).any():
+            self.note(f"landmarks: {int((~marked).sum())} numbered as iBUG's and {int(marked.sum())} markers (ids "
+                      f"from 68 up), tracked as plain landmarks")
         return kp
 
     def note(self, line: str) -> None:
