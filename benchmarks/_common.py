@@ -47,11 +47,11 @@ def face_like(n, rng):
                  + 2 * np.exp(-(u[:, 0] ** 2 + u[:, 1] ** 2) / 0.05)].astype(np.float32)
 
 
-def simulator_parser():
+def simulator_parser(required: bool = True):
     """An argument parser with the simulator benchmarks' shared options, --bench-cases and --only."""
     import argparse
     ap = argparse.ArgumentParser()
-    ap.add_argument("--bench-cases", metavar="CASES.json", required=True)
+    ap.add_argument("--bench-cases", metavar="CASES.json", required=required)
     ap.add_argument("--only", action="append", help="only this case (repeatable)")
     return ap
 

@@ -2,6 +2,11 @@
 
     python benchmarks/bench_head.py --bench-cases ../shared/bench/public_cases.json [--only NAME]
     python benchmarks/bench_head.py --bench-cases benchmarks/extra_cases.json
+    python benchmarks/bench_head.py --masks tune|holdout
+
+--masks takes the face-mask captures of benchmarks/realistic.py instead (no scalp, neck or ears; speech; their own
+landmark schemes), each with its true poses; there "reach" weighs by the distance to the landmarks only where the
+scheme has iBUG's jaw contour, as the tracker does, and gives equal weights elsewhere.
 
 Each case's capture comes from the shared bench's simulator (../shared/bench/ictscan.py, imported at run time,
 never copied), which keeps every frame's true pose. ``warpface.rigid.head_motion`` estimates it from the scans and
@@ -52,16 +57,35 @@ def pose_error(R, t, poses, X):
     return np.array(out)
 
 
+def _mask_captures(which: str):
+    """(case, capture, has the jaw contour) for benchmarks/realistic.py's face-mask cases: the capture dict has
+    scans, landmarks (T, K, 3) and poses, as the simulator's.
+    """
+    import realistic
+    face = realistic.Face()
+    for case in realistic.TUNE if which == "tune" else realistic.HOLDOUT:
+        sim = realistic.make_case(face, case)
+        yield {"name": case.name}, sim, case.scheme == "ibug68"
+
+
 def main():
-    ap = simulator_parser()
+    ap = simulator_parser(required=False)
+    ap.add_argument("--masks", choices=("tune", "holdout"), help="benchmarks/realistic.py's face-mask cases")
     a = ap.parse_args()
+    if (a.masks is None) == (a.bench_cases is None):
+        ap.error("give one of --bench-cases and --masks")
+    captures = (((c, cap, True) for c, cap, _ in simulated_captures(a)) if a.masks is None
+                else ((c, cap, contour) for c, cap, contour in _mask_captures(a.masks)
+                      if not a.only or c["name"] in a.only))
     rows = []
-    for case, cap, _ in simulated_captures(a):
+    for case, cap, contour in captures:
         L = np.stack(cap["landmarks"]).astype(np.float64)
         index = FrameIndex(cap["scans"], device="cpu")
         X = cap["scans"][0][np.random.default_rng(1).choice(len(cap["scans"][0]), 5000, replace=False)]
         base = None
         for name, kw in VARIANTS.items():
+            if not contour and "keypoint_reach" in kw:
+                kw = {k: v for k, v in kw.items() if k != "keypoint_reach"}
             R, t = head_motion(index, cap["scans"][0], 0, L, np.isfinite(L).all(2), **kw)
             e = pose_error(R, t, cap["poses"], X.astype(np.float64))
             base = e.mean() if name == "reach" else base
