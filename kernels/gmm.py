@@ -272,28 +272,53 @@ def gather_within(
     radius: float,
     stride: wp.array(dtype=wp.int32),
     out_start: wp.array(dtype=wp.int32),
+    lanes: int,
     out_index: wp.array(dtype=wp.int32),
 ):
-    """Launch dim (P,): write every stride[p]-th point within radius of centre p to out_index[out_start[p]:
-    out_start[p + 1]], in grid order: an even subsample of the ball, the same on every run.
+    """Launch dim (P, lanes) with block_dim = lanes (one block a centre): write every stride[p]-th point within
+    radius of centre p to out_index[out_start[p]: out_start[p + 1]], in grid order: an even subsample of the ball,
+    the same on every run and for every lane count.
+
+    The lanes walk the centre's cells together, lane l testing the l-th of each round of ``lanes`` candidates; an
+    exclusive scan over the block ranks the round's points within radius, so each lane knows how many came before
+    its own in grid order and writes it where one thread walking the ball alone would have.
     """
-    p = wp.tid()
+    p, lane = wp.tid()
     c = centres[p]
     g = groups[p]
     q = wp.hash_grid_query(grid, c, radius)
     if g >= 0:
         q = wp.hash_grid_query(grid, c, radius, g)
     j = int(0)
-    k = int(0)
-    w = out_start[p]
+    before = int(0)        # points within radius in earlier rounds (the same in every lane)
+    base = out_start[p]
     end = out_start[p + 1]
     st = stride[p]
-    while wp.hash_grid_query_next(q, j):
-        if wp.length(points[j] - c) <= radius:
-            if k % st == 0 and w < end:
-                out_index[w] = j
-                w += 1
-            k += 1
+    more = int(1)
+    while more == 1:
+        mine = int(-1)
+        for s in range(lanes):
+            if wp.hash_grid_query_next(q, j):
+                if s == lane:
+                    mine = j
+        inside = int(0)
+        if mine >= 0:
+            if wp.length(points[mine] - c) <= radius:
+                inside = 1
+        # one scan carries both counts: the points within radius (below 64 a round) and the lanes that had a
+        # candidate (in units of 64)
+        code = wp.tile(inside + 64 * wp.where(mine >= 0, 1, 0))
+        rank = wp.untile(wp.tile_scan_exclusive(code)) % 64
+        total = wp.tile_extract(wp.tile_sum(code), 0)
+        k = before + rank
+        if inside == 1:
+            if k % st == 0:
+                w = base + k / st
+                if w < end:
+                    out_index[w] = mine
+        before += total % 64
+        if total / 64 < lanes:     # a lane had no candidate: the walk is over
+            more = 0
 
 
 @wp.func

@@ -49,6 +49,20 @@ def test_candidate_selection_finds_planted_error_peaks(device, monkeypatch):
         runs[lanes] = (got, start, again, info_l)
     for a, b in zip(runs[1], runs[5]):
         assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
+    # the gather is the ball itself when the cap allows it (and an even subsample in grid order when not)
+    got, start, take = ins._gather(idx, pts[:50], np.full(50, -1), 2.5, 100_000)
+    d = np.linalg.norm(pts[:50, None] - pts[None], axis=2)
+    for p in range(50):
+        ball = got[start[p]:start[p + 1]]
+        assert len(np.unique(ball)) == len(ball)
+        # float32 distances decide the rim: compare away from it
+        assert set(np.flatnonzero(d[p] <= 2.5 - 1e-4)) <= set(ball) <= set(np.flatnonzero(d[p] <= 2.5 + 1e-4))
+    got, start = runs[5][:2]
+    for p in range(50):
+        sub = got[start[p]:start[p + 1]]
+        n = len(np.flatnonzero(d[p] <= 2.5 + 1e-4))
+        assert len(np.unique(sub)) == len(sub) and 40 >= len(sub) >= n // -(-n // 40) - 1
+        assert (d[p, sub] <= 2.5 + 1e-4).all()
     assert runs[1][3]["temporal"] < runs[1][3]["local_maxima"]     # the temporal filter ran and dropped some
 
 

@@ -128,9 +128,12 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
     take = np.where(n > 0, -(-n // stride), 0)
     start = _starts(take)
     out = wp.zeros(max(int(start[-1]), 1), dtype=wp.int32, device=dev)
-    wp.launch(_g.gather_within, dim=P, inputs=[grid.id, index.points, c, g, float(radius),
-                                               wp.array(stride.astype(np.int32), dtype=wp.int32, device=dev),
-                                               wp.array(start, dtype=wp.int32, device=dev)], outputs=[out], device=dev)
+    # one block of lanes a centre; a CPU runs a block as one thread, so there one lane walks each ball
+    gl = lanes if wp.get_device(dev).is_cuda else 1
+    wp.launch(_g.gather_within, dim=(P, gl), block_dim=gl,
+              inputs=[grid.id, index.points, c, g, float(radius),
+                      wp.array(stride.astype(np.int32), dtype=wp.int32, device=dev),
+                      wp.array(start, dtype=wp.int32, device=dev), gl], outputs=[out], device=dev)
     return (out[: int(start[-1])] if on_device else out.numpy()[: start[-1]]), start, take
 
 
