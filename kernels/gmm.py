@@ -253,13 +253,15 @@ def count_within(
         q = wp.hash_grid_query(grid, c, radius, g)
     lanes = out_count.shape[1]
     j = int(0)
-    w = int(0)
+    w = int(0)             # the candidate's place in its round of ``lanes`` (a counter, not a modulo)
     n = int(0)
     while wp.hash_grid_query_next(q, j):
-        if w % lanes == lane:
+        if w == lane:
             if wp.length(points[j] - c) <= radius:
                 n += 1
         w += 1
+        if w == lanes:
+            w = 0
     out_count[p, lane] = n
 
 

@@ -488,7 +488,7 @@ def neighbourhood_correlation(
     acc = float(0.0)
     k = float(0.0)
     while wp.hash_grid_query_next(query, j):
-        if w % lanes == lane:
+        if w == lane:
             if j != i and wp.length(points[j] - p) <= radius:
                 dot = float(0.0)
                 for t in range(T):
@@ -496,6 +496,8 @@ def neighbourhood_correlation(
                 acc += dot
                 k += 1.0
         w += 1
+        if w == lanes:     # the candidate's place in its round of lanes: a counter, not a modulo
+            w = 0
     out_sum[c, lane] = acc
     out_count[c, lane] = k
 

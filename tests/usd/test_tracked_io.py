@@ -144,3 +144,20 @@ def test_head_motion_round_trips(tracked):
     m = UsdGeom.Xformable(st.GetPrimAtPath("/Tracked/head")).GetLocalTransformation(res.times[2])
     got = np.array(m.Transform(tuple(x)))
     assert np.allclose(got, res.head.rotation[2] @ x + res.head.translation[2], atol=1e-5)
+
+
+@pytest.mark.parametrize("cores", [1, 16])
+def test_display_colours_are_the_error_heat_map_at_every_sample(tracked, tmp_path, monkeypatch, cores):
+    # a host of many cores makes the colours on threads before authoring; one core makes each frame's as it goes
+    from warpface.heatmap import heat_colors
+    from warpface.usd import tracked as writer
+    _, res, cap = tracked
+    monkeypatch.setattr(writer.os, "cpu_count", lambda: cores)
+    out = str(tmp_path / "colours.usdc")
+    warpface.write_tracked(out, res, cap)
+    st = Usd.Stage.Open(out)
+    face = UsdGeom.Points(st.GetPrimAtPath("/Tracked/face"))
+    vmax = warpface.OutputSettings().heatmap_max_mm / cap.mm_per_unit
+    for ti, t in enumerate(res.times):
+        got = np.asarray(face.GetDisplayColorPrimvar().Get(t))
+        assert np.array_equal(got, heat_colors(res.error[ti], vmax)), ti

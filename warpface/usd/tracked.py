@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
@@ -81,14 +82,37 @@ def write_uvs(face, uvs: UVSet) -> None:
         st.SetIndices(int_array(uvs.indices, "st indices"))
 
 
-def _face_sample(face, result, ti, tc, heatmap_max, normals):
-    """Author frame ti of the result on ``face`` at time code tc (points, extent, error, colour, normals)."""
+def _heat_colours(error: np.ndarray, heatmap_max: float) -> "list[np.ndarray] | _LazyColours":
+    """Every frame's heat-map colours: T arrays (N, 3) float32 for error (T, N), heatmap_max in its units.
+
+    On a host with four cores or more they are computed on threads before the frames are authored (numpy's loops
+    release the interpreter lock); with fewer, the threads only contend, and each frame's are made as it is written.
+    """
+    workers = min(8, (os.cpu_count() or 1) // 2, len(error))
+    if workers < 2:
+        return _LazyColours(error, heatmap_max)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda e: heat_colors(e, heatmap_max), error))
+
+
+class _LazyColours:
+    """Frame ti's heat-map colours, made when asked for."""
+
+    def __init__(self, error, heatmap_max):
+        self.error, self.heatmap_max = error, heatmap_max
+
+    def __getitem__(self, ti):
+        return heat_colors(self.error[ti], self.heatmap_max)
+
+
+def _face_sample(face, result, ti, tc, colours, normals):
+    """Author frame ti of the result on ``face`` at time code tc (points, extent, error, colours (N, 3), normals)."""
     pts = vec3f_array(result.points[ti], "tracked points")
     face.GetPointsAttr().Set(pts, tc)
     face.GetExtentAttr().Set(UsdGeom.PointBased.ComputeExtent(pts), tc)
     pv = UsdGeom.PrimvarsAPI(face.GetPrim())
     pv.GetPrimvar("trackingError").Set(float_array(result.error[ti], "trackingError"), tc)
-    face.GetDisplayColorPrimvar().Set(vec3f_array(heat_colors(result.error[ti], heatmap_max), "displayColor"), tc)
+    face.GetDisplayColorPrimvar().Set(vec3f_array(colours, "displayColor"), tc)
     if normals is not None and face.GetPrim().IsA(UsdGeom.Mesh):
         UsdGeom.Mesh(face.GetPrim()).GetNormalsAttr().Set(vec3f_array(normals[ti], "normals"), tc)
     if result.tracked is not None:
@@ -125,13 +149,15 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
                                  start=result.times[0], end=result.times[-1], default_prim=root.GetPrim())
             if layout == "single":
                 face = _define_face(stage, FACE, result)
+                colours = _heat_colours(result.error, heatmap_max)
                 for ti, t in enumerate(result.times):
-                    _face_sample(face, result, ti, Usd.TimeCode(float(t)), heatmap_max, normals)
+                    _face_sample(face, result, ti, Usd.TimeCode(float(t)), colours[ti], normals)
             elif layout == "per-frame-prims":
                 UsdGeom.Scope.Define(stage, FRAMES)
+                colours = _heat_colours(result.error, heatmap_max)
                 for ti, t in enumerate(result.times):
                     face = _define_face(stage, f"{FRAMES}/f{ti:04d}", result)
-                    _face_sample(face, result, ti, Usd.TimeCode.Default(), heatmap_max, normals)
+                    _face_sample(face, result, ti, Usd.TimeCode.Default(), colours[ti], normals)
                     vis = face.CreateVisibilityAttr()
                     for tj, u in enumerate(result.times):
                         vis.Set(UsdGeom.Tokens.inherited if tj == ti else UsdGeom.Tokens.invisible, Usd.TimeCode(float(u)))
@@ -168,6 +194,7 @@ def _write_clips(path, result, capture, heatmap_max, normals) -> str:
     tmp = f"{final}.{os.getpid()}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
+    colours = _heat_colours(result.error, heatmap_max)
     for ti, t in enumerate(result.times):
         st = Usd.Stage.CreateNew(os.path.join(tmp, f"frame_{ti:04d}.usdc"))
         UsdGeom.SetStageMetersPerUnit(st, capture.meters_per_unit)
@@ -181,7 +208,7 @@ def _write_clips(path, result, capture, heatmap_max, normals) -> str:
         pv = UsdGeom.PrimvarsAPI(face.GetPrim())
         pv.CreatePrimvar("trackingError", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
         face.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
-        _face_sample(face, result, ti, Usd.TimeCode(float(t)), heatmap_max, normals)
+        _face_sample(face, result, ti, Usd.TimeCode(float(t)), colours[ti], normals)
         st.GetRootLayer().Save()
         del st
     if os.path.isdir(final):
