@@ -242,8 +242,8 @@ def count_within(
     out_count: wp.array2d(dtype=wp.int32),
 ):
     """Launch dim (P, L): how many points lie within radius of each centre (in the centre's group if >= 0), lane l
-    testing every L-th point the grid query visits (out_count (P, L): the caller sums the lanes). The lanes of a
-    centre walk its cells together, so the walk's reads are shared and only the distance tests are split.
+    testing the l-th of every L points the grid query visits (out_count (P, L): the caller sums the lanes). The
+    lanes of a centre walk its cells together, so the walk's reads are shared and only the distance tests are split.
     """
     p, lane = wp.tid()
     c = centres[p]
@@ -253,15 +253,22 @@ def count_within(
         q = wp.hash_grid_query(grid, c, radius, g)
     lanes = out_count.shape[1]
     j = int(0)
-    w = int(0)             # the candidate's place in its round of ``lanes`` (a counter, not a modulo)
     n = int(0)
-    while wp.hash_grid_query_next(q, j):
-        if w == lane:
-            if wp.length(points[j] - c) <= radius:
+    more = int(1)
+    while more == 1:
+        # a round: every lane steps over the next ``lanes`` candidates and keeps its own, then all test at once
+        # (a test inside the walk would run one lane at a time)
+        mine = int(-1)
+        for s in range(lanes):
+            if wp.hash_grid_query_next(q, j):
+                if s == lane:
+                    mine = j
+            else:
+                more = 0
+                break
+        if mine >= 0:
+            if wp.length(points[mine] - c) <= radius:
                 n += 1
-        w += 1
-        if w == lanes:
-            w = 0
     out_count[p, lane] = n
 
 

@@ -484,20 +484,27 @@ def neighbourhood_correlation(
     lanes = out_sum.shape[1]
     query = wp.hash_grid_query(grid, p, radius)
     j = int(0)
-    w = int(0)
     acc = float(0.0)
     k = float(0.0)
-    while wp.hash_grid_query_next(query, j):
-        if w == lane:
-            if j != i and wp.length(points[j] - p) <= radius:
+    more = int(1)
+    while more == 1:
+        # a round: every lane steps over the next ``lanes`` candidates and keeps its own, then all work at once
+        # (work inside the walk would run one lane at a time)
+        mine = int(-1)
+        for s in range(lanes):
+            if wp.hash_grid_query_next(query, j):
+                if s == lane:
+                    mine = j
+            else:
+                more = 0
+                break
+        if mine >= 0:
+            if mine != i and wp.length(points[mine] - p) <= radius:
                 dot = float(0.0)
                 for t in range(T):
-                    dot += series[i, t] * series[j, t]
+                    dot += series[i, t] * series[mine, t]
                 acc += dot
                 k += 1.0
-        w += 1
-        if w == lanes:     # the candidate's place in its round of lanes: a counter, not a modulo
-            w = 0
     out_sum[c, lane] = acc
     out_count[c, lane] = k
 

@@ -20,7 +20,6 @@ if not _os.environ.get("WARPFACE_VERBOSE"):
     _wp.config.log_level = 30   # warp.LOG_WARNING: no banner, no per-module load lines
 
 from .capture import Capture  # noqa: E402
-from .detection import LandmarkReport, detect_keypoints  # noqa: E402
 from .errors import WarpfaceError  # noqa: E402
 from .geometry import Topology, UVSet  # noqa: E402
 from .pipeline import TrackRun, track_file  # noqa: E402
@@ -41,8 +40,19 @@ from .settings import (  # noqa: E402
     TrackSettings,
     TransferSettings,
 )
-from .synth import synthesize  # noqa: E402
 from .tracking import HeadMotion, IterationRecord, TrackedKeypoints, Tracker, TrackResult, track  # noqa: E402
+
+# imported when first asked for: a tracking run with key points in its file needs neither detection (OpenCV and its
+# kernels) nor the scanner, and `warpface usd` starts faster without them
+_ON_DEMAND = {"detect_keypoints": "detection", "LandmarkReport": "detection", "synthesize": "synth"}
+
+
+def __getattr__(name: str):
+    if name in _ON_DEMAND:
+        from importlib import import_module
+        return getattr(import_module(f".{_ON_DEMAND[name]}", __name__), name)
+    raise AttributeError(f"module 'warpface' has no attribute {name!r}")
+
 
 try:
     __version__ = _version("warpface")

@@ -75,7 +75,6 @@ def track_capture(input: str, settings: PipelineSettings, *, report: Reporter) -
     """Everything of :func:`track_file` but the writing: read ``input``, detect key points where asked, track,
     carry the template, fill the frames that could not be tracked. Returns the run (write_seconds 0).
     """
-    from .detection import ensure_keypoints
     from .usd import read_capture, read_target
     s = settings
     tmpl = s.template
@@ -89,7 +88,10 @@ def track_capture(input: str, settings: PipelineSettings, *, report: Reporter) -
         report.warn(w)
     device = resolve_device(s.track.device)
     n_warn = len(cap.warnings)
-    cap, detected = ensure_keypoints(cap, lm, device=device, report=report)
+    detected = None
+    if cap.keypoints is None:
+        from .detection import ensure_keypoints
+        cap, detected = ensure_keypoints(cap, lm, device=device, report=report)
     summary = detected.summary() if detected is not None else None
     if detected is not None:
         for w in cap.warnings[n_warn:]:

@@ -818,7 +818,9 @@ def track(capture: Capture, settings: TrackSettings | None = None, *, quiet: boo
     :class:`warpface.LandmarkSettings`. Returns a :class:`TrackResult` with points (T, N, 3) and error (T, N) in
     stage units.
     """
-    from .detection import ensure_keypoints
     report = Reporter(quiet)
-    capture, _ = ensure_keypoints(capture, device=resolve_device((settings or TrackSettings()).device), report=report)
+    if capture.keypoints is None:
+        from .detection import ensure_keypoints
+        capture, _ = ensure_keypoints(capture, device=resolve_device((settings or TrackSettings()).device),
+                                      report=report)
     return Tracker(capture, settings, report=report).run()
