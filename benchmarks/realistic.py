@@ -14,6 +14,8 @@ What makes them unlike the shared bench's captures, as a registered 4D face data
 Scores, mm over the non-reference frames: true (distance to where that skin went), its normal and tangential parts
 (tangential = sqrt(true^2 - normal^2) per point), for warpface and for two references measured in the same run:
 no motion, and a landmark thin-plate RBF with an affine term in the world frame (scipy; the paper's initial step).
+normal_floor is the scans' own distance from the true surface where the tracked points belong (the registration
+bumps; the sensor noise averages out): a tracker that follows the scan surface exactly has that normal error.
 The "tune" cases may be used to choose methods; the "holdout" cases (other identities, motions and seeds) are for
 reporting only. --landmark-noise-mm gives every case that landmark noise instead of its own (0: exact landmarks),
 to tell how much of an error the landmarks' noise is.
@@ -160,13 +162,21 @@ def _normals(v, tris, tri):
 
 
 def _bumps(p, rng, amp_cm):
-    """A smooth field over points p (n, 3): a few Gaussian bumps 2-4 cm wide, amplitude about amp_cm."""
-    out = np.zeros(len(p))
+    """A smooth field over points p (n, 3): a few Gaussian bumps 2-4 cm wide, amplitude about amp_cm. Returns the
+    field at p (n,) and the field itself (a function of points (m, 3)).
+    """
+    bumps = []
     for _ in range(6):
         c = p[rng.integers(len(p))]
         r = rng.uniform(2.0, 4.0)
-        out += rng.normal(scale=amp_cm) * np.exp(-(((p - c) ** 2).sum(1)) / (r * r))
-    return out
+        bumps.append((c, r, rng.normal(scale=amp_cm)))
+
+    def field(x):
+        out = np.zeros(len(x))
+        for c, r, a in bumps:
+            out += a * np.exp(-(((x - c) ** 2).sum(1)) / (r * r))
+        return out
+    return field(p), field
 
 
 def landmark_scheme(case: Case, lm68: np.ndarray):
@@ -195,7 +205,7 @@ def make_case(face: Face, case: Case) -> dict:
     ts = np.arange(T) / case.fps
     base = face.shape(identity, {})
     tris = mask_triangles(face, base, case.mask_top_cm)
-    scans, lms, verts, poses = [], [], [], []
+    scans, lms, verts, poses, fields = [], [], [], [], []
     for f in range(T):
         yaw = np.radians(case.head_deg) * np.sin(2 * np.pi * 0.4 * ts[f])
         pitch = 0.6 * np.radians(case.head_deg) * np.sin(2 * np.pi * 0.25 * ts[f] + 1.0)
@@ -208,8 +218,9 @@ def make_case(face: Face, case: Case) -> dict:
         tri, bary = _sample(v, tris, n, rng)
         p = _at(v, tris, tri, bary)
         nrm = _normals(v, tris, tri)
-        p = p + (_bumps(p, rng, 0.1 * case.bumps_mm)[:, None] + rng.normal(scale=0.1 * case.sensor_noise_mm,
-                                                                         size=(n, 1))) * nrm
+        bump, field = _bumps(p, rng, 0.1 * case.bumps_mm)
+        fields.append(field)
+        p = p + (bump[:, None] + rng.normal(scale=0.1 * case.sensor_noise_mm, size=(n, 1))) * nrm
         if f == 0:
             ref = (tri, bary)
         scans.append(p.astype(np.float32))
@@ -218,8 +229,11 @@ def make_case(face: Face, case: Case) -> dict:
     tri0, bary0 = ref
     truth = np.stack([_at(v, tris, tri0, bary0) for v in verts])
     normals = np.stack([_normals(v, tris, tri0) for v in verts])
+    # the scan surface's own distance from the truth where the tracked points belong (its registration bumps;
+    # a fitted plane averages the sensor noise out): the normal error of a tracker that follows the scan exactly
+    floor = np.mean([np.abs(fields[f](truth[f])).mean() for f in range(1, T)]) if T > 1 else 0.0
     return dict(scans=scans, landmarks=landmarks.astype(np.float32), ids=ids, truth=truth, truth_normals=normals,
-                poses=poses, times=np.arange(T, dtype=np.float64), fps=case.fps)
+                poses=poses, times=np.arange(T, dtype=np.float64), fps=case.fps, normal_floor=10.0 * floor)
 
 
 def capture_of(sim: dict, name: str):
@@ -271,6 +285,7 @@ def run(case: Case, face: Face, settings, device: str) -> list[dict]:
                         ("landmark TPS", landmark_tps(sim)[:, :n0], 0)):
         sc = score(np.asarray(P, np.float64), sim)
         rows.append(dict(case=case.name, method=label, true=f"{sc['true']:.3f}", normal=f"{sc['normal']:.3f}",
+                         normal_floor=f"{sim['normal_floor']:.3f}" if label == "warpface" else "",
                          tangential=f"{sc['tangential']:.3f}", s=f"{s:.0f}" if s else "",
                          **({"notes": "; ".join(res.notes)} if label == "warpface" and res.notes else {})))
     return rows
@@ -299,10 +314,10 @@ def main():
         if a.landmark_noise_mm is not None:
             case = dataclasses.replace(case, landmark_noise_mm=a.landmark_noise_mm)
         rows += run(case, face, settings, a.device)
-        table(rows[-3:], ["case", "method", "true", "normal", "tangential", "s", "notes"])
+        table(rows[-3:], ["case", "method", "true", "normal", "normal_floor", "tangential", "s", "notes"])
         sys.stdout.flush()
     print(f"\n{a.set} cases, options {a.tracker_args or '(defaults)'}")
-    table(rows, ["case", "method", "true", "normal", "tangential", "s", "notes"])
+    table(rows, ["case", "method", "true", "normal", "normal_floor", "tangential", "s", "notes"])
 
 
 if __name__ == "__main__":
