@@ -1,4 +1,7 @@
 """Helpers the tests share (imported as ``support``; fixtures live in conftest.py)."""
+import importlib.util
+import os
+
 import numpy as np
 from pxr import Usd, UsdGeom, Vt
 
@@ -102,3 +105,12 @@ def write_face(path, points, counts, indices, landmarks, ids, *, root="/Head", u
         p.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(landmarks, np.float32)))
         p.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.asarray(ids, np.int64)))
     st.GetRootLayer().Save()
+
+
+def load_benchmark(name: str):
+    """A script of benchmarks/ as a module, for tests that check its measurement on real data."""
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

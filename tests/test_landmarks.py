@@ -250,6 +250,22 @@ def test_dlib_on_real_photographs(shared_dir, photo):
 
 
 @pytest.mark.skipif(not HAVE_DLIB, reason="the dlib extra is not installed (pip install 'warpface[dlib]')")
+def test_dlib_lifts_a_real_textured_scan(shared_dir):
+    """The 3dMD scan of james (menpo), rendered with its own texture from three calibrated views (-25, 0, +25 deg,
+    640 px), its 68 landmarks detected and lifted onto 80k points of the scan, against the scan's own 68
+    (benchmarks/bench_real_lift.py: inner 51 3.08 mm, all 68 3.46 mm; the aim is 3). The jaw contour marks the
+    silhouette, so only the inner 51 must all be lifted.
+    """
+    from support import load_benchmark
+    err, found, views = load_benchmark("bench_real_lift").lift_errors(os.path.join(shared_dir, "data", "menpo"))
+    assert found == views == 3
+    assert np.isfinite(err[INNER_51]).all()
+    assert np.nanmedian(err[INNER_51]) <= 3.5, np.nanmedian(err[INNER_51])
+    assert np.nanmedian(err) <= 4.0, np.nanmedian(err)
+    assert np.median(err[48:68]) <= 3.0                  # the mouth, the tracking's best-placed landmarks (2.45)
+
+
+@pytest.mark.skipif(not HAVE_DLIB, reason="the dlib extra is not installed (pip install 'warpface[dlib]')")
 def test_dlib_landmarks_depend_less_on_the_face_box_than_one_run(shared_dir):
     """The median over boxes around the face's moves less when the box moves (2 % of its size, and 2 % larger: the
     face stays where it is) than the shape predictor's single run on that box, over the three menpo photos.

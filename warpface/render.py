@@ -13,7 +13,7 @@ import warp as wp
 from .cameras import Camera
 from .kernels import raycast as _k
 
-__all__ = ["Hits", "MeshCaster", "shade", "splat", "point_lighting"]
+__all__ = ["Hits", "MeshCaster", "shade", "texture_albedo", "splat", "point_lighting"]
 
 
 @dataclass
@@ -100,6 +100,24 @@ def shade(hits: Hits, *, albedo: np.ndarray | None = None, ambient: float = 0.12
     img = 255.0 * a * (ambient + (1.0 - ambient) * lam)
     img = np.where(hits.hit, img, float(background))
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def texture_albedo(hits: Hits, uvs: np.ndarray, triangles: np.ndarray, texture: np.ndarray) -> np.ndarray:
+    """Albedo (h, w) float32 in [0, 1] of each hit pixel from a grey texture, for :func:`shade`; 0 on a miss.
+
+    uvs (V, 2) per vertex of the cast mesh, in [0, 1] with v up (OBJ's convention); triangles (F, 3) the mesh's;
+    texture (TH, TW) in [0, 1], looked up at the nearest texel.
+    """
+    hit = hits.hit
+    f = np.where(hit, hits.face, 0)
+    u, v = hits.bary[..., 0:1], hits.bary[..., 1:2]
+    tri = np.asarray(triangles, np.int64)[f]
+    uv = np.asarray(uvs, np.float64)
+    at = u * uv[tri[..., 0]] + v * uv[tri[..., 1]] + (1.0 - u - v) * uv[tri[..., 2]]
+    th, tw = texture.shape
+    px = np.clip((at[..., 0] * (tw - 1)).astype(np.int64), 0, tw - 1)
+    py = np.clip(((1.0 - at[..., 1]) * (th - 1)).astype(np.int64), 0, th - 1)
+    return np.where(hit, texture[py, px], 0.0).astype(np.float32)
 
 
 def point_lighting(points: np.ndarray, normals: np.ndarray, camera: Camera, *, cell: float,
