@@ -161,3 +161,16 @@ def test_display_colours_are_the_error_heat_map_at_every_sample(tracked, tmp_pat
     for ti, t in enumerate(res.times):
         got = np.asarray(face.GetDisplayColorPrimvar().Get(t))
         assert np.array_equal(got, heat_colors(res.error[ti], vmax)), ti
+
+
+@pytest.mark.parametrize("cores", [1, 4, 16])
+def test_heat_colours_come_in_frame_order_in_blocks(monkeypatch, cores):
+    # a long take's colours are made a block of frames at a time (8 frames a block with 4 cores), in frame order
+    from warpface.heatmap import heat_colors
+    from warpface.usd import tracked as writer
+    monkeypatch.setattr(writer.os, "cpu_count", lambda: cores)
+    err = np.random.default_rng(3).random((21, 500)).astype(np.float32) * 0.3
+    got = list(writer._heat_colours(err, 0.2))
+    assert len(got) == 21
+    for ti in range(21):
+        assert np.array_equal(got[ti], heat_colors(err[ti], 0.2)), ti

@@ -82,27 +82,23 @@ def write_uvs(face, uvs: UVSet) -> None:
         st.SetIndices(int_array(uvs.indices, "st indices"))
 
 
-def _heat_colours(error: np.ndarray, heatmap_max: float) -> "list[np.ndarray] | _LazyColours":
-    """Every frame's heat-map colours: T arrays (N, 3) float32 for error (T, N), heatmap_max in its units.
+def _heat_colours(error: np.ndarray, heatmap_max: float):
+    """Every frame's heat-map colours, in frame order: T arrays (N, 3) float32 for error (T, N), heatmap_max in its
+    units.
 
-    On a host with four cores or more they are computed on threads before the frames are authored (numpy's loops
-    release the interpreter lock); with fewer, the threads only contend, and each frame's are made as it is written.
+    On a host with four cores or more a block of frames at a time is computed on threads before those frames are
+    authored (numpy's loops release the interpreter lock), so a long take never holds more than a block of colours;
+    with fewer cores the threads only contend, and each frame's are made as it is written.
     """
     workers = min(8, (os.cpu_count() or 1) // 2, len(error))
     if workers < 2:
-        return _LazyColours(error, heatmap_max)
+        for e in error:
+            yield heat_colors(e, heatmap_max)
+        return
+    block = 4 * workers
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(lambda e: heat_colors(e, heatmap_max), error))
-
-
-class _LazyColours:
-    """Frame ti's heat-map colours, made when asked for."""
-
-    def __init__(self, error, heatmap_max):
-        self.error, self.heatmap_max = error, heatmap_max
-
-    def __getitem__(self, ti):
-        return heat_colors(self.error[ti], self.heatmap_max)
+        for a in range(0, len(error), block):
+            yield from pool.map(lambda e: heat_colors(e, heatmap_max), error[a:a + block])
 
 
 def _face_sample(face, result, ti, tc, colours, normals):
@@ -150,14 +146,14 @@ def write_tracked(path: str, result: TrackResult, capture: Capture, *, command: 
             if layout == "single":
                 face = _define_face(stage, FACE, result)
                 colours = _heat_colours(result.error, heatmap_max)
-                for ti, t in enumerate(result.times):
-                    _face_sample(face, result, ti, Usd.TimeCode(float(t)), colours[ti], normals)
+                for ti, (t, col) in enumerate(zip(result.times, colours)):
+                    _face_sample(face, result, ti, Usd.TimeCode(float(t)), col, normals)
             elif layout == "per-frame-prims":
                 UsdGeom.Scope.Define(stage, FRAMES)
                 colours = _heat_colours(result.error, heatmap_max)
-                for ti, t in enumerate(result.times):
+                for ti, (t, col) in enumerate(zip(result.times, colours)):
                     face = _define_face(stage, f"{FRAMES}/f{ti:04d}", result)
-                    _face_sample(face, result, ti, Usd.TimeCode.Default(), colours[ti], normals)
+                    _face_sample(face, result, ti, Usd.TimeCode.Default(), col, normals)
                     vis = face.CreateVisibilityAttr()
                     for tj, u in enumerate(result.times):
                         vis.Set(UsdGeom.Tokens.inherited if tj == ti else UsdGeom.Tokens.invisible, Usd.TimeCode(float(u)))
@@ -195,7 +191,7 @@ def _write_clips(path, result, capture, heatmap_max, normals) -> str:
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
     colours = _heat_colours(result.error, heatmap_max)
-    for ti, t in enumerate(result.times):
+    for ti, (t, col) in enumerate(zip(result.times, colours)):
         st = Usd.Stage.CreateNew(os.path.join(tmp, f"frame_{ti:04d}.usdc"))
         UsdGeom.SetStageMetersPerUnit(st, capture.meters_per_unit)
         st.SetTimeCodesPerSecond(capture.time_codes_per_second)
@@ -208,7 +204,7 @@ def _write_clips(path, result, capture, heatmap_max, normals) -> str:
         pv = UsdGeom.PrimvarsAPI(face.GetPrim())
         pv.CreatePrimvar("trackingError", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
         face.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
-        _face_sample(face, result, ti, Usd.TimeCode(float(t)), colours[ti], normals)
+        _face_sample(face, result, ti, Usd.TimeCode(float(t)), col, normals)
         st.GetRootLayer().Save()
         del st
     if os.path.isdir(final):
