@@ -257,7 +257,8 @@ def count_within(
     more = int(1)
     while more == 1:
         # a round: every lane steps over the next ``lanes`` candidates and keeps its own, then all test at once
-        # (a test inside the walk would run one lane at a time)
+        # (a test inside the walk would run one lane at a time). The round is written out in each kernel that walks
+        # this way: a Warp function gets a copy of the query, so it cannot advance the caller's walk
         mine = int(-1)
         for s in range(lanes):
             if wp.hash_grid_query_next(q, j):

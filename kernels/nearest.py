@@ -489,7 +489,8 @@ def neighbourhood_correlation(
     more = int(1)
     while more == 1:
         # a round: every lane steps over the next ``lanes`` candidates and keeps its own, then all work at once
-        # (work inside the walk would run one lane at a time)
+        # (work inside the walk would run one lane at a time; the round is written out here as in
+        # kernels/gmm.py's walks, since a Warp function cannot advance its caller's query)
         mine = int(-1)
         for s in range(lanes):
             if wp.hash_grid_query_next(query, j):
