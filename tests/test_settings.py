@@ -90,6 +90,9 @@ def test_every_settings_field_is_read(reads, small_capture, sample, tmp_path, mo
         transfer_motion(src, P0 * 1.1, K0 * 1.1, src.keypoints.ids,
                         S.TransferSettings(method=method, refine=1, refine_points=200, refine_reverse=200,
                                            device="cpu"))
+    meshed = read_tracked(out)      # the template's result: a mesh source reads its own facing threshold
+    transfer_motion(meshed, meshed.points[0] * 1.1, meshed.keypoints.positions[0] * 1.1, meshed.keypoints.ids,
+                    S.TransferSettings(refine=1, refine_points=200, refine_reverse=200, device="cpu"))
     import trimesh
     ball = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
     warpface.synthesize(np.stack([ball.vertices] * 2).astype(np.float32), np.asarray(ball.faces),

@@ -157,3 +157,24 @@ def test_displacement_smoothing_denoises_a_point_cloud_source_and_leaves_a_mesh_
     np.testing.assert_allclose(p2s[1:] - p2[1:], np.broadcast_to(shift, p2[1:].shape), atol=2e-4)
     meshed = tracked_scene(src.points, src.keypoints.positions, triangles=tris)
     assert np.array_equal(err(meshed, 0)[0], err(meshed, 3)[0])
+
+
+def test_a_point_cloud_source_is_matched_with_its_own_facing_threshold(device, sample):
+    """Each source reads its own facing threshold: a mesh ``facing_cos``, a point cloud ``facing_cos_points``.
+
+    Neither reads the other's, and a point cloud's matches move with its own. (A mesh source that shares the
+    target's vertices matches each vertex to itself whatever the threshold.)
+    """
+    src, T0, lm, _, (counts, idx) = _pair(sample)
+    tris = Topology(np.asarray(counts), np.asarray(idx)).triangles()
+    pts = tracked_scene(src.points, src.keypoints.positions)
+    meshed = tracked_scene(src.points, src.keypoints.positions, triangles=tris)
+
+    def run(scene, **kw):
+        st = TransferSettings(device=device, refine=2, displacement_smoothing=0, **kw)
+        return transfer_motion(scene, T0, lm, np.arange(len(lm)), st, target_triangles=tris)
+
+    for scene, other in ((pts, "facing_cos"), (meshed, "facing_cos_points")):
+        base = run(scene)
+        assert np.array_equal(base, run(scene, **{other: 0.99})), other
+    assert not np.array_equal(run(pts), run(pts, facing_cos_points=0.99))

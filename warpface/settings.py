@@ -478,8 +478,12 @@ class TransferSettings(_Validated):
                                   "scale of about 38 across)", ge=0.0, cli=False)
     refine_anneal: float = opt(2.0, "the smoothing is this many times larger each round before (stiff to soft)",
                                ge=1.0, cli=False)
-    facing_cos: float = opt(0.5, "least cosine between a target point's mapped normal and its match's (keeps a "
-                            "lip from matching the facing lip)", ge=-1.0, le=1.0, cli=False)
+    facing_cos: float = opt(0.5, "least cosine between a target point's mapped normal and its match's, from a "
+                            "mesh source (keeps a lip from matching the facing lip)", ge=-1.0, le=1.0, cli=False)
+    facing_cos_points: float = opt(0.2, "the same from a point-cloud source: where the lids curl into the eyes, "
+                                   "one face's normal can turn 60 degrees or more from the other's at the same "
+                                   "skin, and the two sides of a lip or lid still face apart", ge=-1.0, le=1.0,
+                                   cli=False)
     displacement_smoothing: int = opt(1, "from a point-cloud source onto a mesh target: umbrella passes over the "
                                       "target's edges, each moving a copied displacement halfway to its "
                                       "neighbours' mean (0: none)", ge=0)

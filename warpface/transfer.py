@@ -81,15 +81,16 @@ def _mapped_normals(Q, nQ, m, dev, h):
 
 
 def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np.ndarray, Kp: np.ndarray,
-                           Kq: np.ndarray, settings: TransferSettings, *, device: str, report=None) -> np.ndarray:
+                           Kq: np.ndarray, settings: TransferSettings, *, device: str, facing_cos: float,
+                           report=None) -> np.ndarray:
     """Index (V,) int64 of the source point of P (N, 3) (unit normals nP) that matches each target point of
     Q (V, 3) (normals nQ), given matching landmarks Kp, Kq (L, 3).
 
     A thin-plate map Q -> P through the landmarks, then each mapped point's nearest source point among those facing
-    the same way (``facing_cos``); then ``refine`` rounds of non-rigid ICP: the map is refitted through the
-    landmarks (exact), ``refine_points`` random target points pulled to their matches and ``refine_reverse``
-    random source points pulling the mapped target point nearest them (smoothed, stiff to soft), so the surface
-    shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of ~38 units.
+    the same way (their normals' cosine at least facing_cos); then ``refine`` rounds of non-rigid ICP: the map is
+    refitted through the landmarks (exact), ``refine_points`` random target points pulled to their matches and
+    ``refine_reverse`` random source points pulling the mapped target point nearest them (smoothed, stiff to soft),
+    so the surface shape, not only the landmarks, places the cheeks and the jaw. Works at a face scale of ~38 units.
     """
     s = settings
     k = 38.0 / max(float(np.linalg.norm(np.ptp(Q, axis=0))), 1e-12)
@@ -104,7 +105,7 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
         for it in range(s.refine + 1):
             m = fit_rbf(src, dst[None], np.ones((1, len(src)), bool), tps, mm_per_unit=10.0, point_smoothing=smooth)
             mapped, n_m = _mapped_normals(Q, nQ, m, device, h)
-            _, j = idx.nearest(mapped.astype(np.float32), facing=(n_m, nP, s.facing_cos))
+            _, j = idx.nearest(mapped.astype(np.float32), facing=(n_m, nP, facing_cos))
             nn = j.numpy().astype(np.int64)
             miss = nn < 0
             if miss.any():     # nothing faces that way anywhere: fall back to the plain nearest point
@@ -124,7 +125,7 @@ def _surface_correspondence(P: np.ndarray, nP: np.ndarray, Q: np.ndarray, nQ: np
                 # (facing the same way), so the map cannot leave parts of the source unmatched, squeezing others
                 ps = rng.choice(len(P), size=min(s.refine_reverse, len(P)), replace=False)
                 _, jj = PointIndex(mapped.astype(np.float32), device=device).nearest(
-                    P[ps].astype(np.float32), facing=(nP[ps], n_m, s.facing_cos))
+                    P[ps].astype(np.float32), facing=(nP[ps], n_m, facing_cos))
                 jj = jj.numpy().astype(np.int64)
                 ps, jj = ps[jj >= 0], jj[jj >= 0]
                 jj, first = np.unique(jj, return_index=True)        # one constraint per centre
@@ -179,7 +180,8 @@ def transfer_motion(source: TrackedScene, target_points: np.ndarray, target_land
     if s.correspondence == "surface":
         nP = _oriented_normals(S[ref], source.triangles(), device=dev, motion=local)
         nQ = _oriented_normals(T0, target_triangles, device=dev)
-        i0 = _surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev, report=report)
+        cos = s.facing_cos if source.triangles() is not None else s.facing_cos_points
+        i0 = _surface_correspondence(S[ref], nP, T0, nQ, Ks[ref], Kt, s, device=dev, facing_cos=cos, report=report)
     elif s.correspondence == "tracked":
         from .template import fit_to_scan
         S_on_T = fit_to_scan(S[ref], Ks[ref], T0, Kt, device=dev, seed=s.seed, head_motion=True)
