@@ -243,7 +243,10 @@ def _report_parser(sub) -> None:
     r = sub.add_parser("report", help="an HTML report of a tracked result: convergence, per-frame error, heat maps",
                        description="Write one HTML page with PNGs beside it (in REPORT-stem_files/): the convergence "
                                    "curve, per-frame error statistics, error heat-map renders of chosen frames (ray "
-                                   "cast with Warp) and the key points over the reference face.",
+                                   "cast with Warp) and the key points over the reference face. A result tracked "
+                                   "with --template also gets its placement: how much the wrap stretched or "
+                                   "squeezed the template's skin, and where the template's landmarks landed "
+                                   "against the capture's.",
                        epilog="example:\n  warpface report tracked.usdc -o report.html --frames 0,12,24")
     r.add_argument("input", metavar="TRACKED", help="a result of `warpface usd`")
     r.add_argument("-o", "--output", required=True, metavar="REPORT.html")
@@ -252,6 +255,8 @@ def _report_parser(sub) -> None:
     r.add_argument("--heatmap-max-mm", type=float, default=2.0, help="error at the red end (default 2)")
     r.add_argument("--face-forward", default="0,0,1", metavar="X,Y,Z", help="the direction the face looks "
                    "(default 0,0,1)")
+    r.add_argument("--template", metavar="HEAD.usd", help="the template the result was tracked with (default: the "
+                   "one its provenance names; the placement section is left out when that file is gone)")
     r.add_argument("--device", default=None, help="cpu, cuda or cuda:N")
     _quiet(r)
 
@@ -472,7 +477,7 @@ def _cmd_report(args, command: str) -> int:
     from .device import resolve_device
     from .frames import select_times
     from .report import write_report
-    from .usd import read_tracked
+    from .usd import read_target, read_tracked
     fwd = _xyz(args.face_forward)
     if args.size < 32:
         raise _Usage("--size must be at least 32")
@@ -481,6 +486,13 @@ def _cmd_report(args, command: str) -> int:
     if os.path.abspath(args.output) == os.path.abspath(args.input):
         raise WarpfaceError(f"{args.output}: is the input file; refusing to overwrite it")
     tr = read_tracked(args.input)
+    template = None
+    path = args.template or tr.provenance.get("template")
+    if path and (args.template or os.path.isfile(path)):
+        template = read_target(path).in_units(tr.meters_per_unit)
+    elif path and not args.quiet:
+        print(f"warpface: {path}: the template the result names is gone; no placement section "
+              f"(--template names it)", file=sys.stderr)
     frames = None
     if args.frames:
         try:
@@ -490,7 +502,8 @@ def _cmd_report(args, command: str) -> int:
         if len(frames) == 0:
             raise WarpfaceError(f"{args.input}: --frames {args.frames} selects none of its time codes")
     out = write_report(tr, args.output, frames=frames, size=args.size, heatmap_max_mm=args.heatmap_max_mm,
-                       forward=fwd, device=resolve_device(args.device), source=os.path.abspath(args.input))
+                       forward=fwd, device=resolve_device(args.device), source=os.path.abspath(args.input),
+                       template=template)
     if not args.quiet:
         print(f"warpface: report with {len(out['images'])} images -> {args.output}", file=sys.stderr)
     return 0
