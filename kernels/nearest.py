@@ -331,6 +331,20 @@ def flag_unresolved(
 
 
 @wp.kernel
+def unresolved_summary(
+    position: wp.array(dtype=wp.int32),
+    farthest: wp.array(dtype=float),
+    out: wp.array(dtype=wp.float64),
+):
+    """Launch dim (1,): out = (the flagged count, the inclusive scan's last entry; farthest[0]): the two numbers a
+    search round needs on the host, in one array so that one copy brings both back (float64 holds any count
+    exactly).
+    """
+    out[0] = wp.float64(position[position.shape[0] - 1])
+    out[1] = wp.float64(farthest[0])
+
+
+@wp.kernel
 def compact_flagged(
     active: wp.array(dtype=wp.int32),
     flags: wp.array(dtype=wp.int32),

@@ -306,7 +306,8 @@ class PointIndex:
 
     def _unresolved(self, active: wp.array, q: wp.array, index: wp.array):
         """The finite queries of ``active`` that found no target, in their order (on the device), and their largest
-        distance from the targets' centre; only two numbers come back to the host.
+        distance from the targets' centre; only two numbers come back to the host, in one copy (each copy back
+        waits for the device, and a search takes several rounds).
         """
         dev, n = self.device, active.shape[0]
         flags = wp.empty(n, dtype=wp.int32, device=dev)
@@ -315,11 +316,14 @@ class PointIndex:
                   device=dev)
         position = wp.empty(n, dtype=wp.int32, device=dev)
         wp.utils.array_scan(flags, position, inclusive=True)
-        count = int(position[n - 1:n].numpy()[0])
+        both = wp.empty(2, dtype=wp.float64, device=dev)
+        wp.launch(_k.unresolved_summary, dim=1, inputs=[position, far], outputs=[both], device=dev)
+        count, farthest = both.numpy()
+        count = int(count)
         left = wp.empty(count, dtype=wp.int32, device=dev)
         if count:
             wp.launch(_k.compact_flagged, dim=n, inputs=[active, flags, position], outputs=[left], device=dev)
-        return left, float(far.numpy()[0])
+        return left, float(farthest)
 
     def _nearest_exhaustive(self, q, g, active, qn, tn, min_cos: float, facing: bool, r: float, dist, index):
         """Answer the queries ``active`` by comparing every target of their group (nearest_exhaustive over
