@@ -2,50 +2,25 @@
 from __future__ import annotations
 
 import os
-import threading
 
 import numpy as np
 import warp as wp
 
 from .errors import WarpfaceError
 
-__all__ = ["resolve_device", "start_device", "host_threads", "run_split", "peak_device_bytes", "copy_to_host",
-           "gpu_lanes"]
+__all__ = ["resolve_device", "host_threads", "run_split", "peak_device_bytes", "copy_to_host", "gpu_lanes"]
 
 _initialised = False
-_init_lock = threading.Lock()
-_starting: threading.Thread | None = None
 
 
 def _init():
     global _initialised
-    with _init_lock:       # start_device's thread may be in here: wait for it
-        if not _initialised:
-            if not os.environ.get("WARPFACE_VERBOSE"):
-                wp.config.quiet = True
-                wp.config.log_level = 30   # warp.LOG_WARNING
-            wp.init()
-            _initialised = True
-
-
-def start_device() -> None:
-    """Start Warp and the CUDA driver on a background thread, so that reading a capture overlaps them (the driver's
-    start is a few tenths of a second, spent in native code that lets the reader's thread run); the first
-    :func:`resolve_device` waits for it. Nothing else may call Warp before that: the reading does not.
-    """
-    global _starting
-    if _initialised or _starting is not None:
-        return
-    # a failure here is the main thread's to report: its resolve_device initialises again and raises
-    _starting = threading.Thread(target=_quiet_init, name="warpface-device-start", daemon=True)
-    _starting.start()
-
-
-def _quiet_init():
-    try:
-        _init()
-    except Exception:  # noqa: BLE001 - resolve_device repeats the start and reports what failed
-        pass
+    if not _initialised:
+        if not os.environ.get("WARPFACE_VERBOSE"):
+            wp.config.quiet = True
+            wp.config.log_level = 30   # warp.LOG_WARNING
+        wp.init()
+        _initialised = True
 
 
 def resolve_device(device: str | None = None) -> str:

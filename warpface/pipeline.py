@@ -9,7 +9,7 @@ import os
 import time
 from dataclasses import dataclass
 
-from .device import peak_device_bytes, resolve_device, start_device
+from .device import peak_device_bytes, resolve_device
 from .gaps import fill_skipped_frames
 from .geometry import vertex_normals
 from .progress import Reporter
@@ -75,7 +75,6 @@ def track_capture(input: str, settings: PipelineSettings, *, report: Reporter) -
     """Everything of :func:`track_file` but the writing: read ``input``, detect key points where asked, track,
     carry the template, fill the frames that could not be tracked. Returns the run (write_seconds 0).
     """
-    start_device()        # the CUDA driver starts while OpenUSD loads and reads the capture
     from .usd import read_capture, read_target
     s = settings
     tmpl = s.template
