@@ -239,9 +239,12 @@ def _placement_html(placement, rel) -> str:
         return ""
     p, worst = placement
     e = html.escape
+    landmarks = (f"{p['landmarks']} of its landmarks are the capture's too: the placed ones are "
+                 f"<b>{p['landmark_mean_mm']:.2f} mm</b>\nfrom the capture's on average, {p['landmark_max_mm']:.2f} mm "
+                 f"at most (the farthest: {e(worst)}, id and mm)." if p['landmarks']
+                 else "None of its landmark ids is among the capture's landmarks.")
     return f"""<h2>Template placement</h2><p>The template as placed on the reference frame's scan.
-{p['landmarks']} of its landmarks are the capture's too: the placed ones are <b>{p['landmark_mean_mm']:.2f} mm</b>
-from the capture's on average, {p['landmark_max_mm']:.2f} mm at most (the farthest: {e(worst)}, id and mm).
+{landmarks}
 {p['stretched']:.1%} of the vertices have more than 1.5 times, {p['squeezed']:.1%} less than two thirds of, the
 area around them that the face's overall scaling gives.</p>
 <figure><img src='{rel}/placement_stretch.png' alt='area stretch'><figcaption>area against the template's own
