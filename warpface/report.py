@@ -90,8 +90,7 @@ def _placement_section(tracked, template, cam, tmp_dir, device):
                        colors=_diverging(stretch, span))
     cv2.imwrite(os.path.join(tmp_dir, "placement_stretch.png"), img)
     ids, at, want, dist = placement_landmarks(template, placed, tracked, device=device)
-    limg = render_frame(placed, np.zeros(len(placed)), cam, triangles=tri, vmax=1.0, device=device,
-                        colors=np.full((len(placed), 3), 0.75, np.float32))
+    limg = _grey_face(placed, tri, cam, device)
     (ua, za), (uw, zw) = cam.project(at), cam.project(want)
     for a, b, z1, z2 in zip(ua, uw, za, zw):
         if not (np.isfinite([*a, *b]).all() and z1 > 0 and z2 > 0):
@@ -145,10 +144,15 @@ def render_frame(points: np.ndarray, values: np.ndarray, camera, *, triangles: n
     return np.clip(img[..., ::-1] * 255.0, 0, 255).astype(np.uint8)
 
 
-def _keypoint_image(points, triangles, kp, origin, camera, device, vmax):
+def _grey_face(points, triangles, camera, device):
+    """The face points (N, 3) rendered plain grey (H, W, 3) uint8 BGR, to draw markers on."""
+    return render_frame(points, np.zeros(len(points)), camera, triangles=triangles, vmax=1.0, device=device,
+                        colors=np.full((len(points), 3), 0.75, np.float32))
+
+
+def _keypoint_image(points, triangles, kp, origin, camera, device):
     import cv2
-    img = render_frame(points, np.zeros(len(points)), camera, triangles=triangles, vmax=1.0, device=device,
-                       colors=np.full((len(points), 3), 0.75, np.float32))
+    img = _grey_face(points, triangles, camera, device)
     uv, z = camera.project(kp)
     for (x, y), zz, o in zip(uv, z, origin):
         if not np.isfinite([x, y]).all() or zz <= 0:
@@ -207,8 +211,7 @@ def write_report(tracked: TrackedScene, html_path: str, *, frames: np.ndarray | 
             name = f"heat_{i:04d}.png"
             cv2.imwrite(os.path.join(tmp_dir, name), img)
             renders.append((f"time {times[i]:g}" + (" (reference)" if i == ref else ""), name))
-        kimg = _keypoint_image(P[ref], tri, tracked.keypoints.positions[ref], tracked.keypoints.origin, cam, device,
-                               heatmap_max_mm)
+        kimg = _keypoint_image(P[ref], tri, tracked.keypoints.positions[ref], tracked.keypoints.origin, cam, device)
         cv2.imwrite(os.path.join(tmp_dir, "keypoints.png"), kimg)
         bar = (heat_colors(np.linspace(0, heatmap_max_mm, 256)[None].repeat(16, 0), heatmap_max_mm)[..., ::-1] * 255)
         cv2.imwrite(os.path.join(tmp_dir, "colorbar.png"), bar.astype(np.uint8))
