@@ -4,8 +4,9 @@
 
 Both directions: forward D(F^0 -> F^t) (shared centres, one launch for all frames) and inverse D(F^t -> F^0)
 (new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first. The
-forward is timed both ways deform evaluates shared centres: each point's loop over the centres (``loop``, the
-default) and the block GEMM (``product="matmul"``); the inverse's kernel alone with four points of a frame a thread
+forward is timed both ways deform evaluates shared centres: each thread's loop over the centres for two points
+(``loop``, the default; its kernel alone also with one, four and eight points a thread, and four with CUDA's fast
+math) and the block GEMM (``product="matmul"``); the inverse's kernel alone with four points of a frame a thread
 (the default, here without lip coordinates and with CUDA's fast math), the same with the correctly rounded square
 root, four with the lip coordinate (zeros), eight and one; and the inverse's map packing and upload alone.
 ``--sweep`` times the block GEMM's frames a block, tile sizes and block size on each GPU.
@@ -63,6 +64,14 @@ def measure(a):
             out = wp.empty((T, a.n), dtype=wp.vec3, device=dev)
             rep = 3 if dev == "cpu" else 10
             t_fwd = timeit(lambda: deform(Xd, sub, device=dev, out=out), dev, repeat=rep) * a.frames / T
+            # the forward kernel alone with 1, 2 (the default), 4 and 8 points a thread, and 4 with CUDA's fast math
+            shared = _rbf._shared_maps(sub, _rbf.shared_centres(sub), dev)
+            B, none = -(-T // _kr.FRAME_BLOCK), wp.empty(0, dtype=float, device=dev)
+            fwd = {}
+            for name, blk, fast in (("1", 1, False), ("2", 2, False), ("4", 4, False), ("8", 8, False), ("4fast", 4, True)):
+                k = _kr.shared_blocks(3, blk, lips=False, fast_math=fast)
+                fwd[name] = timeit(lambda k=k, blk=blk: wp.launch(k, dim=(B, -(-a.n // blk)), inputs=[Xd, none, 0, a.n, shared],
+                                                                  outputs=[out], device=dev), dev, repeat=rep) * a.frames / T
             # the block GEMM, opt-in (on the CPU only for the smallest size: it is no faster there)
             t_mm = (timeit(lambda: deform(Xd, sub, device=dev, out=out, product="matmul"), dev, repeat=rep) * a.frames / T
                     if dev != "cpu" or M <= 68 else float("nan"))
@@ -94,7 +103,9 @@ def measure(a):
             f_fwd = r.seconds(dists=a.n * M, madds=pairs, nbytes=12 * a.n * (a.frames + 1))
             f_inv = r.seconds(dists=pairs, madds=pairs, nbytes=24 * a.n * a.frames)
             rows.append(dict(M=M, device=dev, fwd_ms=f"{t_fwd * 1e3:.2f}", fwd_floor_ms=f"{f_fwd * 1e3:.3g}",
-                             fwd_x_floor=f"{t_fwd / f_fwd:.1f}", fwd_matmul_ms=f"{t_mm * 1e3:.2f}",
+                             fwd_x_floor=f"{t_fwd / f_fwd:.1f}",
+                             **{f"fwd_kernel_{k}pt_ms": f"{v * 1e3:.2f}" for k, v in fwd.items()},
+                             fwd_matmul_ms=f"{t_mm * 1e3:.2f}",
                              matmul_x_floor=f"{t_mm / f_fwd:.1f}", inv_ms=f"{t_inv * 1e3:.2f}",
                              inv_kernel_ms=f"{kern['blocks'] * 1e3:.2f}",
                              inv_kernel_ieee_ms=f"{kern['blocks_ieee'] * 1e3:.2f}", inv_maps_ms=f"{t_maps * 1e3:.2f}", inv_kernel_lip_ms=f"{kern['blocks_lip'] * 1e3:.2f}", inv_kernel_8pt_ms=f"{kern['blocks8'] * 1e3:.2f}", inv_kernel_1pt_ms=f"{kern['points'] * 1e3:.2f}",
@@ -103,7 +114,8 @@ def measure(a):
                              max_rel_err=f"{rel:.1e}", rates=describe(r)))
     return (f"RBF deformation, N={a.n}, T={a.frames} (linear kernel + affine; scipy timed on 1 frame x T); floors: "
             "forward N x M kernel values + N x M x T multiply-adds, inverse N x M x T of both", rows,
-            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_matmul_ms", "matmul_x_floor", "inv_ms",
+            ["M", "device", "fwd_ms", "fwd_floor_ms", "fwd_x_floor", "fwd_kernel_1pt_ms", "fwd_kernel_2pt_ms",
+             "fwd_kernel_4pt_ms", "fwd_kernel_8pt_ms", "fwd_kernel_4fastpt_ms", "fwd_matmul_ms", "matmul_x_floor", "inv_ms",
              "inv_kernel_ms", "inv_kernel_ieee_ms", "inv_maps_ms", "inv_kernel_lip_ms", "inv_kernel_8pt_ms", "inv_kernel_1pt_ms", "inv_floor_ms", "inv_x_floor",
              "scipy_ms", "speedup_vs_scipy", "max_rel_err", "rates"])
 

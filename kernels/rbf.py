@@ -165,56 +165,6 @@ def _store(maps: SharedMaps, t: int, i: int, x: wp.vec3, y: wp.vec3, out: wp.arr
             out[t, i] = y
 
 
-@wp.kernel
-def deform_shared_centres(
-    points: wp.array(dtype=wp.vec3),
-    point_lip: wp.array(dtype=float),
-    first: int,
-    maps: SharedMaps,
-    out: wp.array2d(dtype=wp.vec3),
-):
-    """Launch dim (B, n): out[8 b + r, first + i] = map_{8b+r}(points[first + i]) for the block's 8 frames; points,
-    point_lip (N,), out (T, N). The same arithmetic, term by term, as ``deform_shared_points``.
-    """
-    b, k = wp.tid()
-    i = first + k
-    x = points[i]
-    lip = point_lip[i]
-    t = b * FRAME_BLOCK
-    a0 = _affine(maps, t, x)
-    a1 = _affine(maps, t + 1, x)
-    a2 = _affine(maps, t + 2, x)
-    a3 = _affine(maps, t + 3, x)
-    a4 = _affine(maps, t + 4, x)
-    a5 = _affine(maps, t + 5, x)
-    a6 = _affine(maps, t + 6, x)
-    a7 = _affine(maps, t + 7, x)
-    m = maps.centres.shape[0]
-    for j in range(m):
-        dl = lip - maps.centre_lip[j]
-        d = wp.sqrt(wp.length_sq(x - maps.centres[j]) + dl * dl)
-        e = maps.eps * maps.scales[j]
-        if rbf_negligible(d, maps.kind, e):
-            continue
-        phi = rbf_phi(d, maps.kind, e)
-        a0 += phi * maps.coeffs[j, t]
-        a1 += phi * maps.coeffs[j, t + 1]
-        a2 += phi * maps.coeffs[j, t + 2]
-        a3 += phi * maps.coeffs[j, t + 3]
-        a4 += phi * maps.coeffs[j, t + 4]
-        a5 += phi * maps.coeffs[j, t + 5]
-        a6 += phi * maps.coeffs[j, t + 6]
-        a7 += phi * maps.coeffs[j, t + 7]
-    _store(maps, t, i, x, a0, out)
-    _store(maps, t + 1, i, x, a1, out)
-    _store(maps, t + 2, i, x, a2, out)
-    _store(maps, t + 3, i, x, a3, out)
-    _store(maps, t + 4, i, x, a4, out)
-    _store(maps, t + 5, i, x, a5, out)
-    _store(maps, t + 6, i, x, a6, out)
-    _store(maps, t + 7, i, x, a7, out)
-
-
 # The forward direction as a matrix product (CUDA): out (TILE_POINTS x 3F) = Phi (TILE_POINTS x M) W (M x 3F)
 # + [1 x] A (4 x 3F), one block per TILE_POINTS points and F frames, Phi built a TILE_CENTRES slab at a time in
 # shared memory and multiplied by cuBLASDx (wp.tile_matmul). Each kernel value is computed once per block and
@@ -265,6 +215,103 @@ def _phi_cubic(r: float, e: float):
 # by kernel id (the table at the top): the kernel value at distance r, shape parameter e, zero where negligible
 _PHI_OF_KIND = (_phi_gaussian, _phi_paper, _phi_thin_plate, _phi_linear, _phi_cubic)
 _PRODUCT_KERNELS = {}
+
+
+# Each thread of the shared-centres evaluation can also take SHARED_BLOCK points: a centre's position, shape
+# parameter and eight frames' weights are then loaded once for all of them, which is what bounds the one-point loop
+# (a load a multiply-add)
+SHARED_BLOCK = 2
+_SHARED_KERNELS = {}
+
+
+def shared_blocks(kind: int, block: int = SHARED_BLOCK, lips: bool = True, fast_math: bool = False):
+    """The forward evaluation of maps that share their centres, ``block`` points a thread, for kernel id ``kind``
+    (compile-time, so no per-term switch on the kernel): each kernel value is computed once and weights FRAME_BLOCK
+    frames' coefficients. ``lips`` False for maps and points without lip coordinates (all zero), which leaves the
+    fourth coordinate's two operations a pair out (the same floats: the distance adds 0 to a non-negative square);
+    ``fast_math``: CUDA's approximate square root and exp, for measuring (the default keeps the floats of
+    every other forward evaluation).
+
+    Launch dim (B, ceil((last - first) / block)): out[8 b + r, i] = map_{8b+r}(points[i]) for the points
+    first + block q .. first + block q + block - 1 below ``last``, the same arithmetic, term by term, as
+    ``deform_shared_points`` (a negligible term adds zero instead of being skipped), so the same floats for any
+    ``block``. points, point_lip (N,)
+    (point_lip unread without lips), out (T, N).
+    """
+    key = (kind, block, bool(lips), bool(fast_math))
+    if key in _SHARED_KERNELS:
+        return _SHARED_KERNELS[key]
+    phi_of = _PHI_OF_KIND[kind]
+    rows = wp.types.matrix(shape=(block, 3), dtype=float)
+    column = wp.types.vector(length=block, dtype=float)
+
+    @wp.kernel(name=f"rbf_shared_blocks_k{kind}_b{block}{'' if lips else '_nolip'}{'_fast' if fast_math else ''}",
+               module="unique", enable_backward=False, module_options={"fast_math": bool(fast_math)})
+    def blocks(points: wp.array(dtype=wp.vec3), point_lip: wp.array(dtype=float), first: int, last: int,
+               maps: SharedMaps, out: wp.array2d(dtype=wp.vec3)):
+        b, q = wp.tid()
+        p0 = first + q * block
+        t = b * FRAME_BLOCK
+        X = rows()
+        lip_of = column()
+        a0, a1, a2, a3, a4, a5, a6, a7 = rows(), rows(), rows(), rows(), rows(), rows(), rows(), rows()
+        for k in range(block):
+            x = points[wp.min(p0 + k, last - 1)]
+            X[k] = x
+            if wp.static(lips):
+                lip_of[k] = point_lip[wp.min(p0 + k, last - 1)]
+            a0[k] = _affine(maps, t, x)
+            a1[k] = _affine(maps, t + 1, x)
+            a2[k] = _affine(maps, t + 2, x)
+            a3[k] = _affine(maps, t + 3, x)
+            a4[k] = _affine(maps, t + 4, x)
+            a5[k] = _affine(maps, t + 5, x)
+            a6[k] = _affine(maps, t + 6, x)
+            a7[k] = _affine(maps, t + 7, x)
+        for j in range(maps.centres.shape[0]):
+            c = maps.centres[j]
+            cl = float(0.0)
+            if wp.static(lips):
+                cl = maps.centre_lip[j]
+            e = maps.eps * maps.scales[j]
+            w0 = maps.coeffs[j, t]
+            w1 = maps.coeffs[j, t + 1]
+            w2 = maps.coeffs[j, t + 2]
+            w3 = maps.coeffs[j, t + 3]
+            w4 = maps.coeffs[j, t + 4]
+            w5 = maps.coeffs[j, t + 5]
+            w6 = maps.coeffs[j, t + 6]
+            w7 = maps.coeffs[j, t + 7]
+            for k in range(block):
+                d = wp.length_sq(X[k] - c)
+                if wp.static(lips):
+                    dl = lip_of[k] - cl
+                    d = d + dl * dl
+                phi = phi_of(wp.sqrt(d), e)
+                a0[k] = a0[k] + phi * w0
+                a1[k] = a1[k] + phi * w1
+                a2[k] = a2[k] + phi * w2
+                a3[k] = a3[k] + phi * w3
+                a4[k] = a4[k] + phi * w4
+                a5[k] = a5[k] + phi * w5
+                a6[k] = a6[k] + phi * w6
+                a7[k] = a7[k] + phi * w7
+        for k in range(block):
+            i = p0 + k
+            if i < last:
+                _store(maps, t, i, X[k], a0[k], out)
+                _store(maps, t + 1, i, X[k], a1[k], out)
+                _store(maps, t + 2, i, X[k], a2[k], out)
+                _store(maps, t + 3, i, X[k], a3[k], out)
+                _store(maps, t + 4, i, X[k], a4[k], out)
+                _store(maps, t + 5, i, X[k], a5[k], out)
+                _store(maps, t + 6, i, X[k], a6[k], out)
+                _store(maps, t + 7, i, X[k], a7[k], out)
+
+    _SHARED_KERNELS[key] = blocks
+    return blocks
+
+
 
 
 _FRAMED_KERNELS = {}

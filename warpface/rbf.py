@@ -311,8 +311,8 @@ def _shared_maps(model: RBFModel, rows, device) -> _k.SharedMaps:
     return maps
 
 
-# how deform evaluates maps that share their centres: "loop", each point's loop over the centres with every kernel
-# value weighting FRAME_BLOCK frames (the default); "matmul", the kernel values a tile at a time times the frames'
+# how deform evaluates maps that share their centres: "loop", each thread's loop over the centres for SHARED_BLOCK
+# points, every kernel value weighting FRAME_BLOCK frames (the default); "matmul", the kernel values a tile at a time times the frames'
 # weights as a block GEMM (wp.tile_matmul: cuBLASDx on CUDA, where it is 1.5x as fast at 200 key points and 2x at 500,
 # but each kernel kind and frame block compiles for 10-30 s on a machine's first use)
 PRODUCTS = ("loop", "matmul")
@@ -384,12 +384,15 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None, pr
     if rows is not None:
         shared = _shared_maps(model, rows, device)
         B = -(-T // _k.FRAME_BLOCK)
+        # without lip coordinates on either side the kernel leaves the fourth coordinate out
+        lips = point_lip is not None or model.lip is not None
+        kernel = _k.shared_blocks(_KIND[model.kernel], lips=lips)
 
         def block(a, b):
-            wp.launch(_k.deform_shared_centres, dim=(B, b - a), inputs=[pts, pl, int(a), shared], outputs=[out],
-                      device=device)
+            wp.launch(kernel, dim=(B, -(-(b - a) // _k.SHARED_BLOCK)), inputs=[pts, pl, int(a), int(b), shared],
+                      outputs=[out], device=device)
 
-        run_split(device, N, block, module=_k)
+        run_split(device, N, block, module=kernel.module)
         return out
     maps = _device_maps(model, device)
 
