@@ -68,3 +68,15 @@ def frame_sums(values: wp.array(dtype=float), count: int, out: wp.array3d(dtype=
         ss += x * x
     out[f, lane, 0] = s
     out[f, lane, 1] = ss
+
+
+@wp.kernel
+def gather_frame_points(
+    points: wp.array2d(dtype=wp.vec3),
+    frames: wp.array(dtype=wp.int32),
+    picked: wp.array(dtype=wp.int32),
+    out: wp.array2d(dtype=wp.vec3),
+):
+    """Launch dim (F, K): out[f, k] = points[frames[f], picked[k]]; points (T, N), frames (F,), picked (K,)."""
+    f, k = wp.tid()
+    out[f, k] = points[frames[f], picked[k]]

@@ -453,6 +453,23 @@ def neighbourhood_stats(
 
 
 @wp.kernel
+def frames_mean(
+    values: wp.array2d(dtype=float),
+    frames: wp.array(dtype=wp.int32),
+    out: wp.array(dtype=float),
+):
+    """Launch dim (N,): point i's mean over the given frames of values (T, N), frames (T',), summed in float32 in
+    frame order and divided by T' (numpy's ``values[frames].mean(0)``, the same floats): out (N,).
+    """
+    i = wp.tid()
+    n = frames.shape[0]
+    s = float(0.0)
+    for t in range(n):
+        s += values[frames[t], i]
+    out[i] = s / float(n)
+
+
+@wp.kernel
 def standardise_series(
     values: wp.array2d(dtype=float),
     frames: wp.array(dtype=wp.int32),

@@ -8,6 +8,7 @@ import numpy as np
 import warp as wp
 
 from .device import gpu_lanes
+from .kernels import geometry as _geo
 from .kernels import gmm as _g
 from .kernels import nearest as _n
 from .keypoints import KeyPointSet
@@ -49,18 +50,28 @@ def inlier_mask(ref_index: PointIndex, spacing: float, min_neighbours: int = 5) 
     return count > min_neighbours
 
 
-def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.ndarray, ref_frame: int,
-                      s: InsertionSettings, radius: float, rng: np.random.Generator, *,
-                      device_error: wp.array | None = None) -> tuple[np.ndarray, dict]:
+def select_candidates(ref_index: PointIndex, error: np.ndarray | wp.array, eligible: np.ndarray, ref_frame: int,
+                      s: InsertionSettings, radius: float, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
     """Reference-point indices (K,) of new key points, and counts of each stage.
 
-    error: (T, N) error field (device_error: the same as a Warp array (T * N,) on the index's device, where it is
-    there already). eligible: (N,) bool. Sections 5.2 (neighbourhood error sum above the mean, a local
-    maximum of the smoothed error among candidates) and 5.3 (temporal correlation with neighbours above the mean).
+    error: the (T, N) error field, on the host or as a Warp array (T * N,) float on the index's device (where it
+    stays: only each point's mean comes back). eligible: (N,) bool. Sections 5.2 (neighbourhood error sum above the
+    mean, a local maximum of the smoothed error among candidates) and 5.3 (temporal correlation with neighbours
+    above the mean).
     """
-    T, N = error.shape
+    N = ref_index.points_np.shape[0]
+    T = error.size // N if isinstance(error, wp.array) else error.shape[0]
     frames = np.array([t for t in range(T) if t != ref_frame])
-    E = error[frames].mean(0)
+    dev = ref_index.device
+    if isinstance(error, wp.array):
+        values = error.reshape((T, N))
+        mean_error = wp.empty(N, dtype=float, device=dev)
+        wp.launch(_n.frames_mean, dim=N, inputs=[values, wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev)],
+                  outputs=[mean_error], device=dev)
+        E = mean_error.numpy()
+    else:
+        values = None
+        E = error[frames].mean(0)
     pool = np.flatnonzero(eligible)
     C = min(s.candidates, len(pool))
     cand = np.sort(rng.choice(pool, size=C, replace=False))
@@ -86,10 +97,9 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray, eligible: np.nda
     info["above_threshold"] = int(keep.sum())
     info["local_maxima"] = int(len(sel))
     if s.temporal_filter and len(sel) > 1 and len(frames) > 2:
-        dev = ref_index.device
         series = wp.empty((N, len(frames)), dtype=float, device=dev)      # each point's, standardised
-        values = device_error if device_error is not None else wp.array(np.ascontiguousarray(error, np.float32),
-                                                                          dtype=float, device=dev)
+        if values is None:
+            values = wp.array(np.ascontiguousarray(error, np.float32), dtype=float, device=dev)
         wp.launch(_n.standardise_series, dim=N, inputs=[values.reshape((T, N)),
                                                         wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev)],
                   outputs=[series], device=dev)
@@ -137,14 +147,13 @@ def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: 
     return (out[: int(start[-1])] if on_device else out.numpy()[: start[-1]]), start, take
 
 
-def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, deformed: np.ndarray,
-                      ref_frame: int, s: InsertionSettings, rs: RegistrationSettings, radius: float, *,
-                      device_points: wp.array | None = None):
+def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, deformed: np.ndarray | wp.array,
+                      ref_frame: int, s: InsertionSettings, rs: RegistrationSettings, radius: float):
     """Place each picked reference point in every frame (section 5.4).
 
-    picked (K,) reference indices; scan_index: the FrameIndex of every frame's scan; deformed (T, N, 3) current
-    D(F^0 -> F^t) of the reference points; device_points: the same as a Warp array (T, N) on the index's device,
-    where it is there already (the patches are then built from it).
+    picked (K,) reference indices; scan_index: the FrameIndex of every frame's scan; deformed: the current
+    D(F^0 -> F^t) of the reference points, (T, N, 3) on the host or a Warp array (T, N) vec3 on the index's
+    device (the patches are then built there, and only the picked points come back).
     Returns positions (T, K, 3) float64 and valid (T, K) bool (False where the registration found too little
     overlap: occlusion, holes, parted lips).
     """
@@ -156,7 +165,15 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
     pos[ref_frame] = ref_index.points_np[picked]
     if K == 0 or len(frames) == 0:
         return pos, valid
-    centres = deformed[frames][:, picked]                   # (T', K, 3)
+    if isinstance(deformed, wp.array):
+        dev = deformed.device
+        out = wp.empty((len(frames), K), dtype=wp.vec3, device=dev)
+        wp.launch(_geo.gather_frame_points, dim=(len(frames), K),
+                  inputs=[deformed, wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev),
+                          wp.array(np.asarray(picked, np.int32), dtype=wp.int32, device=dev)], outputs=[out], device=dev)
+        centres = out.numpy()                               # (T', K, 3)
+    else:
+        centres = deformed[frames][:, picked]
     flat_c = centres.reshape(-1, 3)
     flat_g = np.repeat(frames, K)
     if s.refine == "nearest":
@@ -164,16 +181,15 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
         pos[frames] = scan_index.points_np[idx].reshape(len(frames), K, 3)
         return pos, valid
     rot = None
-    source = deformed if device_points is None else device_points
     if rs.coarse > 0:
         # a wider patch sees more of the face's shape (the chin's curve under skin that slides), and starts the
         # R patch where it lands
-        shift_c, rot_c, good_c = _register_level(picked, ref_index, scan_index, source, frames, flat_c, rot,
+        shift_c, rot_c, good_c = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot,
                                                  rs.coarse * radius, rs, iterations=2 * rs.iterations)
         # a coarse patch that found too little overlap leaves its key point's estimate as it was
         flat_c = flat_c + np.where(good_c[:, None], shift_c, 0.0)
         rot = np.where(good_c[:, None, None], rot_c, np.eye(3))
-    shift, _, good = _register_level(picked, ref_index, scan_index, source, frames, flat_c, rot, radius, rs)
+    shift, _, good = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs)
     pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)
     valid[frames] = good.reshape(len(frames), K)
     return pos, valid

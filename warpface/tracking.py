@@ -150,24 +150,63 @@ class TrackResult:
         return next(r for r in reversed(self.iterations) if not r.rejected)
 
 
-@dataclass(eq=False)
 class Estimate:
-    """One key-point set and what it gives: the RBF model, the deformed reference points P (T, N, 3), their
+    """One key-point set and what it gives: the RBF model, the deformed reference points (T, N, 3), their
     nearest-scan distance (T, N) and the error field (T, N) that drives insertion (the distance, or the
     point-to-plane error), with that error's mean and RMS in mm.
+
+    When every frame is resident on the device the three stay there (``device_points`` (T, N) vec3,
+    ``device_distance`` and ``device_error`` (T * N,) float) and ``points``, ``distance`` and ``error`` copy them
+    to the host on first use: an insertion iteration needs only its picked points and each point's mean error, and
+    a whole copy back is 0.1 GB for 150k points x 40 frames. Streaming, they are host arrays from the start.
     """
 
-    keypoints: KeyPointSet
-    model: RBFModel
-    points: np.ndarray
-    distance: np.ndarray
-    error: np.ndarray
-    mean_mm: float
-    rmse_mm: float
-    # the points and error field where they were computed, when every frame is resident on the device: Warp arrays
-    # (T, N) vec3 and (T * N,) float, for the next iteration's patches and candidates; None when streaming
-    device_points: wp.array | None = None
-    device_error: wp.array | None = None
+    def __init__(self, keypoints: KeyPointSet, model: RBFModel, mean_mm: float, rmse_mm: float, *,
+                 points: np.ndarray | None = None, distance: np.ndarray | None = None,
+                 error: np.ndarray | None = None, device_points: wp.array | None = None,
+                 device_distance: wp.array | None = None, device_error: wp.array | None = None):
+        self.keypoints, self.model, self.mean_mm, self.rmse_mm = keypoints, model, mean_mm, rmse_mm
+        self._points, self._distance, self._error = points, distance, error
+        self.device_points, self.device_distance, self.device_error = device_points, device_distance, device_error
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(T, N): frames and reference points."""
+        return tuple(self.device_points.shape) if self._points is None else self._points.shape[:2]
+
+    @property
+    def points(self) -> np.ndarray:
+        """(T, N, 3) float32 deformed reference points."""
+        if self._points is None:
+            self._points = copy_to_host(self.device_points, np.empty(self.shape + (3,), np.float32))
+        return self._points
+
+    @property
+    def distance(self) -> np.ndarray:
+        """(T, N) float32 distance of each to its frame's nearest scan point."""
+        if self._distance is None:
+            self._distance = copy_to_host(self.device_distance, np.empty(self.shape, np.float32))
+        return self._distance
+
+    @property
+    def error(self) -> np.ndarray:
+        """(T, N) float32 error field (the distance itself with the point metric)."""
+        if self._error is None:
+            self._error = self.distance if self.device_error is self.device_distance else \
+                copy_to_host(self.device_error, np.empty(self.shape, np.float32))
+        return self._error
+
+    @property
+    def deformed(self) -> np.ndarray | wp.array:
+        """The deformed reference points where they are: (T, N) vec3 on the device, else (T, N, 3) on the host."""
+        return self.points if self.device_points is None else self.device_points
+
+    def on_host(self, points: np.ndarray, distance: np.ndarray) -> Estimate:
+        """The same key points and model with new host points (T, N, 3) and distances (T, N) (the error field
+        with them), nothing on the device.
+        """
+        return Estimate(self.keypoints, self.model, self.mean_mm, self.rmse_mm, points=points, distance=distance,
+                        error=distance)
 
 
 class Tracker:
@@ -245,9 +284,8 @@ class Tracker:
         _, idx = self.ref_index.nearest(kp.ref[lm])
         idx = idx.numpy()
         ins = self.settings.insertion
-        pos, valid = refine_candidates(idx, self.ref_index, self.scan_index, est.points, self.ref, ins,
-                                       self.settings.registration, ins.radius_mm / self.mmu,
-                                       device_points=est.device_points)
+        pos, valid = refine_candidates(idx, self.ref_index, self.scan_index, est.deformed, self.ref, ins,
+                                       self.settings.registration, ins.radius_mm / self.mmu)
         ok = valid & raw.valid[:, lm]
         ok[self.ref] = False                          # the reference frame defines the landmarks: it stays
         given = raw.frames[:, lm]
@@ -492,24 +530,29 @@ class Tracker:
         """
         model = self.fit(kp)
         plane = self.settings.insertion.error_metric == "plane"
-        P = np.empty((self.T, self.N, 3), np.float32)
-        d = np.empty((self.T, self.N), np.float32)
-        e = d if not plane else np.empty((self.T, self.N), np.float32)
+        streaming = self.scan_index.streaming
+        if streaming:
+            P = np.empty((self.T, self.N, 3), np.float32)
+            d = np.empty((self.T, self.N), np.float32)
+            e = d if not plane else np.empty((self.T, self.N), np.float32)
         sums = np.empty((self.T, 2))
         for a, b in self.scan_index.ranges():
             idx_c = self.scan_index.index(a)
             Pc = deform(self.F0_wp, frames_of(model, a, b), device=self.device, point_lip=self.F0_lip)
             flat = Pc.flatten()
             dist, idx = idx_c.nearest(flat, self._groups(b - a, self.N), order=self._order(b - a, self.F0))
-            copy_to_host(dist, d[a:b])
-            if plane:
-                dist = idx_c.point_to_plane(flat, idx, self.scan_index.chunk_normals(a))
-                copy_to_host(dist, e[a:b])
-            sums[a:b] = frame_sums(dist, b - a)
-            copy_to_host(Pc, P[a:b])
+            err = idx_c.point_to_plane(flat, idx, self.scan_index.chunk_normals(a)) if plane else dist
+            sums[a:b] = frame_sums(err, b - a)
+            if streaming:
+                copy_to_host(dist, d[a:b])
+                if plane:
+                    copy_to_host(err, e[a:b])
+                copy_to_host(Pc, P[a:b])
         mean, rmse = self.stats(sums)
-        resident = not self.scan_index.streaming
-        return Estimate(kp, model, P, d, e, mean, rmse, Pc if resident else None, dist if resident else None)
+        if streaming:
+            return Estimate(kp, model, mean, rmse, points=P, distance=d, error=e)
+        # every frame resident: one range, its arrays stay on the device until the host asks for them
+        return Estimate(kp, model, mean, rmse, device_points=Pc, device_distance=dist, device_error=err)
 
     def fit(self, kp: KeyPointSet, r=None, leave_one_out: bool = False):
         """The per-frame RBF maps of section 4 through the key points (RBF settings r, default the run's); in
@@ -613,14 +656,14 @@ class Tracker:
         if kp.count:
             _, kidx = self.ref_index.nearest(kp.ref)
             near_kp[kidx.numpy()] = True
-        picked, info = select_candidates(self.ref_index, est.error, eligible & ~near_kp, self.ref, ins, radius, rng,
-                                         device_error=est.device_error)
+        picked, info = select_candidates(self.ref_index, est.error if est.device_error is None else est.device_error,
+                                         eligible & ~near_kp, self.ref, ins, radius, rng)
         t_cand = time.perf_counter()
         if len(picked) == 0:
             self.report.info(f"iteration {it}: no candidates left; stopping")
             return None
-        pos, valid = refine_candidates(picked, self.ref_index, self.scan_index, est.points, self.ref, ins,
-                                       self.settings.registration, radius, device_points=est.device_points)
+        pos, valid = refine_candidates(picked, self.ref_index, self.scan_index, est.deformed, self.ref, ins,
+                                       self.settings.registration, radius)
         t_ref = time.perf_counter()
         placed = valid[self.others].mean(0) >= MIN_PLACED if len(self.others) else np.ones(len(picked), bool)
         picked, pos, valid = picked[placed], pos[:, placed], valid[:, placed]
@@ -670,12 +713,12 @@ class Tracker:
         noise, or the point's own tangent plane (nearest).
         """
         t0 = time.perf_counter()
-        P, dist, sums = self.project(est.points)
+        P, dist, sums = self.project(est.deformed)
         mean, rmse = self.stats(sums)
         log.append(IterationRecord(iteration=log[-1].iteration + 1, stage="surface projection",
                                    mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=est.keypoints.count,
                                    seconds=round(time.perf_counter() - t0, 3)))
-        return dataclasses.replace(est, points=P, distance=dist, device_points=None, device_error=None)
+        return est.on_host(P, dist)
 
     def result(self, est: Estimate, landmarks: KeyPointSet, log: list, seconds: float) -> TrackResult:
         """The result record: points, error, every key point (landmarks pruned on the way stay in, marked unused,
@@ -700,8 +743,8 @@ class Tracker:
             for m, (i, o) in enumerate(zip(kp.ids, kp.origin)):
                 if o == "landmark" and int(i) in col:
                     conf[:, m] *= np.asarray(cap.keypoint_confidence, np.float32)[:, col[int(i)]]
-        return TrackResult(times=cap.times, points=est.points.astype(np.float32),
-                           error=est.distance.astype(np.float32),
+        return TrackResult(times=cap.times, points=np.asarray(est.points, np.float32),
+                           error=np.asarray(est.distance, np.float32),
                            keypoints=TrackedKeypoints(kpos, kp.ids, list(kp.origin), kp.valid, conf),
                            iterations=log, topology=cap.topology, settings=self.settings, device=self.device,
                            seconds=seconds, head=self.head if self.use_head else None, notes=list(self.notes))
@@ -738,17 +781,22 @@ class Tracker:
         """Snap tracked points (T, n, 3) onto the scan's planes (``project_to_surface``); returns them, the new
         nearest distance (T, n) and its per-frame sums (T, 2) (see ``stats``).
 
+        P: a host array, or a Warp array (T, n) vec3 of every frame on the device (resident scans);
         reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan).
         """
-        n = P.shape[1]
-        Pn = np.empty_like(P, dtype=np.float32)
+        T, n = P.shape[:2]
+        Pn = np.empty((T, n, 3), np.float32)
         d = np.empty((self.T, n), np.float32)
         sums = np.empty((self.T, 2))
+        on_device = isinstance(P, wp.array)
+        if reference is None:
+            at_ref = P[self.ref].numpy() if on_device else P[self.ref]
         for a, b in self.scan_index.ranges():
             idx_c = self.scan_index.index(a)
             groups = self._groups(b - a, n)
-            order = self._order(b - a, P[self.ref] if reference is None else reference)
-            flat = wp.array(np.ascontiguousarray(P[a:b].reshape(-1, 3), np.float32), dtype=wp.vec3, device=self.device)
+            order = self._order(b - a, at_ref if reference is None else reference)
+            flat = P.flatten() if on_device else \
+                wp.array(np.ascontiguousarray(P[a:b].reshape(-1, 3), np.float32), dtype=wp.vec3, device=self.device)
             _, idx = idx_c.nearest(flat, groups, order=order)
             out = wp.empty_like(flat)
             offsets = (self.scan_index.chunk_plane_offsets(a) if self.settings.projection_plane == "fitted"
