@@ -5,8 +5,8 @@
 Both directions: forward D(F^0 -> F^t) (shared centres, one launch for all frames) and inverse D(F^t -> F^0)
 (new centres every frame). scipy is timed on one frame and scaled by T. Checks Warp against scipy first. The
 forward is timed both ways deform evaluates shared centres: each thread's loop over the centres for two points
-(``loop``, the default; its kernel alone also with one, four and eight points a thread, and four with CUDA's fast
-math) and the block GEMM (``product="matmul"``); the inverse's kernel alone with four points of a frame a thread
+(four on a CPU; ``loop``, the default; its kernel alone also with one, four and eight points a thread, and four
+with CUDA's fast math) and the block GEMM (``product="matmul"``); the inverse's kernel alone with four points of a frame a thread
 (the default, here without lip coordinates and with CUDA's fast math), the same with the correctly rounded square
 root, four with the lip coordinate (zeros), eight and one; and the inverse's map packing and upload alone.
 ``--sweep`` times the block GEMM's frames a block, tile sizes and block size on each GPU.
@@ -64,7 +64,7 @@ def measure(a):
             out = wp.empty((T, a.n), dtype=wp.vec3, device=dev)
             rep = 3 if dev == "cpu" else 10
             t_fwd = timeit(lambda: deform(Xd, sub, device=dev, out=out), dev, repeat=rep) * a.frames / T
-            # the forward kernel alone with 1, 2 (the default), 4 and 8 points a thread, and 4 with CUDA's fast math
+            # the forward kernel alone with 1, 2 (the default on a GPU), 4 (on a CPU) and 8 points a thread, and 4 with CUDA's fast math
             shared = _rbf._shared_maps(sub, _rbf.shared_centres(sub), dev)
             B, none = -(-T // _kr.FRAME_BLOCK), wp.empty(0, dtype=float, device=dev)
             fwd = {}

@@ -217,10 +217,11 @@ _PHI_OF_KIND = (_phi_gaussian, _phi_paper, _phi_thin_plate, _phi_linear, _phi_cu
 _PRODUCT_KERNELS = {}
 
 
-# Each thread of the shared-centres evaluation can also take SHARED_BLOCK points: a centre's position, shape
-# parameter and eight frames' weights are then loaded once for all of them, which is what bounds the one-point loop
-# (a load a multiply-add)
+# Each thread of the shared-centres evaluation takes SHARED_BLOCK points on a GPU and SHARED_BLOCK_CPU on a CPU: a
+# centre's position, shape parameter and eight frames' weights are then loaded once for all of them (the fastest
+# counts measured on an H100 and an H200, and on a 2-core CPU; benchmarks/bench_rbf.py)
 SHARED_BLOCK = 2
+SHARED_BLOCK_CPU = 4
 _SHARED_KERNELS = {}
 
 

@@ -311,8 +311,8 @@ def _shared_maps(model: RBFModel, rows, device) -> _k.SharedMaps:
     return maps
 
 
-# how deform evaluates maps that share their centres: "loop", each thread's loop over the centres for SHARED_BLOCK
-# points, every kernel value weighting FRAME_BLOCK frames (the default); "matmul", the kernel values a tile at a time times the frames'
+# how deform evaluates maps that share their centres: "loop", each thread's loop over the centres for a few points
+# (SHARED_BLOCK on a GPU, SHARED_BLOCK_CPU on a CPU), every kernel value weighting FRAME_BLOCK frames (the default); "matmul", the kernel values a tile at a time times the frames'
 # weights as a block GEMM (wp.tile_matmul: cuBLASDx on CUDA, where it is 1.5x as fast at 200 key points and 2x at 500,
 # but each kernel kind and frame block compiles for 10-30 s on a machine's first use)
 PRODUCTS = ("loop", "matmul")
@@ -386,10 +386,11 @@ def deform(points, model: RBFModel, *, device: str, out=None, point_lip=None, pr
         B = -(-T // _k.FRAME_BLOCK)
         # without lip coordinates on either side the kernel leaves the fourth coordinate out
         lips = point_lip is not None or model.lip is not None
-        kernel = _k.shared_blocks(_KIND[model.kernel], lips=lips)
+        per_thread = _k.SHARED_BLOCK if wp.get_device(device).is_cuda else _k.SHARED_BLOCK_CPU
+        kernel = _k.shared_blocks(_KIND[model.kernel], per_thread, lips=lips)
 
         def block(a, b):
-            wp.launch(kernel, dim=(B, -(-(b - a) // _k.SHARED_BLOCK)), inputs=[pts, pl, int(a), int(b), shared],
+            wp.launch(kernel, dim=(B, -(-(b - a) // per_thread)), inputs=[pts, pl, int(a), int(b), shared],
                       outputs=[out], device=device)
 
         run_split(device, N, block, module=kernel.module)
