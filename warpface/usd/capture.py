@@ -184,7 +184,8 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
     ref_index = 0 if reference_frame is None else int(np.flatnonzero(np.abs(times - reference_frame) < 1e-6)[0])
     keep = np.ones(len(times), bool)
     for i, (t, s) in enumerate(zip(times, scans)):
-        bad = ~np.isfinite(s).all(1)
+        # the whole frame at once first (one pass); the rows only where something is not finite
+        bad = np.zeros(len(s), bool) if np.isfinite(s).all() else ~np.isfinite(s).all(1)
         if i == ref_index:
             if len(s) == 0:
                 raise WarpfaceError(f"{path}: {sp} is empty at the reference frame {t:g}")
