@@ -250,6 +250,39 @@ def test_refine_settings_reject_bad_values():
     assert RegistrationSettings(patch_points="100").patch_points == (100, 400)
 
 
+def test_an_estimate_on_the_device_picks_and_places_as_its_host_copy_does(device, small_capture, monkeypatch):
+    """While every frame is resident, an estimate keeps its points and error field on the device: the candidates
+    picked from the device error field and the patches registered from the device points are those of the host
+    copies, bit for bit, and the host copies are the device arrays' values.
+    """
+    from warpface.insertion import refine_candidates
+    from warpface.tracking import Tracker
+    cap = warpface.read_capture(small_capture[0])
+    tr = Tracker(cap, TrackSettings(device=device))
+    landmarks = tr.initial_keypoints()
+    tr.split_lips(landmarks)
+    _, kp, est = tr.choose_deformation(landmarks)
+    assert est.device_points is not None and est._points is None          # nothing copied back yet
+    np.testing.assert_array_equal(est.points, est.device_points.numpy())
+    np.testing.assert_array_equal(est.error.reshape(-1), est.device_error.numpy())
+    import warpface.insertion as ins
+    means, gather = [], ins._neighbourhood
+    monkeypatch.setattr(ins, "_neighbourhood", lambda index, values, *a: means.append(values) or gather(index, values, *a))
+    s = InsertionSettings(candidates=300, max_new=8)
+    radius = s.radius_mm / cap.mm_per_unit
+    eligible = np.ones(tr.N, bool)
+    on_host = select_candidates(tr.ref_index, est.error, eligible, tr.ref, s, radius, np.random.default_rng(2))
+    on_device = select_candidates(tr.ref_index, est.device_error, eligible, tr.ref, s, radius,
+                                  np.random.default_rng(2))
+    np.testing.assert_array_equal(means[0], means[1])                 # each point's mean error over the frames
+    np.testing.assert_array_equal(on_host[0], on_device[0])
+    assert on_host[1] == on_device[1] and len(on_host[0]) > 0
+    placed = [refine_candidates(on_host[0], tr.ref_index, tr.scan_index, deformed, tr.ref, s,
+                                RegistrationSettings(), radius) for deformed in (est.points, est.device_points)]
+    np.testing.assert_array_equal(placed[0][0], placed[1][0])
+    np.testing.assert_array_equal(placed[0][1], placed[1][1])
+
+
 def _bumped_plane(rng, n, shift):
     """(n, 3) samples of a flat patch with two ridges along y, 1.8 units either side of the origin, moved by ``shift`` (3,)."""
     u = rng.uniform(-4.0, 4.0, (n, 2))
