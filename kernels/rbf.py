@@ -236,8 +236,7 @@ def shared_blocks(kind: int, block: int = SHARED_BLOCK, lips: bool = True, fast_
     Launch dim (B, ceil((last - first) / block)): out[8 b + r, i] = map_{8b+r}(points[i]) for the points
     first + block q .. first + block q + block - 1 below ``last``, the same arithmetic, term by term, as
     ``deform_shared_points`` (a negligible term adds zero instead of being skipped), so the same floats for any
-    ``block``. points, point_lip (N,)
-    (point_lip unread without lips), out (T, N).
+    ``block``. points, point_lip (N,) (point_lip unread without lips), out (T, N).
     """
     key = (kind, block, bool(lips), bool(fast_math))
     if key in _SHARED_KERNELS:

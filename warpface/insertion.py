@@ -63,11 +63,11 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray | wp.array, eligi
     T = error.size // N if isinstance(error, wp.array) else error.shape[0]
     frames = np.array([t for t in range(T) if t != ref_frame])
     dev = ref_index.device
+    frames_wp = wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev)
     if isinstance(error, wp.array):
         values = error.reshape((T, N))
         mean_error = wp.empty(N, dtype=float, device=dev)
-        wp.launch(_n.frames_mean, dim=N, inputs=[values, wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev)],
-                  outputs=[mean_error], device=dev)
+        wp.launch(_n.frames_mean, dim=N, inputs=[values, frames_wp], outputs=[mean_error], device=dev)
         E = mean_error.numpy()
     else:
         values = None
@@ -100,9 +100,8 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray | wp.array, eligi
         series = wp.empty((N, len(frames)), dtype=float, device=dev)      # each point's, standardised
         if values is None:
             values = wp.array(np.ascontiguousarray(error, np.float32), dtype=float, device=dev)
-        wp.launch(_n.standardise_series, dim=N, inputs=[values.reshape((T, N)),
-                                                        wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev)],
-                  outputs=[series], device=dev)
+        wp.launch(_n.standardise_series, dim=N, inputs=[values.reshape((T, N)), frames_wp], outputs=[series],
+                  device=dev)
         lanes = _lanes(dev)
         acc = wp.zeros((len(sel), lanes), dtype=float, device=dev)
         k = wp.zeros((len(sel), lanes), dtype=float, device=dev)

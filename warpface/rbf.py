@@ -312,9 +312,10 @@ def _shared_maps(model: RBFModel, rows, device) -> _k.SharedMaps:
 
 
 # how deform evaluates maps that share their centres: "loop", each thread's loop over the centres for a few points
-# (SHARED_BLOCK on a GPU, SHARED_BLOCK_CPU on a CPU), every kernel value weighting FRAME_BLOCK frames (the default); "matmul", the kernel values a tile at a time times the frames'
-# weights as a block GEMM (wp.tile_matmul: cuBLASDx on CUDA, where it is 1.5x as fast at 200 key points and 2x at 500,
-# but each kernel kind and frame block compiles for 10-30 s on a machine's first use)
+# (SHARED_BLOCK on a GPU, SHARED_BLOCK_CPU on a CPU), every kernel value weighting FRAME_BLOCK frames (the default);
+# "matmul", the kernel values a tile at a time times the frames' weights as a block GEMM (wp.tile_matmul: cuBLASDx on
+# CUDA, 1.1-1.6x as fast with 200 and 500 key points on an H100 and an H200, but each kernel kind and frame block
+# compiles for 10-30 s on a machine's first use)
 PRODUCTS = ("loop", "matmul")
 _PRODUCT_FRAMES = (8, 16, 40)
 
