@@ -9,7 +9,9 @@ What makes them unlike the shared bench's captures, as a registered 4D face data
 - speech-like motion: mouth shapes switching at 4-6 Hz with small amplitudes, blinks, small head motion;
 - landmark schemes that are not iBUG 68: the inner 51 (iBUG ids 17-67), 67 points in a dataset's own numbering
   (ids 100-166, the jaw outline included, in another order), 51 points with no ids at all;
-- registration-like surface noise: smooth bumps along the normal that change every frame, besides sensor noise.
+- registration-like surface noise: smooth bumps along the normal that change every frame, besides sensor noise;
+- with --texture, a skin pattern that moves with the skin, as per-point colours (a textured capture's
+  primvars:displayColor), seen through a per-frame exposure change and sensor noise.
 
 Scores, mm over the non-reference frames: true (distance to where that skin went), its normal and tangential parts
 (tangential = sqrt(true^2 - normal^2) per point), for warpface and for two references measured in the same run:
@@ -58,6 +60,7 @@ class Case:
     head_mm: float = 3.0
     viseme_hz: float = 5.0
     mask_top_cm: float = 2.5             # how far above the brows the mask reaches (a tight mask has little forehead)
+    texture: float = 0.0                 # the skin's luminance contrast (0: an untextured capture, no colours)
     fps: float = 30.0
     seed: int = 0
 
@@ -179,6 +182,22 @@ def _bumps(p, rng, amp_cm):
     return field(p), field
 
 
+def skin_albedo(identity_seed: int, contrast: float):
+    """A skin-like luminance pattern fixed to the skin: a function of the neutral face's points (n, 3) cm -> (n,),
+    mean 0.5, spread ``contrast``: 64 plane waves with wavelengths 1.5-15 mm in random directions, the longer ones
+    stronger (pores, freckles and blotches have no single scale), each identity its own.
+    """
+    rng = np.random.default_rng(5000 + identity_seed)
+    K = 64
+    wavelength = np.exp(rng.uniform(np.log(0.15), np.log(1.5), K))
+    d = rng.normal(size=(K, 3))
+    omega = d / np.linalg.norm(d, axis=1, keepdims=True) * (2 * np.pi / wavelength)[:, None]
+    amp = wavelength ** 0.7
+    amp *= contrast / np.sqrt((amp ** 2).sum() / 2)
+    phase = rng.uniform(0, 2 * np.pi, K)
+    return lambda X: 0.5 + (np.cos(X @ omega.T + phase) * amp).sum(1)
+
+
 def landmark_scheme(case: Case, lm68: np.ndarray):
     """The case's landmarks from the 68 (T, 68, 3): (landmarks (T, K, 3), ids (K,) or None for no ids)."""
     if case.scheme == "ibug68":
@@ -205,7 +224,7 @@ def make_case(face: Face, case: Case) -> dict:
     ts = np.arange(T) / case.fps
     base = face.shape(identity, {})
     tris = mask_triangles(face, base, case.mask_top_cm)
-    scans, lms, verts, poses, fields = [], [], [], [], []
+    scans, lms, verts, poses, fields, material = [], [], [], [], [], []
     for f in range(T):
         yaw = np.radians(case.head_deg) * np.sin(2 * np.pi * 0.4 * ts[f])
         pitch = 0.6 * np.radians(case.head_deg) * np.sin(2 * np.pi * 0.25 * ts[f] + 1.0)
@@ -217,6 +236,7 @@ def make_case(face: Face, case: Case) -> dict:
         n = int(rng.integers(case.points[0], case.points[1] + 1))
         tri, bary = _sample(v, tris, n, rng)
         p = _at(v, tris, tri, bary)
+        material.append(_at(base, tris, tri, bary))
         nrm = _normals(v, tris, tri)
         bump, field = _bumps(p, rng, 0.1 * case.bumps_mm)
         fields.append(field)
@@ -226,6 +246,12 @@ def make_case(face: Face, case: Case) -> dict:
         scans.append(p.astype(np.float32))
         lms.append(v[face.landmarks] + rng.normal(scale=0.1 * case.landmark_noise_mm, size=(68, 3)))
     landmarks, ids = landmark_scheme(case, np.stack(lms))
+    colours = None
+    if case.texture > 0:
+        # the skin's pattern where each point is, seen through a per-frame exposure change and 2 % sensor noise
+        albedo = skin_albedo(case.identity_seed, case.texture)
+        colours = [((1.0 + 0.05 * np.sin(1.7 * f)) * albedo(X) + rng.normal(scale=0.02, size=len(X))).astype(np.float32)
+                   for f, X in enumerate(material)]
     tri0, bary0 = ref
     truth = np.stack([_at(v, tris, tri0, bary0) for v in verts])
     normals = np.stack([_normals(v, tris, tri0) for v in verts])
@@ -233,7 +259,8 @@ def make_case(face: Face, case: Case) -> dict:
     # a fitted plane averages the sensor noise out): the normal error of a tracker that follows the scan exactly
     floor = np.mean([np.abs(fields[f](truth[f])).mean() for f in range(1, T)]) if T > 1 else 0.0
     return dict(scans=scans, landmarks=landmarks.astype(np.float32), ids=ids, truth=truth, truth_normals=normals,
-                poses=poses, times=np.arange(T, dtype=np.float64), fps=case.fps, normal_floor=10.0 * floor)
+                poses=poses, times=np.arange(T, dtype=np.float64), fps=case.fps, normal_floor=10.0 * floor,
+                material=material, colours=colours)
 
 
 def capture_of(sim: dict, name: str):
@@ -246,7 +273,7 @@ def capture_of(sim: dict, name: str):
                    scans=sim["scans"], keypoints=sim["landmarks"],
                    keypoint_ids=np.arange(sim["landmarks"].shape[1]) if ids is None else np.asarray(ids),
                    keypoint_ids_authored=ids is not None, meters_per_unit=0.01,
-                   time_codes_per_second=sim["fps"], frames_per_second=sim["fps"])
+                   time_codes_per_second=sim["fps"], frames_per_second=sim["fps"], colours=sim.get("colours"))
 
 
 def score(points: np.ndarray, sim: dict) -> dict:
@@ -299,6 +326,9 @@ def main():
     ap.add_argument("--tracker-args", default="", help="warpface usd options, e.g. '--no-head-motion'")
     ap.add_argument("--landmark-noise-mm", type=float, default=None,
                     help="every case's landmark noise instead of its own (0: the true landmark vertices)")
+    ap.add_argument("--texture", type=float, default=None, metavar="CONTRAST",
+                    help="give every case a skin texture of this luminance contrast, as per-point colours (0.1: "
+                         "about +-15 %%; default: none)")
     a = ap.parse_args()
     import shlex
 
@@ -313,6 +343,8 @@ def main():
             continue
         if a.landmark_noise_mm is not None:
             case = dataclasses.replace(case, landmark_noise_mm=a.landmark_noise_mm)
+        if a.texture is not None:
+            case = dataclasses.replace(case, texture=a.texture)
         rows += run(case, face, settings, a.device)
         table(rows[-3:], ["case", "method", "true", "normal", "normal_floor", "tangential", "s", "notes"])
         sys.stdout.flush()

@@ -6,6 +6,9 @@ Gauss transforms are evaluated on the fly: no m x n matrix is ever stored.
 
 For rigid motion the self terms of the L2 distance are constant, so the cost is the cross term
 C = -1/(m n) sum_ij exp(-|R x_i + t - y_j|^2 / (4 sigma^2)) (both mixtures isotropic with variance sigma^2).
+Where the points carry a colour, each mixture lives in (position, lambda * colour) and the pair's squared distance
+gains lambda^2 (c_i - d_j)^2: the colour, which the rigid motion does not change, weighs the pairs, so a patch on
+smooth skin is held where its texture matches rather than anywhere along the surface.
 """
 import warp as wp
 
@@ -14,16 +17,39 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.struct
+class Colour:
+    """Each source and target row's colour, src (S,) and tgt (U,) float32 (contrast relative to its patch's mean),
+    and lambda^2, the squared scale of the colour coordinate in the patches' units; scale2 = 0 leaves colour out
+    (the arrays are then never read and may hold one element).
+    """
+
+    src: wp.array(dtype=float)
+    tgt: wp.array(dtype=float)
+    scale2: float
+
+
 @wp.func
-def gauss_row(z: wp.vec3, tgt: wp.array(dtype=wp.vec3), start: int, end: int, inv: float):
-    """sum_j w_j, sum_j w_j y_j and min_j |z - y_j|^2 over targets [start, end), w_j = exp(-|z - y_j|^2 inv)."""
+def colour_d2(colour: Colour, s: int, j: int, d2: float):
+    """The pair (source row s, target row j)'s squared distance d2 with its colour term, where colour is used."""
+    if colour.scale2 > 0.0:
+        dc = colour.src[s] - colour.tgt[j]
+        return d2 + colour.scale2 * dc * dc
+    return d2
+
+
+@wp.func
+def gauss_row(z: wp.vec3, tgt: wp.array(dtype=wp.vec3), start: int, end: int, inv: float, colour: Colour, s: int):
+    """sum_j w_j, sum_j w_j y_j and min_j |z - y_j|^2 over targets [start, end), w_j = exp(-(|z - y_j|^2 + the
+    colour term of source row s and target j) inv).
+    """
     w_sum = float(0.0)
     sy = wp.vec3(0.0)
     best = float(1.0e30)
     for j in range(start, end):
         y = tgt[j]
         d2 = wp.length_sq(z - y)
-        w = wp.exp(-d2 * inv)
+        w = wp.exp(-colour_d2(colour, s, j, d2) * inv)
         w_sum += w
         sy += w * y
         best = wp.min(best, d2)
@@ -111,6 +137,7 @@ def rigid_stats(
     rot: wp.array(dtype=wp.mat33),
     trans: wp.array(dtype=wp.vec3),
     sigma: wp.array(dtype=float),
+    colour: Colour,
     rows: Moments,
 ):
     """Launch dim (K, S): each source point's row of the Gauss-weighted moments of the correspondence field under
@@ -118,7 +145,8 @@ def rigid_stats(
     :func:`sum_rows` adds up per patch. Several sets in one launch: the over-relaxed steps of one iteration.
 
     W = sum w_ij, sx = sum w_ij x_i, sy = sum w_ij y_j, sxy = sum w_ij x_i y_j^T with
-    w_ij = exp(-|R x_i + t - y_j|^2 / (4 sigma^2)); inliers counts source points with a target within 2 sigma.
+    w_ij = exp(-(|R x_i + t - y_j|^2 + lambda^2 (c_i - d_j)^2) / (4 sigma^2)), the colour term where ``colour``
+    has one; inliers counts source points with a target within 2 sigma (in position).
     """
     k, s = wp.tid()
     p = src_patch[s]
@@ -126,7 +154,7 @@ def rigid_stats(
     x = src[s]
     z = rot[kp] * x + trans[kp]
     inv = 1.0 / (4.0 * sigma[p] * sigma[p])
-    w_sum, sy, best = gauss_row(z, tgt, tgt_start[p], tgt_start[p + 1], inv)
+    w_sum, sy, best = gauss_row(z, tgt, tgt_start[p], tgt_start[p + 1], inv, colour, s)
     store_moments(k * src.shape[0] + s, x, w_sum, sy, best, sigma[p], rows)
 
 
@@ -144,11 +172,14 @@ def _walk_box(z0: wp.vec3, z1: wp.vec3, r: float, two: int):
 
 
 @wp.func
-def _gauss_pair(z: wp.vec3, y: wp.vec3, r2: float, inv: float, w_sum: float, sy: wp.vec3, best: float):
-    """One target y's terms of a row's sums (w_sum, sy, best) for transformed source z, where |z - y|^2 <= r2."""
+def _gauss_pair(z: wp.vec3, y: wp.vec3, r2: float, inv: float, w_sum: float, sy: wp.vec3, best: float,
+                colour: Colour, s: int, j: int):
+    """One target y's (row j) terms of a row's sums (w_sum, sy, best) for source row s transformed to z, where
+    |z - y|^2 <= r2 (the reach is in position; the colour term only lowers a pair's weight).
+    """
     d2 = wp.length_sq(z - y)
     if d2 <= r2:
-        w = wp.exp(-d2 * inv)
+        w = wp.exp(-colour_d2(colour, s, j, d2) * inv)
         return w_sum + w, sy + w * y, wp.min(best, d2)
     return w_sum, sy, best
 
@@ -164,6 +195,7 @@ def rigid_stats_cutoff(
     sigma: wp.array(dtype=float),
     reach: float,
     sets: int,
+    colour: Colour,
     rows: Moments,
 ):
     """Launch dim (H, S), H = ceil(K / 2) for K = ``sets`` transform sets: the rows of :func:`rigid_stats`
@@ -199,9 +231,9 @@ def rigid_stats_cutoff(
     j = int(0)
     while wp.hash_grid_query_next(q, j):
         y = tgt[j]
-        w0, sy0, best0 = _gauss_pair(z0, y, r2, inv, w0, sy0, best0)
+        w0, sy0, best0 = _gauss_pair(z0, y, r2, inv, w0, sy0, best0, colour, s, j)
         if two != 0:
-            w1, sy1, best1 = _gauss_pair(z1, y, r2, inv, w1, sy1, best1)
+            w1, sy1, best1 = _gauss_pair(z1, y, r2, inv, w1, sy1, best1, colour, s, j)
     store_moments(k0 * src.shape[0] + s, x, w0, sy0, best0, sg, rows)
     if two != 0:
         store_moments(k1 * src.shape[0] + s, x, w1, sy1, best1, sg, rows)
@@ -432,6 +464,61 @@ def patch_targets(
     for i in range(lane, n, lanes):
         out[o + i] = wp.vec3((wp.vec3d(points[index[start[p] + i]]) - c) / scale)
         out_patch[o + i] = p
+
+
+@wp.kernel
+def patch_values(
+    values: wp.array(dtype=float),
+    index: wp.array(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    per: int,
+    out_start: wp.array(dtype=wp.int32),
+    bad: wp.array(dtype=wp.int32),
+    lanes: int,
+    out: wp.array(dtype=float),
+):
+    """Launch dim (P, lanes): a value of every row of patch p, out[out_start[p] + i] = values[index[start[q] + i]]
+    with q = p % per (a source patch: pick q's reference neighbourhood, the same rows in every frame) or q = p
+    (per = 0: a target patch), lane l writing every lanes-th i. A bad patch (one output row) gets 0.
+    """
+    p, lane = wp.tid()
+    o = out_start[p]
+    if bad[p] != 0:
+        if lane == 0:
+            out[o] = 0.0
+        return
+    q = p
+    if per > 0:
+        q = p % per
+    lo = start[q]
+    for i in range(lane, out_start[p + 1] - o, lanes):
+        out[o + i] = values[index[lo + i]]
+
+
+@wp.kernel
+def relative_rows(start: wp.array(dtype=wp.int32), points: wp.array(dtype=wp.vec3), values: wp.array(dtype=float)):
+    """Launch dim (P,): patch p's values[start[p]:start[p + 1]] as contrast relative to their mean over the rows
+    within one patch radius of its centre (points (rows,) in the patches' units: a source patch is that ball, a
+    target patch twice as wide), v / mean - 1, in place (a float64 sum in row order); all zero where that mean is
+    not positive. The same skin in both patches, so a colour gradient across the face gives both the same mean; a
+    capture's exposure changes between frames and drops out; a plain patch keeps its small contrast, so its
+    sensor noise is not blown up into a pattern.
+    """
+    p = wp.tid()
+    lo = start[p]
+    hi = start[p + 1]
+    s = wp.float64(0.0)
+    n = wp.float64(0.0)
+    for r in range(lo, hi):
+        if wp.length_sq(points[r]) <= 1.0:
+            s += wp.float64(values[r])
+            n += wp.float64(1.0)
+    mean = s / wp.max(n, wp.float64(1.0))
+    for r in range(lo, hi):
+        if mean > wp.float64(1.0e-6):
+            values[r] = float(wp.float64(values[r]) / mean - wp.float64(1.0))
+        else:
+            values[r] = 0.0
 
 
 # The majorise-minimise loop of the rigid registration, on the device: per patch p the state is R (mat33d),

@@ -137,7 +137,7 @@ def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_
     outs = {}
     for name, extra in (("default", []), ("small", ["--patch-points", "16", "--gmm-stiffness", "0.2",
                                                    "--gmm-sigmas", "0.2,0.1", "--gmm-iterations", "2",
-                                                   "--gmm-coarse", "2.5"])):
+                                                   "--gmm-coarse", "2.5", "--colour-weight", "1"])):
         out = str(tmp_path / f"{name}.usdc")
         rc, _, err = run_cli("usd", src, out, *FAST, *extra)
         assert rc == 0, err
@@ -145,7 +145,7 @@ def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_
     assert outs["default"]["patch_points"] == [256, 1024]
     assert outs["default"]["stiffness"] == 0.05
     assert outs["small"] == dict(sigmas=[0.2, 0.1], iterations=2, accel=[1.0, 3.0], patch_points=[16, 64],
-                                 min_inliers=0.6, stiffness=0.2, coarse=2.5, reach=2.5)
+                                 min_inliers=0.6, stiffness=0.2, coarse=2.5, reach=2.5, colour=1.0)
 
 
 

@@ -211,3 +211,47 @@ def test_transform_sets_sharing_a_grid_walk_get_their_own_walks_sums(device):
         for a, b in zip(together, alone):
             np.testing.assert_array_equal(a[k], b)
     assert together[0].min() > 0 and not np.array_equal(together[0][0], together[0][1])
+
+
+def _texture(p):
+    """A skin-like luminance pattern over points p (n, 3): a few waves 0.2-0.6 patch radii long."""
+    return 0.5 + 0.05 * (np.cos(7.0 * p[:, 0] + 1.3 * p[:, 1]) + np.cos(11.0 * p[:, 1] - 2.0 * p[:, 0] + 0.5)
+                         + np.cos(16.0 * (p[:, 0] + p[:, 1])))
+
+
+def test_colour_holds_a_patch_where_its_texture_matches_on_a_plane(device):
+    # a flat patch slid along its plane: the geometry cannot see the slide, the texture that moved with it can
+    rng = np.random.default_rng(5)
+    P, shift = 4, np.array([0.12, -0.08, 0.0])
+    src, tgt, src_c, tgt_c = [], [], [], []
+    for _ in range(P):
+        u = rng.uniform(-0.5, 0.5, (400, 2))
+        x = np.c_[u, np.zeros(len(u))][np.linalg.norm(u, axis=1) < 0.5]
+        v = rng.uniform(-1.0, 1.0, (1600, 2))
+        y = np.c_[v, rng.normal(scale=0.003, size=len(v))][np.linalg.norm(v, axis=1) < 1.0]
+        src.append(x)
+        tgt.append(y)
+        src_c.append(_texture(x))
+        # the target's skin is the source's moved by ``shift``, seen 20 % brighter, with sensor noise
+        tgt_c.append(1.2 * _texture(y - shift) + rng.normal(scale=0.005, size=len(y)))
+    sig = (0.2, 0.1, 0.05)
+    _, t_geo, _ = register_rigid(make_patch_pairs(src, tgt, device=device), sig, iterations=6)
+    pp = make_patch_pairs(src, tgt, device=device, source_colours=src_c, target_colours=tgt_c)
+    _, t_col, _ = register_rigid(pp, sig, iterations=6, colour=3.0)
+    err_geo = np.linalg.norm(t_geo - shift, axis=1)
+    err_col = np.linalg.norm(t_col - shift, axis=1)
+    assert err_geo.mean() > 0.05                    # position alone: nothing on a plane says where it slid
+    assert err_col.max() < 0.02
+    # the colour scale 0 is the position-only registration, the same floats
+    _, t_off, _ = register_rigid(pp, sig, iterations=6, colour=0.0)
+    np.testing.assert_array_equal(t_off, t_geo)
+
+
+def test_a_plain_colour_changes_nothing(device):
+    rng = np.random.default_rng(6)
+    src, tgt, _ = _pairs(rng, P=3, noise=0.01)
+    plain = [np.full(len(x), 0.4) for x in src], [np.full(len(y), 0.7) for y in tgt]
+    _, t0, _ = register_rigid(make_patch_pairs(src, tgt, device=device), (0.2, 0.1), iterations=4)
+    pp = make_patch_pairs(src, tgt, device=device, source_colours=plain[0], target_colours=plain[1])
+    _, t1, _ = register_rigid(pp, (0.2, 0.1), iterations=4, colour=3.0)
+    np.testing.assert_array_equal(t1, t0)

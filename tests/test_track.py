@@ -450,3 +450,43 @@ def test_noisy_landmarks_lean_on_their_patches_registration_and_exact_ones_stay(
     with pytest.raises(ValueError, match="weight"):
         InsertionSettings(landmark_registration=1.5)
     assert InsertionSettings(landmark_registration="off").landmark_registration == 0.0
+
+
+def _textured(cap_dict, seed=1):
+    """A warpface.Capture of a procedural sample with a skin pattern as per-point colours: a function of each
+    point's surface coordinates, so it moves with the skin (the outliers get random colours).
+    """
+    rng = np.random.default_rng(seed)
+    colours = []
+    for uv, s in zip(cap_dict["uvs"], cap_dict["scans"]):
+        c = 0.5 + 0.06 * (np.cos(23 * uv[:, 0] + 5 * uv[:, 1]) + np.cos(31 * uv[:, 1] - 9 * uv[:, 0] + 1)
+                          + np.cos(47 * (uv[:, 0] + uv[:, 1])))
+        colours.append(np.concatenate([c, rng.random(len(s) - len(c))]).astype(np.float32))
+    T = len(cap_dict["scans"])
+    return warpface.Capture(path="textured", scan_prim="/Capture/scan", keypoints_prim="/Capture/landmarks",
+                            times=np.arange(T, dtype=np.float64), scans=cap_dict["scans"],
+                            keypoints=cap_dict["keypoints"], keypoint_ids=np.arange(cap_dict["keypoints"].shape[1]),
+                            colours=colours)
+
+
+def test_a_textured_capture_places_the_skin_closer_with_its_colours(device, sample):
+    import dataclasses
+    cap_dict = sample.build_capture(points=4000, frames=6, seed=3)
+    cap = _textured(cap_dict)
+    s = TrackSettings(device=device)
+    with_colour = _true_error(warpface.track(cap, s), cap_dict, 0)
+    without = _true_error(warpface.track(dataclasses.replace(cap, colours=None), s), cap_dict, 0)
+    # the geometry lets the patches slide along the smooth surface; the pattern that moves with it does not
+    assert with_colour < 0.75 * without
+    # a colour weight of 0 is the untextured run, the same floats
+    off = warpface.track(cap, TrackSettings(device=device, registration=RegistrationSettings(colour=0.0)))
+    plain = warpface.track(dataclasses.replace(cap, colours=None), s)
+    np.testing.assert_array_equal(off.points, plain.points)
+
+
+def test_colours_that_do_not_match_the_scans_are_refused(sample):
+    import dataclasses
+    cap = _textured(sample.build_capture(points=1500, frames=3, seed=2))
+    bad = dataclasses.replace(cap, colours=[c[:-1] for c in cap.colours])
+    with pytest.raises(warpface.WarpfaceError, match="colours at frame 0 have shape"):
+        warpface.track(bad, TrackSettings(device="cpu"))

@@ -66,13 +66,14 @@ def _pose(t):
 
 def build_capture(points=15000, frames=10, seed=7, noise_cm=0.01, keypoint_noise_cm=0.05, outliers=0.001):
     """Returns dict: scans (list of (n_t, 3) float32), keypoints (T, K, 3) float32, truth (T, N0, 3) float32 (where
-    each reference-frame sample really went), uv0 (N0, 2) and weights (T, 3) of the expression curves.
+    each reference-frame sample really went), uv0 (N0, 2) and weights (T, 3) of the expression curves, uvs (each
+    frame's surface coordinates (n_t, 2), outliers not included: the skin each point samples).
     """
     rng = np.random.default_rng(seed)
     ts = np.linspace(0.0, 1.0, frames)
     amp = np.sin(np.pi * ts) ** 2
     weights = np.stack([amp, 0.6 * amp, 0.8 * np.sin(np.pi * ts) ** 4], 1)
-    scans, kps, truth, uv0 = [], [], [], None
+    scans, kps, truth, uv0, uvs = [], [], [], None, []
     for f, t in enumerate(ts):
         R, tr = _pose(t)
         uv = rng.uniform(-1, 1, (points, 2))
@@ -85,13 +86,14 @@ def build_capture(points=15000, frames=10, seed=7, noise_cm=0.01, keypoint_noise
             p = np.concatenate([p, lo + rng.random((n_out, 3)) * (hi - lo)])
         if f == 0:
             uv0 = uv
+        uvs.append(uv)
         scans.append(p.astype(np.float32))
         k = surface(KEYPOINT_UV[:, 0], KEYPOINT_UV[:, 1], *weights[f]) @ R.T + tr
         kps.append((k + rng.normal(scale=keypoint_noise_cm, size=k.shape)).astype(np.float32))
     for f, t in enumerate(ts):
         R, tr = _pose(t)
         truth.append((surface(uv0[:, 0], uv0[:, 1], *weights[f]) @ R.T + tr).astype(np.float32))
-    return dict(scans=scans, keypoints=np.stack(kps), truth=np.stack(truth), uv0=uv0, weights=weights)
+    return dict(scans=scans, keypoints=np.stack(kps), truth=np.stack(truth), uv0=uv0, weights=weights, uvs=uvs)
 
 
 def grid_mesh(n=60):

@@ -29,6 +29,9 @@ class Capture:
     skipped_times: (S,) time codes of frames the capture has but cannot be tracked (an empty scan), and
     skipped_keypoints (S, K, 3) their key points (NaN where missing) or None: the output still gets a sample there
     (warpface.gaps).
+    colours:    T arrays (n_t,) float32, each scan point's luminance (the scan's ``primvars:displayColor``, one
+    per point), or None: a textured capture's skin pattern, which holds the key-point placement where the geometry
+    is smooth (warpface.registration).
     """
 
     path: str
@@ -51,6 +54,7 @@ class Capture:
     keypoint_ids_authored: bool = True
     skipped_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
     skipped_keypoints: np.ndarray | None = None
+    colours: list | None = None
 
     @property
     def mm_per_unit(self) -> float:

@@ -184,20 +184,23 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
         # a wider patch sees more of the face's shape (the chin's curve under skin that slides), and starts the
         # R patch where it lands
         shift_c, rot_c, good_c = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot,
-                                                 rs.coarse * radius, rs, iterations=2 * rs.iterations)
+                                                 rs.coarse * radius, rs, ref_frame, iterations=2 * rs.iterations)
         # a coarse patch that found too little overlap leaves its key point's estimate as it was
         flat_c = flat_c + np.where(good_c[:, None], shift_c, 0.0)
         rot = np.where(good_c[:, None, None], rot_c, np.eye(3))
-    shift, _, good = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs)
+    shift, _, good = _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs,
+                                     ref_frame)
     pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)
     valid[frames] = good.reshape(len(frames), K)
     return pos, valid
 
 
-def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs, iterations=None):
+def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs, ref_frame,
+                    iterations=None):
     """One patch scale of section 5.4: (shift (P, 3), rotation (P, 3, 3), good (P,)) of every frame x pick pair,
     P = frames x picks, centred at flat_c (P, 3) with the deformed source patch turned by rot (P, 3, 3), or not
     turned where rot is None. deformed: the deformed reference points, (T, N, 3) numpy or a Warp array (T, N).
+    Where the scans have colours and rs.colour > 0, the patches are registered in position and colour.
     """
     K = len(picked)
     src_cap, tgt_cap = rs.patch_points
@@ -207,7 +210,8 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
                                     on_device=True)
     # target: the scan of that frame within 2R of the current estimate (gathered, and moved to the patch frame, on
     # the device)
-    tgt_points, tgt_idx, tgt_start = scan_index.gather_points(flat_c, flat_g, 2.0 * radius, tgt_cap, _gather)
+    tgt_points, tgt_idx, tgt_start, tgt_colours = scan_index.gather_points(flat_c, flat_g, 2.0 * radius, tgt_cap,
+                                                                           _gather)
     # patch p = f K + k: frame frames[f], pick k; its points are contiguous, patches in order
     m = np.tile(np.diff(src_start).astype(np.int64), len(frames))
     n = np.diff(tgt_start).astype(np.int64)
@@ -221,14 +225,34 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
         tgt_points, tgt_idx, wp.array(tgt_start.astype(np.int32), dtype=wp.int32, device=dev),
         wp.array(_starts(n_out), dtype=wp.int32, device=dev),
         wp.array(np.ascontiguousarray(flat_c, np.float64), dtype=wp.vec3d, device=dev), bad, float(radius)])
-    pp = patch_pairs(src, src_patch, m_out, tgt, tgt_patch, n_out)
+    src_c = tgt_c = None
+    if rs.colour > 0 and tgt_colours is not None:
+        # a textured capture: each row's colour beside its position (the reference frame's for the sources)
+        src_c = _patch_values(scan_index.frame_colours(ref_frame), src_idx, src_start, K, m_out, bad, dev)
+        tgt_c = _patch_values(tgt_colours, tgt_idx, tgt_start, 0, n_out, bad, dev)
+    pp = patch_pairs(src, src_patch, m_out, tgt, tgt_patch, n_out, src_colour=src_c, tgt_colour=tgt_c)
     # sigma never drops below the spacing of the subsampled patches (in units of R), where the mixture breaks up
     spacing = max(scan_index.cell / 3.0 / radius, np.sqrt(np.pi * 4.0 / tgt_cap), np.sqrt(np.pi / src_cap))
     sig = tuple(max(x, 0.5 * spacing) for x in rs.sigmas)
     R, tr, inl = register_rigid(pp, sig, iterations=iterations or rs.iterations, accel=rs.accel, stiffness=rs.stiffness,
-                              reach=rs.reach)
+                              reach=rs.reach, colour=rs.colour)
     good = ok & (inl >= rs.min_inliers) & (np.linalg.norm(tr, axis=1) <= 0.5)
     return tr * radius, R if rot is None else np.einsum("pij,pjk->pik", R, rot), good
+
+
+def _patch_values(values: wp.array, index: wp.array, start: np.ndarray, per: int, counts: np.ndarray,
+                  bad: wp.array, dev: str) -> wp.array:
+    """Each patch row's value (sum counts,) float32 (kernels.gmm.patch_values): values[index[start[q] + i]] for row
+    i of patch p, q = p % per (sources) or p (per = 0, targets).
+    """
+    total = int(np.sum(counts))
+    out = wp.empty(max(total, 1), dtype=float, device=dev)
+    if len(counts):
+        wp.launch(_g.patch_values, dim=(len(counts), PATCH_LANES),
+                  inputs=[values, index, wp.array(np.asarray(start, np.int32), dtype=wp.int32, device=dev), int(per),
+                          wp.array(_starts(counts), dtype=wp.int32, device=dev), bad, PATCH_LANES], outputs=[out],
+                  device=dev)
+    return out[:total]
 
 
 def _starts(counts: np.ndarray) -> np.ndarray:

@@ -479,16 +479,20 @@ class FrameIndex:
     whole: each chunk is a grouped :class:`PointIndex` built when needed (only one is kept when streaming).
 
     scans: T arrays (n_t, 3) float32. frames_per_chunk: None keeps all frames in one resident chunk.
+    colours: T arrays (n_t,) float32, each point's luminance, or None (``colours_np``, over the concatenation).
     Global point indices run over the concatenation of the scans (``points_np``, ``offsets`` (T + 1,)).
     """
 
-    def __init__(self, scans, *, device: str, frames_per_chunk: int | None = None):
+    def __init__(self, scans, *, device: str, frames_per_chunk: int | None = None, colours: list | None = None):
         self.scans = [np.ascontiguousarray(s, np.float32).reshape(-1, 3) for s in scans]
         self.T = len(self.scans)
         self.device = device
         counts = np.array([len(s) for s in self.scans], np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(counts)])
         self.points_np = np.concatenate(self.scans) if self.T else np.zeros((0, 3), np.float32)
+        self.colours_np = None if colours is None else \
+            np.concatenate([np.asarray(c, np.float32).ravel() for c in colours])
+        self._colours: wp.array | None = None
         spacing = float(np.median([surface_spacing(s) for s in self.scans if len(s)]))
         self.cell = 3.0 * spacing
         self.chunk = int(frames_per_chunk) if frames_per_chunk else max(self.T, 1)
@@ -590,19 +594,34 @@ class FrameIndex:
             idx[sel] = i.numpy().astype(np.int64) + self.offsets[a]
         return dist, idx
 
+    def _resident_colours(self) -> wp.array:
+        """Every frame's colours on the device, uploaded once (every frame resident)."""
+        if self._colours is None:
+            self._colours = wp.array(self.colours_np, dtype=float, device=self.device)
+        return self._colours
+
+    def frame_colours(self, t: int) -> wp.array:
+        """Frame t's colours (n_t,) float32 on the device (the FrameIndex must have colours)."""
+        if not self.streaming:
+            return self._resident_colours()[int(self.offsets[t]): int(self.offsets[t + 1])]
+        return wp.array(self.colours_np[self.offsets[t]: self.offsets[t + 1]], dtype=float, device=self.device)
+
     def gather_points(self, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, gather_fn):
         """The points ``gather`` picks, on the device: (points (X,) vec3, index (U,) int32 into them, start (P + 1,)
-        int64), centre p's being points[index[start[p]:start[p + 1]]]. With every frame resident, points is the
-        index's own and nothing comes to the host but the counts.
+        int64, colours (X,) float32 beside the points or None), centre p's being points[index[start[p]:start[p +
+        1]]]. With every frame resident, points is the index's own and nothing comes to the host but the counts.
         """
         g = np.asarray(groups, np.int64)
         if not self.streaming:
             idx, start, _ = gather_fn(self.index(0), centres, g, radius, cap, on_device=True)
-            return self.index(0).points, idx, np.asarray(start, np.int64)
+            col = None if self.colours_np is None else self._resident_colours()
+            return self.index(0).points, idx, np.asarray(start, np.int64), col
         idx, start, _ = self.gather(centres, g, radius, cap, gather_fn)
         pts = wp.array(self.points_np[idx] if len(idx) else np.zeros((1, 3), np.float32), dtype=wp.vec3,
                        device=self.device)
-        return pts, wp.array(np.arange(len(idx), dtype=np.int32), dtype=wp.int32, device=self.device), start
+        col = None if self.colours_np is None else \
+            wp.array(self.colours_np[idx] if len(idx) else np.zeros(1, np.float32), dtype=float, device=self.device)
+        return pts, wp.array(np.arange(len(idx), dtype=np.int32), dtype=wp.int32, device=self.device), start, col
 
     def gather(self, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, gather_fn):
         """``gather_fn(index, centres, local_groups, radius, cap) -> (idx, start, take)`` chunk by chunk, with the

@@ -5,6 +5,11 @@ cross term of the L2 distance between the two mixtures, over a coarse-to-fine sc
 is a majorise-minimise update: one kernel gathers the Gauss-weighted moments of all pairs on the fly, another
 solves each patch's weighted Procrustes problem (a float64 3x3 SVD) that increases the objective; the loop stays
 on the device, with no copy to the host until it ends.
+
+Where the points carry a colour (a textured capture's per-point luminance), the mixtures live in (position,
+lambda * colour), each patch's colours taken as contrast relative to their mean over the skin within one patch
+radius of its centre: the pairs whose texture agrees weigh more, which holds a patch on smooth skin where its
+texture matches instead of anywhere along the surface (Park, Zhou and Koltun 2017 do the same for ICP).
 """
 from __future__ import annotations
 
@@ -34,6 +39,8 @@ class PatchPairs:
     src_outer: wp.array | None = None       # (P,) mat33d: and of their outer products
     tgt_patch: wp.array | None = None
     src_start: wp.array | None = None       # (P + 1,) int32 patch ranges of src
+    src_colour: wp.array | None = None      # (S,) float32 each source row's colour, relative to its patch's mean
+    tgt_colour: wp.array | None = None      # (U,) float32 and each target row's
     _grids: dict | None = None
 
     def grid(self, cell: float) -> wp.HashGrid:
@@ -52,8 +59,12 @@ class PatchPairs:
         return len(self.m)
 
 
-def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs:
-    """PatchPairs from lists of (m_p, 3) and (n_p, 3) arrays (already normalised to a common frame)."""
+def make_patch_pairs(sources: list, targets: list, *, device: str, source_colours: list | None = None,
+                     target_colours: list | None = None) -> PatchPairs:
+    """PatchPairs from lists of (m_p, 3) and (n_p, 3) arrays (already normalised to a common frame), with each
+    point's colour where given: lists of (m_p,) and (n_p,) arrays (any positive units: each patch's are taken
+    relative to their mean within one unit of the origin).
+    """
     m = np.array([len(s) for s in sources], np.int64)
     n = np.array([len(t) for t in targets], np.int64)
     src = np.concatenate([np.asarray(s, np.float32).reshape(-1, 3) for s in sources])
@@ -63,14 +74,21 @@ def make_patch_pairs(sources: list, targets: list, *, device: str) -> PatchPairs
         return (wp.array(a, dtype=wp.vec3, device=device),
                 wp.array(np.repeat(np.arange(len(counts), dtype=np.int32), counts), dtype=wp.int32, device=device))
 
-    return patch_pairs(*up(src, m), m, *up(tgt, n), n)
+    def values(v):
+        return None if v is None else wp.array(np.concatenate([np.asarray(x, np.float32).ravel() for x in v]),
+                                               dtype=float, device=device)
+
+    return patch_pairs(*up(src, m), m, *up(tgt, n), n, src_colour=values(source_colours),
+                       tgt_colour=values(target_colours))
 
 
 def patch_pairs(src: wp.array, src_patch: wp.array, m: np.ndarray, tgt: wp.array, tgt_patch: wp.array,
-                n: np.ndarray) -> PatchPairs:
+                n: np.ndarray, *, src_colour: wp.array | None = None, tgt_colour: wp.array | None = None) -> PatchPairs:
     """PatchPairs of points already on the device and in each pair's common frame: sources src (sum m,) vec3 in
     patches of m (P,) points, in patch order, src_patch (sum m,) int32 the patch of each; targets tgt (sum n,) and
     tgt_patch likewise. Sums the sources' moments (the stiffness prior's) on the device.
+    src_colour (sum m,), tgt_colour (sum n,) float32: each row's colour (both or neither), made relative to its
+    patch's mean within one unit of the patch's origin in place (kernels.gmm.relative_rows).
     """
     device = str(src.device)
     m, n = np.asarray(m, np.int64), np.asarray(n, np.int64)
@@ -78,11 +96,20 @@ def patch_pairs(src: wp.array, src_patch: wp.array, m: np.ndarray, tgt: wp.array
     src_start = wp.array(np.concatenate([[0], np.cumsum(m)]).astype(np.int32), dtype=wp.int32, device=device)
     src_sum = wp.empty(P, dtype=wp.vec3d, device=device)
     src_outer = wp.empty(P, dtype=wp.mat33d, device=device)
+    tgt_start = wp.array(np.concatenate([[0], np.cumsum(n)]).astype(np.int32), dtype=wp.int32, device=device)
     if P:
         wp.launch(_k.patch_moments, dim=P, inputs=[src, src_start], outputs=[src_sum, src_outer], device=device)
-    return PatchPairs(src, src_patch, tgt, wp.array(np.concatenate([[0], np.cumsum(n)]).astype(np.int32),
-                                                    dtype=wp.int32, device=device),
-                      m, n, src_sum, src_outer, tgt_patch, src_start)
+    if (src_colour is None) != (tgt_colour is None):
+        raise ValueError("patch_pairs: colours for the sources and the targets, or for neither")
+    if src_colour is not None:
+        if src_colour.shape[0] != src.shape[0] or tgt_colour.shape[0] != tgt.shape[0]:
+            raise ValueError(f"patch_pairs: {src_colour.shape[0]} source and {tgt_colour.shape[0]} target colours "
+                             f"for {src.shape[0]} and {tgt.shape[0]} points")
+        if P:
+            for values, start, points in ((src_colour, src_start, src), (tgt_colour, tgt_start, tgt)):
+                wp.launch(_k.relative_rows, dim=P, inputs=[start, points, values], device=device)
+    return PatchPairs(src, src_patch, tgt, tgt_start, m, n, src_sum, src_outer, tgt_patch, src_start, src_colour,
+                      tgt_colour)
 
 
 def _moments(n: int, dev: str) -> _k.Moments:
@@ -103,10 +130,22 @@ def _moments64(n: int, dev: str) -> _k.Moments64:
     return m
 
 
+def _colour(pp: PatchPairs, a: int, b: int, scale: float) -> _k.Colour:
+    """The colour term of source rows a..b (a chunk of the launch) at colour scale lambda (0 or no colours: off)."""
+    c = _k.Colour()
+    on = scale > 0 and pp.src_colour is not None
+    dev = str(pp.src.device)
+    c.src = pp.src_colour[a:b] if on else wp.zeros(1, dtype=float, device=dev)
+    c.tgt = pp.tgt_colour if on else wp.zeros(1, dtype=float, device=dev)
+    c.scale2 = float(scale * scale) if on else 0.0
+    return c
+
+
 def _device_stats(pp: PatchPairs, Rw: wp.array, tw: wp.array, sw: wp.array, reach: float | None, sigma_max: float,
-                  out: _k.Moments64 | None = None) -> _k.Moments64:
+                  out: _k.Moments64 | None = None, colour: float = 0.0) -> _k.Moments64:
     """Per-patch moments (K * P,) float64 on the device under K transform sets Rw, tw (K * P,) float32 (set k's
-    patch p at k * P + p), sigma sw (P,); reach: sum only pairs within reach * 2 sigma (None: all).
+    patch p at k * P + p), sigma sw (P,); reach: sum only pairs within reach * 2 sigma (None: all); colour: the
+    colour coordinate's scale lambda in the patches' units per unit of relative contrast (0: position only).
     """
     dev = str(pp.src.device)
     P = pp.count
@@ -119,12 +158,13 @@ def _device_stats(pp: PatchPairs, Rw: wp.array, tw: wp.array, sw: wp.array, reac
         # device and run
         n = b - a
         rows = _moments(K * n, dev)
+        col = _colour(pp, a, b, colour)
         if grid is None:
             wp.launch(_k.rigid_stats, dim=(K, n), inputs=[pp.src[a:b], pp.src_patch[a:b], pp.tgt, pp.tgt_start, Rw,
-                                                          tw, sw], outputs=[rows], device=dev)
+                                                          tw, sw, col], outputs=[rows], device=dev)
         else:
             wp.launch(_k.rigid_stats_cutoff, dim=(-(-K // 2), n), inputs=[grid.id, pp.src[a:b], pp.src_patch[a:b],
-                                                                         pp.tgt, Rw, tw, sw, float(reach), K],
+                                                                         pp.tgt, Rw, tw, sw, float(reach), K, col],
                       outputs=[rows], device=dev)
         parts[a] = _moments(K * P, dev)
         wp.launch(_k.sum_rows, dim=(K, P), inputs=[pp.src_start, int(a), int(n), rows], outputs=[parts[a]],
@@ -155,7 +195,7 @@ def _stats(pp: PatchPairs, R: np.ndarray, t: np.ndarray, sigma: np.ndarray, reac
 
 
 def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2.0, 4.0), stiffness: float = 0.0,
-                   R0=None, t0=None, reach: float | None = 3.0):
+                   R0=None, t0=None, reach: float | None = 3.0, colour: float = 0.0):
     """Register every source patch onto its target over the sigma schedule ``sigmas`` (coarse to fine, in the
     patches' normalised units).
 
@@ -164,6 +204,8 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
     constrain (along the normal, across features) follows the data.
     reach: Gauss transforms sum only the pairs within reach * 2 sigma, found on a patch-grouped hash grid (their
     weights are above exp(-reach^2)); None sums every pair.
+    colour: lambda, the scale of the colour coordinate (in the patches' units per unit of contrast relative to the
+    patch's mean) where ``pp`` has colours; 0 registers the positions alone.
     Returns R (P, 3, 3), t (P, 3) float64 (x -> R x + t), and the inlier fraction (P,): the share of source points
     with a target within 2 sigma of the finest scale after registration.
     """
@@ -191,18 +233,18 @@ def register_rigid(pp: PatchPairs, sigmas, *, iterations: int = 8, accel=(1.0, 2
     for s in sigmas:
         sw = wp.full(P, np.float32(s), dtype=float, device=dev)
         s64 = wp.float64(s)
-        _device_stats(pp, R32, t32, sw, reach, float(s), out=state)
+        _device_stats(pp, R32, t32, sw, reach, float(s), out=state, colour=colour)
         wp.launch(_k.mm_begin, dim=P, inputs=[state, Rd, td, s64, prior], outputs=[a, J], device=dev)
         for _ in range(iterations):
             # The MM step is monotone but slow along weakly constrained (sliding) directions; it is tried
             # over-relaxed too, and per patch the trial that raises the objective most is kept.
             wp.launch(_k.mm_trials, dim=P, inputs=[state, Rd, td, a, prior, steps],
                       outputs=[trial_R, trial_t, trial_R32, trial_t32], device=dev)
-            _device_stats(pp, trial_R32, trial_t32, sw, reach, float(s), out=trials)
+            _device_stats(pp, trial_R32, trial_t32, sw, reach, float(s), out=trials, colour=colour)
             wp.launch(_k.mm_select, dim=P, inputs=[trials, trial_R, trial_t, K, a, s64, prior],
                       outputs=[state, Rd, td, J, R32, t32], device=dev)
     final = _device_stats(pp, R32, t32, wp.full(P, np.float32(sigmas[-1]), dtype=float, device=dev), reach,
-                          float(sigmas[-1]))
+                          float(sigmas[-1]), colour=colour)
     return Rd.numpy(), td.numpy(), final.inliers.numpy() / np.maximum(pp.m, 1)
 
 

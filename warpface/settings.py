@@ -305,6 +305,10 @@ class RegistrationSettings(_Validated):
                              "(occlusion, holes, parted lips)", metavar="F", ge=0.0, le=1.0)
     stiffness: float = opt(0.05, "prior that keeps sliding the geometry cannot see at the current estimate; 0 = "
                            "plain GMM L2", flag="--gmm-stiffness", metavar="MU", ge=0.0)
+    colour: float = opt(3.0, "where the scans carry colours (primvars:displayColor), register each patch in position "
+                        "and colour: a luminance difference as large as the patch's mean counts as LAMBDA x R of "
+                        "distance, so the skin's texture holds a patch that the smooth geometry lets slide; 0 = "
+                        "position only", flag="--colour-weight", metavar="LAMBDA", ge=0.0)
     coarse: float = opt(0.0, "first register a patch F x R (same point caps, so sparser) and start the R patch "
                         "where it lands: it sees the shape under skin that slides, but bends less; 0 = one scale",
                         flag="--gmm-coarse", metavar="F", ge=0.0)

@@ -209,6 +209,20 @@ class Estimate:
                         error=distance)
 
 
+def _checked_colours(capture: Capture) -> list | None:
+    """The capture's per-point colours, checked against its scans (one per point in every frame), or None."""
+    if capture.colours is None:
+        return None
+    if len(capture.colours) != capture.frames:
+        raise WarpfaceError(f"{capture.path}: {len(capture.colours)} frames of colours for {capture.frames} frames")
+    for t, (c, sc) in enumerate(zip(capture.colours, capture.scans)):
+        c = np.asarray(c)
+        if c.shape != (len(sc),) or not np.isfinite(c).all():
+            raise WarpfaceError(f"{capture.path}: colours at frame {t} have shape {c.shape}, expected ({len(sc)},) "
+                                f"finite values, one per scan point")
+    return capture.colours
+
+
 class Tracker:
     """One capture's tracking run.
 
@@ -229,7 +243,8 @@ class Tracker:
         self.N = len(self.F0)
         with self.report.bar(2, "indexing scans") as bar:
             # frames_per_chunk streams long captures: only one chunk of frames is on the device at a time
-            self.scan_index = FrameIndex(capture.scans, device=self.device, frames_per_chunk=s.frames_per_chunk)
+            self.scan_index = FrameIndex(capture.scans, device=self.device, frames_per_chunk=s.frames_per_chunk,
+                                         colours=_checked_colours(capture))
             bar.update()
             self.ref_index = PointIndex(self.F0, device=self.device)
             bar.update()

@@ -137,3 +137,47 @@ def test_nan_points_and_empty_frames_are_skipped_with_warnings(tmp_path, sample)
     sample.write_capture(str(tmp_path / "refnan.usdc"), cap)
     with pytest.raises(WarpfaceError, match="reference frame"):
         read_capture(str(tmp_path / "refnan.usdc"))
+
+
+def _author_colours(path, colours, interpolation=UsdGeom.Tokens.vertex):
+    """Author primvars:displayColor (per frame, (n_t, 3) each) on a written capture's scan."""
+    st = Usd.Stage.Open(path)
+    pv = UsdGeom.PrimvarsAPI(st.GetPrimAtPath("/Capture/scan")).CreatePrimvar(
+        "displayColor", Sdf.ValueTypeNames.Color3fArray, interpolation)
+    for t, c in enumerate(colours):
+        pv.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(c, np.float32)), t)
+    st.GetRootLayer().Save()
+
+
+def test_scan_colours_are_read_as_luminance_and_follow_the_dropped_points(tmp_path, sample):
+    cap = sample.build_capture(points=1500, frames=4, seed=3)
+    rng = np.random.default_rng(0)
+    rgb = [rng.random((len(s), 3)).astype(np.float32) for s in cap["scans"]]
+    cap["scans"][1][:10] = np.nan                  # these points' colours go with them
+    cap["scans"][2] = np.zeros((0, 3), np.float32)
+    rgb[2] = np.zeros((0, 3), np.float32)
+    p = str(tmp_path / "colour.usdc")
+    sample.write_capture(p, cap)
+    _author_colours(p, rgb)
+    c = read_capture(p)
+    luma = [x @ np.array([0.2126, 0.7152, 0.0722], np.float32) for x in rgb]
+    assert len(c.colours) == c.frames == 3
+    np.testing.assert_allclose(c.colours[0], luma[0], rtol=1e-6)
+    np.testing.assert_allclose(c.colours[1], luma[1][10:], rtol=1e-6)
+    np.testing.assert_allclose(c.colours[2], luma[3], rtol=1e-6)
+    assert all(len(x) == len(s) and x.dtype == np.float32 for x, s in zip(c.colours, c.scans))
+
+
+def test_scan_colours_that_do_not_match_the_points_are_left_out_with_a_warning(tmp_path, sample):
+    cap = sample.build_capture(points=1200, frames=3, seed=4)
+    p = str(tmp_path / "short.usdc")
+    sample.write_capture(p, cap)
+    _author_colours(p, [np.full((len(s) - (t == 1), 3), 0.5, np.float32) for t, s in enumerate(cap["scans"])])
+    c = read_capture(p)
+    assert c.colours is None
+    assert any("displayColor" in w and "expected" in w for w in c.warnings)
+    q = str(tmp_path / "constant.usdc")
+    sample.write_capture(q, cap)
+    _author_colours(q, [np.full((1, 3), 0.5, np.float32)] * 3, UsdGeom.Tokens.constant)
+    c = read_capture(q)
+    assert c.colours is None and not any("displayColor" in w for w in c.warnings)

@@ -88,13 +88,15 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
         v = pattr.Get(Usd.TimeCode(t))
         a = np.zeros((0, 3), np.float32) if v is None else np.asarray(v, dtype=np.float32).reshape(-1, 3)
         scans.append(a)
+    colours = _read_colours(prim, sp, times, scans, warnings)
 
     # key points: a prim, or cameras with images to detect them in
     kpath = keypoints_prim or DEFAULT_KEYPOINTS
     kprim = stage.GetPrimAtPath(kpath)
     have_prim = bool(kprim) and kprim.IsValid()
     if scan_only:
-        return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, [])
+        return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, [],
+                       colours=colours)
     views = []
     if detect or not have_prim:
         views = find_views(stage, path, "/" + sp.split("/")[1], times)
@@ -105,10 +107,11 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
         raise WarpfaceError(f"{path}: no camera with a warpface:image attribute under {'/' + sp.split('/')[1]}; "
                             f"landmarks can only be detected in a capture's images")
     if not have_prim or detect:
-        return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, views)
+        return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, views,
+                       colours=colours)
     keypoints, ids, names, confidence, authored = _read_keypoints(path, kprim, kpath, times)
     cap = _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
-                  confidence)
+                  confidence, colours)
     cap.keypoint_ids_authored = authored
     return cap
 
@@ -135,6 +138,38 @@ def _selected_times(path, prim, sp, frames, reference_frame) -> np.ndarray:
     if len(times) < 2:
         raise WarpfaceError(f"{path}: the selection holds {len(times)} frame, expected at least 2")
     return times
+
+
+# Rec. 709 luma weights: the registration compares a patch's pattern, for which one channel of brightness is enough
+LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def _read_colours(prim, sp, times, scans, warnings) -> list | None:
+    """Each frame's per-point luminance (n_t,) float32 from the scan's ``primvars:displayColor`` (vertex or varying
+    interpolation, one colour per point at every selected time), or None where it has none or a constant one. A
+    colour count that does not match the frame's points leaves every frame's colours out, with a warning; a
+    non-finite colour becomes its frame's median, with a warning.
+    """
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+    if not pv or not pv.HasAuthoredValue() or pv.GetInterpolation() not in (UsdGeom.Tokens.vertex,
+                                                                            UsdGeom.Tokens.varying):
+        return None
+    out = []
+    for t, s in zip(times, scans):
+        v = pv.ComputeFlattened(Usd.TimeCode(t))
+        c = np.zeros((0, 3), np.float32) if v is None else np.asarray(v, np.float32).reshape(-1, 3)
+        if len(c) != len(s):
+            warnings.append(f"{sp}.primvars:displayColor has {len(c)} colours at time {t:g}, expected {len(s)} (one "
+                            f"per point); the capture's colours are not used")
+            return None
+        lum = c @ LUMA
+        bad = ~np.isfinite(lum)
+        if bad.any():
+            warnings.append(f"{sp}.primvars:displayColor at time {t:g}: {int(bad.sum())} NaN/inf colours, set to the "
+                            f"frame's median")
+            lum[bad] = np.median(lum[~bad]) if (~bad).any() else 0.0
+        out.append(lum.astype(np.float32))
+    return out
 
 
 def _read_keypoints(path, kprim, kpath, times):
@@ -178,7 +213,7 @@ def _read_keypoints(path, kprim, kpath, times):
 
 
 def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, reference_frame, warnings, views,
-            confidence=None):
+            confidence=None, colours=None):
 
     # frames that cannot be used
     ref_index = 0 if reference_frame is None else int(np.flatnonzero(np.abs(times - reference_frame) < 1e-6)[0])
@@ -196,6 +231,8 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
         if bad.any():
             warnings.append(f"{sp} at time {t:g}: dropped {int(bad.sum())} NaN/inf scan points")
             scans[i] = s[~bad]
+            if colours is not None:
+                colours[i] = colours[i][~bad]
         if len(scans[i]) == 0:
             warnings.append(f"{sp} at time {t:g}: empty frame: not tracked; its output sample comes from its key "
                             f"points or the frames beside it")
@@ -205,6 +242,8 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
         ref_t = times[ref_index]
         times = times[keep]
         scans = [s for s, k in zip(scans, keep) if k]
+        if colours is not None:
+            colours = [c for c, k in zip(colours, keep) if k]
         if keypoints is not None:
             keypoints = keypoints[keep]
         if confidence is not None:
@@ -240,7 +279,7 @@ def _finish(stage, path, prim, sp, times, scans, keypoints, ids, names, kpath, r
                   keypoint_ids=ids, keypoint_names=names, topology=topology, reference=ref_index,
                   meters_per_unit=mpu, up_axis=str(UsdGeom.GetStageUpAxis(stage)), time_codes_per_second=tcps,
                   frames_per_second=fps, warnings=warnings, views=views, keypoint_confidence=confidence,
-                  skipped_times=skipped_times, skipped_keypoints=skipped_kp)
+                  skipped_times=skipped_times, skipped_keypoints=skipped_kp, colours=colours)
     if keypoints is not None:
         cap.check_keypoints()
     return cap
@@ -265,6 +304,9 @@ def describe_capture(path: str) -> str:
             extra = ""
             if prim.IsA(UsdGeom.Points) and UsdGeom.Points(prim).GetIdsAttr().HasAuthoredValue():
                 extra = ", ids"
+            pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+            if pv and pv.HasAuthoredValue() and pv.GetInterpolation() in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+                extra += ", a colour per point"
             lines.append(f"  {prim.GetPath()} ({prim.GetTypeName()}): {len(ts)} time samples, points "
                          f"{min(counts)}-{max(counts)} per frame{extra}")
         elif prim.IsA(UsdGeom.Camera):
