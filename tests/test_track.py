@@ -227,10 +227,10 @@ def test_patch_cap_bounds_the_registered_patches(device, small_capture, monkeypa
     seen = {}
     make = ins.patch_pairs
 
-    def spy(src, src_patch, m, tgt, tgt_patch, n):
+    def spy(src, src_patch, m, tgt, tgt_patch, n, **colours):
         seen["m"], seen["n"] = int(np.max(m)), int(np.max(n))
         assert src.shape[0] == m.sum() and tgt.shape[0] == n.sum()
-        return make(src, src_patch, m, tgt, tgt_patch, n)
+        return make(src, src_patch, m, tgt, tgt_patch, n, **colours)
 
     monkeypatch.setattr(ins, "patch_pairs", spy)
     s = RegistrationSettings(patch_points=(10, 20))
