@@ -490,3 +490,13 @@ def test_colours_that_do_not_match_the_scans_are_refused(sample):
     bad = dataclasses.replace(cap, colours=[c[:-1] for c in cap.colours])
     with pytest.raises(warpface.WarpfaceError, match="colours at frame 0 have shape"):
         warpface.track(bad, TrackSettings(device="cpu"))
+
+
+def test_a_textured_capture_streamed_in_chunks_gives_the_same_result(device, sample):
+    # the colours follow the scans through the chunks: each chunk's patches see their own frames' colours
+    cap = _textured(sample.build_capture(points=3000, frames=5, seed=4))
+    ins = InsertionSettings(iterations=2, candidates=600)
+    whole = warpface.track(cap, TrackSettings(device=device, insertion=ins))
+    streamed = warpface.track(cap, TrackSettings(device=device, insertion=ins, frames_per_chunk=2))
+    np.testing.assert_allclose(streamed.points, whole.points, atol=2e-5)
+    assert [r.keypoints for r in streamed.iterations] == [r.keypoints for r in whole.iterations]
