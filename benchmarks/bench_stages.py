@@ -8,7 +8,8 @@ Stages (each against its reference in the same run):
   nearest    Warp hash grid vs scipy cKDTree (exact distances compared)
   candidates the section 5.2 neighbourhood error sums (Warp hash-grid radius queries) vs cKDTree.query_ball_point
   GMM        one 2,000-point patch against a 4,000-point patch: warpface's GMM L2 vs pycpd's rigid CPD
-  whole run  `warpface usd` on the procedural sample at each size, per device: read / track / write seconds,
+  whole run  `warpface usd` on the procedural sample at each size, per device (with --texture also the same
+             sample with its points' colours): read / track / write seconds,
              seconds per section 5 iteration with its split (candidates / refinement / RBF + nearest evaluation),
              peak CUDA pool memory, and a numpy .npy save + load of the same arrays as the I/O floor
 
@@ -93,23 +94,29 @@ def _io_floor(path_npz_dir, points, frames):
     return time.perf_counter() - t0
 
 
-def stage_whole(sizes, devs, iterations: int, chunk: int = 0):
+def stage_whole(sizes, devs, iterations: int, chunk: int = 0, texture: bool = False):
     rows = []
     d = tempfile.mkdtemp()
     for size in sizes:
         n, t = (int(v) for v in size.lower().split("x"))
-        cap = os.path.join(d, f"cap-{n}-{t}.usdc")
-        subprocess.run([sys.executable, os.path.join(ROOT, "usd_samples", "make_sample.py"), cap, "--points", str(n),
-                        "--frames", str(t)], check=True, capture_output=True)
         floor = _io_floor(d, n, t)
+        runs = [(False, c) for c in ([0, chunk] if chunk else [0])] + ([(True, 0)] if texture else [])
+        for textured in sorted({r[0] for r in runs}):
+            cap = os.path.join(d, f"cap-{n}-{t}{'-tex' if textured else ''}.usdc")
+            subprocess.run([sys.executable, os.path.join(ROOT, "usd_samples", "make_sample.py"), cap, "--points",
+                            str(n), "--frames", str(t)] + (["--texture"] if textured else []), check=True,
+                           capture_output=True)
         for dev in devs:
-            for c in ([0, chunk] if chunk else [0]):
-                wall, r = _run(cap, os.path.join(d, f"out-{n}-{dev.replace(':', '')}-{c}.usdc"), dev, iterations, c)
+            for textured, c in runs:
+                cap = os.path.join(d, f"cap-{n}-{t}{'-tex' if textured else ''}.usdc")
+                wall, r = _run(cap, os.path.join(d, f"out-{n}-{dev.replace(':', '')}-{c}-{int(textured)}.usdc"), dev,
+                               iterations, c)
                 its = [x for x in r["iterations"][1:] if "stage_seconds" in x]
                 split = {k: np.mean([x["stage_seconds"][k] for x in its]) for k in ("candidates", "refine", "evaluate")} \
                     if its else {}
                 peak = r.get("peak_device_bytes")
-                rows.append(dict(size=f"{n}x{t}", device=dev, chunk=c or "-", wall_s=f"{wall:.2f}",
+                rows.append(dict(size=f"{n}x{t}", device=dev, chunk=c or "-", colours="yes" if textured else "-",
+                                 wall_s=f"{wall:.2f}",
                                  read_s=r["read_seconds"], track_s=r["track_seconds"], write_s=r["write_seconds"],
                                  npy_io_floor_s=f"{floor:.2f}",
                                  s_per_iter=f"{np.mean([x['seconds'] for x in its]):.2f}" if its else "-",
@@ -118,7 +125,7 @@ def stage_whole(sizes, devs, iterations: int, chunk: int = 0):
                                  peak_GB="-" if peak is None else f"{peak / 1e9:.2f}", mean_mm=r["mean_mm"]))
     return (f"whole `warpface usd` run (procedural sample, --iterations {iterations}); s_per_iter split into "
             f"candidates / refinement / evaluation (RBF fit + deformation + nearest)", rows,
-            ["size", "device", "chunk", "wall_s", "read_s", "track_s", "write_s", "npy_io_floor_s", "s_per_iter",
+            ["size", "device", "chunk", "colours", "wall_s", "read_s", "track_s", "write_s", "npy_io_floor_s", "s_per_iter",
              "cand_s", "refine_s", "eval_s", "iters", "peak_GB", "mean_mm"])
 
 
@@ -134,6 +141,8 @@ def main():
     ap.add_argument("--devices", nargs="+", default=None)
     ap.add_argument("--whole-devices", nargs="+", default=None, help="devices of the whole runs (default: --devices)")
     ap.add_argument("--skip-whole", action="store_true")
+    ap.add_argument("--texture", action="store_true", help="also run each size with the sample's skin pattern as its "
+                    "points' colours (the colour term of the registration)")
     ap.add_argument("--quick", action="store_true", help="small sizes: a smoke run of the script itself")
     a = ap.parse_args()
     if a.quick:
@@ -152,7 +161,8 @@ def main():
         lambda: bench_gmm.measure(argparse.Namespace(source=2000, target=4000, devices=devs)),
     ]
     if not a.skip_whole:
-        stages.append(lambda: stage_whole(a.sizes, a.whole_devices or devs, a.iterations, a.frames_per_chunk))
+        stages.append(lambda: stage_whole(a.sizes, a.whole_devices or devs, a.iterations, a.frames_per_chunk,
+                                          a.texture))
     for st in stages:
         title, rows, cols = st()
         print(title)

@@ -452,21 +452,15 @@ def test_noisy_landmarks_lean_on_their_patches_registration_and_exact_ones_stay(
     assert InsertionSettings(landmark_registration="off").landmark_registration == 0.0
 
 
-def _textured(cap_dict, seed=1):
-    """A warpface.Capture of a procedural sample with a skin pattern as per-point colours: a function of each
-    point's surface coordinates, so it moves with the skin (the outliers get random colours).
+def _textured(cap_dict):
+    """A warpface.Capture of a procedural sample with its skin pattern as per-point colours (the sample's
+    skin_luminance at each point's surface coordinates: it moves with the skin; the outliers' are random).
     """
-    rng = np.random.default_rng(seed)
-    colours = []
-    for uv, s in zip(cap_dict["uvs"], cap_dict["scans"]):
-        c = 0.5 + 0.06 * (np.cos(23 * uv[:, 0] + 5 * uv[:, 1]) + np.cos(31 * uv[:, 1] - 9 * uv[:, 0] + 1)
-                          + np.cos(47 * (uv[:, 0] + uv[:, 1])))
-        colours.append(np.concatenate([c, rng.random(len(s) - len(c))]).astype(np.float32))
     T = len(cap_dict["scans"])
     return warpface.Capture(path="textured", scan_prim="/Capture/scan", keypoints_prim="/Capture/landmarks",
                             times=np.arange(T, dtype=np.float64), scans=cap_dict["scans"],
                             keypoints=cap_dict["keypoints"], keypoint_ids=np.arange(cap_dict["keypoints"].shape[1]),
-                            colours=colours)
+                            colours=cap_dict["colours"])
 
 
 def test_a_textured_capture_places_the_skin_closer_with_its_colours(device, sample):

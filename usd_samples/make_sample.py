@@ -1,6 +1,6 @@
 """Generate usd_samples/face_capture.usdc: a small procedural face capture with known ground truth.
 
-    python usd_samples/make_sample.py [OUT.usdc] [--points 15000] [--frames 10] [--seed 7] [--mesh]
+    python usd_samples/make_sample.py [OUT.usdc] [--points 15000] [--frames 10] [--seed 7] [--mesh] [--texture]
 
 The face is an analytic height field (forehead, brows, eye sockets, nose, cheeks, lips, chin) in centimetres.
 Each frame is an independent random sample of the moving surface (no correspondence between frames) with
@@ -67,7 +67,8 @@ def _pose(t):
 def build_capture(points=15000, frames=10, seed=7, noise_cm=0.01, keypoint_noise_cm=0.05, outliers=0.001):
     """Returns dict: scans (list of (n_t, 3) float32), keypoints (T, K, 3) float32, truth (T, N0, 3) float32 (where
     each reference-frame sample really went), uv0 (N0, 2) and weights (T, 3) of the expression curves, uvs (each
-    frame's surface coordinates (n_t, 2), outliers not included: the skin each point samples).
+    frame's surface coordinates (n_t, 2), outliers not included: the skin each point samples) and colours (each
+    frame's (n_t,) float32 luminance of that skin, skin_luminance).
     """
     rng = np.random.default_rng(seed)
     ts = np.linspace(0.0, 1.0, frames)
@@ -93,7 +94,18 @@ def build_capture(points=15000, frames=10, seed=7, noise_cm=0.01, keypoint_noise
     for f, t in enumerate(ts):
         R, tr = _pose(t)
         truth.append((surface(uv0[:, 0], uv0[:, 1], *weights[f]) @ R.T + tr).astype(np.float32))
-    return dict(scans=scans, keypoints=np.stack(kps), truth=np.stack(truth), uv0=uv0, weights=weights, uvs=uvs)
+    # a skin pattern fixed to the surface, as a textured capture's per-point colour (outliers: random)
+    crng = np.random.default_rng(seed + 1000)
+    colours = [np.concatenate([skin_luminance(uv), crng.random(len(s) - len(uv))]).astype(np.float32)
+               for uv, s in zip(uvs, scans)]
+    return dict(scans=scans, keypoints=np.stack(kps), truth=np.stack(truth), uv0=uv0, weights=weights, uvs=uvs,
+                colours=colours)
+
+
+def skin_luminance(uv):
+    """A skin-like luminance pattern (n,) at surface coordinates uv (n, 2): three waves 1.3-2.7 mm long, +-18 %."""
+    return 0.5 + 0.06 * (np.cos(23 * uv[:, 0] + 5 * uv[:, 1]) + np.cos(31 * uv[:, 1] - 9 * uv[:, 0] + 1)
+                         + np.cos(47 * (uv[:, 0] + uv[:, 1])))
 
 
 def grid_mesh(n=60):
@@ -114,9 +126,12 @@ def grid_mesh(n=60):
     return uv[inside], np.full(len(tris), 3, np.int32), tris.ravel()
 
 
-def write_capture(path, cap=None, *, mesh=False, fps=24.0, meters_per_unit=0.01, frames=10, points=15000, seed=7):
-    """Write a capture in the warpface input contract: /Capture/scan and /Capture/landmarks."""
-    from pxr import Usd, UsdGeom, Vt
+def write_capture(path, cap=None, *, mesh=False, fps=24.0, meters_per_unit=0.01, frames=10, points=15000, seed=7,
+                  texture=False):
+    """Write a capture in the warpface input contract: /Capture/scan and /Capture/landmarks; with texture, the
+    points' colours as the scan's primvars:displayColor (a textured capture).
+    """
+    from pxr import Sdf, Usd, UsdGeom, Vt
     cap = cap or build_capture(points=points, frames=frames, seed=seed)
     T = len(cap["scans"])
     stage = Usd.Stage.CreateNew(path)
@@ -143,6 +158,10 @@ def write_capture(path, cap=None, *, mesh=False, fps=24.0, meters_per_unit=0.01,
         scan.CreateWidthsAttr(Vt.FloatArray([0.05]))
         scan.SetWidthsInterpolation(UsdGeom.Tokens.constant)
         frames_pts = cap["scans"]
+    colour = None
+    if texture and not mesh:
+        colour = UsdGeom.PrimvarsAPI(scan.GetPrim()).CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray,
+                                                                   UsdGeom.Tokens.vertex)
     lm = UsdGeom.Points.Define(stage, "/Capture/landmarks")
     lm.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.arange(cap["keypoints"].shape[1], dtype=np.int64)))
     for t in range(T):
@@ -151,6 +170,9 @@ def write_capture(path, cap=None, *, mesh=False, fps=24.0, meters_per_unit=0.01,
         arr = Vt.Vec3fArray.FromNumpy(p)
         scan.GetPointsAttr().Set(arr, t)
         scan.GetExtentAttr().Set(UsdGeom.PointBased.ComputeExtent(arr), t)
+        if colour is not None:
+            grey = np.repeat(np.clip(cap["colours"][t], 0.0, 1.0)[:, None], 3, axis=1).astype(np.float32)
+            colour.Set(Vt.Vec3fArray.FromNumpy(grey), t)
         k = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(cap["keypoints"][t], np.float32))
         lm.GetPointsAttr().Set(k, t)
         lm.GetExtentAttr().Set(UsdGeom.PointBased.ComputeExtent(k), t)
@@ -196,6 +218,8 @@ if __name__ == "__main__":
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--mesh", action="store_true")
+    ap.add_argument("--texture", action="store_true", help="give the scan's points a skin pattern as their colours "
+                    "(primvars:displayColor), which the tracker uses to hold the skin where its pattern matches")
     ap.add_argument("--performance", action="store_true", help="write the animated face Mesh instead (the input of "
                     "`warpface synth OUT capture.usdc --write-landmarks`, which scans it with cameras and images)")
     a = ap.parse_args()
@@ -203,6 +227,6 @@ if __name__ == "__main__":
     if a.performance:
         write_performance(tmp, frames=a.frames)
     else:
-        write_capture(tmp, mesh=a.mesh, frames=a.frames, points=a.points, seed=a.seed)
+        write_capture(tmp, mesh=a.mesh, frames=a.frames, points=a.points, seed=a.seed, texture=a.texture)
     os.replace(tmp, a.out)
     print(f"wrote {a.out} ({os.path.getsize(a.out) / 1e6:.1f} MB)")

@@ -376,6 +376,9 @@ class Tracker:
         elif (marked := ibug.markers(kp.ids)).any():
             self.note(f"landmarks: {int((~marked).sum())} numbered as iBUG's and {int(marked.sum())} markers (ids "
                       f"from 68 up), tracked as plain landmarks")
+        if self.scan_index.colours_np is not None and self.settings.registration.colour > 0:
+            self.note(f"the scan's colours: key points placed by position and colour (--colour-weight "
+                      f"{self.settings.registration.colour:g})")
         return kp
 
     def note(self, line: str) -> None:
