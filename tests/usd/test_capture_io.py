@@ -181,3 +181,76 @@ def test_scan_colours_that_do_not_match_the_points_are_left_out_with_a_warning(t
     _author_colours(q, [np.full((1, 3), 0.5, np.float32)] * 3, UsdGeom.Tokens.constant)
     c = read_capture(q)
     assert c.colours is None and not any("displayColor" in w for w in c.warnings)
+
+
+def _textured_mesh_capture(tmp_path, sample, *, face_varying=False, missing=False):
+    """A mesh capture whose scan is bound to a UsdPreviewSurface with a texture per frame (inputs:file time-sampled:
+    frames 0-1 one image, frames 2-3 its negative); returns (path, st (V, 2), the two images (H, W) in [0, 1]).
+    """
+    import cv2
+    from pxr import UsdShade
+    cap = sample.build_capture(points=1500, frames=4, seed=5)
+    p = str(tmp_path / "textured_mesh.usda")
+    sample.write_capture(p, cap, mesh=True)
+    h, w = 64, 96
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = (0.5 + 0.4 * np.sin(2 * np.pi * xx / w) * np.cos(np.pi * yy / h)).astype(np.float32)
+    files = []
+    for k, im in enumerate((img, 1.0 - img)):
+        f = str(tmp_path / f"skin{k}.png")
+        cv2.imwrite(f, np.round(im * 255).astype(np.uint8))
+        files.append(f)
+    st = Usd.Stage.Open(p)
+    mesh = UsdGeom.Mesh(st.GetPrimAtPath("/Capture/scan"))
+    uv, _, idx = sample.grid_mesh()
+    st_values = (uv + 1.0) / 2.0
+    if face_varying:
+        pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                     UsdGeom.Tokens.faceVarying)
+        pv.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(st_values[idx], np.float32)))
+    else:
+        pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex)
+        pv.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(st_values, np.float32)))
+    mat = UsdShade.Material.Define(st, "/Capture/skin")
+    surf = UsdShade.Shader.Define(st, "/Capture/skin/surface")
+    surf.CreateIdAttr("UsdPreviewSurface")
+    tex = UsdShade.Shader.Define(st, "/Capture/skin/texture")
+    tex.CreateIdAttr("UsdUVTexture")
+    reader = UsdShade.Shader.Define(st, "/Capture/skin/st")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    file_in = tex.CreateInput("file", Sdf.ValueTypeNames.Asset)
+    for t in range(4):
+        file_in.Set(Sdf.AssetPath(files[t >= 2] + (".gone" if missing and t == 3 else "")), t)
+    surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(tex.ConnectableAPI(), "rgb")
+    mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
+    st.GetRootLayer().Save()
+    return p, st_values, (img, 1.0 - img)
+
+
+def _at_texel(img, st):
+    h, w = img.shape
+    x = np.clip(np.round(st[:, 0] * (w - 1)).astype(int), 0, w - 1)
+    y = np.clip(np.round((1.0 - st[:, 1]) * (h - 1)).astype(int), 0, h - 1)
+    return img[y, x]
+
+
+@pytest.mark.parametrize("face_varying", [False, True])
+def test_a_textured_mesh_scan_takes_each_vertex_colour_from_its_frame_texture(tmp_path, sample, face_varying):
+    p, st_values, (img0, img1) = _textured_mesh_capture(tmp_path, sample, face_varying=face_varying)
+    c = read_capture(p)
+    assert c.colours is not None and [len(x) for x in c.colours] == [len(s) for s in c.scans]
+    # the texture is smooth at the vertices' spacing, so the blurred lookup is the texel's to within 8-bit rounding
+    # and the blur's trace
+    np.testing.assert_allclose(c.colours[0], _at_texel(img0, st_values), atol=0.03)
+    np.testing.assert_allclose(c.colours[3], _at_texel(img1, st_values), atol=0.03)     # the later frames' image
+    assert np.abs(c.colours[1] - c.colours[2]).mean() > 0.2
+
+
+def test_a_missing_texture_image_leaves_the_colours_out_with_a_warning(tmp_path, sample):
+    p, _, _ = _textured_mesh_capture(tmp_path, sample, missing=True)
+    c = read_capture(p)
+    assert c.colours is None
+    assert any("texture" in w and ".gone" in w and "\n" not in w for w in c.warnings)

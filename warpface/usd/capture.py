@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
-from pxr import Tf, Usd, UsdGeom
+from pxr import Tf, Usd, UsdGeom, UsdShade
 
 from ..capture import Capture
 from ..errors import WarpfaceError
@@ -146,14 +146,15 @@ LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 def _read_colours(prim, sp, times, scans, warnings) -> list | None:
     """Each frame's per-point luminance (n_t,) float32 from the scan's ``primvars:displayColor`` (vertex or varying
-    interpolation, one colour per point at every selected time), or None where it has none or a constant one. A
-    colour count that does not match the frame's points leaves every frame's colours out, with a warning; a
-    non-finite colour becomes its frame's median, with a warning.
+    interpolation, one colour per point at every selected time), else for a Mesh from its bound material's texture
+    at each vertex (:func:`_texture_colours`), or None where it has neither (a constant colour is none). A colour
+    count that does not match the frame's points leaves every frame's colours out, with a warning; a non-finite
+    colour becomes its frame's median, with a warning.
     """
     pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
     if not pv or not pv.HasAuthoredValue() or pv.GetInterpolation() not in (UsdGeom.Tokens.vertex,
                                                                             UsdGeom.Tokens.varying):
-        return None
+        return _texture_colours(prim, sp, times, scans, warnings) if prim.IsA(UsdGeom.Mesh) else None
     out = []
     for t, s in zip(times, scans):
         v = pv.ComputeFlattened(Usd.TimeCode(t))
@@ -170,6 +171,107 @@ def _read_colours(prim, sp, times, scans, warnings) -> list | None:
             lum[bad] = np.median(lum[~bad]) if (~bad).any() else 0.0
         out.append(lum.astype(np.float32))
     return out
+
+
+def _texture_file(prim):
+    """The ``inputs:file`` attribute of the UsdUVTexture that feeds the Mesh's bound material (its surface's
+    diffuseColor first, else any UsdUVTexture in the material), and the name of the texture coordinates it reads
+    (its UsdPrimvarReader_float2's ``inputs:varname``, default "st"); None where there is none.
+    """
+    material = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
+    if not material:
+        return None
+    shaders = [UsdShade.Shader(p) for p in Usd.PrimRange(material.GetPrim()) if p.IsA(UsdShade.Shader)]
+    textures = [sh for sh in shaders if sh.GetIdAttr().Get() == "UsdUVTexture"]
+    if not textures:
+        return None
+    surface = material.ComputeSurfaceSource()[0]
+    tex = textures[0]
+    if surface:
+        diffuse = surface.GetInput("diffuseColor")
+        src = diffuse.GetConnectedSources()[0] if diffuse else []
+        fed = [UsdShade.Shader(x.source.GetPrim()) for x in src]
+        tex = next((t for t in fed if t.GetIdAttr().Get() == "UsdUVTexture"), tex)
+    file_input = tex.GetInput("file")
+    if not file_input:
+        return None
+    varname = "st"
+    st_in = tex.GetInput("st")
+    for x in (st_in.GetConnectedSources()[0] if st_in else []):
+        reader = UsdShade.Shader(x.source.GetPrim())
+        v = reader.GetInput("varname")
+        if v and v.Get():
+            varname = str(v.Get())
+    return file_input.GetAttr(), varname
+
+
+def _texture_colours(prim, sp, times, scans, warnings) -> list | None:
+    """Each frame's per-vertex luminance (n_t,) float32 from a textured Mesh: the bound material's texture image at
+    that frame (``inputs:file``, time-sampled for a texture per frame), averaged over about one vertex spacing
+    (a vertex stands for the skin around it, not for the texel under it), read at each vertex's texture
+    coordinates (vertex or faceVarying interpolation, a face-varying vertex taking the mean of its corners). None
+    without a texture; a missing image or texture coordinates leave the colours out, with a warning.
+    """
+    found = _texture_file(prim)
+    if found is None:
+        return None
+    file_attr, varname = found
+    st_pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(varname)
+    if not st_pv or not st_pv.HasAuthoredValue():
+        warnings.append(f"{sp}: its material's texture has no primvars:{varname} to read it at; the texture is not used")
+        return None
+    import cv2
+    mesh = UsdGeom.Mesh(prim)
+    images: dict = {}
+    out = []
+    for t, s in zip(times, scans):
+        tc = Usd.TimeCode(t)
+        asset = file_attr.Get(tc)
+        path = (asset.resolvedPath or asset.path) if asset is not None else ""
+        if path not in images:
+            img = cv2.imread(path, cv2.IMREAD_GRAYSCALE) if path else None
+            if img is None:
+                warnings.append(f"{sp}: its texture {path or '(no file)'} at time {t:g} could not be read; the texture "
+                                f"is not used")
+                return None
+            images[path] = img.astype(np.float32) / 255.0
+        uv = np.asarray(st_pv.ComputeFlattened(tc) or [], np.float64).reshape(-1, 2)
+        interp = st_pv.GetInterpolation()
+        if interp == UsdGeom.Tokens.faceVarying:
+            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(tc) or [], np.int64)
+            if len(idx) != len(uv) or (len(idx) and idx.max() >= len(s)):
+                warnings.append(f"{sp}.primvars:{varname} has {len(uv)} face-varying values at time {t:g}, expected "
+                                f"{len(idx)}; the texture is not used")
+                return None
+            count = np.maximum(np.bincount(idx, minlength=len(s)), 1)[:, None]
+            uv = np.stack([np.bincount(idx, uv[:, k], minlength=len(s)) for k in (0, 1)], 1) / count
+        elif interp not in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) or len(uv) != len(s):
+            warnings.append(f"{sp}.primvars:{varname} has {len(uv)} {interp} values at time {t:g}, expected one per "
+                            f"point ({len(s)}); the texture is not used")
+            return None
+        out.append(_sample_texture(images[path], uv, len(s)))
+    return out
+
+
+def _sample_texture(img: np.ndarray, uv: np.ndarray, n: int) -> np.ndarray:
+    """Luminance (n,) float32 of a grey image (H, W) in [0, 1] at texture coordinates uv (n, 2) (v up, as USD's st),
+    bilinear, the image blurred over half the samples' mean spacing (n of them over the texels their coordinates
+    span).
+    """
+    import cv2
+    h, w = img.shape
+    # the vertices' spacing in texels: the blur keeps what a vertex can tell, not the texel under it
+    span = np.ptp(np.clip(uv, 0.0, 1.0), axis=0) * (w, h) if len(uv) else np.zeros(2)
+    spacing = np.sqrt(max(float(span[0] * span[1]), 1.0) / max(n, 1))
+    if spacing > 1.0:
+        img = cv2.GaussianBlur(img, (0, 0), 0.5 * spacing)
+    x = np.clip(uv[:, 0], 0.0, 1.0) * (w - 1)
+    y = np.clip(1.0 - uv[:, 1], 0.0, 1.0) * (h - 1)
+    x0, y0 = np.minimum(x.astype(np.int64), w - 2), np.minimum(y.astype(np.int64), h - 2)
+    fx, fy = x - x0, y - y0
+    v = ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x0 + 1])
+         + fy * ((1 - fx) * img[y0 + 1, x0] + fx * img[y0 + 1, x0 + 1]))
+    return v.astype(np.float32)
 
 
 def _read_keypoints(path, kprim, kpath, times):
@@ -307,6 +409,8 @@ def describe_capture(path: str) -> str:
             pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
             if pv and pv.HasAuthoredValue() and pv.GetInterpolation() in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
                 extra += ", a colour per point"
+            elif prim.IsA(UsdGeom.Mesh) and _texture_file(prim) is not None:
+                extra += ", a texture"
             lines.append(f"  {prim.GetPath()} ({prim.GetTypeName()}): {len(ts)} time samples, points "
                          f"{min(counts)}-{max(counts)} per frame{extra}")
         elif prim.IsA(UsdGeom.Camera):
