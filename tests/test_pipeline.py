@@ -63,3 +63,35 @@ def test_an_empty_frame_gets_a_sample_from_its_key_points(tmp_path, sample):
     assert e2 < np.linalg.norm(truth[1] - truth[2], axis=1).mean(), e2
     from support import usd_validation_errors
     assert usd_validation_errors(out) == []
+
+
+def test_colours_from_the_capture_images_reach_the_tracker(tmp_path, sample):
+    import cv2
+    from pxr import Usd
+
+    from warpface.cameras import camera_rig, frame_points
+    from warpface.usd.cameras import define_camera
+    cap = sample.build_capture(points=3000, frames=3, seed=6)
+    path = str(tmp_path / "with_images.usda")
+    sample.write_capture(path, cap)
+    centre, radius = frame_points(cap["scans"][0], (0.0, 0.0, 1.0), (0.0, 1.0, 0.0))
+    cam = camera_rig(centre, radius, 4 * radius, yaws_deg=(0.0,), image_size=(160, 160))[0]
+    rng = np.random.default_rng(0)
+    files = []
+    for t in range(3):
+        f = str(tmp_path / f"view{t}.png")
+        cv2.imwrite(f, cv2.GaussianBlur(rng.integers(0, 255, (160, 160)).astype(np.uint8), (0, 0), 2.0))
+        files.append(f)
+    st = Usd.Stage.Open(path)
+    define_camera(st, "/Capture/cameras/front", [cam] * 3, [0.0, 1.0, 2.0], files)
+    st.GetRootLayer().Save()
+    # the scan's own colours (none here) by default; 'images' reads the cameras beside the key points
+    assert warpface.read_capture(path).colours is None
+    c = warpface.read_capture(path, warpface.CaptureSettings(colours="images"))
+    assert c.keypoints is not None and len(c.views) == 1
+    s = warpface.PipelineSettings(capture=warpface.CaptureSettings(colours="images"),
+                                  track=warpface.TrackSettings(device="cpu"))
+    run = warpface.track_file(path, str(tmp_path / "out.usdc"), s)
+    assert run.capture.colours is not None and [len(x) for x in run.capture.colours] == [len(x) for x in cap["scans"]]
+    assert np.ptp(run.capture.colours[0]) > 0.1           # the points took the images' pattern
+    assert any("colour" in n for n in run.result.notes)

@@ -44,7 +44,8 @@ from .tracking import HeadMotion, IterationRecord, TrackedKeypoints, Tracker, Tr
 
 # imported when first asked for: a tracking run with key points in its file needs neither detection (OpenCV and its
 # kernels) nor the scanner, and `warpface usd` starts faster without them
-_ON_DEMAND = {"detect_keypoints": "detection", "LandmarkReport": "detection", "synthesize": "synth"}
+_ON_DEMAND = {"detect_keypoints": "detection", "LandmarkReport": "detection", "synthesize": "synth",
+              "colours_from_images": "colours"}
 
 
 def __getattr__(name: str):
@@ -65,7 +66,7 @@ __all__ = ["Capture", "Topology", "UVSet", "TrackResult", "TrackedKeypoints", "H
            "RegistrationSettings", "TrackSettings", "LiftSettings", "LandmarkSettings", "TemplateSettings",
            "OutputSettings", "PipelineSettings", "TransferSettings", "ScannerSettings",
            "track", "track_file", "read_capture", "write_tracked", "detect_keypoints", "transfer", "transfer_file",
-           "synthesize", "__version__"]
+           "synthesize", "colours_from_images", "__version__"]
 
 
 def read_capture(path: str, settings: CaptureSettings | None = None) -> Capture:

@@ -97,6 +97,11 @@ def track_capture(input: str, settings: PipelineSettings, *, report: Reporter) -
         for w in cap.warnings[n_warn:]:
             report.warn(w)
         report.info(f"warpface: {summary}")
+    if s.capture.colours == "images":
+        from .colours import colours_from_images
+        with report.bar(1, "colours from the images") as bar:
+            cap = dataclasses.replace(cap, colours=colours_from_images(cap, device=device))
+            bar.update()
     t_read = time.perf_counter() - t0
     tracker = Tracker(cap, s.track, report=report)
     fitted = None

@@ -13,7 +13,7 @@ import warp as wp
 from .cameras import Camera
 from .kernels import raycast as _k
 
-__all__ = ["Hits", "MeshCaster", "shade", "texture_albedo", "splat", "point_lighting"]
+__all__ = ["Hits", "MeshCaster", "shade", "texture_albedo", "splat", "visible_points", "point_lighting"]
 
 
 @dataclass
@@ -133,6 +133,37 @@ def point_lighting(points: np.ndarray, normals: np.ndarray, camera: Camera, *, c
     return lam, (cell / 3.0) * camera.K[0, 0] / float(np.linalg.norm(camera.centre - c))
 
 
+def _depth_buffer(points: np.ndarray, camera: Camera, radius: int, device: str):
+    """Points (n, 3) projected by ``camera`` (pinhole): pixels (n,) vec2, depths (n,) float32, and the z-buffer
+    (H, W) float32 of square splats of ``radius`` pixels (inf where nothing lands), on the device.
+    """
+    W, H = camera.image_size
+    n = len(points)
+    p = wp.array(np.ascontiguousarray(points, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+    pix = wp.empty(n, dtype=wp.vec2, device=device)
+    z = wp.empty(n, dtype=wp.float32, device=device)
+    wp.launch(_k.project_points, dim=n, inputs=[p, wp.mat33(*camera.R.ravel()), wp.vec3(*camera.t),
+                                                wp.mat33(*camera.K.ravel())], outputs=[pix, z], device=device)
+    zbuf = wp.full((H, W), value=np.inf, dtype=wp.float32, device=device)
+    wp.launch(_k.splat_depth, dim=n, inputs=[pix, z, int(radius)], outputs=[zbuf], device=device)
+    return pix, z, zbuf
+
+
+def visible_points(points: np.ndarray, camera: Camera, *, device: str, radius: int = 1,
+                   tolerance: float = 0.3) -> np.ndarray:
+    """(n,) bool: which points (n, 3) ``camera`` sees, in front of it, inside its image and within ``tolerance``
+    (stage units) of the front surface that the points' splats (``radius`` pixels) make (z-buffer visibility).
+    """
+    W, H = camera.image_size
+    pix, z, zbuf = _depth_buffer(points, camera, radius, device)
+    pix, z, zbuf = pix.numpy(), z.numpy(), zbuf.numpy()
+    u, v = np.round(pix[:, 0]).astype(np.int64), np.round(pix[:, 1]).astype(np.int64)
+    inside = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    front = np.full(len(z), np.inf, np.float32)
+    front[inside] = zbuf[v[inside], u[inside]]
+    return inside & (z <= front + tolerance)
+
+
 def splat(points: np.ndarray, values: np.ndarray, camera: Camera, *, device: str, radius: int = 1,
           tolerance: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """Render points (n, 3) carrying scalars ``values`` (n,) as seen by ``camera``, with z-buffer visibility.
@@ -142,14 +173,8 @@ def splat(points: np.ndarray, values: np.ndarray, camera: Camera, *, device: str
     """
     W, H = camera.image_size
     n = len(points)
-    p = wp.array(np.ascontiguousarray(points, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
     val = wp.array(np.ascontiguousarray(values, np.float32).ravel(), dtype=wp.float32, device=device)
-    pix = wp.empty(n, dtype=wp.vec2, device=device)
-    z = wp.empty(n, dtype=wp.float32, device=device)
-    wp.launch(_k.project_points, dim=n, inputs=[p, wp.mat33(*camera.R.ravel()), wp.vec3(*camera.t),
-                                                wp.mat33(*camera.K.ravel())], outputs=[pix, z], device=device)
-    zbuf = wp.full((H, W), value=np.inf, dtype=wp.float32, device=device)
-    wp.launch(_k.splat_depth, dim=n, inputs=[pix, z, int(radius)], outputs=[zbuf], device=device)
+    pix, z, zbuf = _depth_buffer(points, camera, radius, device)
     total = wp.zeros((H, W), dtype=wp.float32, device=device)
     weight = wp.zeros((H, W), dtype=wp.float32, device=device)
     wp.launch(_k.splat_value, dim=n, inputs=[pix, z, val, int(radius), float(tolerance), zbuf],

@@ -36,6 +36,7 @@ TEMPLATE_FITS = ("wrap", "track", "landmarks")
 LAYOUTS = ("single", "per-frame-prims", "clips")
 TRANSFER_METHODS = ("displacement", "paper")
 CORRESPONDENCES = ("surface", "tracked", "landmarks")
+COLOUR_SOURCES = ("scan", "images", "off")
 
 
 def opt(default, help: str, **meta):
@@ -150,6 +151,10 @@ class CaptureSettings(_Validated):
     scan_prim: str | None = opt(None, "scan prim (default /Capture/scan, else the only animated PointBased prim)",
                                 metavar="PATH")
     keypoints_prim: str | None = opt(None, "key-points prim (default /Capture/landmarks)", metavar="PATH")
+    colours: str = opt("scan", "each scan point's colour, which holds the key points' registration where the skin's "
+                       "pattern matches: scan (the scan's primvars:displayColor, or a mesh scan's texture, where it "
+                       "has them), images (the point's colour in the capture's camera images, for point clouds that "
+                       "carry none), off", choices=COLOUR_SOURCES)
 
     def _check(self):
         if self.frames is not None:

@@ -54,13 +54,16 @@ def read_capture(path: str, settings: CaptureSettings | None = None, *, detect: 
     with a one-line message on bad input.
 
     Without a key-points prim, or with ``detect``, cameras carrying ``warpface:image`` are read into
-    ``capture.views`` and ``capture.keypoints`` is None: detect them with ``warpface.detect_keypoints``.
+    ``capture.views`` and ``capture.keypoints`` is None: detect them with ``warpface.detect_keypoints``. With
+    ``settings.colours`` 'images' the cameras are read beside the key points (``warpface.colours_from_images``
+    gives the points their colours), with 'off' no colours are read.
     ``scan_only`` reads neither key points nor cameras (the caller renders the scan to detect in).
     """
     c = settings or CaptureSettings()
     stage = open_stage(path)
     try:
-        return _read(stage, path, c.scan_prim, c.keypoints_prim, c.frames, c.reference_frame, detect, scan_only)
+        return _read(stage, path, c.scan_prim, c.keypoints_prim, c.frames, c.reference_frame, detect, scan_only,
+                     c.colours)
     except Tf.ErrorException as e:
         msg = str(e).strip().splitlines()[-1][:200] if str(e).strip() else "unreadable data"
         raise WarpfaceError(f"{path}: could not read the capture ({msg})") from None
@@ -77,7 +80,8 @@ def capture_times(path: str, settings: CaptureSettings | None = None) -> tuple[n
     return times, float(times[0] if c.reference_frame is None else c.reference_frame)
 
 
-def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect=False, scan_only=False) -> Capture:
+def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detect=False, scan_only=False,
+          colour_source="scan") -> Capture:
     warnings: list[str] = []
     prim = find_scan_prim(stage, path, scan_prim)
     sp = str(prim.GetPath())
@@ -88,7 +92,8 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
         v = pattr.Get(Usd.TimeCode(t))
         a = np.zeros((0, 3), np.float32) if v is None else np.asarray(v, dtype=np.float32).reshape(-1, 3)
         scans.append(a)
-    colours = _read_colours(prim, sp, times, scans, warnings)
+    # the scan's own colours; 'images' reads the cameras below, and the caller projects the points into them
+    colours = _read_colours(prim, sp, times, scans, warnings) if colour_source == "scan" else None
 
     # key points: a prim, or cameras with images to detect them in
     kpath = keypoints_prim or DEFAULT_KEYPOINTS
@@ -98,7 +103,7 @@ def _read(stage, path, scan_prim, keypoints_prim, frames, reference_frame, detec
         return _finish(stage, path, prim, sp, times, scans, None, None, None, kpath, reference_frame, warnings, [],
                        colours=colours)
     views = []
-    if detect or not have_prim:
+    if detect or not have_prim or colour_source == "images":
         views = find_views(stage, path, "/" + sp.split("/")[1], times)
     if not have_prim and (keypoints_prim is not None or not views):
         raise WarpfaceError(f"{path}: no key-points prim at {kpath}; expected UsdGeomPoints with time-sampled points"
