@@ -196,7 +196,7 @@ def main():
                     help="each point's colour averages the texture over a Gaussian of this many texels (0.3 mm each): "
                          "a scanner's colour is its footprint's")
     ap.add_argument("--lighting", type=float, default=0.0, metavar="W",
-                    help="the share of each point's colour that a light fixed in the world gives (Lambert, from above "
+                    help="the share of each point's colour that a light fixed in the world gives (Lambert, from above, one side "
                          "and in front), which changes where the skin turns; 0: the texture alone")
     ap.add_argument("--from-images", action="store_true",
                     help="also track with each point's colour taken from three rendered views of every frame "
