@@ -82,7 +82,8 @@ def motion_fields(L, up, fwd, right):
 def _textured_views(verts, F, UV, tex, L, up, fwd, lighting):
     """Three views (-25, 0, +25 degrees, 640 px) of every frame's moved mesh (T, V, 3), rendered with the texture
     (UVs (V, 2), grey (H, W) in [0, 1]) and a headlight (with ``lighting``, its share of the shading): the capture's
-    camera images, as warpface.cameras.View with in-memory images."""
+    camera images, as warpface.cameras.View with in-memory images.
+    """
     from warpface.cameras import View, camera_rig
     from warpface.render import MeshCaster, shade, texture_albedo
     centre, radius = L[34:43].mean(0), 0.65 * np.linalg.norm(L[16] - L[0])
