@@ -21,7 +21,7 @@ def colours_from_images(capture: Capture, *, device: str) -> list:
     Raises WarpfaceError when the capture has no views with images.
     """
     from .nearest import PointIndex
-    from .render import point_lighting, visible_points
+    from .render import bilinear, point_lighting, visible_points
     views = [v for v in capture.views if any(p is not None for p in v.images) or v.image_arrays is not None]
     if not views:
         raise WarpfaceError(f"{capture.path}: the colours from images need cameras with warpface:image; found none")
@@ -50,12 +50,7 @@ def colours_from_images(capture: Capture, *, device: str) -> list:
             h, w = img.shape
             seen &= np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & \
                 (uv[:, 1] <= h - 1)
-            x, y = np.clip(uv[:, 0], 0, w - 1.001), np.clip(uv[:, 1], 0, h - 1.001)
-            x0, y0 = x.astype(np.int64), y.astype(np.int64)
-            fx, fy = x - x0, y - y0
-            g = img.astype(np.float64) / 255.0
-            val = ((1 - fy) * ((1 - fx) * g[y0, x0] + fx * g[y0, x0 + 1])
-                   + fy * ((1 - fx) * g[y0 + 1, x0] + fx * g[y0 + 1, x0 + 1]))
+            val = bilinear(img.astype(np.float64) / 255.0, uv[:, 0], uv[:, 1])
             wv = np.where(seen, cos * cos, 0.0)
             total += wv * val
             weight += wv

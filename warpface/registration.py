@@ -42,6 +42,7 @@ class PatchPairs:
     src_colour: wp.array | None = None      # (S,) float32 each source row's colour, relative to its patch's mean
     tgt_colour: wp.array | None = None      # (U,) float32 and each target row's
     _grids: dict | None = None
+    _no_colour: wp.array | None = None      # the colour term's placeholder where it is off
 
     def grid(self, cell: float) -> wp.HashGrid:
         """A HashGrid over the targets, grouped by patch, with cells of ``cell`` (made once per cell size)."""
@@ -131,13 +132,16 @@ def _moments64(n: int, dev: str) -> _k.Moments64:
 
 
 def _colour(pp: PatchPairs, a: int, b: int, scale: float) -> _k.Colour:
-    """The colour term of source rows a..b (a chunk of the launch) at colour scale lambda (0 or no colours: off)."""
+    """The colour term of source rows a..b (a chunk of the launch) at colour scale lambda (0 or no colours: off,
+    the kernels then read neither array: one placeholder per patch set, not an allocation per Gauss transform).
+    """
     c = _k.Colour()
-    on = scale > 0 and pp.src_colour is not None
-    dev = str(pp.src.device)
-    c.src = pp.src_colour[a:b] if on else wp.zeros(1, dtype=float, device=dev)
-    c.tgt = pp.tgt_colour if on else wp.zeros(1, dtype=float, device=dev)
-    c.scale2 = float(scale * scale) if on else 0.0
+    if scale > 0 and pp.src_colour is not None:
+        c.src, c.tgt, c.scale2 = pp.src_colour[a:b], pp.tgt_colour, float(scale * scale)
+        return c
+    if pp._no_colour is None:
+        pp._no_colour = wp.zeros(1, dtype=float, device=str(pp.src.device))
+    c.src, c.tgt, c.scale2 = pp._no_colour, pp._no_colour, 0.0
     return c
 
 

@@ -13,7 +13,7 @@ import warp as wp
 from .cameras import Camera
 from .kernels import raycast as _k
 
-__all__ = ["Hits", "MeshCaster", "shade", "texture_albedo", "splat", "visible_points", "point_lighting"]
+__all__ = ["Hits", "MeshCaster", "shade", "texture_albedo", "splat", "visible_points", "bilinear", "point_lighting"]
 
 
 @dataclass
@@ -118,6 +118,19 @@ def texture_albedo(hits: Hits, uvs: np.ndarray, triangles: np.ndarray, texture: 
     px = np.clip((at[..., 0] * (tw - 1)).astype(np.int64), 0, tw - 1)
     py = np.clip(((1.0 - at[..., 1]) * (th - 1)).astype(np.int64), 0, th - 1)
     return np.where(hit, texture[py, px], 0.0).astype(np.float32)
+
+
+def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear values (n,) float64 of an image (H, W) at pixel positions x, y (n,) (column, row; clamped to the
+    image).
+    """
+    h, w = image.shape
+    x = np.clip(np.asarray(x, np.float64), 0.0, w - 1)
+    y = np.clip(np.asarray(y, np.float64), 0.0, h - 1)
+    x0, y0 = np.minimum(x.astype(np.int64), w - 2), np.minimum(y.astype(np.int64), h - 2)
+    fx, fy = x - x0, y - y0
+    return ((1 - fy) * ((1 - fx) * image[y0, x0] + fx * image[y0, x0 + 1])
+            + fy * ((1 - fx) * image[y0 + 1, x0] + fx * image[y0 + 1, x0 + 1]))
 
 
 def point_lighting(points: np.ndarray, normals: np.ndarray, camera: Camera, *, cell: float,

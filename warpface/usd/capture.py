@@ -270,13 +270,9 @@ def _sample_texture(img: np.ndarray, uv: np.ndarray, n: int) -> np.ndarray:
     spacing = np.sqrt(max(float(span[0] * span[1]), 1.0) / max(n, 1))
     if spacing > 1.0:
         img = cv2.GaussianBlur(img, (0, 0), 0.5 * spacing)
-    x = np.clip(uv[:, 0], 0.0, 1.0) * (w - 1)
-    y = np.clip(1.0 - uv[:, 1], 0.0, 1.0) * (h - 1)
-    x0, y0 = np.minimum(x.astype(np.int64), w - 2), np.minimum(y.astype(np.int64), h - 2)
-    fx, fy = x - x0, y - y0
-    v = ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x0 + 1])
-         + fy * ((1 - fx) * img[y0 + 1, x0] + fx * img[y0 + 1, x0 + 1]))
-    return v.astype(np.float32)
+    from ..render import bilinear
+    return bilinear(img, np.clip(uv[:, 0], 0.0, 1.0) * (w - 1),
+                    np.clip(1.0 - uv[:, 1], 0.0, 1.0) * (h - 1)).astype(np.float32)
 
 
 def _read_keypoints(path, kprim, kpath, times):
