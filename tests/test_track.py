@@ -5,6 +5,7 @@ import warpface
 from warpface.insertion import select_candidates
 from warpface.nearest import PointIndex
 from warpface.settings import (
+    ColourFlowSettings,
     HeadMotionSettings,
     InsertionSettings,
     RBFSettings,
@@ -43,14 +44,14 @@ def test_candidate_selection_finds_planted_error_peaks(device, monkeypatch):
     runs = {}
     for lanes in (1, 5):
         monkeypatch.setattr(ins, "_lanes", lambda dev, k=lanes: k)
-        got, start, _ = ins._gather(idx, pts[:50], np.full(50, -1), 2.5, 40)
+        got, start, _ = ins.gather_within(idx, pts[:50], np.full(50, -1), 2.5, 40)
         again, info_l = select_candidates(idx, err.astype(np.float32), np.ones(len(pts), bool), 0, s, 2.5,
                                           np.random.default_rng(1))
         runs[lanes] = (got, start, again, info_l)
     for a, b in zip(runs[1], runs[5]):
         assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
     # the gather is the ball itself when the cap allows it (and an even subsample in grid order when not)
-    got, start, take = ins._gather(idx, pts[:50], np.full(50, -1), 2.5, 100_000)
+    got, start, take = ins.gather_within(idx, pts[:50], np.full(50, -1), 2.5, 100_000)
     d = np.linalg.norm(pts[:50, None] - pts[None], axis=2)
     for p in range(50):
         ball = got[start[p]:start[p + 1]]
@@ -472,10 +473,27 @@ def test_a_textured_capture_places_the_skin_closer_with_its_colours(device, samp
     without = _true_error(warpface.track(dataclasses.replace(cap, colours=None), s), cap_dict, 0)
     # the geometry lets the patches slide along the smooth surface; the pattern that moves with it does not
     assert with_colour < 0.75 * without
-    # a colour weight of 0 is the untextured run, the same floats
-    off = warpface.track(cap, TrackSettings(device=device, registration=RegistrationSettings(colour=0.0)))
+    # a colour weight of 0 without the colour flow is the untextured run, the same floats
+    off = warpface.track(cap, TrackSettings(device=device, registration=RegistrationSettings(colour=0.0),
+                                            colour_flow=ColourFlowSettings(iterations=0)))
     plain = warpface.track(dataclasses.replace(cap, colours=None), s)
     np.testing.assert_array_equal(off.points, plain.points)
+
+
+def test_the_colour_flow_moves_the_textured_skin_closer(device, sample):
+    import dataclasses
+    cap_dict = sample.build_capture(points=4000, frames=6, seed=3)
+    cap = _textured(cap_dict)
+    flowed = warpface.track(cap, TrackSettings(device=device))
+    still = warpface.track(cap, TrackSettings(device=device, colour_flow=ColourFlowSettings(iterations=0)))
+    # the flow starts where the snap left the points and moves them along the skin only
+    assert flowed.iterations[-1].stage == "colour flow" and still.iterations[-1].stage == "surface projection"
+    assert any("colour flow" in n for n in flowed.notes) and not any("colour flow" in n for n in still.notes)
+    e_flow, e_still = _true_error(flowed, cap_dict, 0), _true_error(still, cap_dict, 0)
+    assert e_flow < 0.97 * e_still, (e_flow, e_still)      # about 5 % off on this sparse sample (3 mm between points)
+    # without colours there is nothing to flow by: the run ends at the snap
+    plain = warpface.track(dataclasses.replace(cap, colours=None), TrackSettings(device=device))
+    assert plain.iterations[-1].stage == "surface projection"
 
 
 def test_colours_that_do_not_match_the_scans_are_refused(sample):

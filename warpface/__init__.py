@@ -26,6 +26,7 @@ from .pipeline import TrackRun, track_file  # noqa: E402
 from .scene import FaceMesh, TrackedScene  # noqa: E402
 from .settings import (  # noqa: E402
     CaptureSettings,
+    ColourFlowSettings,
     HeadMotionSettings,
     InsertionSettings,
     LandmarkSettings,
@@ -63,8 +64,8 @@ except PackageNotFoundError:  # running from a source tree
 __all__ = ["Capture", "Topology", "UVSet", "TrackResult", "TrackedKeypoints", "HeadMotion", "IterationRecord",
            "TrackedScene", "FaceMesh", "TrackRun", "WarpfaceError", "Tracker", "LandmarkReport",
            "CaptureSettings", "HeadMotionSettings", "TemporalSettings", "RBFSettings", "InsertionSettings",
-           "RegistrationSettings", "TrackSettings", "LiftSettings", "LandmarkSettings", "TemplateSettings",
-           "OutputSettings", "PipelineSettings", "TransferSettings", "ScannerSettings",
+           "RegistrationSettings", "ColourFlowSettings", "TrackSettings", "LiftSettings", "LandmarkSettings",
+           "TemplateSettings", "OutputSettings", "PipelineSettings", "TransferSettings", "ScannerSettings",
            "track", "track_file", "read_capture", "write_tracked", "detect_keypoints", "transfer", "transfer_file",
            "synthesize", "colours_from_images", "__version__"]
 

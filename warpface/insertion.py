@@ -16,7 +16,7 @@ from .nearest import PointIndex
 from .registration import patch_pairs, register_rigid
 from .settings import InsertionSettings, RegistrationSettings
 
-__all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune"]
+__all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune", "gather_within"]
 
 # GPU threads that share one centre's neighbours (count_within, neighbourhood_correlation): they walk its cells
 # together, so a warp holds one centre's lanes instead of 32 centres' walks
@@ -118,7 +118,7 @@ def select_candidates(ref_index: PointIndex, error: np.ndarray | wp.array, eligi
     return np.sort(cand[sel]), info
 
 
-def _gather(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, *,
+def gather_within(index: PointIndex, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, *,
             on_device: bool = False):
     """Indices (sum take,) int32 of an even subsample (at most ``cap``) of the points within radius of each centre
     (P, 3), numpy or (on_device) a Warp array; with start (P + 1,) and take (P,), the subsample of each centre.
@@ -206,12 +206,12 @@ def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot
     src_cap, tgt_cap = rs.patch_points
     flat_g = np.repeat(frames, K)
     # source: the reference neighbourhood of each pick, carried by the current deformation (same crop in every frame)
-    src_idx, src_start, _ = _gather(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap,
+    src_idx, src_start, _ = gather_within(ref_index, ref_index.points_np[picked], np.full(K, -1), radius, src_cap,
                                     on_device=True)
     # target: the scan of that frame within 2R of the current estimate (gathered, and moved to the patch frame, on
     # the device)
     tgt_points, tgt_idx, tgt_start, tgt_colours = scan_index.gather_points(flat_c, flat_g, 2.0 * radius, tgt_cap,
-                                                                           _gather)
+                                                                           gather_within)
     # patch p = f K + k: frame frames[f], pick k; its points are contiguous, patches in order
     m = np.tile(np.diff(src_start).astype(np.int64), len(frames))
     n = np.diff(tgt_start).astype(np.int64)

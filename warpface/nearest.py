@@ -606,6 +606,15 @@ class FrameIndex:
             return self._resident_colours()[int(self.offsets[t]): int(self.offsets[t + 1])]
         return wp.array(self.colours_np[self.offsets[t]: self.offsets[t + 1]], dtype=float, device=self.device)
 
+    def chunk_colours(self, a: int) -> wp.array:
+        """The colours (n,) float32 of the chunk starting at frame ``a`` on the device, beside its index's points
+        (the FrameIndex must have colours).
+        """
+        b = min(a + self.chunk, self.T)
+        if not self.streaming:
+            return self._resident_colours()
+        return wp.array(self.colours_np[self.offsets[a]: self.offsets[b]], dtype=float, device=self.device)
+
     def gather_points(self, centres: np.ndarray, groups: np.ndarray, radius: float, cap: int, gather_fn):
         """The points ``gather`` picks, on the device: (points (X,) vec3, index (U,) int32 into them, start (P + 1,)
         int64, colours (X,) float32 beside the points or None), centre p's being points[index[start[p]:start[p +

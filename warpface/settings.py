@@ -16,7 +16,7 @@ import json
 from dataclasses import dataclass, field
 
 __all__ = ["CaptureSettings", "HeadMotionSettings", "TemporalSettings", "RBFSettings", "InsertionSettings",
-           "RegistrationSettings", "TrackSettings", "LiftSettings", "LandmarkSettings", "TemplateSettings",
+           "RegistrationSettings", "ColourFlowSettings", "TrackSettings", "LiftSettings", "LandmarkSettings", "TemplateSettings",
            "OutputSettings", "PipelineSettings", "TransferSettings", "ScannerSettings", "settings_json"]
 
 # the option registries: every choice list, once
@@ -328,6 +328,34 @@ class RegistrationSettings(_Validated):
 
 
 @dataclass(frozen=True, kw_only=True)
+class ColourFlowSettings(_Validated):
+    """The colour flow (warpface.surface_flow): where the scans carry colours, the last stage slides each tracked
+    point along the scan's surface until the skin's pattern around it matches its reference frame's (a
+    Lucas-Kanade flow on the surface), which moves the skin between the key points that the geometry lets slide.
+    """
+
+    iterations: int = opt(4, "Gauss-Newton steps of the colour flow; 0 = off (only scans with colours flow)",
+                          flag="--colour-flow", metavar="N", ge=0)
+    blur_mm: float = opt(0.8, "the scale of the colour read at a point: a Gaussian of MM over the scan's points, "
+                         "and at least 0.75 of their spacing, so that every frame's sampling reads about the same "
+                         "colour",
+                         flag="--colour-flow-blur-mm", metavar="MM", gt=0.0)
+    window_mm: float = opt(4.0, "each point's step is fitted to the pattern of its reference neighbours within MM "
+                           "(a Gaussian of that width, at most 64 of them; at least 5 blur widths): wide enough to see "
+                           "the pattern, small enough to bend with the skin", flag="--colour-flow-window-mm", metavar="MM", gt=0.0)
+    prior_mm: float = opt(0.35, "how far along the skin the key points' placement is trusted: a point moves farther "
+                          "only where the pattern around it says so clearly (each colour read is weighed by its own "
+                          "noise, and a gradient by its signal-to-noise ratio, so plain skin stays put)",
+                          flag="--colour-flow-prior-mm", metavar="MM", gt=0.0)
+    step_mm: float = opt(0.2, "the largest move a step makes, so that a step never jumps past a feature of the "
+                         "pattern", flag="--colour-flow-step-mm", metavar="MM", gt=0.0)
+
+    def _check(self):
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int):
+            raise ValueError(f"ColourFlowSettings.iterations must be an integer >= 0, got {self.iterations!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class TrackSettings(_Validated):
     """Everything :func:`warpface.track` needs besides the capture."""
 
@@ -339,6 +367,7 @@ class TrackSettings(_Validated):
     insertion: InsertionSettings = group(InsertionSettings, "key-point insertion (paper section 5)")
     registration: RegistrationSettings = group(RegistrationSettings,
                                                "GMM L2 placement of new key points (paper section 5.4)")
+    colour_flow: ColourFlowSettings = group(ColourFlowSettings, "colour flow along the skin (scans with colours)")
     surface_projection: bool = opt(True, "skip the final snap of tracked points onto the scan's tangent planes "
                                    "(at most 2 mm)", flag="--no-surface-projection")
     projection_plane: str = opt("fitted", "the plane the final snap puts a tracked point on: fitted (the plane of "

@@ -3,7 +3,8 @@
 :class:`Tracker` holds what does not change during a run (the capture, its scan indices, the lip split and the
 head motion) and :meth:`Tracker.run` reads as the method's stages: head motion, key-point low-pass, RBF fit and
 deformation with its error field, then key-point insertion (candidates, registration, pruning) until the error
-stops improving, then surface projection. Each evaluated key-point set is an :class:`Estimate`.
+stops improving, then surface projection and, on scans with colours, the colour flow. Each evaluated key-point
+set is an :class:`Estimate`.
 
 Shapes: T frames, N reference points, M key points; positions in stage units, errors in stage units (the log in
 mm).
@@ -31,6 +32,7 @@ from .progress import Reporter
 from .rbf import RBFModel, compose_rigid, deform, evaluate_numpy, fit_rbf, frames_of
 from .rigid import SHARED_AFTER, head_motion, landmark_head_motion
 from .settings import TrackSettings
+from .surface_flow import colour_flow
 
 __all__ = ["Tracker", "TrackResult", "TrackedKeypoints", "HeadMotion", "IterationRecord", "track"]
 
@@ -81,9 +83,9 @@ class TrackedKeypoints:
 class IterationRecord:
     """One row of the convergence log: the error after a stage (mm, over the non-reference frames).
 
-    iteration: 0 for the landmarks alone, then one per insertion iteration, then the surface projection.
-    stage: None for the RBF stages, 'surface projection' for the last. keypoints: M after it; added, removed: by
-    it. seconds: its time. smoothing_frames: the median low-pass sigma of its new key points (of the landmarks in
+    iteration: 0 for the landmarks alone, then one per insertion iteration, then the surface projection and the
+    colour flow. stage: None for the RBF stages, 'surface projection' and 'colour flow' for the last two.
+    keypoints: M after it; added, removed: by it. seconds: its time. smoothing_frames: the median low-pass sigma of its new key points (of the landmarks in
     row 0). lip_split (row 0): whether the lip split was on. rejected: the error rose and the row was undone.
     sampled ... selected: candidate counts through sections 5.2-5.3. stage_seconds: candidates, refine and
     evaluate times.
@@ -282,6 +284,8 @@ class Tracker:
         est = self.insert_keypoints(est, landmarks, sigma, log)
         if self.settings.surface_projection:
             est = self.project_to_surface(est, log)
+            if self.flows:
+                est = self.flow_colours(est, log)
         self.final = est
         return self.result(est, landmarks, log, time.perf_counter() - t_start)
 
@@ -379,6 +383,10 @@ class Tracker:
         if self.scan_index.colours_np is not None and self.settings.registration.colour > 0:
             self.note(f"the scan's colours: key points placed by position and colour (--colour-weight "
                       f"{self.settings.registration.colour:g})")
+        if self.flows:
+            steps = self.settings.colour_flow.iterations
+            self.note(f"the scan's colours: every point slid along the skin to its colour ({steps} steps of the "
+                      f"colour flow)")
         return kp
 
     def note(self, line: str) -> None:
@@ -738,6 +746,33 @@ class Tracker:
                                    seconds=round(time.perf_counter() - t0, 3)))
         return est.on_host(P, dist)
 
+    @property
+    def flows(self) -> bool:
+        """Whether the run ends with the colour flow: the scans carry colours, the flow has steps, and the final
+        snap is on (each step ends with it).
+        """
+        return (self.scan_index.colours_np is not None and self.settings.colour_flow.iterations > 0
+                and self.settings.surface_projection)
+
+    def flow_colours(self, est: Estimate, log: list) -> Estimate:
+        """Slide each tracked point along the scan until its colour matches the reference frame's
+        (warpface.surface_flow): the tangential sliding between key points that the geometry cannot see.
+        """
+        t0 = time.perf_counter()
+        P, dist, sums = self.flow(np.asarray(est.points, np.float32), self.F0)
+        mean, rmse = self.stats(sums)
+        log.append(IterationRecord(iteration=log[-1].iteration + 1, stage="colour flow",
+                                   mean_mm=round(mean, 4), rmse_mm=round(rmse, 4), keypoints=est.keypoints.count,
+                                   seconds=round(time.perf_counter() - t0, 3)))
+        return est.on_host(P, dist)
+
+    def flow(self, P: np.ndarray, reference: np.ndarray):
+        """The colour flow of tracked points (T, n, 3) whose reference-frame positions are (n, 3); returns
+        ``project``'s triple for the final positions.
+        """
+        return colour_flow(P, reference, self.scan_index, self.ref, self.settings.colour_flow, self.mmu,
+                           self.project, self.report)
+
     def result(self, est: Estimate, landmarks: KeyPointSet, log: list, seconds: float) -> TrackResult:
         """The result record: points, error, every key point (landmarks pruned on the way stay in, marked unused,
         so transfer finds their ids), the log and the head motion.
@@ -852,7 +887,7 @@ class Tracker:
 
     def carry(self, points: np.ndarray, normals: np.ndarray | None = None, labels: np.ndarray | None = None):
         """Move other points of the reference surface (V, 3) (a fitted template) by the run's final deformation
-        and, when on, its surface projection. normals (V, 3) and lip labels (V,) pick each one's lip where the
+        and, when on, its surface projection and colour flow. normals (V, 3) and lip labels (V,) pick each one's lip where the
         lips touch (warpface.lips). Returns positions (T, V, 3) float32 (exact at the reference frame) and their
         distance to each frame's scan (T, V) float32.
         """
@@ -866,6 +901,8 @@ class Tracker:
                              for a, b in self.scan_index.ranges()])
         if self.settings.surface_projection:
             Pc, err, _ = self.project(Pc, reference=C)
+            if self.flows:
+                Pc, err, _ = self.flow(Pc, C)
         else:
             err = self.distance(Pc)
         Pc[self.ref] = C

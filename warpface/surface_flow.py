@@ -1,0 +1,136 @@
+"""The colour flow: tracked points slid along the scan's surface until the skin's pattern around each matches its
+reference frame's.
+
+The key points' deformation places the skin between key points by interpolation, and the nearest-point error
+cannot see where it slides along smooth skin. A textured capture can: each tracked point's colour in its frame
+should be the colour it had in the reference frame. This is Lucas-Kanade optical flow (one window of neighbours a
+point, Gauss-Newton steps, an offset a window for changes of light) on the scan's surface instead of an image
+plane, with a prior that keeps plain skin where the key points put it; after each step the points go back onto the
+scan's planes (the tracker's final snap).
+
+Shapes: T frames, V tracked points; positions in stage units.
+"""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .device import copy_to_host
+from .insertion import gather_within
+from .kernels import flow as _k
+from .nearest import FrameIndex, PointIndex
+from .progress import Reporter
+from .settings import ColourFlowSettings
+
+__all__ = ["colour_flow"]
+
+# reference neighbours a point's window holds at most (an even subsample of those within the window)
+WINDOW_POINTS = 64
+# the colour is read from the scan points within this many blur widths (the weight there is exp(-6.25))
+READ_REACH = 2.5
+# the blur is at least this many point spacings (a read then weighs a few points), the window this many blurs
+MIN_BLUR_SPACINGS = 0.75
+MIN_WINDOW_BLURS = 5.0
+
+
+class _Reader:
+    """Reads the scan's colour and its surface gradient at points of every frame, chunk by chunk."""
+
+    def __init__(self, scans: FrameIndex, blur: float):
+        self.scans, self.blur, self.radius = scans, blur, READ_REACH * blur
+        # each frame's exposure: its mean colour (a change of light or of the camera's gain scales every colour)
+        c = scans.colours_np
+        self.gain = np.array([c[scans.offsets[t]: scans.offsets[t + 1]].mean() if scans.offsets[t + 1] >
+                              scans.offsets[t] else 1.0 for t in range(scans.T)], np.float64)
+        self.gain = np.where(self.gain > 0, self.gain, 1.0).astype(np.float32)
+
+    def read(self, a: int, b: int, queries: wp.array, groups: wp.array):
+        """(value, gradient, normal, variance) (kernels.flow.colour_at) of queries (Q,) vec3 in frames a + groups
+        (Q,) of the chunk a..b.
+        """
+        idx = self.scans.index(a)
+        dev = idx.device
+        n = queries.shape[0]
+        out = (wp.empty(n, dtype=float, device=dev), wp.empty(n, dtype=wp.vec3, device=dev),
+               wp.empty(n, dtype=wp.vec3, device=dev), wp.empty(n, dtype=wp.vec2, device=dev))
+        wp.launch(_k.colour_at, dim=n,
+                  inputs=[idx.grid_for(self.radius).id, idx.points, self.scans.chunk_colours(a),
+                          self.scans.chunk_normals(a), queries, groups,
+                          wp.array(self.gain[a:b], dtype=float, device=dev), float(self.blur), float(self.radius)],
+                  outputs=list(out), device=dev)
+        return out
+
+
+def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex, ref_frame: int,
+                settings: ColourFlowSettings, mm_per_unit: float, snap, report: Reporter):
+    """Slide tracked points along the scans until their colours match the reference frame's.
+
+    positions: (T, V, 3) float32 tracked points on the scans (the final snap's output); reference: (V, 3) their
+    reference-frame positions, on the reference scan; scans: the FrameIndex of every frame, with colours;
+    settings: the flow's; snap: ``snap(P (T, V, 3), reference) -> (P, distance (T, V), sums (T, 2))``, the
+    tracker's projection onto the scans' planes, applied after every step; report: its progress bar. Returns the snap's output for the
+    final positions (the reference frame stays exact).
+    """
+    dev = scans.device
+    s = settings
+    # a read holds a few points however sparse the scan, and a window several reads
+    blur = max(s.blur_mm / mm_per_unit, MIN_BLUR_SPACINGS * scans.cell / 3.0)
+    window = max(s.window_mm / mm_per_unit, MIN_WINDOW_BLURS * blur)
+    T, V = positions.shape[:2]
+    reader = _Reader(scans, blur)
+    ref = np.ascontiguousarray(reference, np.float32)
+    ref_wp = wp.array(ref, dtype=wp.vec3, device=dev)
+    # each point's window: its reference neighbours, fixed over the run (the skin's own neighbourhood)
+    nb, start, _ = gather_within(PointIndex(ref, device=dev), ref, np.full(V, -1, np.int64), window,
+                                 WINDOW_POINTS, on_device=True)
+    start_wp = wp.array(start.astype(np.int32), dtype=wp.int32, device=dev)
+    a_ref = next(a for a, b in scans.ranges() if a <= ref_frame < b)
+    ref_value, _, _, ref_variance = reader.read(a_ref, min(a_ref + scans.chunk, scans.T), ref_wp,
+                                                wp.full(V, ref_frame - a_ref, dtype=wp.int32, device=dev))
+    prior = float((mm_per_unit / s.prior_mm) ** 2)
+    start_pos = np.ascontiguousarray(positions, np.float32)
+    ref_value_np, ref_variance_np = ref_value.numpy(), ref_variance.numpy()
+    P = start_pos.copy()
+    out = None
+    with report.bar(s.iterations, "colour flow") as bar:
+        for _ in range(s.iterations):
+            Pn = np.empty_like(P)
+            for a, b in scans.ranges():
+                F = b - a
+                q = wp.array(P[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev)
+                groups = wp.array(np.repeat(np.arange(F, dtype=np.int32), V), dtype=wp.int32, device=dev)
+                value, grad, normal, variance = reader.read(a, b, q, groups)
+                noise = wp.array(_frame_noise(value, variance, ref_value_np, ref_variance_np, F, V), dtype=float,
+                                 device=dev)
+                moved = wp.empty_like(q)
+                wp.launch(_k.flow_step, dim=F * V,
+                          inputs=[nb, start_wp, ref_wp, ref_value, ref_variance, value, grad, normal, variance, q,
+                                  wp.array(start_pos[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev), V,
+                                  ref_frame - a if a <= ref_frame < b else -1, float(window), noise, prior,
+                                  float(s.step_mm / mm_per_unit)],
+                          outputs=[moved], device=dev)
+                copy_to_host(moved, Pn[a:b].reshape(-1, 3))
+            out = snap(Pn, ref)
+            P = np.ascontiguousarray(out[0], np.float32)
+            bar.update()
+    return out
+
+
+
+def _frame_noise(value: wp.array, variance: wp.array, ref_value: np.ndarray, ref_variance: np.ndarray, F: int,
+                 V: int) -> np.ndarray:
+    """(F,) float32: how much more each frame's reads (F * V,) disagree with the reference reads (V,) than their
+    fits' variances say (the pattern changes with the skin's stretch and the light; the sampling differs): the
+    median squared difference over the median summed variance, at least 1. Read where the points are now, the
+    difference also holds the misplacement the flow is removing, so this errs towards caution, less so with every
+    step.
+    """
+    val = value.numpy().reshape(F, V)
+    var = variance.numpy().reshape(F, V, 2)
+    out = np.ones(F, np.float32)
+    for f in range(F):
+        ok = (var[f, :, 0] >= 0) & (ref_variance[:, 0] >= 0)
+        if ok.any():
+            pred = float(np.median(var[f, ok, 0] + ref_variance[ok, 0]))
+            out[f] = max(1.0, float(np.median((val[f, ok] - ref_value[ok]) ** 2)) / max(pred, 1e-20))
+    return out
