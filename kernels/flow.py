@@ -31,6 +31,8 @@ def colour_at(
     gain: wp.array(dtype=float),
     blur: float,
     radius: float,
+    order: wp.array(dtype=wp.int32),
+    first: int,
     out_value: wp.array(dtype=float),
     out_gradient: wp.array(dtype=wp.vec3),
     out_normal: wp.array(dtype=wp.vec3),
@@ -42,8 +44,9 @@ def colour_at(
     are divided by. out_variance: the variance of the value and of each gradient component, from the fit's
     residuals (the scan's noise and the pattern finer than the blur: what another sampling of the same skin would
     read differently); (-1, 0) where no scan point lies within radius (the value and gradient are then 0).
+    Thread t reads query order[first + t]: in the queries' spatial order neighbouring threads walk the same cells.
     """
-    i = wp.tid()
+    i = order[first + wp.tid()]
     x = queries[i]
     q = wp.hash_grid_query(grid, x, radius, groups[i])
     j = int(0)
@@ -121,6 +124,8 @@ def flow_step(
     noise: wp.array(dtype=float),
     prior: float,
     max_step: float,
+    order: wp.array(dtype=wp.int32),
+    first: int,
     out: wp.array(dtype=wp.vec3),
 ):
     """Launch dim (F * V,): one Gauss-Newton step of point v in frame f (i = f * V + v, V = count) along its tangent
@@ -138,9 +143,9 @@ def flow_step(
     share their errors (the skin's stretch and the light change them together), so the window counts as one
     read: its sum is normalised by its weight. prior (1 / length^2) holds each point near where
     the key points put it (``start``). The step is at most max_step long; frame skip_frame (the reference, -1 for
-    none) and points whose colour could not be read stay.
+    none) and points whose colour could not be read stay. Thread t steps point order[first + t] (spatial order).
     """
-    i = wp.tid()
+    i = order[first + wp.tid()]
     f = i / count
     v = i - f * count
     x = positions[i]

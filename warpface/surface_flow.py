@@ -15,10 +15,10 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .device import copy_to_host
+from .device import copy_to_host, run_split
 from .insertion import gather_within
 from .kernels import flow as _k
-from .nearest import FrameIndex, PointIndex
+from .nearest import FrameIndex, PointIndex, spatial_order
 from .progress import Reporter
 from .settings import ColourFlowSettings
 
@@ -44,20 +44,23 @@ class _Reader:
                               scans.offsets[t] else 1.0 for t in range(scans.T)], np.float64)
         self.gain = np.where(self.gain > 0, self.gain, 1.0).astype(np.float32)
 
-    def read(self, a: int, b: int, queries: wp.array, groups: wp.array):
+    def read(self, a: int, b: int, queries: wp.array, groups: wp.array, order: wp.array):
         """(value, gradient, normal, variance) (kernels.flow.colour_at) of queries (Q,) vec3 in frames a + groups
-        (Q,) of the chunk a..b.
+        (Q,) of the chunk a..b, taken in ``order`` (Q,) (speed only).
         """
         idx = self.scans.index(a)
         dev = idx.device
         n = queries.shape[0]
         out = (wp.empty(n, dtype=float, device=dev), wp.empty(n, dtype=wp.vec3, device=dev),
                wp.empty(n, dtype=wp.vec3, device=dev), wp.empty(n, dtype=wp.vec2, device=dev))
-        wp.launch(_k.colour_at, dim=n,
-                  inputs=[idx.grid_for(self.radius).id, idx.points, self.scans.chunk_colours(a),
-                          self.scans.chunk_normals(a), queries, groups,
-                          wp.array(self.gain[a:b], dtype=float, device=dev), float(self.blur), float(self.radius)],
-                  outputs=list(out), device=dev)
+        grid = idx.grid_for(self.radius)        # made here, not by the threads of run_split
+        inputs = [grid.id, idx.points, self.scans.chunk_colours(a), self.scans.chunk_normals(a), queries, groups,
+                  wp.array(self.gain[a:b], dtype=float, device=dev), float(self.blur), float(self.radius), order]
+
+        def chunk(c0, c1):
+            wp.launch(_k.colour_at, dim=c1 - c0, inputs=[*inputs, int(c0)], outputs=list(out), device=dev)
+
+        run_split(dev, n, chunk, module=_k)
         return out
 
 
@@ -68,8 +71,8 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
     positions: (T, V, 3) float32 tracked points on the scans (the final snap's output); reference: (V, 3) their
     reference-frame positions, on the reference scan; scans: the FrameIndex of every frame, with colours;
     settings: the flow's; snap: ``snap(P (T, V, 3), reference) -> (P, distance (T, V), sums (T, 2))``, the
-    tracker's projection onto the scans' planes, applied after every step; report: its progress bar. Returns the snap's output for the
-    final positions (the reference frame stays exact).
+    tracker's projection onto the scans' planes, applied after every step; report: its progress bar. Returns the
+    snap's output for the final positions (the reference frame stays exact).
     """
     dev = scans.device
     s = settings
@@ -85,8 +88,16 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
                                  WINDOW_POINTS, on_device=True)
     start_wp = wp.array(start.astype(np.int32), dtype=wp.int32, device=dev)
     a_ref = next(a for a, b in scans.ranges() if a <= ref_frame < b)
+    orders = {}
+
+    def order(frames: int) -> wp.array:
+        # frame by frame, the points in the reference's spatial order (the flow keeps neighbours together)
+        if frames not in orders:
+            orders[frames] = wp.array(spatial_order(ref, scans.cell, frames=frames), dtype=wp.int32, device=dev)
+        return orders[frames]
+
     ref_value, _, _, ref_variance = reader.read(a_ref, min(a_ref + scans.chunk, scans.T), ref_wp,
-                                                wp.full(V, ref_frame - a_ref, dtype=wp.int32, device=dev))
+                                                wp.full(V, ref_frame - a_ref, dtype=wp.int32, device=dev), order(1))
     prior = float((mm_per_unit / s.prior_mm) ** 2)
     start_pos = np.ascontiguousarray(positions, np.float32)
     ref_value_np, ref_variance_np = ref_value.numpy(), ref_variance.numpy()
@@ -99,22 +110,24 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
                 F = b - a
                 q = wp.array(P[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev)
                 groups = wp.array(np.repeat(np.arange(F, dtype=np.int32), V), dtype=wp.int32, device=dev)
-                value, grad, normal, variance = reader.read(a, b, q, groups)
+                value, grad, normal, variance = reader.read(a, b, q, groups, order(F))
                 noise = wp.array(_frame_noise(value, variance, ref_value_np, ref_variance_np, F, V), dtype=float,
                                  device=dev)
                 moved = wp.empty_like(q)
-                wp.launch(_k.flow_step, dim=F * V,
-                          inputs=[nb, start_wp, ref_wp, ref_value, ref_variance, value, grad, normal, variance, q,
-                                  wp.array(start_pos[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev), V,
-                                  ref_frame - a if a <= ref_frame < b else -1, float(window), noise, prior,
-                                  float(s.step_mm / mm_per_unit)],
-                          outputs=[moved], device=dev)
+                inputs = [nb, start_wp, ref_wp, ref_value, ref_variance, value, grad, normal, variance, q,
+                          wp.array(start_pos[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev), V,
+                          ref_frame - a if a <= ref_frame < b else -1, float(window), noise, prior,
+                          float(s.step_mm / mm_per_unit), order(F)]
+
+                def chunk(c0, c1, inputs=inputs, moved=moved):
+                    wp.launch(_k.flow_step, dim=c1 - c0, inputs=[*inputs, int(c0)], outputs=[moved], device=dev)
+
+                run_split(dev, F * V, chunk, module=_k)
                 copy_to_host(moved, Pn[a:b].reshape(-1, 3))
             out = snap(Pn, ref)
             P = np.ascontiguousarray(out[0], np.float32)
             bar.update()
     return out
-
 
 
 def _frame_noise(value: wp.array, variance: wp.array, ref_value: np.ndarray, ref_variance: np.ndarray, F: int,
