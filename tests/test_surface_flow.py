@@ -46,8 +46,10 @@ def test_the_flow_finds_a_slide_that_the_plane_cannot_show(device):
     index = FrameIndex(scans, device=device, colours=cols)
     inner = np.flatnonzero(np.abs(ref[:, :2]).max(1) < 1.5)[:400]
     start = np.stack([ref[inner], ref[inner]])                 # the key points' guess: no slide
-    # a prior of 1 mm: the slide is twice the default's trust in the key points
-    weak = ColourFlowSettings(iterations=8, prior_mm=1.0)
+    # a read and a window to suit the pattern's 2-5 mm waves; a prior of 1 mm: the slide is past the default's
+    # trust in the key points
+    scale = dict(blur_mm=0.8, window_mm=4.0)
+    weak = ColourFlowSettings(iterations=8, prior_mm=1.0, **scale)
     out, _, _ = colour_flow(start, ref[inner], index, 0, weak, MM, _snap, Reporter(True))
     found = out[1] - ref[inner]
     err = np.linalg.norm(found - shift, axis=1)
@@ -55,12 +57,12 @@ def test_the_flow_finds_a_slide_that_the_plane_cannot_show(device):
     assert np.linalg.norm(found.mean(0) - shift) < 0.3 * np.linalg.norm(shift), found.mean(0)
     np.testing.assert_array_equal(out[0], ref[inner])          # the reference frame stays exact
     # the default prior trusts the key points more: the same pattern moves them less far
-    held, _, _ = colour_flow(start, ref[inner], index, 0, ColourFlowSettings(iterations=8), MM, _snap,
+    held, _, _ = colour_flow(start, ref[inner], index, 0, ColourFlowSettings(iterations=8, **scale), MM, _snap,
                              Reporter(True))
     assert 0.2 * np.linalg.norm(shift) < np.linalg.norm((held[1] - ref[inner]).mean(0)) < np.linalg.norm(found.mean(0))
     # each step is at most step_mm long
-    one, _, _ = colour_flow(start, ref[inner], index, 0, ColourFlowSettings(iterations=1, step_mm=0.1), MM, _snap,
-                            Reporter(True))
+    one, _, _ = colour_flow(start, ref[inner], index, 0, ColourFlowSettings(iterations=1, step_mm=0.1, **scale), MM,
+                            _snap, Reporter(True))
     assert np.linalg.norm(one[1] - start[1], axis=1).max() <= 0.01 + 1e-6
 
 

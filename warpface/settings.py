@@ -336,11 +336,11 @@ class ColourFlowSettings(_Validated):
 
     iterations: int = opt(4, "Gauss-Newton steps of the colour flow; 0 = off (only scans with colours flow)",
                           flag="--colour-flow", metavar="N", ge=0)
-    blur_mm: float = opt(0.8, "the scale of the colour read at a point: a Gaussian of MM over the scan's points, "
+    blur_mm: float = opt(1.3, "the scale of the colour read at a point: a Gaussian of MM over the scan's points, "
                          "and at least 0.75 of their spacing, so that every frame's sampling reads about the same "
                          "colour",
                          flag="--colour-flow-blur-mm", metavar="MM", gt=0.0)
-    window_mm: float = opt(4.0, "each point's step is fitted to the pattern of its reference neighbours within MM "
+    window_mm: float = opt(6.5, "each point's step is fitted to the pattern of its reference neighbours within MM "
                            "(a Gaussian of that width, at most 64 of them; at least 5 blur widths): wide enough to see "
                            "the pattern, small enough to bend with the skin", flag="--colour-flow-window-mm", metavar="MM", gt=0.0)
     prior_mm: float = opt(0.35, "how far along the skin the key points' placement is trusted: a point moves farther "
