@@ -512,3 +512,16 @@ def test_a_textured_capture_streamed_in_chunks_gives_the_same_result(device, sam
     streamed = warpface.track(cap, TrackSettings(device=device, insertion=ins, frames_per_chunk=2))
     np.testing.assert_allclose(streamed.points, whole.points, atol=2e-5)
     assert [r.keypoints for r in streamed.iterations] == [r.keypoints for r in whole.iterations]
+
+
+def test_carried_points_follow_the_run_and_its_colour_flow(device, sample):
+    # a template's vertices are carried by the run's last deformation, snap and colour flow: the reference
+    # frame's own points carried land where the run put them
+    cap = _textured(sample.build_capture(points=3000, frames=4, seed=4))
+    tracker = warpface.Tracker(cap, TrackSettings(device=device, insertion=InsertionSettings(iterations=1,
+                                                                                             candidates=600)))
+    res = tracker.run()
+    assert res.iterations[-1].stage == "colour flow"
+    points, error = tracker.carry(cap.scans[cap.reference])
+    np.testing.assert_allclose(points, res.points, atol=2e-5)
+    np.testing.assert_allclose(error, res.error, atol=2e-5)
