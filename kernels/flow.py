@@ -94,8 +94,8 @@ def colour_at(
         # the weighted residual sum of squares, expanded in the moments; the fit's covariance is about
         # residual variance x (sum w^2 / sum w) x M^-1 (weighted least squares with equal noise per point)
         rss = wp.max(cc - 2.0 * wp.dot(sol, rhs) + wp.dot(sol, m * sol), 0.0)
-        scale = (rss / s0) * (sq / s0) / (gain[groups[i]] * gain[groups[i]])
         g = gain[groups[i]]
+        scale = (rss / s0) * (sq / s0) / (g * g)
         value = sol[0] / g
         grad = (sol[1] * e1 + sol[2] * e2) / g
         var = wp.vec2(scale * minv[0, 0], scale * 0.5 * (minv[1, 1] + minv[2, 2]))

@@ -43,6 +43,7 @@ class _Reader:
         self.gain = np.array([c[scans.offsets[t]: scans.offsets[t + 1]].mean() if scans.offsets[t + 1] >
                               scans.offsets[t] else 1.0 for t in range(scans.T)], np.float64)
         self.gain = np.where(self.gain > 0, self.gain, 1.0).astype(np.float32)
+        self._gain: dict[int, wp.array] = {}
 
     def read(self, a: int, b: int, queries: wp.array, groups: wp.array, order: wp.array):
         """(value, gradient, normal, variance) (kernels.flow.colour_at) of queries (Q,) vec3 in frames a + groups
@@ -55,13 +56,19 @@ class _Reader:
                wp.empty(n, dtype=wp.vec3, device=dev), wp.empty(n, dtype=wp.vec2, device=dev))
         grid = idx.grid_for(self.radius)        # made here, not by the threads of run_split
         inputs = [grid.id, idx.points, self.scans.chunk_colours(a), self.scans.chunk_normals(a), queries, groups,
-                  wp.array(self.gain[a:b], dtype=float, device=dev), float(self.blur), float(self.radius), order]
+                  self._chunk_gain(a, b), float(self.blur), float(self.radius), order]
 
         def chunk(c0, c1):
             wp.launch(_k.colour_at, dim=c1 - c0, inputs=[*inputs, int(c0)], outputs=list(out), device=dev)
 
         run_split(dev, n, chunk, module=_k)
         return out
+
+    def _chunk_gain(self, a: int, b: int) -> wp.array:
+        """The exposures (b - a,) of the chunk's frames on the device, uploaded once."""
+        if a not in self._gain:
+            self._gain[a] = wp.array(self.gain[a:b], dtype=float, device=self.scans.device)
+        return self._gain[a]
 
 
 def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex, ref_frame: int,
@@ -87,7 +94,7 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
     nb, start, _ = gather_within(PointIndex(ref, device=dev), ref, np.full(V, -1, np.int64), window,
                                  WINDOW_POINTS, on_device=True)
     start_wp = wp.array(start.astype(np.int32), dtype=wp.int32, device=dev)
-    a_ref = next(a for a, b in scans.ranges() if a <= ref_frame < b)
+    a_ref, b_ref = next((a, b) for a, b in scans.ranges() if a <= ref_frame < b)
     orders = {}
 
     def order(frames: int) -> wp.array:
@@ -96,12 +103,16 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
             orders[frames] = wp.array(spatial_order(ref, scans.cell, frames=frames), dtype=wp.int32, device=dev)
         return orders[frames]
 
-    ref_value, _, _, ref_variance = reader.read(a_ref, min(a_ref + scans.chunk, scans.T), ref_wp,
+    ref_value, _, _, ref_variance = reader.read(a_ref, b_ref, ref_wp,
                                                 wp.full(V, ref_frame - a_ref, dtype=wp.int32, device=dev), order(1))
     prior = float((mm_per_unit / s.prior_mm) ** 2)
     start_pos = np.ascontiguousarray(positions, np.float32)
     ref_value_np, ref_variance_np = ref_value.numpy(), ref_variance.numpy()
     P = start_pos.copy()
+    # per chunk, made once: each flattened point's frame within the chunk, and where the snap left it (the prior's
+    # anchor)
+    fixed = {a: (wp.array(np.repeat(np.arange(b - a, dtype=np.int32), V), dtype=wp.int32, device=dev),
+                 wp.array(start_pos[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev)) for a, b in scans.ranges()}
     out = None
     with report.bar(s.iterations, "colour flow") as bar:
         for _ in range(s.iterations):
@@ -109,13 +120,13 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
             for a, b in scans.ranges():
                 F = b - a
                 q = wp.array(P[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev)
-                groups = wp.array(np.repeat(np.arange(F, dtype=np.int32), V), dtype=wp.int32, device=dev)
+                groups, anchor = fixed[a]
                 value, grad, normal, variance = reader.read(a, b, q, groups, order(F))
                 noise = wp.array(_frame_noise(value, variance, ref_value_np, ref_variance_np, F, V), dtype=float,
                                  device=dev)
                 moved = wp.empty_like(q)
                 inputs = [nb, start_wp, ref_wp, ref_value, ref_variance, value, grad, normal, variance, q,
-                          wp.array(start_pos[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev), V,
+                          anchor, V,
                           ref_frame - a if a <= ref_frame < b else -1, float(window), noise, prior,
                           float(s.step_mm / mm_per_unit), order(F)]
 
