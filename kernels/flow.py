@@ -190,3 +190,53 @@ def flow_step(
     if n > max_step:
         step = step * (max_step / n)
     out[i] = x + step
+
+
+@wp.kernel
+def noise_terms(
+    value: wp.array(dtype=float),
+    variance: wp.array(dtype=wp.vec2),
+    ref_value: wp.array(dtype=float),
+    ref_variance: wp.array(dtype=wp.vec2),
+    count: int,
+    out_difference: wp.array(dtype=float),
+    out_predicted: wp.array(dtype=float),
+    out_readable: wp.array(dtype=wp.int32),
+):
+    """Launch dim (F * V,): each read's squared difference from its reference read and the two reads' summed
+    variance, for the per-frame medians of the reads' noise (+inf where either read failed, so that a sort puts
+    it last); out_readable (F,) counts each frame's readable pairs (zeroed by the caller).
+    """
+    i = wp.tid()
+    v = i % count
+    d = wp.inf
+    p = wp.inf
+    if variance[i][0] >= 0.0 and ref_variance[v][0] >= 0.0:
+        e = value[i] - ref_value[v]
+        d = e * e
+        p = variance[i][0] + ref_variance[v][0]
+        wp.atomic_add(out_readable, i // count, 1)
+    out_difference[i] = d
+    out_predicted[i] = p
+
+
+@wp.kernel
+def frame_middles(
+    difference: wp.array(dtype=float),
+    predicted: wp.array(dtype=float),
+    readable: wp.array(dtype=wp.int32),
+    count: int,
+    out: wp.array2d(dtype=float),
+):
+    """Launch dim (F,): the two middle values (the same one for an odd count) of each frame's sorted readable
+    differences and predictions (``noise_terms``, each frame's V sorted), as (F, 4): a median is their mean.
+    """
+    f = wp.tid()
+    n = readable[f]
+    if n > 0:
+        lo = f * count + (n - 1) // 2
+        hi = f * count + n // 2
+        out[f, 0] = difference[lo]
+        out[f, 1] = difference[hi]
+        out[f, 2] = predicted[lo]
+        out[f, 3] = predicted[hi]

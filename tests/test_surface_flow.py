@@ -78,3 +78,32 @@ def test_plain_skin_stays_where_the_key_points_put_it(device):
     out, _, _ = colour_flow(start, ref[inner], index, 0, ColourFlowSettings(), MM, _snap, Reporter(True))
     moved = np.linalg.norm(out[1] - start[1], axis=1) * MM
     assert moved.mean() < 0.03, moved.mean()                   # mm
+
+
+def test_each_frames_noise_is_the_median_ratio_of_its_reads(device):
+    # the per-frame noise ratio, sorted on the device, equals numpy's medians over the readable reads (odd and
+    # even counts; unreadable reads, variance -1, left out in either frame)
+    import warp as wp
+
+    from warpface.surface_flow import _FrameNoise
+    for F, V in ((3, 7), (2, 8), (4, 2000)):
+        rng = np.random.default_rng(F)
+        value = rng.random(F * V).astype(np.float32)
+        var = (0.01 * rng.random((F * V, 2))).astype(np.float32)
+        var[::5, 0] = -1.0
+        ref_value = rng.random(V).astype(np.float32)
+        ref_var = (0.01 * rng.random((V, 2))).astype(np.float32)
+        ref_var[::3, 0] = -1.0
+        var[(F - 1) * V:, 0] = -1.0                      # a frame with nothing readable: ratio 1
+        noise = _FrameNoise(wp.array(ref_value, dtype=float, device=device),
+                            wp.array(ref_var, dtype=wp.vec2, device=device))
+        got = noise(wp.array(value, dtype=float, device=device), wp.array(var, dtype=wp.vec2, device=device), F)
+        want = np.ones(F, np.float32)
+        for f in range(F):
+            ok = (var.reshape(F, V, 2)[f, :, 0] >= 0) & (ref_var[:, 0] >= 0)
+            if ok.any():
+                pred = float(np.median(var.reshape(F, V, 2)[f, ok, 0] + ref_var[ok, 0]))
+                diff = float(np.median((value.reshape(F, V)[f, ok] - ref_value[ok]) ** 2))
+                want[f] = max(1.0, diff / max(pred, 1e-20))
+        assert (want[:-1] > 1.0).all() and want[-1] == 1.0
+        np.testing.assert_array_equal(got, want)

@@ -107,7 +107,7 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
                                                 wp.full(V, ref_frame - a_ref, dtype=wp.int32, device=dev), order(1))
     prior = float((mm_per_unit / s.prior_mm) ** 2)
     start_pos = np.ascontiguousarray(positions, np.float32)
-    ref_value_np, ref_variance_np = ref_value.numpy(), ref_variance.numpy()
+    frame_noise = _FrameNoise(ref_value, ref_variance)
     P = start_pos.copy()
     # per chunk, made once: each flattened point's frame within the chunk, and where the snap left it (the prior's
     # anchor)
@@ -122,8 +122,7 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
                 q = wp.array(P[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev)
                 groups, anchor = fixed[a]
                 value, grad, normal, variance = reader.read(a, b, q, groups, order(F))
-                noise = wp.array(_frame_noise(value, variance, ref_value_np, ref_variance_np, F, V), dtype=float,
-                                 device=dev)
+                noise = wp.array(frame_noise(value, variance, F), dtype=float, device=dev)
                 moved = wp.empty_like(q)
                 inputs = [nb, start_wp, ref_wp, ref_value, ref_variance, value, grad, normal, variance, q,
                           anchor, V,
@@ -141,20 +140,45 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
     return out
 
 
-def _frame_noise(value: wp.array, variance: wp.array, ref_value: np.ndarray, ref_variance: np.ndarray, F: int,
-                 V: int) -> np.ndarray:
-    """(F,) float32: how much more each frame's reads (F * V,) disagree with the reference reads (V,) than their
-    fits' variances say (the pattern changes with the skin's stretch and the light; the sampling differs): the
-    median squared difference over the median summed variance, at least 1. Read where the points are now, the
-    difference also holds the misplacement the flow is removing, so this errs towards caution, less so with every
-    step.
+class _FrameNoise:
+    """How much more each frame's reads disagree with the reference reads than their fits' variances say (the
+    pattern changes with the skin's stretch and the light; the sampling differs): per frame, the median squared
+    difference over the median summed variance, at least 1. Read where the points are now, the difference also
+    holds the misplacement the flow is removing, so this errs towards caution, less so with every step.
+
+    The medians come from a sort of each frame's reads on the device; only their middle values come to the host.
+    ref_value (V,) float and ref_variance (V,) vec2: the reference reads (kernels.flow.colour_at).
     """
-    val = value.numpy().reshape(F, V)
-    var = variance.numpy().reshape(F, V, 2)
-    out = np.ones(F, np.float32)
-    for f in range(F):
-        ok = (var[f, :, 0] >= 0) & (ref_variance[:, 0] >= 0)
-        if ok.any():
-            pred = float(np.median(var[f, ok, 0] + ref_variance[ok, 0]))
-            out[f] = max(1.0, float(np.median((val[f, ok] - ref_value[ok]) ** 2)) / max(pred, 1e-20))
-    return out
+
+    def __init__(self, ref_value: wp.array, ref_variance: wp.array):
+        self.ref_value, self.ref_variance = ref_value, ref_variance
+        self.V, self.device = ref_value.shape[0], ref_value.device
+        self._scratch: dict[int, tuple] = {}
+
+    def __call__(self, value: wp.array, variance: wp.array, F: int) -> np.ndarray:
+        """(F,) float32 ratios of a chunk's reads: value (F * V,) float, variance (F * V,) vec2."""
+        V, dev = self.V, self.device
+        n = F * V
+        if F not in self._scratch:
+            starts = np.arange(F, dtype=np.int32) * V
+            self._scratch[F] = (wp.empty(2 * n, dtype=float, device=dev), wp.empty(2 * n, dtype=float, device=dev),
+                                wp.zeros(2 * n, dtype=wp.int32, device=dev),
+                                wp.array(starts, dtype=wp.int32, device=dev),
+                                wp.array(starts + V, dtype=wp.int32, device=dev),
+                                wp.empty((F, 4), dtype=float, device=dev))
+        diff, pred, slots, starts, ends, middles = self._scratch[F]
+        readable = wp.zeros(F, dtype=wp.int32, device=dev)
+        wp.launch(_k.noise_terms, dim=n, inputs=[value, variance, self.ref_value, self.ref_variance, V],
+                  outputs=[diff, pred, readable], device=dev)
+        for keys in (diff, pred):
+            wp.utils.segmented_sort_pairs(keys, slots, n, starts, ends)
+        middles.zero_()
+        wp.launch(_k.frame_middles, dim=F, inputs=[diff, pred, readable, V], outputs=[middles], device=dev)
+        m, count = middles.numpy(), readable.numpy()
+        out = np.ones(F, np.float32)
+        two = np.float32(2.0)
+        for f in np.flatnonzero(count > 0):
+            # numpy's median of float32: the middle value, or the float32 mean of the two middle ones
+            d, p = (m[f, 0] + m[f, 1]) / two, (m[f, 2] + m[f, 3]) / two
+            out[f] = max(1.0, float(d) / max(float(p), 1e-20))
+        return out
