@@ -21,8 +21,10 @@ def _pattern(p):
 
 
 def _snap(P, reference):
-    """The tracker's snap for a plane z = 0: onto it; the distance to it; per-frame sums (T, 2)."""
-    out = np.array(P, np.float32)
+    """The tracker's snap for a plane z = 0 (P: host (T, n, 3) or Warp (T, n) vec3): onto it; the distance to it;
+    per-frame sums (T, 2).
+    """
+    out = np.array(P.numpy() if hasattr(P, "numpy") else P, np.float32)
     out[..., 2] = 0.0
     d = np.zeros(out.shape[:2], np.float32)
     return out, d, np.zeros((len(out), 2))

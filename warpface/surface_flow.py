@@ -77,8 +77,9 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
 
     positions: (T, V, 3) float32 tracked points on the scans (the final snap's output); reference: (V, 3) their
     reference-frame positions, on the reference scan; scans: the FrameIndex of every frame, with colours;
-    settings: the flow's; snap: ``snap(P (T, V, 3), reference) -> (P, distance (T, V), sums (T, 2))``, the
-    tracker's projection onto the scans' planes, applied after every step; report: its progress bar. Returns the
+    settings: the flow's; snap: ``snap(P, reference) -> (P (T, V, 3), distance (T, V), sums (T, 2))``, the
+    tracker's projection onto the scans' planes, applied after every step, given P as a host array (T, V, 3) or,
+    when every frame is resident on the device, a Warp array (T, V) vec3; report: its progress bar. Returns the
     snap's output for the final positions (the reference frame stays exact).
     """
     dev = scans.device
@@ -95,6 +96,7 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
                                  WINDOW_POINTS, on_device=True)
     start_wp = wp.array(start.astype(np.int32), dtype=wp.int32, device=dev)
     a_ref, b_ref = next((a, b) for a, b in scans.ranges() if a <= ref_frame < b)
+    resident = len(scans.ranges()) == 1
     orders = {}
 
     def order(frames: int) -> wp.array:
@@ -116,7 +118,7 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
     out = None
     with report.bar(s.iterations, "colour flow") as bar:
         for _ in range(s.iterations):
-            Pn = np.empty_like(P)
+            Pn = None if resident else np.empty_like(P)
             for a, b in scans.ranges():
                 F = b - a
                 q = wp.array(P[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev)
@@ -133,8 +135,10 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
                     wp.launch(_k.flow_step, dim=c1 - c0, inputs=[*inputs, int(c0)], outputs=[moved], device=dev)
 
                 run_split(dev, F * V, chunk, module=_k)
-                copy_to_host(moved, Pn[a:b].reshape(-1, 3))
-            out = snap(Pn, ref)
+                if not resident:
+                    copy_to_host(moved, Pn[a:b].reshape(-1, 3))
+            # every frame resident: the snap takes the moved points where they are
+            out = snap(moved.reshape((T, V)) if resident else Pn, ref)
             P = np.ascontiguousarray(out[0], np.float32)
             bar.update()
     return out
