@@ -26,8 +26,9 @@ __all__ = ["colour_flow"]
 
 # reference neighbours a point's window holds at most (an even subsample of those within the window)
 WINDOW_POINTS = 64
-# the colour is read from the scan points within this many blur widths (the weight there is exp(-6.25))
-READ_REACH = 2.5
+# the colour is read from the scan points within this many blur widths (the weight there is exp(-4)): a linear
+# fit over a wider disc is biased where the pattern curves, and costs more
+READ_REACH = 2.0
 # the blur is at least this many point spacings (a read then weighs a few points), the window this many blurs
 MIN_BLUR_SPACINGS = 0.75
 MIN_WINDOW_BLURS = 5.0
