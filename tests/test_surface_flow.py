@@ -20,7 +20,7 @@ def _pattern(p):
             + 0.04 * np.cos(25.0 * (p[:, 0] + p[:, 1]))).astype(np.float32)
 
 
-def _snap(P, reference):
+def _snap(P, reference, measure=True):
     """The tracker's snap for a plane z = 0 (P: host (T, n, 3) or Warp (T, n) vec3): onto it; the distance to it;
     per-frame sums (T, 2).
     """

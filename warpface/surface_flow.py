@@ -78,10 +78,11 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
 
     positions: (T, V, 3) float32 tracked points on the scans (the final snap's output); reference: (V, 3) their
     reference-frame positions, on the reference scan; scans: the FrameIndex of every frame, with colours;
-    settings: the flow's; snap: ``snap(P, reference) -> (P (T, V, 3), distance (T, V), sums (T, 2))``, the
-    tracker's projection onto the scans' planes, applied after every step, given P as a host array (T, V, 3) or,
-    when every frame is resident on the device, a Warp array (T, V) vec3; report: its progress bar. Returns the
-    snap's output for the final positions (the reference frame stays exact).
+    settings: the flow's; snap: ``snap(P, reference, measure=) -> (P (T, V, 3), distance (T, V), sums (T, 2))``,
+    the tracker's projection onto the scans' planes, applied after every step, given P as a host array (T, V, 3)
+    or, when every frame is resident on the device, a Warp array (T, V) vec3, and asked for the distances
+    (measure=True) at the last step only; report: its progress bar. Returns the snap's output for the final
+    positions (the reference frame stays exact).
     """
     dev = scans.device
     s = settings
@@ -118,7 +119,7 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
                  wp.array(start_pos[a:b].reshape(-1, 3), dtype=wp.vec3, device=dev)) for a, b in scans.ranges()}
     out = None
     with report.bar(s.iterations, "colour flow") as bar:
-        for _ in range(s.iterations):
+        for step in range(s.iterations):
             Pn = None if resident else np.empty_like(P)
             for a, b in scans.ranges():
                 F = b - a
@@ -139,7 +140,8 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
                 if not resident:
                     copy_to_host(moved, Pn[a:b].reshape(-1, 3))
             # every frame resident: the snap takes the moved points where they are
-            out = snap(moved.reshape((T, V)) if resident else Pn, ref)
+            # only the last step's distances are read
+            out = snap(moved.reshape((T, V)) if resident else Pn, ref, measure=step == s.iterations - 1)
             P = np.ascontiguousarray(out[0], np.float32)
             bar.update()
     return out

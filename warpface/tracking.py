@@ -830,12 +830,13 @@ class Tracker:
                                               dtype=wp.int32, device=self.device)
         return self._group_cache[key]
 
-    def project(self, P: np.ndarray, reference: np.ndarray | None = None):
+    def project(self, P: np.ndarray, reference: np.ndarray | None = None, *, measure: bool = True):
         """Snap tracked points (T, n, 3) onto the scan's planes (``project_to_surface``); returns them, the new
         nearest distance (T, n) and its per-frame sums (T, 2) (see ``stats``).
 
         P: a host array, or a Warp array (T, n) vec3 of every frame on the device (resident scans);
-        reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan).
+        reference: the points' reference-frame positions (n, 3), kept exactly (default: the reference scan);
+        measure: False leaves the distances out (None, None in their place), for a snap whose distances no one reads.
         """
         T, n = P.shape[:2]
         Pn = np.empty((T, n, 3), np.float32)
@@ -858,10 +859,13 @@ class Tracker:
                       inputs=[flat, idx, idx_c.points, self.scan_index.chunk_normals(a), offsets,
                               float(PROJECTION_MM / self.mmu)], outputs=[out], device=self.device)
             copy_to_host(out, Pn[a:b])
-            dd, _ = idx_c.nearest(out, groups, order=order)
-            copy_to_host(dd, d[a:b])
-            sums[a:b] = frame_sums(dd, b - a)
+            if measure:
+                dd, _ = idx_c.nearest(out, groups, order=order)
+                copy_to_host(dd, d[a:b])
+                sums[a:b] = frame_sums(dd, b - a)
         Pn[self.ref] = self.F0 if reference is None else reference
+        if not measure:
+            return Pn, None, None
         d[self.ref] = 0.0
         return Pn, d, sums
 
