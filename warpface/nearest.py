@@ -220,6 +220,16 @@ class PointIndex:
             m += 1
         return self._level(3 * m)[1]
 
+    def grid_at_least(self, width: float) -> wp.HashGrid:
+        """The grid of the narrowest cells at least ``width`` wide (2^k times the base cell): a query that sums
+        over every point within ``width`` then walks at most 3 x 3 x 3 cells, which costs less than the many
+        smaller cells that would hold fewer points beyond the radius (the colour flow's reads).
+        """
+        k = 0
+        while self.cell * 2.0 ** k < width:
+            k += 1
+        return self._level(k)[1]
+
     def nearest(self, queries, groups=None, *, radius: float | None = None, facing=None, order=None):
         """Distance to, and global index of, the nearest target of each query.
 

@@ -55,7 +55,7 @@ class _Reader:
         n = queries.shape[0]
         out = (wp.empty(n, dtype=float, device=dev), wp.empty(n, dtype=wp.vec3, device=dev),
                wp.empty(n, dtype=wp.vec3, device=dev), wp.empty(n, dtype=wp.vec2, device=dev))
-        grid = idx.grid_for(self.radius)        # made here, not by the threads of run_split
+        grid = idx.grid_at_least(self.radius)   # made here, not by the threads of run_split
         inputs = [grid.id, idx.points, self.scans.chunk_colours(a), self.scans.chunk_normals(a), queries, groups,
                   self._chunk_gain(a, b), float(self.blur), float(self.radius), order]
 
