@@ -1,4 +1,8 @@
-"""Shared helpers of the benchmarks: timing with device sync, and table printing."""
+"""Shared helpers of the benchmarks: timing with device sync, table printing, the procedural sample."""
+import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -81,3 +85,18 @@ def bench_simulator(cases_path, only=None):
     cases = [c for c in json.load(open(cases_path)) if not only or c["name"] in only]
     return ictscan, face, cases
 
+
+
+def sample_capture(path: str | None, points: int, frames: int, *, texture: bool = False) -> str:
+    """``path``, or the procedural sample of points x frames (usd_samples/make_sample.py, with its skin pattern as
+    the points' colours when texture), made once in the temp folder; returns the capture's path.
+    """
+    if path:
+        return path
+    out = os.path.join(tempfile.gettempdir(), f"warpface-{'textured' if texture else 'profile'}-{points}x{frames}.usdc")
+    if not os.path.exists(out):
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        subprocess.run([sys.executable, os.path.join(root, "usd_samples", "make_sample.py"), out, "--points",
+                        str(points), "--frames", str(frames)] + (["--texture"] if texture else []), check=True,
+                       capture_output=True)
+    return out

@@ -10,9 +10,7 @@ largest difference from the first grid's.
 """
 import argparse
 import os
-import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -20,7 +18,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)
-from _common import table  # noqa: E402
+from _common import sample_capture, table  # noqa: E402
 
 
 def main():
@@ -34,19 +32,15 @@ def main():
 
     from warpface.nearest import FrameIndex, spatial_order
     from warpface.settings import ColourFlowSettings
-    from warpface.surface_flow import READ_REACH, _Reader
+    from warpface.surface_flow import READ_REACH, _Reader, read_scales
     from warpface.usd import read_capture
-    path = a.capture or os.path.join(tempfile.gettempdir(), f"warpface-textured-{a.points}x{a.frames}.usdc")
-    if not os.path.exists(path):
-        subprocess.run([sys.executable, os.path.join(os.path.dirname(HERE), "usd_samples", "make_sample.py"), path,
-                        "--points", str(a.points), "--frames", str(a.frames), "--texture"], check=True,
-                       stdout=subprocess.DEVNULL)
+    path = sample_capture(a.capture, a.points, a.frames, texture=True)
     cap = read_capture(path)
     scans = FrameIndex(cap.scans, device=a.device, colours=cap.colours)
     T = cap.frames
     ref = np.asarray(cap.scans[cap.reference], np.float32)
     V = len(ref)
-    blur = max(ColourFlowSettings().blur_mm / cap.mm_per_unit, 0.75 * scans.cell / 3.0)
+    blur, _ = read_scales(ColourFlowSettings(), scans, cap.mm_per_unit)
     reader = _Reader(scans, blur)
     idx = scans.index(0)
     # each frame's reads at the reference points moved by nothing: the same count and spread as a flow step's

@@ -15,7 +15,6 @@ import cProfile
 import io
 import os
 import pstats
-import subprocess
 import sys
 import tempfile
 import time
@@ -23,16 +22,8 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
-
-
-def _capture(a) -> str:
-    if a.capture:
-        return a.capture
-    path = os.path.join(tempfile.gettempdir(), f"warpface-profile-{a.points}x{a.frames}.usdc")
-    if not os.path.exists(path):
-        subprocess.run([sys.executable, os.path.join(ROOT, "usd_samples", "make_sample.py"), path, "--points",
-                        str(a.points), "--frames", str(a.frames)], check=True, capture_output=True)
-    return path
+sys.path.insert(0, HERE)
+from _common import sample_capture  # noqa: E402
 
 
 def _kernel_table(results, top: int) -> None:
@@ -69,7 +60,7 @@ def main():
     from warpface.settings import PipelineSettings, TrackSettings
     wp.config.quiet = True
     wp.init()
-    cap = _capture(a)
+    cap = sample_capture(a.capture, a.points, a.frames)
     track = TrackSettings(device=a.device)
     if a.iterations is not None:
         track = dataclasses.replace(track, insertion=dataclasses.replace(track.insertion, iterations=a.iterations))

@@ -72,6 +72,14 @@ class _Reader:
         return self._gain[a]
 
 
+def read_scales(settings: ColourFlowSettings, scans: FrameIndex, mm_per_unit: float) -> tuple[float, float]:
+    """The flow's read blur and window (stage units) on these scans: a read holds a few points however sparse the
+    scan, and a window several reads.
+    """
+    blur = max(settings.blur_mm / mm_per_unit, MIN_BLUR_SPACINGS * scans.cell / 3.0)
+    return blur, max(settings.window_mm / mm_per_unit, MIN_WINDOW_BLURS * blur)
+
+
 def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex, ref_frame: int,
                 settings: ColourFlowSettings, mm_per_unit: float, snap, report: Reporter):
     """Slide tracked points along the scans until their colours match the reference frame's.
@@ -86,9 +94,7 @@ def colour_flow(positions: np.ndarray, reference: np.ndarray, scans: FrameIndex,
     """
     dev = scans.device
     s = settings
-    # a read holds a few points however sparse the scan, and a window several reads
-    blur = max(s.blur_mm / mm_per_unit, MIN_BLUR_SPACINGS * scans.cell / 3.0)
-    window = max(s.window_mm / mm_per_unit, MIN_WINDOW_BLURS * blur)
+    blur, window = read_scales(s, scans, mm_per_unit)
     T, V = positions.shape[:2]
     reader = _Reader(scans, blur)
     ref = np.ascontiguousarray(reference, np.float32)
@@ -179,7 +185,6 @@ class _FrameNoise:
                   outputs=[diff, pred, readable], device=dev)
         for keys in (diff, pred):
             wp.utils.segmented_sort_pairs(keys, slots, n, starts, ends)
-        middles.zero_()
         wp.launch(_k.frame_middles, dim=F, inputs=[diff, pred, readable, V], outputs=[middles], device=dev)
         m, count = middles.numpy(), readable.numpy()
         out = np.ones(F, np.float32)
