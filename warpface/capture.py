@@ -88,8 +88,19 @@ class Capture:
         if missing.all():
             raise WarpfaceError(f"{self.path}: {self.keypoints_prim} has no valid key point at the reference frame "
                                 f"{self.times[self.reference]:g}")
+        # a key point hidden in some frames (NaN, or confidence 0) is left out of those frames' deformation only
+        hidden = ~np.isfinite(self.keypoints).all(2)
+        hidden[self.reference] = False
+        hidden[:, missing] = False
         if ignore is not None:
             missing[np.asarray(ignore)] = False
+            hidden[:, np.asarray(ignore)] = False
         if missing.any():
             self.warnings.append(f"{self.keypoints_prim}: {int(missing.sum())} key point(s) missing at the reference "
                                  f"frame are not used")
+        if hidden.any():
+            t, k = np.argwhere(hidden)[0]
+            ids = self.keypoint_ids if self.keypoint_ids is not None else np.arange(hidden.shape[1])
+            self.warnings.append(f"{self.keypoints_prim}: {int(hidden.sum())} key point(s) hidden (NaN or confidence "
+                                 f"0) in {int(hidden.any(1).sum())} frame(s), the first id {int(ids[k])} "
+                                 f"at time {self.times[t]:g}: each is left out of the frames where it is hidden")

@@ -41,6 +41,10 @@ def test_missing_keypoints_nan_and_confidence(tmp_path, sample):
     c = read_capture(path)
     assert np.isnan(c.keypoints[2, 5]).all() and np.isnan(c.keypoints[1, 7]).all()
     assert np.isfinite(c.keypoints[0]).all()
+    # one line says what is hidden, where first, and that nothing else is lost
+    hidden = [w for w in c.warnings if "hidden" in w]
+    assert len(hidden) == 1 and "2 key point(s)" in hidden[0] and "2 frame(s)" in hidden[0]
+    assert f"id {c.keypoint_ids[7]} at time 1" in hidden[0]
 
 
 def test_mesh_with_time_sampled_topology_and_value_clips(tmp_path, sample):
