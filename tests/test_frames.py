@@ -13,7 +13,7 @@ def test_frame_spec_forms():
     assert len(select_times(times, None)) == 50
 
 
-@pytest.mark.parametrize("bad", ["", "a:b", "5:1", "0:10x0", "1,,2"])
+@pytest.mark.parametrize("bad", ["", "a:b", "5:1", "0:10x0", "1,,2", "abc", "0:nan", "2xq"])
 def test_bad_frame_specs(bad):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="frame spec"):
         parse_frame_spec(bad)

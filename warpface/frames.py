@@ -8,6 +8,16 @@ __all__ = ["parse_frame_spec", "select_times"]
 
 def parse_frame_spec(spec: str) -> list[tuple[float, float, float]]:
     """'a:bxs' items separated by commas -> [(start, end, stride)], end inclusive. Raises ValueError."""
+    def number(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise ValueError(f"frame spec {spec!r}: {text!r} is not a time code (expected e.g. 12, 0:40, 0:40x2 "
+                             f"or 1,5,10:20)") from None
+        if not np.isfinite(v):
+            raise ValueError(f"frame spec {spec!r}: {text!r} is not a finite time code")
+        return v
+
     out = []
     for item in spec.replace(" ", "").split(","):
         if not item:
@@ -15,16 +25,16 @@ def parse_frame_spec(spec: str) -> list[tuple[float, float, float]]:
         stride = 1.0
         if "x" in item:
             item, s = item.split("x", 1)
-            stride = float(s)
+            stride = number(s)
             if stride <= 0:
                 raise ValueError(f"frame spec {spec!r}: stride must be > 0")
         if ":" in item:
             a, b = item.split(":", 1)
-            a, b = float(a), float(b)
+            a, b = number(a), number(b)
             if b < a:
                 raise ValueError(f"frame spec {spec!r}: end {b:g} before start {a:g}")
         else:
-            a = b = float(item)
+            a = b = number(item)
         out.append((a, b, stride))
     return out
 
