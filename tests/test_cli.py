@@ -82,6 +82,15 @@ def test_usage_errors_exit_2(args, code):
     assert rc == code and "Traceback" not in err
 
 
+@pytest.mark.parametrize("args, flag", [(["--iterations", "-1"], "--iterations must be >= 0"),
+                                        (["--gmm-sigmas", "0.1,-1"], "--gmm-sigmas must be positive"),
+                                        (["--colour-flow-blur-mm", "0"], "--colour-flow-blur-mm must be > 0")])
+def test_a_bad_setting_is_named_by_its_flag(args, flag):
+    rc, _, err = run_cli("usd", "x.usdc", "y.usdc", *args)
+    line = [ln for ln in err.splitlines() if "usage error" in ln]
+    assert rc == 2 and len(line) == 1 and flag in line[0] and "Settings" not in line[0]
+
+
 def _bad_inputs(tmp_path, small_capture, sample):
     d = {}
     d["missing"] = str(tmp_path / "nope.usdc")

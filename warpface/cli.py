@@ -85,11 +85,9 @@ def add_settings(parser, cls, dest: str = "", group=None) -> None:
             continue
         if m.get("cli", True) is False:
             continue
-        flag = m.get("flag") or "--" + f.name.replace("_", "-")
+        flag = _flag(f)
         kw = dict(dest=name, default=argparse.SUPPRESS)
         if isinstance(f.default, bool):
-            if f.default and "flag" not in m:
-                flag = "--no-" + f.name.replace("_", "-")
             kw.update(action="store_false" if f.default else "store_true", help=m["help"].replace("%", "%%"))
         else:
             default = "" if f.default is None else f" (default {_default_text(f.default)})"
@@ -118,11 +116,38 @@ def build_settings(cls, values: dict, dest: str = ""):
     return cls(**kw)
 
 
+def _flag(f: dataclasses.Field) -> str:
+    """The command-line flag of settings field f (``--no-NAME`` for a switch that is on by default)."""
+    m = f.metadata
+    if "flag" in m:
+        return m["flag"]
+    off = isinstance(f.default, bool) and f.default
+    return ("--no-" if off else "--") + f.name.replace("_", "-")
+
+
+def _flags(cls) -> dict:
+    """{'Class.field': flag} for every command-line field of settings class cls and its nested settings: the
+    validator names fields as the API knows them, and a usage error names the flag the user typed.
+    """
+    out = {}
+    for f in dataclasses.fields(cls):
+        if "group" in f.metadata:
+            out.update(_flags(f.default_factory))
+        elif f.metadata.get("cli", True) is not False:
+            out[f"{cls.__name__}.{f.name}"] = _flag(f)
+    return out
+
+
 def _settings_or_usage(cls, args):
     try:
         return build_settings(cls, vars(args))
     except ValueError as e:
-        raise _Usage(str(e)) from None
+        message = str(e)
+        for label, flag in _flags(cls).items():
+            if message.startswith(label + " "):
+                message = flag + message[len(label):]
+                break
+        raise _Usage(message) from None
 
 
 class _Usage(Exception):
