@@ -135,9 +135,11 @@ def test_missing_gpu_is_a_clean_error(small_capture, tmp_path):
     assert rc == 1 and "CUDA" in err and "Traceback" not in err
 
 
-def test_check_fails_on_a_capture(small_capture):
+def test_check_fails_on_a_capture_and_points_to_the_capture_check(small_capture):
     rc, _, err = run_cli("check", small_capture[0])
-    assert rc == 1 and "/Tracked" in err or "face" in err
+    assert rc == 1 and "face: missing" in err and "warpface check --capture" in err
+    rc, _, err = run_cli("check", "--capture", small_capture[0])
+    assert rc == 0 and "ok" in err
 
 
 def test_gmm_options_reach_the_refinement_and_the_provenance(small_capture, tmp_path):

@@ -44,7 +44,9 @@ def check_file(path: str, *, tracked: bool = True) -> list[str]:
         return problems + _check_frame_prims(stage, root) + _check_keypoints_and_provenance(stage, root)
     face = stage.GetPrimAtPath(root.AppendChild("face"))
     if not face or not face.IsA(UsdGeom.PointBased):
-        problems.append(f"{root}/face: missing or not PointBased")
+        # a file that warpface did not write is most often a capture given to the wrong check
+        hint = "" if cld0 else " (no warpface provenance: a capture is checked with `warpface check --capture`)"
+        problems.append(f"{root}/face: missing or not PointBased{hint}")
         return problems
     fp = str(face.GetPath())
     pb = UsdGeom.PointBased(face)
