@@ -4,7 +4,8 @@
 # streaming and peak memory), STEP=profile the whole 150k x 40 run's profile (profile_run.py: stages, functions,
 # kernels; once more with blocking launches), STEP=compare the 150k x 40 sample tracked by this tree and by the
 # reference tree REF_TREE (a `git archive REV warpface kernels` extracted in a carried folder), each twice, with
-# the wall times and benchmarks/compare_usd.py's verdict; STEP=essentials, for a short lease, the CUDA tests of the
+# the wall times and benchmarks/compare_usd.py's verdict (RUNS=N runs of each, default 2; TEXTURE=1 the sample
+# with its skin pattern as the points' colours, then bench_flow_reads.py and that run's profile); STEP=essentials, for a short lease, the CUDA tests of the
 # RBF, nearest-point and registration modules, then compare, then the RBF and nearest-point stage rows alone (about
 # 4 minutes); STEP=rbf the CUDA tests of the RBF module, then bench_rbf.py with its sweep of the block GEMM's shapes.
 # PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects warp-lang/usd-core and friends on PYTHONPATH (carried
@@ -50,15 +51,20 @@ case "${STEP:-all}" in
 esac
 case "${STEP:-all}" in
   compare)
-    S=/tmp/warpface-profile-150000x40.usdc
-    [ -f "$S" ] || python3 usd_samples/make_sample.py "$S" --points 150000 --frames 40 > /dev/null
+    S=/tmp/warpface-profile-150000x40${TEXTURE:+-textured}.usdc
+    [ -f "$S" ] || python3 usd_samples/make_sample.py "$S" --points 150000 --frames 40 ${TEXTURE:+--texture} > /dev/null
     ref=$(realpath "$REF_TREE") && ln -sfn ../kernels "$ref/warpface/kernels"
-    for i in 1 2; do     # the first run of each compiles its kernels: the second is the figure
+    for i in $(seq "${RUNS:-2}"); do     # the first run of each compiles its kernels: the later ones are the figures
       ( cd /tmp && PYTHONPATH="$ref:${PYTHONPATH#"$PWD:"}" /usr/bin/time -f "reference %e s" \
           timeout 120 python3 -m warpface.cli usd "$S" /tmp/reference.usdc --device cuda:0 -q ) >> "$OUT/compare.txt" 2>&1
       /usr/bin/time -f "this tree %e s" timeout 120 python3 -m warpface.cli usd "$S" /tmp/this.usdc --device cuda:0 -q \
           >> "$OUT/compare.txt" 2>&1
     done
-    python3 benchmarks/compare_usd.py /tmp/reference.usdc /tmp/this.usdc >> "$OUT/compare.txt" 2>&1 ;;
+    python3 benchmarks/compare_usd.py /tmp/reference.usdc /tmp/this.usdc >> "$OUT/compare.txt" 2>&1
+    if [ -n "${TEXTURE:-}" ]; then     # the colour flow's reads on each grid level, then the run's profile
+      timeout 90 python3 benchmarks/bench_flow_reads.py "$S" --device cuda:0 > "$OUT/flow_reads.txt" 2>&1
+      timeout ${T_PROFILE:-240} python3 benchmarks/profile_run.py "$S" --device cuda:0 --kernels --top 30 \
+        > "$OUT/profile_textured.txt" 2>&1
+    fi ;;
 esac
 tail -n 40 "$OUT"/*.txt
