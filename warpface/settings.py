@@ -369,7 +369,7 @@ class TrackSettings(_Validated):
                                                "GMM L2 placement of new key points (paper section 5.4)")
     colour_flow: ColourFlowSettings = group(ColourFlowSettings, "colour flow along the skin (scans with colours)")
     surface_projection: bool = opt(True, "skip the final snap of tracked points onto the scan's tangent planes "
-                                   "(at most 5 mm)", flag="--no-surface-projection")
+                                   "(at most 2 mm)", flag="--no-surface-projection")
     projection_plane: str = opt("fitted", "the plane the final snap puts a tracked point on: fitted (the plane of "
                                 "its nearest scan point's neighbours within 2.5 point spacings, which averages out "
                                 "the scanner's noise) or nearest (that scan point's own tangent plane)",

@@ -47,10 +47,8 @@ HELD_TOLERANCE = 0.01
 # between landmarks, so a registration that changes nothing the landmarks can see is a coin toss, not a gain
 CV_FOLDS = 4
 CV_MARGIN = 0.02
-# the final surface projection moves a point at most this far (mm) onto the scan's tangent plane: a point the
-# deformation left a few mm off the skin (in the gap of an opening mouth, where the lips part faster than the key
-# points follow) still belongs on the surface nearest it; farther off, the scan has a hole or an occlusion there
-PROJECTION_MM = 5.0
+# the final surface projection moves a point at most this far (mm) onto the scan's tangent plane
+PROJECTION_MM = 2.0
 
 
 @dataclass(frozen=True, eq=False)
