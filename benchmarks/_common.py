@@ -86,6 +86,15 @@ def bench_simulator(cases_path, only=None):
     return ictscan, face, cases
 
 
+def sample_arguments(ap) -> None:
+    """The capture (optional) and the procedural sample's size and device, on argparse parser ``ap`` (read with
+    ``sample_capture(a.capture, a.points, a.frames)``).
+    """
+    ap.add_argument("capture", nargs="?")
+    ap.add_argument("--points", type=int, default=150_000)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--device", default="cpu")
+
 
 def sample_capture(path: str | None, points: int, frames: int, *, texture: bool = False) -> str:
     """``path``, or the procedural sample of points x frames (usd_samples/make_sample.py, with its skin pattern as

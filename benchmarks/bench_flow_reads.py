@@ -18,15 +18,12 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)
-from _common import sample_capture, table  # noqa: E402
+from _common import sample_arguments, sample_capture, table  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("capture", nargs="?")
-    ap.add_argument("--points", type=int, default=150_000)
-    ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--device", default="cpu")
+    sample_arguments(ap)
     a = ap.parse_args()
     import warp as wp
 

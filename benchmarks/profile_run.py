@@ -23,7 +23,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 sys.path.insert(0, HERE)
-from _common import sample_capture  # noqa: E402
+from _common import sample_arguments, sample_capture  # noqa: E402
 
 
 def _kernel_table(results, top: int) -> None:
@@ -41,10 +41,7 @@ def _kernel_table(results, top: int) -> None:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("capture", nargs="?")
-    ap.add_argument("--points", type=int, default=150_000)
-    ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--device", default="cpu")
+    sample_arguments(ap)
     ap.add_argument("--iterations", type=int, default=None, help="section 5 iterations (default: the settings')")
     ap.add_argument("--kernels", action="store_true", help="Warp activity timing of every kernel and copy (CUDA)")
     ap.add_argument("--top", type=int, default=35)
