@@ -10,9 +10,9 @@ from warpface.usd import read_tracked
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # points, error, key-point positions and confidence of `warpface usd usd_samples/face_capture.usdc OUT --device
 # cpu` with the default settings, float32: a change to what the tracker computes changes this digest
-SAMPLE_DIGEST = "3015f69b12b5723e55ffdd374c0342b7792188da4ece53279b5eda5544b45169"
+SAMPLE_DIGEST = "dc2e152ea0baa90493456da6a3d009f353fa4a983fe33edb78a3a5dee41e2929"
 # the same with the RBF chosen by the landmarks' leave-one-out error (RBFSettings.select 'auto': thin-plate here)
-AUTO_RBF_DIGEST = "f1bf1b6bcacb961f88d6a514df3fdc9f24ed4f2a019be1dfcf050465f6543136"
+AUTO_RBF_DIGEST = "493e11178232857103994086f0fba34f8291862e4a97690c4cb967545b74e3f7"
 
 
 def _digest(scene) -> str:

@@ -525,3 +525,62 @@ def test_carried_points_follow_the_run_and_its_colour_flow(device, sample):
     points, error = tracker.carry(cap.scans[cap.reference])
     np.testing.assert_allclose(points, res.points, atol=2e-5)
     np.testing.assert_allclose(error, res.error, atol=2e-5)
+
+
+@pytest.mark.parametrize("mode", ["full", "normal", "auto-noise", "auto-sliding"])
+def test_key_points_keep_the_registrations_sliding_only_where_it_is_more_than_its_noise(small_capture, mode,
+                                                                                       monkeypatch):
+    """InsertionSettings.sliding: 'full' keeps each registration's shift; 'normal' keeps its part along the scan's
+    normal; 'auto' does the same as 'normal' when the registrations slide along the skin no more than they do on
+    the still reference scan, and as 'full' when they slide more.
+    """
+    import warpface.tracking as tracking
+    from warpface.tracking import Tracker
+    cap = warpface.read_capture(small_capture[0])
+    setting = mode.split("-")[0]
+    tr = Tracker(cap, TrackSettings(device="cpu", insertion=InsertionSettings(sliding=setting)))
+    if setting == "auto":
+        still = 10.0 if mode == "auto-noise" else 1e-4      # stage units: far more, or far less, than the shift
+        monkeypatch.setattr(tracking.StillSurfaceTest, "slide", lambda self, *a: still)
+    picked = np.arange(0, tr.N, tr.N // 20)[:20]
+    deformed = np.stack([tr.F0] * tr.T).astype(np.float32)
+    start = deformed[:, picked].astype(np.float64)
+    rng = np.random.default_rng(3)
+    pos = start + rng.normal(scale=0.05, size=start.shape)
+    pos[tr.ref] = start[tr.ref]
+    before = pos.copy()
+    valid = np.ones(pos.shape[:2], bool)
+    figures = tr.keep_sliding(picked, pos, valid, deformed, 0.5)
+    others = tr.others
+    _, idx = tr.scan_index.nearest(before[others].reshape(-1, 3), np.repeat(others, len(picked)))
+    n = tr.scan_index.normals_np()[idx].reshape(start[others].shape)
+    shift = pos[others] - start[others]
+    along = (shift * n).sum(-1, keepdims=True) * n
+    if mode in ("full", "auto-sliding"):
+        np.testing.assert_array_equal(pos, before)
+    else:
+        np.testing.assert_allclose(shift, along, atol=1e-6)                 # no tangential part left
+        np.testing.assert_allclose(along, ((before[others] - start[others]) * n).sum(-1, keepdims=True) * n,
+                                   atol=1e-6)                             # the normal part as it was
+        assert np.abs(before[others] - pos[others]).max() > 0.01
+    np.testing.assert_array_equal(pos[tr.ref], start[tr.ref])
+    assert ("slid_mm" in figures) == (mode != "full") and ("still_mm" in figures) == setting.startswith("auto")
+
+
+def test_the_still_surface_test_sees_a_flat_patch_slide_and_a_shaped_one_hold(device):
+    """StillSurfaceTest: the same registration slides further along a flat surface than along one whose bumps
+    (about the patch's size) hold it, at the same point density.
+    """
+    from warpface.insertion import StillSurfaceTest
+    rng = np.random.default_rng(8)
+    u = rng.uniform(-6.0, 6.0, (6000, 2))
+    flat = np.c_[u, np.zeros(len(u))].astype(np.float32)
+    bumps = np.c_[u, 0.4 * np.sin(1.6 * u[:, 0]) * np.sin(1.6 * u[:, 1])].astype(np.float32)
+    picks = np.c_[rng.uniform(-2.5, 2.5, (30, 2)), np.zeros(30)]
+    slide = {}
+    for name, P in (("flat", flat), ("bumps", bumps)):
+        q = picks.copy()
+        q[:, 2] = 0.0 if name == "flat" else 0.4 * np.sin(1.6 * q[:, 0]) * np.sin(1.6 * q[:, 1])
+        slide[name] = StillSurfaceTest(P, device=device).slide(q, InsertionSettings(), RegistrationSettings(), 2.0)
+    assert slide["flat"] > 1.6 * slide["bumps"], slide
+    assert 0.0 < slide["bumps"] < 0.06

@@ -12,11 +12,12 @@ from .kernels import geometry as _geo
 from .kernels import gmm as _g
 from .kernels import nearest as _n
 from .keypoints import KeyPointSet
-from .nearest import PointIndex
+from .nearest import FrameIndex, PointIndex
 from .registration import patch_pairs, register_rigid
 from .settings import InsertionSettings, RegistrationSettings
 
-__all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune", "gather_within"]
+__all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune", "gather_within", "frame_points",
+           "tangential_rms", "StillSurfaceTest"]
 
 # GPU threads that share one centre's neighbours (count_within, neighbourhood_correlation): they walk its cells
 # together, so a warp holds one centre's lanes instead of 32 centres' walks
@@ -164,15 +165,7 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
     pos[ref_frame] = ref_index.points_np[picked]
     if K == 0 or len(frames) == 0:
         return pos, valid
-    if isinstance(deformed, wp.array):
-        dev = deformed.device
-        out = wp.empty((len(frames), K), dtype=wp.vec3, device=dev)
-        wp.launch(_geo.gather_frame_points, dim=(len(frames), K),
-                  inputs=[deformed, wp.array(frames.astype(np.int32), dtype=wp.int32, device=dev),
-                          wp.array(np.asarray(picked, np.int32), dtype=wp.int32, device=dev)], outputs=[out], device=dev)
-        centres = out.numpy()                               # (T', K, 3)
-    else:
-        centres = deformed[frames][:, picked]
+    centres = frame_points(deformed, frames, picked)
     flat_c = centres.reshape(-1, 3)
     flat_g = np.repeat(frames, K)
     if s.refine == "nearest":
@@ -193,6 +186,60 @@ def refine_candidates(picked: np.ndarray, ref_index: PointIndex, scan_index, def
     pos[frames] = (flat_c + shift).reshape(len(frames), K, 3)
     valid[frames] = good.reshape(len(frames), K)
     return pos, valid
+
+
+def frame_points(deformed: np.ndarray | wp.array, frames: np.ndarray, picked: np.ndarray) -> np.ndarray:
+    """The deformed reference points ``picked`` (K,) in ``frames`` (T',): (T', K, 3) on the host. deformed: (T, N, 3)
+    numpy or a Warp array (T, N) vec3 (only the picked points come back).
+    """
+    if not isinstance(deformed, wp.array):
+        return np.asarray(deformed)[frames][:, picked]
+    dev = deformed.device
+    out = wp.empty((len(frames), len(picked)), dtype=wp.vec3, device=dev)
+    wp.launch(_geo.gather_frame_points, dim=(len(frames), len(picked)),
+              inputs=[deformed, wp.array(np.asarray(frames, np.int32), dtype=wp.int32, device=dev),
+                      wp.array(np.asarray(picked, np.int32), dtype=wp.int32, device=dev)], outputs=[out], device=dev)
+    return out.numpy()
+
+
+def tangential_rms(shift: np.ndarray, normals: np.ndarray, valid: np.ndarray) -> float:
+    """Root mean square of the tangential part of ``shift`` (..., 3) (what is left after the part along the unit
+    ``normals`` (..., 3)) over the entries where ``valid`` (...) is True; 0 with none.
+    """
+    t = shift - (shift * normals).sum(-1, keepdims=True) * normals
+    return float(np.sqrt((t[valid] ** 2).sum(-1).mean())) if valid.any() else 0.0
+
+
+class StillSurfaceTest:
+    """How far the patch registration of section 5.4 slides along a surface that did not move: the picks'
+    reference patches, taken from every second reference point, registered onto the other half of the reference
+    scan from their true place. Whatever tangential shift comes out is the registration's own noise at this point
+    density (the sampling, the scan's noise, a patch whose shape cannot hold it), which the nearest-point error
+    cannot tell from sliding skin.
+
+    ref_points (N, 3) float32 stage units; colours: the reference scan's (N,) luminance or None.
+    """
+
+    def __init__(self, ref_points: np.ndarray, *, device: str, colours: np.ndarray | None = None):
+        P = np.ascontiguousarray(ref_points, np.float32)
+        self.source = P[0::2]
+        halves = [self.source, P[1::2]]
+        self.index = PointIndex(self.source, device=device)
+        self.scans = FrameIndex(halves, device=device,
+                                colours=None if colours is None else [colours[0::2], colours[1::2]])
+        self.still = np.stack([self.source, self.source])
+
+    def slide(self, picks: np.ndarray, s: InsertionSettings, rs: RegistrationSettings, radius: float) -> float:
+        """The rms tangential miss (stage units) of the registrations of the reference points nearest ``picks``
+        (K, 3), scaled to the whole scan's density: half the points lie sqrt(2) times as far apart, and the miss
+        grows with the spacing (1.4-1.6x per halving on an ICT face of 20,000 points).
+        """
+        _, near = self.index.nearest(np.asarray(picks, np.float32))
+        near = near.numpy()
+        pos, valid = refine_candidates(near, self.index, self.scans, self.still, 0, s, rs, radius)
+        _, idx = self.scans.nearest(pos[1], np.ones(len(near), np.int64))
+        normals = self.scans.normals_np()[idx].astype(np.float64)
+        return tangential_rms(pos[1] - self.source[near], normals, valid[1]) / np.sqrt(2.0)
 
 
 def _register_level(picked, ref_index, scan_index, deformed, frames, flat_c, rot, radius, rs, ref_frame,

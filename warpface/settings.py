@@ -28,6 +28,7 @@ HEAD_ESTIMATES = ("auto", "scan", "landmarks")
 RBF_SELECTIONS = ("auto", "fixed")
 SELECTIONS = ("error", "random")
 REFINERS = ("gmm", "nearest")
+SLIDINGS = ("auto", "full", "normal")
 ERROR_METRICS = ("point", "plane")
 PROJECTION_PLANES = ("fitted", "nearest")
 LIFT_COMBINE = ("triangulate", "mean", "best")
@@ -269,6 +270,11 @@ class InsertionSettings(_Validated):
     temporal_filter: bool = opt(True, "skip the temporal-consistency filter (5.3)", flag="--no-temporal-filter")
     refine: str = opt("gmm", "placement of new key points: gmm (GMM L2 registration, 5.4) or nearest (the "
                       "ablation)", choices=REFINERS)
+    sliding: str = opt("auto", "what a new key point takes of its registration's shift: full (the paper), normal (only "
+                       "the part along the scan's normal), auto = full, unless the registrations slide along the "
+                       "skin no more than they do onto the reference scan itself (its two halves, a surface that "
+                       "did not move): then what they slid is their noise, and only the normal part is kept",
+                       choices=SLIDINGS)
     prune: bool = opt(True, "never drop existing key points (5.5 drops those whose error exceeds the new ones')",
                       flag="--no-prune")
     keep_landmarks: bool = opt(False, "never prune the input landmarks (the paper prunes them too; pruned ones stay "
@@ -369,7 +375,7 @@ class TrackSettings(_Validated):
                                                "GMM L2 placement of new key points (paper section 5.4)")
     colour_flow: ColourFlowSettings = group(ColourFlowSettings, "colour flow along the skin (scans with colours)")
     surface_projection: bool = opt(True, "skip the final snap of tracked points onto the scan's tangent planes "
-                                   "(at most 2 mm)", flag="--no-surface-projection")
+                                   "(at most 5 mm)", flag="--no-surface-projection")
     projection_plane: str = opt("fitted", "the plane the final snap puts a tracked point on: fitted (the plane of "
                                 "its nearest scan point's neighbours within 2.5 point spacings, which averages out "
                                 "the scanner's noise) or nearest (that scan point's own tangent plane)",

@@ -23,7 +23,15 @@ from .capture import Capture
 from .device import copy_to_host, resolve_device
 from .errors import WarpfaceError
 from .geometry import Topology, UVSet, frame_sums, surface_spacing
-from .insertion import inlier_mask, prune, refine_candidates, select_candidates
+from .insertion import (
+    StillSurfaceTest,
+    frame_points,
+    inlier_mask,
+    prune,
+    refine_candidates,
+    select_candidates,
+    tangential_rms,
+)
 from .kernels import nearest as _nk
 from .keypoints import KeyPointSet
 from .lips import LipSplit
@@ -47,8 +55,10 @@ HELD_TOLERANCE = 0.01
 # between landmarks, so a registration that changes nothing the landmarks can see is a coin toss, not a gain
 CV_FOLDS = 4
 CV_MARGIN = 0.02
-# the final surface projection moves a point at most this far (mm) onto the scan's tangent plane
-PROJECTION_MM = 2.0
+# the final surface projection moves a point at most this far (mm) onto the scan's tangent plane: a point the
+# deformation left a few mm off the skin (in the gap of an opening mouth, where the lips part faster than the key
+# points follow) still belongs on the surface nearest it; farther off, the scan has a hole or an occlusion there
+PROJECTION_MM = 5.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,8 +97,9 @@ class IterationRecord:
     colour flow. stage: None for the RBF stages, 'surface projection' and 'colour flow' for the last two.
     keypoints: M after it; added, removed: by it. seconds: its time. smoothing_frames: the median low-pass sigma of its new key points (of the landmarks in
     row 0). lip_split (row 0): whether the lip split was on. rejected: the error rose and the row was undone.
-    sampled ... selected: candidate counts through sections 5.2-5.3. stage_seconds: candidates, refine and
-    evaluate times.
+    sampled ... selected: candidate counts through sections 5.2-5.3. slid_mm: the new key points' registrations'
+    rms shift along the skin; still_mm: the same registrations' onto the still reference scan (with sliding
+    'auto'; the shift is kept when it is the larger). stage_seconds: candidates, refine and evaluate times.
     """
 
     iteration: int
@@ -107,6 +118,8 @@ class IterationRecord:
     local_maxima: int | None = None
     temporal: int | None = None
     selected: int | None = None
+    slid_mm: float | None = None
+    still_mm: float | None = None
     stage_seconds: dict | None = None
 
     def to_dict(self) -> dict:
@@ -261,6 +274,7 @@ class Tracker:
         self.final: Estimate | None = None
         self.notes: list[str] = []
         self._group_cache: dict = {}
+        self._still: StillSurfaceTest | None = None
 
     # -- the run -------------------------------------------------------------------------------------------------
 
@@ -690,6 +704,7 @@ class Tracker:
             return None
         pos, valid = refine_candidates(picked, self.ref_index, self.scan_index, est.deformed, self.ref, ins,
                                        self.settings.registration, radius)
+        info.update(self.keep_sliding(picked, pos, valid, est.deformed, radius))
         t_ref = time.perf_counter()
         placed = valid[self.others].mean(0) >= MIN_PLACED if len(self.others) else np.ones(len(picked), bool)
         picked, pos, valid = picked[placed], pos[:, placed], valid[:, placed]
@@ -714,6 +729,36 @@ class Tracker:
                               keypoints=new.count, added=int(len(picked)), removed=removed,
                               seconds=round(time.perf_counter() - t0, 3), smoothing_frames=float(med), **info)
         return out, row
+
+    def keep_sliding(self, picked: np.ndarray, pos: np.ndarray, valid: np.ndarray, deformed, radius: float) -> dict:
+        """InsertionSettings.sliding: where it says so, keep only the part of each registration's shift along the
+        scan's normal (pos (T, K, 3) is changed in place), the rest being sliding along the skin that the
+        registration makes up. Returns the log's figures: the registrations' rms tangential shift and, with
+        'auto', the rms slide of the same patches on the still reference scan (``StillSurfaceTest``), in mm.
+        """
+        mode = self.settings.insertion.sliding
+        if mode == "full" or len(self.others) == 0:
+            return {}
+        start = frame_points(deformed, self.others, picked).astype(np.float64)
+        _, idx = self.scan_index.nearest(pos[self.others].reshape(-1, 3), np.repeat(self.others, len(picked)))
+        normals = self.scan_index.normals_np()[idx].reshape(start.shape).astype(np.float64)
+        shift = pos[self.others] - start
+        slid = tangential_rms(shift, normals, valid[self.others])
+        out = {"slid_mm": round(float(slid * self.mmu), 4)}
+        if mode == "auto":
+            if self._still is None:
+                rs = self.settings.registration
+                colours = self.scan_index.colours_np
+                ref_colours = None if colours is None or rs.colour <= 0 else \
+                    colours[self.scan_index.offsets[self.ref]:self.scan_index.offsets[self.ref + 1]]
+                self._still = StillSurfaceTest(self.F0, device=self.device, colours=ref_colours)
+            still = self._still.slide(self.F0[picked], self.settings.insertion, self.settings.registration, radius)
+            out["still_mm"] = round(float(still * self.mmu), 4)
+            if slid > still:
+                return out
+        # the normal part alone: the key point moves onto the scan where the deformation crossed it
+        pos[self.others] = start + (shift * normals).sum(-1, keepdims=True) * normals
+        return out
 
     def added_sigma(self, new: KeyPointSet, is_added: np.ndarray, sigma, landmarks: KeyPointSet):
         """The low-pass sigma of the key points just added (is_added (M,)): the setting, else each one's nearest
