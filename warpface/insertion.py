@@ -17,7 +17,7 @@ from .registration import patch_pairs, register_rigid
 from .settings import InsertionSettings, RegistrationSettings
 
 __all__ = ["inlier_mask", "select_candidates", "refine_candidates", "prune", "gather_within", "frame_points",
-           "tangential_rms", "StillSurfaceTest"]
+           "normal_part", "tangential_rms", "StillSurfaceTest"]
 
 # GPU threads that share one centre's neighbours (count_within, neighbourhood_correlation): they walk its cells
 # together, so a warp holds one centre's lanes instead of 32 centres' walks
@@ -202,11 +202,16 @@ def frame_points(deformed: np.ndarray | wp.array, frames: np.ndarray, picked: np
     return out.numpy()
 
 
+def normal_part(shift: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The part (..., 3) of ``shift`` (..., 3) along the unit ``normals`` (..., 3)."""
+    return (shift * normals).sum(-1, keepdims=True) * normals
+
+
 def tangential_rms(shift: np.ndarray, normals: np.ndarray, valid: np.ndarray) -> float:
-    """Root mean square of the tangential part of ``shift`` (..., 3) (what is left after the part along the unit
-    ``normals`` (..., 3)) over the entries where ``valid`` (...) is True; 0 with none.
+    """Root mean square of the tangential part of ``shift`` (..., 3) (what is left after ``normal_part``) over the
+    entries where ``valid`` (...) is True; 0 with none.
     """
-    t = shift - (shift * normals).sum(-1, keepdims=True) * normals
+    t = shift - normal_part(shift, normals)
     return float(np.sqrt((t[valid] ** 2).sum(-1).mean())) if valid.any() else 0.0
 
 

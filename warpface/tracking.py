@@ -27,6 +27,7 @@ from .insertion import (
     StillSurfaceTest,
     frame_points,
     inlier_mask,
+    normal_part,
     prune,
     refine_candidates,
     select_candidates,
@@ -756,8 +757,9 @@ class Tracker:
             out["still_mm"] = round(float(still * self.mmu), 4)
             if slid > still:
                 return out
-        # the normal part alone: the key point moves onto the scan where the deformation crossed it
-        pos[self.others] = start + (shift * normals).sum(-1, keepdims=True) * normals
+        # the normal part alone: the key point moves to the scan along the normal, and stays where the
+        # deformation put it along the skin
+        pos[self.others] = start + normal_part(shift, normals)
         return out
 
     def added_sigma(self, new: KeyPointSet, is_added: np.ndarray, sigma, landmarks: KeyPointSet):
