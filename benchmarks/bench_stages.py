@@ -11,7 +11,9 @@ Stages (each against its reference in the same run):
   whole run  `warpface usd` on the procedural sample at each size, per device (with --texture also the same
              sample with its points' colours): read / track / write seconds,
              seconds per section 5 iteration with its split (candidates / refinement / RBF + nearest evaluation),
-             peak CUDA pool memory, and a numpy .npy save + load of the same arrays as the I/O floor
+             peak CUDA pool memory, a numpy .npy save + load of the same arrays as the I/O floor, and the
+             process start (a fresh interpreter importing Warp, OpenUSD and warpface and starting Warp on the
+             device) as the wall time's floor
 
 Work counted first (printed with each table): pair evaluations for RBF (N x M x T), the bytes the nearest and
 I/O stages must move. Each kernel stage also prints its floor, that work at the rates of micro-kernels measured
@@ -94,9 +96,25 @@ def _io_floor(path_npz_dir, points, frames):
     return time.perf_counter() - t0
 
 
+def _start_floor(device: str, repeats: int = 3) -> float:
+    """Seconds for a fresh interpreter to import what `warpface usd` imports and start Warp on the device.
+
+    Best of ``repeats``: the part of a whole run that no tracking or I/O change can remove.
+    """
+    code = ("import warp as wp, pxr.Usd, warpface.pipeline, warpface.usd; wp.config.quiet = True; wp.init(); "
+            f"wp.zeros(1, device={device!r}); wp.synchronize()")
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def stage_whole(sizes, devs, iterations: int, chunk: int = 0, texture: bool = False):
     rows = []
     d = tempfile.mkdtemp()
+    start = {dev: _start_floor(dev) for dev in devs}
     for size in sizes:
         n, t = (int(v) for v in size.lower().split("x"))
         floor = _io_floor(d, n, t)
@@ -116,7 +134,7 @@ def stage_whole(sizes, devs, iterations: int, chunk: int = 0, texture: bool = Fa
                     if its else {}
                 peak = r.get("peak_device_bytes")
                 rows.append(dict(size=f"{n}x{t}", device=dev, chunk=c or "-", colours="yes" if textured else "-",
-                                 wall_s=f"{wall:.2f}",
+                                 wall_s=f"{wall:.2f}", start_s=f"{start[dev]:.2f}",
                                  read_s=r["read_seconds"], track_s=r["track_seconds"], write_s=r["write_seconds"],
                                  npy_io_floor_s=f"{floor:.2f}",
                                  s_per_iter=f"{np.mean([x['seconds'] for x in its]):.2f}" if its else "-",
@@ -124,8 +142,9 @@ def stage_whole(sizes, devs, iterations: int, chunk: int = 0, texture: bool = Fa
                                  eval_s=f"{split.get('evaluate', 0):.3f}", iters=len(its),
                                  peak_GB="-" if peak is None else f"{peak / 1e9:.2f}", mean_mm=r["mean_mm"]))
     return (f"whole `warpface usd` run (procedural sample, --iterations {iterations}); s_per_iter split into "
-            f"candidates / refinement / evaluation (RBF fit + deformation + nearest)", rows,
-            ["size", "device", "chunk", "colours", "wall_s", "read_s", "track_s", "write_s", "npy_io_floor_s", "s_per_iter",
+            f"candidates / refinement / evaluation (RBF fit + deformation + nearest); start_s: a fresh interpreter "
+            f"importing Warp, OpenUSD and warpface and starting Warp on the device, the floor of wall_s", rows,
+            ["size", "device", "chunk", "colours", "wall_s", "start_s", "read_s", "track_s", "write_s", "npy_io_floor_s", "s_per_iter",
              "cand_s", "refine_s", "eval_s", "iters", "peak_GB", "mean_mm"])
 
 
