@@ -296,7 +296,7 @@ def bench_cases(a):
                       keypoint_ids=ids, meters_per_unit=0.01)
         verts = capd["verts"].astype(np.float64)
         t0 = time.perf_counter()
-        ts = TemplateSettings(lips=a.template_lips, fit=a.template_fit)
+        ts = TemplateSettings(lips=a.template_lips, fit=a.template_fit, coverage=a.template_coverage)
         if a.fit_only:
             from warpface.template import fit_template
             fitted = fit_template(cap, template, ts, device=a.device, seed=a.seed)
@@ -336,6 +336,8 @@ def main():
     ap.add_argument("--only", action="append", help="with --bench-cases: only this case (repeatable)")
     ap.add_argument("--set", choices=("tune", "holdout"), help="with --bench-cases: only the cases of this set")
     ap.add_argument("--template-fit", choices=TEMPLATE_FITS, default="wrap", help="TemplateSettings.fit")
+    ap.add_argument("--template-coverage", type=float, default=TemplateSettings().coverage,
+                    help="TemplateSettings.coverage (0: the wrap without the scan's side of the matching)")
     ap.add_argument("--template-identity", choices=("other", "generic"), default="other",
                     help="with --bench-cases: the template is another ICT identity (identity_seed + 50) or ICT's "
                          "generic neutral head")

@@ -69,3 +69,39 @@ def test_lip_split_engages_on_68_landmarks_and_stays_at_the_mouth(shared_dir, tm
     # percentile); the surface projection can flip a lone point to another scan sample (one of 9657 moved 0.74 mm)
     far = moved[dist > 60]
     assert np.percentile(far, 99.5) < 0.05 * moved[dist < 15].max() and np.median(far) < 0.01
+
+
+def test_the_wraps_coverage_term_takes_the_proportions_from_the_scan(shared_dir):
+    # ICT's generic head wrapped onto another identity 1.2x its identity deltas (same topology: vertex i belongs on
+    # the actor's vertex i). Where the template's proportions are that far off, the scan the template leaves
+    # uncovered pulls it into place; where the template already covers the scan, the term changes nothing
+    from warpface import FaceMesh, Topology
+    from warpface.capture import Capture
+    from warpface.template import fit_template
+    d = np.load(os.path.join(shared_dir, "data", "ict-face", "ict_face_light.npz"))
+    quads = d["face_vertex_indices"].reshape(-1, 4)[: int(d["face_polygon_end"])]
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    used = np.unique(tris)
+    remap = np.full(len(d["neutral"]), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    rng = np.random.default_rng(3)
+    actor = d["neutral"] + np.tensordot(rng.normal(size=100) * 1.2, d["identity_deltas"][:100], axes=1)
+    area = np.linalg.norm(np.cross(actor[tris[:, 1]] - actor[tris[:, 0]], actor[tris[:, 2]] - actor[tris[:, 0]]), axis=1)
+    n = 20000
+    tri = rng.choice(len(tris), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    scan = np.einsum("nk,nkd->nd", bary, actor[tris[tri]]).astype(np.float32)
+    kp = (actor[d["landmarks68"]] + rng.normal(scale=0.1, size=(68, 3))).astype(np.float32)
+    cap = Capture(path="ict", scan_prim="/Capture/scan", keypoints_prim="/Capture/landmarks", times=np.zeros(1),
+                  scans=[scan], keypoints=kp[None], keypoint_ids=np.arange(68), meters_per_unit=0.01)
+    tmpl = FaceMesh(points=d["neutral"][used].astype(np.float32),
+                    landmarks=d["neutral"][d["landmarks68"]].astype(np.float32), ids=np.arange(68),
+                    topology=Topology(np.full(len(tris), 3, np.int32), remap[tris].ravel().astype(np.int32)))
+    face = used < int(d["face_vertex_end"])
+    err = {}
+    for c in (0.0, 100.0):
+        fitted = fit_template(cap, tmpl, warpface.TemplateSettings(coverage=c), device="cpu")
+        err[c] = np.linalg.norm(fitted.points - actor[used], axis=1)[face].mean() * 10
+    assert err[100.0] < 0.85 * err[0.0], err

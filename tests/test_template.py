@@ -195,6 +195,11 @@ def test_the_wrap_puts_each_vertex_on_its_counterpart(sample, tmp_path, device):
         err[fit] = np.linalg.norm(fitted.points - nominal, axis=1)[inner].mean() * 10
         assert np.abs(fitted.normals).sum(1).min() > 0.9                 # a valid fitted mesh, normals unit
     assert err["wrap"] < 0.7 * err["track"] and err["wrap"] < 1.0, err
+    # this template covers the whole scan once wrapped: the coverage term finds nothing uncovered to pull
+    # (tests/test_ict_shared.py has a template that does not)
+    covered = fit_template(cap, tmpl, warpface.TemplateSettings(fit="wrap", coverage=100.0), device=device)
+    plain = fit_template(cap, tmpl, warpface.TemplateSettings(fit="wrap"), device=device)
+    assert np.array_equal(covered.points, plain.points)
     # the landmarks alone: a thin-plate map with an affine term takes up the affine difference of proportions, so
     # it places the vertices too, without looking at the scan (then closes the gap along the normals)
     assert err["landmarks"] < 0.7 * err["track"] and err["landmarks"] < 1.0, err
@@ -234,7 +239,7 @@ def test_held_landmarks_keep_their_pull_and_the_mouth_fades(sample, tmp_path, de
     corners, bary = surface_landmarks(tmpl.points, tri, tl, device=device)
     miss = {}
     for name, h in (("faded", None), ("held", np.ones(len(tl), bool))):
-        w = wrap_to_scan(tmpl.points, tri, tl, ck, cap.scans[cap.reference], device=device, held=h,
+        w = wrap_to_scan(tmpl.points, tri, tl, ck, cap.scans[cap.reference], device=device, held=h, coverage=0.0,
                          stiffness=(100.0, 10.0, 1.5), iterations=2)
         miss[name] = np.linalg.norm((bary[:, :, None] * w[corners]).sum(1) - ck, axis=1).mean()
     assert miss["held"] < 0.2 * miss["faded"], miss

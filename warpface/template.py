@@ -169,7 +169,7 @@ def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSetting
         with (report or Reporter(True)).bar(len(STIFFNESS) * rounds, "wrapping the template") as bar:
             fitted = wrap_to_scan(template.points, tri, tl, ck, capture.scans[capture.reference], device=device,
                                   iterations=rounds, held=held_landmarks(template.ids[shared]),
-                                  progress=bar.update)
+                                  coverage=s.coverage, progress=bar.update)
     elif s.fit == "landmarks":
         # a thin-plate spline with an affine term reproduces any affine difference of proportions exactly, and
         # bends no more than the landmarks ask

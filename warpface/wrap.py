@@ -6,6 +6,8 @@ soft,
 
     sum_i w_i |[v_i, 1] X_i - u_i|^2 + alpha^2 sum_(i,j) |G (X_i - X_j)|^2 + beta^2 sum_l |[v_l, 1] X_l - m_l|^2
 
+    + c sum_s |[v_k(s), 1] X_k(s) - s|^2
+
 where u_i is the foot of the wrapped vertex on its nearest scan point's tangent plane (the normal-aware data
 term: at each stiffness's fixed point the data pulls only along the scan normal, so the skin does not slide to the
 nearest point), the sum over (i, j) runs over the mesh edges, G = diag(1, 1, 1, gamma) weighs the maps' translation
@@ -13,6 +15,14 @@ against their linear part, and m_l are the landmarks (each a barycentric point o
 close to one affine map for the whole face, so the landmarks place it; as alpha falls it bends to the scan's
 shape while neighbouring vertices keep similar local maps, which is what keeps correspondence where nearest-point
 fitting keeps only contact.
+
+The last sum, optional, is the scan's side of the matching (the coverage term, weight c): the scan samples s that
+no wrapped vertex covers (their nearest vertex k(s), facing the same way, farther than that vertex's mean edge)
+pull that vertex onto them. The template's matches see only where the template is; where the stiff map leaves
+part of the face uncovered, where the surface turns away (the jaw's sides, under the chin), only the scan can say
+so, and the pull gives the stiff rounds proportions that the softer ones then keep. Samples whose vertex lies
+within BORDER_RINGS rings of the template's open border do not pull: a scan that reaches past the template's
+border (a neck or ears the template leaves out) must not stretch it.
 
 Per-vertex work (nearest scan points and normals, weights) runs on Warp; the sparse normal equations, (4V, 4V)
 with three right-hand sides, are solved on the host by scipy's sparse LU.
@@ -36,6 +46,9 @@ HELD_WEIGHT = 4.0
 GAMMA = 0.1                 # translation against the linear part of each map (normalised units): a map may move
                             # freely, but not change its shape, which is what keeps neighbours corresponding
 MIN_COS = 0.5               # a scan point counts only if its normal is within 60 degrees of the vertex's
+# the coverage term's scan samples, and the rings of the template's open border whose vertices it leaves alone
+COVERAGE_SAMPLES = 30_000
+BORDER_RINGS = 2
 
 
 def surface_landmarks(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray, *, device: str):
@@ -65,7 +78,7 @@ def _affine_rows(weights: np.ndarray, corners: np.ndarray, V4: np.ndarray, n_ver
 def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarray, targets: np.ndarray,
                  scan: np.ndarray, *, device: str, stiffness=STIFFNESS, landmark_weight: float = 1.0,
                  gamma: float | None = None, iterations: int = 3, reach: float | None = None,
-                 held: np.ndarray | None = None, progress=None) -> np.ndarray:
+                 held: np.ndarray | None = None, coverage: float, progress=None) -> np.ndarray:
     """Wrap a template onto a scan: points (V, 3) and triangles (F, 3) of the template, its landmarks (L, 3) and
     where they are on the scan, targets (L, 3) (NaN: not seen), scan (N, 3) points, all in the same units.
 
@@ -75,6 +88,8 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     scan has nothing (beyond its border, inside the mouth) the stiffness carries the vertex with its neighbours.
     held: optional (L,) bool, the landmarks whose weight stays HELD_WEIGHT x landmark_weight through the schedule
     (default none: every landmark's weight falls with the stiffness).
+    coverage: the coverage term's weight, an uncovered scan sample's per unit of skin against the template's own
+    matches (module docstring; TemplateSettings.coverage; 0 = the template's matches alone).
     progress: optional callable, advanced once per round.
     Returns (V, 3) float64, the wrapped vertices.
     """
@@ -130,6 +145,8 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     HtH, HtU = DL[hold].T @ DL[hold], DL[hold].T @ UL[hold]
     beta0 = landmark_weight * np.sqrt(n / max(int(ok.sum()), 1))               # landmarks weigh as much as the data
     held_beta2 = (HELD_WEIGHT * beta0) ** 2
+    cover = np.random.default_rng(0).choice(len(S), size=min(COVERAGE_SAMPLES, len(S)), replace=False)
+    pulls = ~_border_rings(tri, edges, n, BORDER_RINGS)
     for alpha in stiffness:
         beta = beta0 * alpha / stiffness[0]
         for _ in range(iterations):
@@ -146,7 +163,49 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
             W = sparse.diags(w)
             K = (alpha ** 2) * smooth + D.T @ W @ D + (beta ** 2) * LtL + held_beta2 * HtH
             rhs = D.T @ (w[:, None] * foot) + (beta ** 2) * LtU + held_beta2 * HtU
+            if coverage > 0:
+                v, rows = _uncovered(Q * scale + centre, qn, edges, S[cover], scan_n32[cover], pulls, limit,
+                                     device=device)
+                if len(v):
+                    # a sample stands for 1/len(cover) of the scan, a matched vertex for 1/hit.sum() of it
+                    wc = coverage * max(int(hit.sum()), 1) / len(cover)
+                    Dc = D[v]
+                    K = K + wc * (Dc.T @ Dc)
+                    rhs = rhs + wc * (Dc.T @ Sn[cover[rows]])
             X = splu(K.tocsc()).solve(rhs)
             if progress is not None:
                 progress()
     return (D @ X) * scale + centre
+
+
+def _border_rings(triangles: np.ndarray, edges: np.ndarray, n: int, rings: int) -> np.ndarray:
+    """(n,) bool: the vertices of the open border (edges of one triangle) and those within ``rings`` edges of it."""
+    e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    uniq, count = np.unique(e, axis=0, return_counts=True)
+    near = np.zeros(n, bool)
+    near[uniq[count == 1].ravel()] = True
+    for _ in range(rings):
+        near[edges[near[edges[:, 0]] | near[edges[:, 1]]].ravel()] = True
+    return near
+
+
+def _uncovered(Q: np.ndarray, normals: np.ndarray, edges: np.ndarray, samples: np.ndarray, sample_normals: np.ndarray,
+               pulls: np.ndarray, limit: float, *, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """The scan samples that no vertex covers, and the vertex each pulls: (vertex (P,), sample row (P,)) int64.
+
+    Q (V, 3) the wrapped vertices and normals (V, 3); samples (S, 3) and sample_normals (S, 3) float32; pulls (V,)
+    bool, the vertices that may be pulled; limit: the reach beyond which a sample has no vertex. A sample is
+    uncovered when its nearest vertex facing its way is farther than that vertex's mean edge.
+    """
+    from .nearest import PointIndex
+
+    lengths = np.linalg.norm(Q[edges[:, 0]] - Q[edges[:, 1]], axis=1)
+    n = len(Q)
+    mean_edge = (np.bincount(edges[:, 0], lengths, n) + np.bincount(edges[:, 1], lengths, n)) / np.maximum(
+        np.bincount(edges[:, 0], None, n) + np.bincount(edges[:, 1], None, n), 1)
+    d, j = PointIndex(Q.astype(np.float32), device=device).nearest(samples, facing=(sample_normals,
+                                                                                    normals.astype(np.float32), MIN_COS))
+    d, j = d.numpy().astype(np.float64), j.numpy().astype(np.int64)
+    jj = np.where(j >= 0, j, 0)
+    keep = (j >= 0) & (d <= limit) & (d > mean_edge[jj]) & pulls[jj]
+    return jj[keep], np.flatnonzero(keep)
