@@ -461,12 +461,12 @@ class TemplateSettings(_Validated):
                    "to steer the fit (each then closes its gap to the scan along the normals)",
                    flag="--template-fit", choices=TEMPLATE_FITS)
     coverage: float = opt(0.0, "with --template-fit wrap: how hard the scan that no template vertex covers pulls "
-                          "the nearest one, per unit of skin against the template's own matches (100 is strong), so "
-                          "the wrap takes the face's proportions from the scan too, at the jaw's sides and under the "
-                          "chin; it helps where the template's proportions are far from the actor's and costs a few "
-                          "percent where they are close (benchmarks/RESULTS.md); 0 = off. The template's open border "
-                          "and its two rings are never pulled, so a scan that reaches past the template does not "
-                          "stretch it", flag="--template-coverage", metavar="WEIGHT", ge=0.0)
+                          "the nearest one, per unit of skin against the template's own matches (100 places the "
+                          "template closer on most faces, but the lips web more often in the tracked frames: "
+                          "benchmarks/RESULTS.md), so the wrap takes the face's proportions from the scan too, at "
+                          "the jaw's sides and under the chin; 0 = off, the template's matches alone. The template's "
+                          "open border and its two rings are never pulled, so a scan that reaches past the template "
+                          "does not stretch it", flag="--template-coverage", metavar="WEIGHT", ge=0.0)
     conform_mm: float = opt(4.0, "after carrying it, close the template's gap to each frame's scan along the scan "
                             "normals, from scan points within MM of a vertex, smoothed over the mesh; 0 = off",
                             flag="--template-conform-mm", metavar="MM", ge=0.0)
