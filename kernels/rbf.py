@@ -130,27 +130,23 @@ FRAMED_BLOCK = wp.constant(4)
 FRAME_BLOCK = wp.constant(8)
 
 
-# one centre of the shared-centre maps for one block of FRAME_BLOCK frames, read as one record: (c_x, c_y, c_z, lip,
-# eps s, 0, 0, 0, then the block's FRAME_BLOCK weights w_x, w_y, w_z). One address a centre: the kernel's loads of
-# it are offsets from one pointer, where separate arrays each took their own index arithmetic
-SHARED_RECORD = 8 + 3 * 8
-shared_record = wp.types.vector(length=SHARED_RECORD, dtype=float)
-
-
 @wp.struct
 class SharedMaps:
     """T per-frame maps that share their centres, widths and lip coordinates (the forward direction F^0 -> F^t):
     each kernel value phi(|x - c_j|) is computed once and weights FRAME_BLOCK frames' coefficients.
 
-    records (B, M) shared_record: centre j's position, lip coordinate, shape parameter e_j = eps s_j (the float32
-    product) and frame block b's weights (zero past the last frame); affine (T, 4) vec3 rows; frames: T; kind,
-    add_input as in RBFMaps.
+    centres (M,) vec3; scales, centre_lip (M,); coeffs (M, B * 8) vec3, column t the weight of frame t (zero past
+    the last frame); affine (T, 4) vec3 rows; frames: T; kind, eps, add_input as in RBFMaps.
     """
 
-    records: wp.array2d(dtype=shared_record)
+    centres: wp.array(dtype=wp.vec3)
+    scales: wp.array(dtype=float)
+    centre_lip: wp.array(dtype=float)
+    coeffs: wp.array2d(dtype=wp.vec3)
     affine: wp.array2d(dtype=wp.vec3)
     frames: int
     kind: int
+    eps: float
     add_input: int
 
 
@@ -272,21 +268,20 @@ def shared_blocks(kind: int, block: int = SHARED_BLOCK, lips: bool = True, fast_
             a5[k] = _affine(maps, t + 5, x)
             a6[k] = _affine(maps, t + 6, x)
             a7[k] = _affine(maps, t + 7, x)
-        for j in range(maps.records.shape[1]):
-            r = maps.records[b, j]
-            c = wp.vec3(r[0], r[1], r[2])
+        for j in range(maps.centres.shape[0]):
+            c = maps.centres[j]
             cl = float(0.0)
             if wp.static(lips):
-                cl = r[3]
-            e = r[4]
-            w0 = wp.vec3(r[8], r[9], r[10])
-            w1 = wp.vec3(r[11], r[12], r[13])
-            w2 = wp.vec3(r[14], r[15], r[16])
-            w3 = wp.vec3(r[17], r[18], r[19])
-            w4 = wp.vec3(r[20], r[21], r[22])
-            w5 = wp.vec3(r[23], r[24], r[25])
-            w6 = wp.vec3(r[26], r[27], r[28])
-            w7 = wp.vec3(r[29], r[30], r[31])
+                cl = maps.centre_lip[j]
+            e = maps.eps * maps.scales[j]
+            w0 = maps.coeffs[j, t]
+            w1 = maps.coeffs[j, t + 1]
+            w2 = maps.coeffs[j, t + 2]
+            w3 = maps.coeffs[j, t + 3]
+            w4 = maps.coeffs[j, t + 4]
+            w5 = maps.coeffs[j, t + 5]
+            w6 = maps.coeffs[j, t + 6]
+            w7 = maps.coeffs[j, t + 7]
             for k in range(block):
                 d = wp.length_sq(X[k] - c)
                 if wp.static(lips):

@@ -295,25 +295,19 @@ def shared_centres(model: RBFModel):
 
 
 def _shared_maps(model: RBFModel, rows, device) -> _k.SharedMaps:
-    """The model's maps with shared centres (``shared_centres``) on the device, float32: one record a centre and
-    frame block (``_k.shared_record``), two uploads.
-    """
+    """The model's maps with shared centres (``shared_centres``) on the device, float32, weights in frame blocks."""
     c, s, lip = rows
     T, M = model.centres.shape[:2]
     B = -(-T // _k.FRAME_BLOCK)
-    rec = np.zeros((B, M, _k.SHARED_RECORD), np.float32)
-    rec[..., 0:3] = c
-    rec[..., 3] = lip
-    # the shape parameter as every kernel takes it: the float32 product of the two float32 factors
-    rec[..., 4] = np.float32(model.eps) * np.asarray(s, np.float32)
-    weights = rec[..., 8:].reshape(B, M, _k.FRAME_BLOCK, 3)          # a view: (block, centre, frame in block)
-    for b in range(B):
-        block = model.coeffs[b * _k.FRAME_BLOCK:(b + 1) * _k.FRAME_BLOCK]
-        weights[b, :, :len(block)] = block.transpose(1, 0, 2)
+    cols = np.zeros((M, B * _k.FRAME_BLOCK, 3), np.float32)
+    cols[:, :T] = model.coeffs.transpose(1, 0, 2)
     maps = _k.SharedMaps()
-    maps.records = wp.array(rec, dtype=_k.shared_record, device=device)
+    maps.centres = wp.array(np.ascontiguousarray(c, np.float32), dtype=wp.vec3, device=device)
+    maps.scales = wp.array(np.ascontiguousarray(s, np.float32), dtype=float, device=device)
+    maps.centre_lip = wp.array(np.ascontiguousarray(lip, np.float32), dtype=float, device=device)
+    maps.coeffs = wp.array(cols, dtype=wp.vec3, device=device)
     maps.affine = wp.array(np.ascontiguousarray(model.affine, np.float32), dtype=wp.vec3, device=device)
-    maps.frames, maps.kind, maps.add_input = T, _KIND[model.kernel], int(model.add_input)
+    maps.frames, maps.kind, maps.eps, maps.add_input = T, _KIND[model.kernel], float(model.eps), int(model.add_input)
     return maps
 
 
