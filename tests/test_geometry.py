@@ -1,6 +1,6 @@
 import numpy as np
 
-from warpface.geometry import ring_average
+from warpface.geometry import border_vertices, ring_average
 
 
 def test_ring_average_takes_each_vertex_to_its_one_ring_mean():
@@ -16,3 +16,11 @@ def test_ring_average_takes_each_vertex_to_its_one_ring_mean():
     np.testing.assert_allclose(got[3], (v[1] + v[2]) / 2)
     np.testing.assert_allclose(got[4], v[4])                           # alone: keeps its value
     np.testing.assert_allclose(R @ np.ones(5), 1.0)
+
+
+def test_border_vertices_are_those_of_edges_that_bound_one_triangle():
+    # a fan of four triangles around vertex 0 (closed: no border at its centre), and vertex 5 on no triangle
+    fan = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
+    np.testing.assert_array_equal(border_vertices(fan, 6), [False, True, True, True, True, False])
+    # two triangles sharing edge 1-2: every vertex lies on the open border
+    assert border_vertices(np.array([[0, 1, 2], [1, 3, 2]]), 4).all()

@@ -11,7 +11,7 @@ import warp as wp
 
 from .kernels import geometry as _geo
 
-__all__ = ["Topology", "UVSet", "bounds", "frame_sums", "mesh_edges", "ring_average", "spacing_from_bounds",
+__all__ = ["Topology", "UVSet", "border_vertices", "bounds", "frame_sums", "mesh_edges", "ring_average", "spacing_from_bounds",
            "surface_spacing", "vertex_normals"]
 
 
@@ -74,10 +74,23 @@ def spacing_from_bounds(lo: np.ndarray, hi: np.ndarray, n: int) -> float:
     return float(np.sqrt(area / int(n)))
 
 
+def _triangle_sides(triangles: np.ndarray) -> np.ndarray:
+    """The sides (3F, 2) int64 of triangles (F, 3), lower vertex first: an edge once per triangle it bounds."""
+    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
+    return np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+
+
 def mesh_edges(triangles: np.ndarray) -> np.ndarray:
     """The edges (E, 2) int64 of triangles (F, 3), each once, lower vertex first, sorted."""
-    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
-    return np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1), axis=0)
+    return np.unique(_triangle_sides(triangles), axis=0)
+
+
+def border_vertices(triangles: np.ndarray, n: int) -> np.ndarray:
+    """(n,) bool: the vertices on the open border of triangles (F, 3), those of an edge that bounds one triangle."""
+    edges, count = np.unique(_triangle_sides(triangles), axis=0, return_counts=True)
+    out = np.zeros(n, bool)
+    out[edges[count == 1].ravel()] = True
+    return out
 
 
 def ring_average(triangles: np.ndarray, n: int):

@@ -96,7 +96,7 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     from scipy import sparse
     from scipy.sparse.linalg import splu
 
-    from .geometry import mesh_edges, vertex_normals
+    from .geometry import border_vertices, mesh_edges, vertex_normals
     from .insertion import inlier_mask
     from .nearest import PointIndex
 
@@ -145,8 +145,12 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
     HtH, HtU = DL[hold].T @ DL[hold], DL[hold].T @ UL[hold]
     beta0 = landmark_weight * np.sqrt(n / max(int(ok.sum()), 1))               # landmarks weigh as much as the data
     held_beta2 = (HELD_WEIGHT * beta0) ** 2
-    cover = np.random.default_rng(0).choice(len(S), size=min(COVERAGE_SAMPLES, len(S)), replace=False)
-    pulls = ~_border_rings(tri, edges, n, BORDER_RINGS)
+    if coverage > 0:
+        cover = np.random.default_rng(0).choice(len(S), size=min(COVERAGE_SAMPLES, len(S)), replace=False)
+        near_border = border_vertices(tri, n)
+        for _ in range(BORDER_RINGS):
+            near_border[edges[near_border[edges[:, 0]] | near_border[edges[:, 1]]].ravel()] = True
+        pulls = ~near_border
     for alpha in stiffness:
         beta = beta0 * alpha / stiffness[0]
         for _ in range(iterations):
@@ -176,17 +180,6 @@ def wrap_to_scan(points: np.ndarray, triangles: np.ndarray, landmarks: np.ndarra
             if progress is not None:
                 progress()
     return (D @ X) * scale + centre
-
-
-def _border_rings(triangles: np.ndarray, edges: np.ndarray, n: int, rings: int) -> np.ndarray:
-    """(n,) bool: the vertices of the open border (edges of one triangle) and those within ``rings`` edges of it."""
-    e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
-    uniq, count = np.unique(e, axis=0, return_counts=True)
-    near = np.zeros(n, bool)
-    near[uniq[count == 1].ravel()] = True
-    for _ in range(rings):
-        near[edges[near[edges[:, 0]] | near[edges[:, 1]]].ravel()] = True
-    return near
 
 
 def _uncovered(Q: np.ndarray, normals: np.ndarray, edges: np.ndarray, samples: np.ndarray, sample_normals: np.ndarray,
