@@ -1,8 +1,9 @@
 """Landmarks from images of a real scan: menpo's 3dMD scan of 'james' (../shared/data/menpo), rendered with its own
-texture from three calibrated views, detected with dlib and lifted onto points sampled on the scan, against the
+texture from three calibrated views, detected with dlib (or --backend) and lifted onto points sampled on the scan, against the
 scan's own 68 3-D landmarks.
 
     python benchmarks/bench_real_lift.py [--views-deg 25] [--size 640] [--lift triangulate|mean|best]
+                                         [--backend dlib|mediapipe]
 
 james.ljson groups its landmarks chin 0-16, one eye 17-22, the other 23-28, one brow 29-33, the nose 34-42, the
 other brow 43-47, the mouth 48-67 (not the iBUG order): within each group the points are matched to the iBUG ones
@@ -35,10 +36,11 @@ GROUPS = {"jaw": (range(0, 17), [range(0, 17)]), "brows": (range(17, 27), [range
 
 
 def lift_errors(menpo: str = MENPO, *, views_deg: float = 25.0, size: int = 640, combine: str | None = None,
-                device: str = "cpu") -> tuple[np.ndarray, int, int]:
-    """The scan of james rendered with its texture from three views (-views_deg, 0, +views_deg, size x size px), dlib's 68
-    detected in each and lifted onto 80k points of the scan: (error (68,) mm of each lifted landmark against
-    james.ljson's, in iBUG order, NaN where none was lifted; the views where a face was found; the views).
+                backend: str = "dlib", device: str = "cpu") -> tuple[np.ndarray, int, int]:
+    """The scan of james rendered with its texture from three views (-views_deg, 0, +views_deg, size x size px),
+    the 68 of ``backend`` (a warpface.detectors name) detected in each and lifted onto 80k points of the scan:
+    (error (68,) mm of each lifted landmark against james.ljson's, in iBUG order, NaN where none was lifted; the
+    views where a face was found; the views).
     """
     mesh = trimesh.load(os.path.join(menpo, "james.obj"), process=False, force="mesh")   # UVs per (split) vertex
     V, F, UV = np.asarray(mesh.vertices), np.asarray(mesh.faces), np.asarray(mesh.visual.uv)
@@ -69,7 +71,7 @@ def lift_errors(menpo: str = MENPO, *, views_deg: float = 25.0, size: int = 640,
     cap = Capture(path="james", scan_prim="", keypoints_prim="", times=np.zeros(1), scans=[P.astype(np.float32)],
                   keypoints=None, keypoint_ids=None, views=views, meters_per_unit=0.001)
     lift = LiftSettings() if combine is None else LiftSettings(combine=combine)
-    out, rep = detect_keypoints(cap, LandmarkSettings(backend="dlib", contour=True, inner_lip=True, lift=lift),
+    out, rep = detect_keypoints(cap, LandmarkSettings(backend=backend, contour=True, inner_lip=True, lift=lift),
                                 device=device)
     K = out.keypoints[0].astype(np.float64)
     order = np.zeros(68, int)
@@ -84,14 +86,15 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--views-deg", type=float, default=25.0, help="yaw of the outer cameras")
     ap.add_argument("--size", type=int, default=640)
+    ap.add_argument("--backend", default="dlib", help="the landmark detector (dlib, mediapipe, opencv-lbf:PATH)")
     ap.add_argument("--lift", choices=LIFT_COMBINE, default=LiftSettings().combine, help="how the views combine")
     a = ap.parse_args()
-    e, found, views = lift_errors(views_deg=a.views_deg, size=a.size, combine=a.lift)
+    e, found, views = lift_errors(views_deg=a.views_deg, size=a.size, combine=a.lift, backend=a.backend)
     rows = [dict(landmarks=name, median_mm=f"{np.nanmedian(e[list(dst)]):.2f}") for name, (dst, _) in GROUPS.items()]
     rows += [dict(landmarks="inner 51", median_mm=f"{np.nanmedian(e[17:]):.2f}"),
              dict(landmarks="all 68", median_mm=f"{np.nanmedian(e):.2f}")]
-    print(f"james (3dMD scan, {views} textured views, {a.size} px), dlib, faces found in {found} of {views} views; "
-          f"lifted against james.ljson")
+    print(f"james (3dMD scan, {views} textured views, {a.size} px), {a.backend}, faces found in {found} of {views} "
+          f"views; lifted against james.ljson")
     table(rows, ["landmarks", "median_mm"])
 
 

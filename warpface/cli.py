@@ -299,8 +299,8 @@ def _calibrate_parser(sub) -> None:
                               "  warpface usd shoot.usdc tracked.usdc --landmark-calibration dlib_to_head.json")
     k.add_argument("input", metavar="CAPTURE", help="a capture with cameras, images and its wanted landmarks")
     k.add_argument("output", metavar="OUT.json")
-    k.add_argument("--landmarks", metavar="BACKEND", help="dlib, mediapipe or opencv-lbf:PATH (default: first "
-                   "installed)")
+    k.add_argument("--landmarks", metavar="BACKEND", help="dlib, mediapipe, opencv-lbf:PATH or several joined by + "
+                   "(default: first installed)")
     k.add_argument("--lift", choices=LIFT_COMBINE, default="triangulate", help="how views combine (default "
                    "triangulate)")
     k.add_argument("--frames", metavar="FRAMESPEC", help="time codes to use (default: all)")

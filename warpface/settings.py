@@ -418,7 +418,8 @@ class LandmarkSettings(_Validated):
     """Key points detected in a capture's images (warpface.detection), or in renders of its scan."""
 
     backend: str | None = opt(None, "detect the key points in the images even when a key-points prim exists: "
-                              "dlib, mediapipe, opencv-lbf:PATH (default when needed: the first installed)",
+                              "dlib, mediapipe, opencv-lbf:PATH, or several joined by + (dlib+mediapipe: each "
+                              "landmark their mean) (default when needed: the first installed)",
                               flag="--landmarks", metavar="BACKEND")
     optical_flow: bool = opt(False, "refine the 2-D landmarks between frames with Lucas-Kanade flow (each detection "
                              "blended with where the flow carries the last frame's; off by default: dlib's median "
