@@ -124,6 +124,9 @@ def test_bad_input_gives_one_line_error(tmp_path, sample, small_capture, case):
         read_capture(p)
     msg = str(e.value)
     assert "\n" not in msg and (p in msg or "/Capture" in msg)
+    assert "pxrInternal" not in msg and ".cpp" not in msg       # OpenUSD's message, not its C++ location
+    if case == "truncated":
+        assert "truncated" in msg
 
 
 def test_nan_points_and_empty_frames_are_skipped_with_warnings(tmp_path, sample):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 
 import numpy as np
 from pxr import Sdf, Tf, Usd, Vt
@@ -32,10 +33,18 @@ def _opened(path: str, open_fn, arg):
     return out
 
 
+# OpenUSD's errors start with where in its C++ source they were raised: "Error in 'pxrInternal_...::Fn' at line N
+# in file /path/crateFile.cpp : 'the message'"
+_USD_ERROR_PREFIX = re.compile(r"^Error in '[^']*' at line \d+ in file \S+ : ")
+
+
 def _first_line(e: Exception) -> str:
+    """The first line of an OpenUSD error that says what is wrong, without its C++ location, at most 200 chars."""
     lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
     for ln in lines:
-        if "Error in" not in ln and not ln.startswith("Error"):
+        if _USD_ERROR_PREFIX.match(ln):
+            return _USD_ERROR_PREFIX.sub("", ln).strip("'")[:200]
+        if not ln.startswith("Error"):
             return ln[:200]
     return lines[-1][:200] if lines else type(e).__name__
 
