@@ -315,6 +315,23 @@ def test_fused_detectors_average_the_backends_that_found_the_same_face():
         make_detector("nope+dlib")
 
 
+def test_fused_landmarks_over_frames_weigh_the_steadier_backend_more():
+    from warpface.detection import _steadiness_weighted
+    rng = np.random.default_rng(0)
+    V, T, L = 2, 30, 68
+    track = np.cumsum(rng.normal(0, 0.3, (V, T, L, 2)), axis=1) + 200.0      # the same face for both back-ends
+    parts = np.stack([track + rng.normal(0, 0.5, track.shape), track + rng.normal(0, 1.0, track.shape)], axis=2)
+    fused = _steadiness_weighted(parts)
+    err = lambda p: np.sqrt(np.mean((p - track) ** 2))                       # noqa: E731
+    # inverse-variance weights: 0.45 px against 0.5 for the better back-end alone and 0.56 for the plain mean
+    assert err(fused) < 0.93 * err(parts[:, :, 0]) and err(fused) < 0.85 * err(parts.mean(2))
+    # where one back-end found no face the other's landmarks stand alone
+    parts[0, 5, 1] = np.nan
+    np.testing.assert_allclose(_steadiness_weighted(parts)[0, 5], parts[0, 5, 0])
+    # too few frames to tell: the back-ends weigh alike
+    np.testing.assert_allclose(_steadiness_weighted(parts[:, :3]), parts[:, :3].mean(2))
+
+
 def test_small_faces_are_looked_for_in_crops_inside_the_image():
     """MediaPipe's crops for small faces: around the hint first (clamped into the image), then a grid that covers
     every pixel at half and a quarter of the shorter side.

@@ -148,6 +148,7 @@ def _detect_images(capture, views, det, rep):
     detected = np.zeros((V, T), bool)
     warnings: list[str] = []
     images: list[list] = [[None] * T for _ in range(V)]
+    parts = None            # a fused detector's back-ends' own landmarks (V, T, K, L, 2)
     with rep.bar(V * T, "detecting landmarks") as bar:
         for v, view in enumerate(views):
             for t in range(T):
@@ -166,8 +167,36 @@ def _detect_images(capture, views, det, rep):
                                         f"landmarks are missing in that frame")
                     else:
                         pixels[v, t], conf[v, t], detected[v, t] = d.points, d.confidence, True
+                        if d.parts is not None:
+                            if parts is None:
+                                parts = np.full((V, T) + d.parts.shape, np.nan)
+                            parts[v, t] = d.parts
                 bar.update(1)
+    if parts is not None:
+        pixels = np.where(detected[..., None, None], _steadiness_weighted(parts), pixels)
     return pixels, conf, detected, images, warnings
+
+
+def _steadiness_weighted(parts: np.ndarray) -> np.ndarray:
+    """Several back-ends' landmarks of the same views and frames, parts (V, T, K, L, 2) pixels (NaN where one found
+    none), combined as (V, T, L, 2): each back-end's landmark weighed by the inverse of its frame-to-frame
+    variance in that view (the mean square of its track's second differences over the frames, which the face's
+    own motion adds to every back-end alike), so a noisier detector counts less. With fewer than three second
+    differences to go on, the back-ends weigh alike.
+    """
+    acc = parts[:, 2:] - 2.0 * parts[:, 1:-1] + parts[:, :-2]            # (V, T-2, K, L, 2)
+    sq = (acc ** 2).sum(-1)
+    n = np.isfinite(sq).sum(1)                                            # (V, K, L)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = np.where(n >= 3, np.nansum(sq, axis=1) / np.maximum(n, 1), np.nan)
+        w = 1.0 / np.maximum(var, 1e-6)
+    # where any back-end's variance is unknown, all weigh alike
+    w = np.where(np.isfinite(var).all(1, keepdims=True), w, 1.0)[:, None, :, :, None]   # (V, 1, K, L, 1)
+    have = np.isfinite(parts)
+    num = np.where(have, parts * w, 0.0).sum(2)
+    den = np.where(have, w, 0.0).sum(2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.maximum(den, 1e-300), np.nan)
 
 
 def _scan_centre(capture: Capture, view, t: int):

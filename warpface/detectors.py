@@ -37,12 +37,14 @@ MEDIAPIPE_TO_IBUG68 = np.array([
 @dataclass
 class Detection:
     """One face's landmarks: points (68, 2) float64 pixels (x right, y down, pixel centres at integers);
-    confidence (68,) in [0, 1]; box (x, y, w, h) of the face in pixels.
+    confidence (68,) in [0, 1]; box (x, y, w, h) of the face in pixels. parts (K, 68, 2): a
+    :class:`FusedDetector`'s K back-ends' own points (NaN where one found no face, or another face), else None.
     """
 
     points: np.ndarray
     confidence: np.ndarray
     box: tuple
+    parts: np.ndarray | None = None
 
 
 class Detector:
@@ -288,7 +290,8 @@ class MediapipeDetector(Detector):
 class FusedDetector(Detector):
     """Several back-ends on the same image (spec 'dlib+mediapipe'): each landmark the mean of theirs, over the
     back-ends whose face is the first one's (box centres within half its width); each takes the face nearest
-    ``near`` itself.
+    ``near`` itself. Over a capture's frames, warpface.detection weighs each back-end's landmarks by how steady
+    they are instead (Detection.parts).
     """
 
     def __init__(self, parts: list[Detector]):
@@ -302,14 +305,17 @@ class FusedDetector(Detector):
 
     def detect(self, image, near=None):
         """The mean of the back-ends' landmarks of the first one's face (see the class), or None."""
-        found = [d for d in (p.detect(image, near) for p in self.parts) if d is not None]
+        found = [(k, d) for k, d in enumerate(p.detect(image, near) for p in self.parts) if d is not None]
         if not found:
             return None
         centre = lambda b: np.array([b[0] + b[2] / 2.0, b[1] + b[3] / 2.0])   # noqa: E731
-        first = found[0]
-        same = [d for d in found if np.linalg.norm(centre(d.box) - centre(first.box)) <= 0.5 * first.box[2]]
-        return Detection(points=np.mean([d.points for d in same], axis=0),
-                         confidence=np.mean([d.confidence for d in same], axis=0), box=first.box)
+        box = found[0][1].box
+        same = [(k, d) for k, d in found if np.linalg.norm(centre(d.box) - centre(box)) <= 0.5 * box[2]]
+        parts = np.full((len(self.parts), 68, 2), np.nan)
+        for k, d in same:
+            parts[k] = d.points
+        return Detection(points=np.mean([d.points for _, d in same], axis=0),
+                         confidence=np.mean([d.confidence for _, d in same], axis=0), box=box, parts=parts)
 
 
 def _bounds(points: np.ndarray) -> tuple:
