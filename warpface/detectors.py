@@ -7,7 +7,8 @@ Back-ends are optional extras and fail with an install hint when missing:
     mediapipe        pip install 'warpface[mediapipe]'  (478-point face mesh, Apache-2.0, mapped to the 68)
     opencv-lbf:PATH  OpenCV's Facemark LBF with a model file you supply (e.g. lbfmodel.yaml)
 
-Several joined by '+' (``dlib+mediapipe``) run on the same image and each landmark is their mean. Face boxes come from OpenCV's bundled Haar cascades wherever a back-end needs them.
+Several joined by '+' (``dlib+mediapipe``) run on the same image and each landmark is their mean. Face boxes come
+from OpenCV's bundled Haar cascades wherever a back-end needs them.
 """
 from __future__ import annotations
 
@@ -233,7 +234,9 @@ class MediapipeDetector(Detector):
 
     def detect(self, image, near=None):
         g = _grey(image)
-        faces = self.faces(g)
+        whole = self.faces(g)
+        # a face found in the whole image that is not where the capture says leaves the capture's to look for
+        faces = whole if near is None or any(_holds(_bounds(f), near) for f in whole) else []
         if not faces:
             # where the capture says the face is, the first crops that find one; a photo's subject (the largest
             # face) can be anywhere, so every crop is looked at
@@ -244,7 +247,7 @@ class MediapipeDetector(Detector):
                     break
             # the same face seen in overlapping crops is framed once
             keep = _distinct(sorted((_bounds(f) for f in found), key=lambda b: -b[2] * b[3]))
-            faces = [f for f in (self._framed(g, f) for f in found if _bounds(f) in keep) if f is not None]
+            faces = [f for f in (self._framed(g, f) for f in found if _bounds(f) in keep) if f is not None] or whole
         if not faces:
             return None
         boxes = [_bounds(f) for f in faces]
@@ -322,6 +325,11 @@ def _bounds(points: np.ndarray) -> tuple:
     """The box (x, y, w, h), integer pixels, around points (n, 2)."""
     lo, hi = points.min(0), points.max(0)
     return int(lo[0]), int(lo[1]), int(hi[0] - lo[0]), int(hi[1] - lo[1])
+
+
+def _holds(box: tuple, point: tuple) -> bool:
+    """Whether the box (x, y, w, h) holds the point (x, y)."""
+    return box[0] <= point[0] <= box[0] + box[2] and box[1] <= point[1] <= box[1] + box[3]
 
 
 def _square(shape: tuple, cx: float, cy: float, side: float) -> tuple | None:
