@@ -82,17 +82,20 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def face_boxes(image: np.ndarray) -> list[tuple]:
-    """Faces (x, y, w, h) in a grey or BGR image, largest first, from OpenCV's frontal and profile Haar cascades."""
+def face_boxes(image: np.ndarray, min_size: int | None = None) -> list[tuple]:
+    """Faces (x, y, w, h) in a grey or BGR image, largest first, from OpenCV's frontal and profile Haar cascades;
+    min_size: the smallest face side in pixels (default an eighth of the image's height).
+    """
     import cv2
     g = cv2.equalizeHist(_grey(image))
+    least = (min_size or g.shape[0] // 8,) * 2
     boxes = []
     for name in ("haarcascade_frontalface_default.xml", "haarcascade_profileface.xml"):
         cc = cv2.CascadeClassifier(os.path.join(cv2.data.haarcascades, name))
-        found = cc.detectMultiScale(g, scaleFactor=1.1, minNeighbors=4, minSize=(g.shape[0] // 8, g.shape[0] // 8))
+        found = cc.detectMultiScale(g, scaleFactor=1.1, minNeighbors=4, minSize=least)
         boxes += [tuple(int(v) for v in b) for b in np.asarray(found).reshape(-1, 4)]
         if name.startswith("haarcascade_profileface") and not boxes:   # profiles facing the other way
-            found = cc.detectMultiScale(g[:, ::-1].copy(), 1.1, 4, minSize=(g.shape[0] // 8, g.shape[0] // 8))
+            found = cc.detectMultiScale(g[:, ::-1].copy(), 1.1, 4, minSize=least)
             boxes += [(g.shape[1] - int(x) - int(w), int(y), int(w), int(h)) for x, y, w, h in np.asarray(found).reshape(-1, 4)]
         if boxes:
             break
@@ -350,16 +353,12 @@ def _search_crops(image: np.ndarray, near: tuple | None) -> list[list[tuple]]:
     around ``near`` (x, y) at a half and a quarter of the image's shorter side; around each of OpenCV's face boxes
     (twice their size); over the whole image at both sides, overlapping by half.
     """
-    import cv2
     H, W = image.shape
     short = min(H, W)
     groups = []
     if near is not None:
         groups.append([c for f in (0.5, 0.25) if (c := _square(image.shape, near[0], near[1], f * short))])
-    cc = cv2.CascadeClassifier(os.path.join(cv2.data.haarcascades, "haarcascade_frontalface_default.xml"))
-    found = cc.detectMultiScale(cv2.equalizeHist(image), scaleFactor=1.1, minNeighbors=4,
-                                minSize=(max(short // 24, 20),) * 2)
-    groups.append([c for x, y, w, h in np.asarray(found).reshape(-1, 4).tolist()
+    groups.append([c for x, y, w, h in face_boxes(image, min_size=max(short // 24, 20))
                    if (c := _square(image.shape, x + w / 2.0, y + h / 2.0, 2.0 * max(w, h)))])
     grid = []
     for s in (int(0.5 * short), int(0.25 * short)):
