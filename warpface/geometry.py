@@ -11,8 +11,8 @@ import warp as wp
 
 from .kernels import geometry as _geo
 
-__all__ = ["Topology", "UVSet", "border_vertices", "bounds", "frame_sums", "mesh_edges", "ring_average", "spacing_from_bounds",
-           "surface_spacing", "vertex_normals"]
+__all__ = ["Topology", "UVSet", "border_vertices", "bounds", "frame_sums", "mesh_edges", "ring_average",
+           "spacing_from_bounds", "surface_spacing", "vertex_normals"]
 
 
 @dataclass(frozen=True, eq=False)
