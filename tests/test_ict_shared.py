@@ -105,3 +105,31 @@ def test_the_wraps_coverage_term_takes_the_proportions_from_the_scan(shared_dir)
         fitted = fit_template(cap, tmpl, warpface.TemplateSettings(coverage=c), device="cpu")
         err[c] = np.linalg.norm(fitted.points - actor[used], axis=1)[face].mean() * 10
     assert err[100.0] < 0.85 * err[0.0], err
+
+
+def test_the_detected_chin_is_used_where_the_jaw_opens_and_left_out_where_it_is_wrong(shared_dir, tmp_path):
+    """Capture.optional_keypoints (a detector's chin, iBUG 6-10, with --chin auto): with the rest of the contour and
+    the inner lip left out, as detection leaves them, nothing else follows a wide-open jaw; the chin's landmarks
+    bring the landmark-only deformation nearer the scans and are used, and the run is nearer the truth for it. The
+    same landmarks lifted 1 cm off, onto other skin, push the deformation off the scans and are left out.
+    """
+    import dataclasses
+    import re
+    path, truth = _ict_capture(shared_dir, tmp_path, expressions=(("jawOpen", 0.8),), landmark_noise=0.1)
+    cap = warpface.read_capture(path)
+    k = cap.keypoints.copy()
+    k[:, list(range(0, 6)) + list(range(11, 17)) + list(range(60, 68))] = np.nan
+    cap = dataclasses.replace(cap, keypoints=k, optional_keypoints=np.arange(6, 11))
+    s = TrackSettings(device="cpu", insertion=InsertionSettings(iterations=0))
+    errors, chosen = {}, {}
+    for label, shift in (("true", 0.0), ("wrong", 1.0)):
+        moved = k.copy()
+        moved[1:, 6:11] += np.float32(shift) * np.array([0.0, -0.6, 0.8], np.float32)
+        r = warpface.track(dataclasses.replace(cap, keypoints=moved), s)
+        note = next(n for n in r.notes if n.startswith("optional landmarks"))
+        chosen[label] = re.match(r"optional landmarks \(ids 6, 7, 8, 9, 10, the detected chin\): (used|left out)",
+                                 note).group(1)
+        assert np.isin(np.arange(6, 11), r.keypoints.ids).all() == (chosen[label] == "used")
+        errors[label] = np.linalg.norm(r.points[1:] - truth[1:], axis=2).mean() * 10
+    assert chosen == {"true": "used", "wrong": "left out"}
+    assert errors["true"] < 0.8 * errors["wrong"], errors        # the chin is worth having where it is right

@@ -1,6 +1,7 @@
 """Key points from images: detectors, calibration, and `warpface usd` on a capture that has images, not landmarks."""
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 
@@ -123,17 +124,27 @@ def test_dlib_finds_the_ict_face_and_lifts_it(ict_images):
     assert cap.keypoints is None                    # the capture it was given is left as it was
     cap = found
     assert rep.detected.all()
-    # the jaw contour and the inner lip (silhouette and opening edges) are left out, the other 43 lifted
+    # the jaw contour but for its chin, and the inner lip (silhouette and opening edges) are left out, the other 43
+    # lifted; the chin's five are the tracker's to use or not (--chin auto)
     skin = np.setdiff1d(INNER_51, np.arange(60, 68))
     err = np.linalg.norm(cap.keypoints - syn.landmarks, axis=-1)[:, skin] * 10.0
     assert np.nanmedian(err) < 7.0                  # mm, uncalibrated (bench: about 4.7)
     assert np.isfinite(cap.keypoints[:, skin]).all()
-    assert np.isnan(cap.keypoints[:, :17]).all() and np.isnan(cap.keypoints[:, 60:]).all()
+    side = np.r_[0:6, 11:17]
+    assert np.isnan(cap.keypoints[:, side]).all() and np.isnan(cap.keypoints[:, 60:]).all()
+    assert np.isfinite(cap.keypoints[:, 6:11]).any(axis=-1).any()
+    np.testing.assert_array_equal(cap.optional_keypoints, np.arange(6, 11))
+    chinless, _ = detect_keypoints(cap, LandmarkSettings(backend="dlib", chin="off"), device="cpu")
+    assert np.isnan(chinless.keypoints[:, :17]).all() and chinless.optional_keypoints is None
+    np.testing.assert_array_equal(chinless.keypoints[:, skin], cap.keypoints[:, skin])
+    chin, _ = detect_keypoints(cap, LandmarkSettings(backend="dlib", chin="on"), device="cpu")
+    assert chin.optional_keypoints is None
+    np.testing.assert_array_equal(chin.keypoints, cap.keypoints)
     assert rep.jitter_px[1] == rep.jitter_px[0] and "with flow" not in rep.summary()    # no flow by default
     _, flowed = detect_keypoints(cap, LandmarkSettings(backend="dlib", optical_flow=True), device="cpu")
     assert flowed.jitter_px[1] < flowed.jitter_px[0] and "with flow" in flowed.summary()
     every, _ = detect_keypoints(cap, LandmarkSettings(backend="dlib", contour=True, inner_lip=True), device="cpu")
-    assert np.isfinite(every.keypoints).all()
+    assert np.isfinite(every.keypoints).all() and every.optional_keypoints is None
     np.testing.assert_array_equal(every.keypoints[:, skin], cap.keypoints[:, skin])
 
 
@@ -171,8 +182,12 @@ def test_usd_detects_reports_bad_frames_and_goes_on(ict_images, tmp_path):
     st = Usd.Stage.Open(out)
     kp = UsdGeom.Points(st.GetPrimAtPath("/Tracked/keypoints"))
     ids = np.asarray(kp.GetIdsAttr().Get())
-    # the jaw contour and the inner lip are left out by default (--contour, --inner-lip)
-    assert set(range(17, 60)) <= set(ids.tolist()) and not (set(range(17)) | set(range(60, 68))) & set(ids.tolist())
+    # the jaw contour and the inner lip are left out by default (--contour, --inner-lip), and the chin is the run's
+    # choice, which it states (--chin)
+    assert set(range(17, 60)) <= set(ids.tolist())
+    assert not (set(range(0, 6)) | set(range(11, 17)) | set(range(60, 68))) & set(ids.tolist())
+    used = re.search(r"optional landmarks \(ids 6, 7, 8, 9, 10, the detected chin\): (used|left out)", p.stderr)
+    assert used and (used.group(1) == "used") == bool(set(range(6, 11)) & set(ids.tolist()))
     conf = np.asarray(UsdGeom.PrimvarsAPI(kp.GetPrim()).GetPrimvar("confidence").Get(0))
     assert ((conf >= 0) & (conf <= 1)).all() and conf.mean() > 0.5     # the lifting's confidence, not just 0/1
     assert "(detected: dlib)" in st.GetRootLayer().customLayerData["warpface"]["keypointsSource"]

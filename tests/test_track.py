@@ -262,7 +262,7 @@ def test_an_estimate_on_the_device_picks_and_places_as_its_host_copy_does(device
     tr = Tracker(cap, TrackSettings(device=device))
     landmarks = tr.initial_keypoints()
     tr.split_lips(landmarks)
-    _, kp, est = tr.choose_deformation(landmarks)
+    _, _, kp, est = tr.choose_deformation(landmarks)
     assert est.device_points is not None and est._points is None          # nothing copied back yet
     np.testing.assert_array_equal(est.points, est.device_points.numpy())
     np.testing.assert_array_equal(est.error.reshape(-1), est.device_error.numpy())
@@ -319,7 +319,7 @@ def test_held_back_landmarks_see_key_points_that_pull_the_deformation_away(small
     cap = warpface.read_capture(small_capture[0])
     tr = Tracker(cap, TrackSettings(device="cpu", insertion=InsertionSettings(holdout=0.2)))
     kp = tr.initial_keypoints()
-    _, lm, est = tr.choose_deformation(kp)
+    _, _, lm, est = tr.choose_deformation(kp)
     held = tr.held_landmarks(lm)
     assert 0 < len(held) < lm.count
     base = tr.held_error(lm, lm, held)

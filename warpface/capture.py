@@ -32,6 +32,8 @@ class Capture:
     colours:    T arrays (n_t,) float32, each scan point's luminance (the scan's ``primvars:displayColor``, one
     per point), or None: a textured capture's skin pattern, which holds the key-point placement where the geometry
     is smooth (warpface.registration).
+    optional_keypoints: (O,) int64 key-point ids the tracker uses only where the scans say they help, or None
+    (detected chin landmarks with --chin auto: Tracker.landmark_candidates).
     """
 
     path: str
@@ -55,6 +57,7 @@ class Capture:
     skipped_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
     skipped_keypoints: np.ndarray | None = None
     colours: list | None = None
+    optional_keypoints: np.ndarray | None = None
 
     @property
     def mm_per_unit(self) -> float:

@@ -108,7 +108,8 @@ def detect_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
     refined, kp, kconf = _lift(capture, s, views, pixels, images, conf, detected, offsets, device, rep)
     out = dataclasses.replace(capture, keypoints=kp, keypoint_ids=np.arange(ibug.COUNT, dtype=np.int64),
                               keypoint_names=list(ibug.NAMES), keypoint_confidence=kconf,
-                              keypoints_prim=f"(detected: {det.name})", warnings=list(capture.warnings) + warnings)
+                              keypoints_prim=f"(detected: {det.name})", optional_keypoints=_optional(s),
+                              warnings=list(capture.warnings) + warnings)
     out.check_keypoints(ignore=_left_out(s))
     return out, LandmarkReport(pixels=refined, detected=detected, confidence=kconf,
                                jitter_px=(_jitter(pixels), _jitter(refined)),
@@ -242,7 +243,14 @@ def _lift(capture, s, views, pixels, images, conf, detected, offsets, device, re
 
 def _left_out(s: LandmarkSettings) -> np.ndarray:
     """The iBUG ids (int64) a detector's landmarks leave out: the points that mark a silhouette or an opening's
-    edge rather than a point of skin (the jaw contour, the inner lip), unless asked for.
+    edge rather than a point of skin (the jaw contour but for its chin, the inner lip), unless asked for.
     """
-    out = ([] if s.contour else list(ibug.CONTOUR)) + ([] if s.inner_lip else list(ibug.INNER_LIP))
-    return np.array(out, np.int64)
+    contour = [] if s.contour else [i for i in ibug.CONTOUR if s.chin == "off" or i not in ibug.CHIN_CONTOUR]
+    return np.array(contour + ([] if s.inner_lip else list(ibug.INNER_LIP)), np.int64)
+
+
+def _optional(s: LandmarkSettings) -> np.ndarray | None:
+    """The iBUG ids (int64) the tracker may leave out where the scans say they do not help (Capture.optional_keypoints):
+    the chin's contour landmarks with --chin auto, unless the whole contour is asked for.
+    """
+    return np.array(ibug.CHIN_CONTOUR, np.int64) if s.chin == "auto" and not s.contour else None

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["markers", "COUNT", "NAMES", "CONTOUR", "BROWS", "INNER", "RIGHT_EYE", "LEFT_EYE", "MOUTH", "INNER_LIP",
-           "UPPER_OUTER_LIP", "LOWER_OUTER_LIP", "CHIN", "NOSE_BRIDGE", "numbered_as_ibug", "has_contour",
+           "UPPER_OUTER_LIP", "LOWER_OUTER_LIP", "CHIN", "CHIN_CONTOUR", "NOSE_BRIDGE", "numbered_as_ibug", "has_contour",
            "width_scale"]
 
 COUNT = 68
@@ -25,6 +25,9 @@ INNER_LIP = tuple(range(60, 68))
 UPPER_OUTER_LIP = (49, 50, 51, 52, 53)
 LOWER_OUTER_LIP = (55, 56, 57, 58, 59)
 CHIN = 8
+# the contour's five points around the chin: they ride on the jawbone, and follow an opening jaw where no other
+# landmark does; the rest of the contour is the cheeks' silhouette, which slides as the face turns or the jaw opens
+CHIN_CONTOUR = (6, 7, 8, 9, 10)
 NOSE_BRIDGE = 27
 
 NAMES = ([f"jaw_{i:02d}" for i in range(17)] + [f"brow_r_{i}" for i in range(5)] + [f"brow_l_{i}" for i in range(5)]

@@ -32,6 +32,7 @@ SLIDINGS = ("auto", "full", "normal")
 ERROR_METRICS = ("point", "plane")
 PROJECTION_PLANES = ("fitted", "nearest")
 LIFT_COMBINE = ("triangulate", "mean", "best")
+CHIN_CHOICES = ("auto", "on", "off")
 TEMPLATE_LIPS = ("mesh", "normals")
 TEMPLATE_FITS = ("wrap", "track", "landmarks")
 LAYOUTS = ("single", "per-frame-prims", "clips")
@@ -433,7 +434,10 @@ class LandmarkSettings(_Validated):
                             "spike (a ray that found the wrong surface) and missing there; 0 = off", ge=0.0,
                             cli=False)
     contour: bool = opt(False, "also use the 17 jaw-contour landmarks (silhouette points that slide over the "
-                        "skin; left out by default)")
+                        "skin; left out by default, but see --chin)")
+    chin: str = opt("auto", "the contour's five chin landmarks (iBUG 6-10), which follow an opening jaw: auto uses "
+                    "them where the landmark-only deformation with them leaves the reference scan clearly nearer "
+                    "every frame's scan (a wide-open jaw), on always, off never", choices=CHIN_CHOICES)
     inner_lip: bool = opt(False, "also use the 8 inner-lip landmarks (iBUG 60-67: the edge of the mouth's "
                           "opening, which slides over the lips as the jaw opens; left out by default)")
     calibration: str | None = opt(None, "per-landmark offsets from `warpface calibrate`, mapping the detector's "

@@ -286,9 +286,8 @@ class Tracker:
         self.split_lips(landmarks)
         # the head motion first (from the raw landmarks and the whole scans), then the landmarks' low-pass runs in
         # the head's frame, so a turning head does not lag behind; which head motion and which RBF, the landmarks'
-        # own motion decides (leave-one-out)
-        raw = landmarks
-        sigma, landmarks, est = self.choose_deformation(landmarks)
+        # own motion decides (leave-one-out), and whether optional landmarks (a detected chin) are used, the scans
+        raw, sigma, landmarks, est = self.choose_deformation(landmarks)
         if self.settings.insertion.landmark_registration != 0.0 and len(self.others) and landmarks.count:
             est = self.register_landmarks(est, raw, sigma)
         log = [IterationRecord(iteration=0, mean_mm=round(est.mean_mm, 4), rmse_mm=round(est.rmse_mm, 4),
@@ -422,12 +421,36 @@ class Tracker:
             self.F0_lip = wp.array(self.lips.coordinate(self.F0).astype(np.float32), dtype=float, device=self.device)
 
     def choose_deformation(self, raw: KeyPointSet):
-        """The head motion and the RBF settings of the run, among the candidates that HeadMotionSettings.estimate
-        and RBFSettings.select allow. For each head motion (with its own low-pass), the RBF whose deformation
-        predicts each landmark's motion best from the others' (the mean leave-one-out error over the landmarks and
-        frames); between head motions, the one whose deformed reference scan lies nearest every frame's scan (the
-        landmarks cannot judge the skin far from them, which is what the head motion moves). Sets them on the
-        tracker; returns (the low-pass sigma, the low-passed landmarks, their Estimate).
+        """The landmarks, head motion and RBF settings of the run, among the candidates that
+        ``landmark_candidates``, HeadMotionSettings.estimate and RBFSettings.select allow. For each head motion (with
+        its own low-pass), the RBF whose deformation predicts each landmark's motion best from the others' (the mean
+        leave-one-out error over the landmarks and frames); between head motions, the one whose deformed reference
+        scan lies nearest every frame's scan (the landmarks cannot judge the skin far from them, which is what the
+        head motion moves); between landmark sets the same, the optional landmarks kept only when their scan error
+        is lower by SELECT_MARGIN. Sets them on the tracker; returns (the landmarks chosen, the low-pass sigma, the
+        low-passed landmarks, their Estimate).
+        """
+        sets = self.landmark_candidates(raw)
+        chosen, lines = None, []
+        for sname, kp in sets:
+            option = self._deformation_for(kp)
+            lines.append((sname, option))
+            # the first set (without the optional landmarks) wins unless another is clearly nearer the scans
+            score = option[0] * (1.0 if chosen is None else 1.0 + SELECT_MARGIN)
+            if chosen is None or score < chosen[0]:
+                chosen = (score, sname, kp, option)
+        _, sname, raw, (_, _, head, _, r, sigma, kp, est) = chosen
+        self.use_head, self.head, self.rbf = head is not None, head or _identity_head(self.T), r
+        if len(sets) > 1:
+            errs = ", ".join(f"{n} {o[0]:.3f}" for n, o in lines)
+            ids = ", ".join(str(int(i)) for i in self.capture.optional_keypoints)
+            self.note(f"optional landmarks (ids {ids}, the detected chin): {sname} (landmark-only scan error mm: "
+                      f"{errs}; used only when {SELECT_MARGIN:.0%} nearer the scans)")
+        return raw, sigma, kp, est
+
+    def _deformation_for(self, raw: KeyPointSet) -> tuple:
+        """choose_deformation for one landmark set: (scan error mm, head motion's name, HeadMotion or None, RBF's
+        name, RBFSettings, low-pass sigma, low-passed landmarks, Estimate).
         """
         heads = self.head_candidates(raw)
         rbfs = self.rbf_candidates()
@@ -450,11 +473,20 @@ class Tracker:
             options.append((est.mean_mm, hname, head, rname, r, sigma, kp, est))
             lines.append(f"head motion {hname}: RBF {rname}" + (f" (landmark leave-one-out mm: {', '.join(scores)})"
                                                                 if scores else "") + f", scan error {est.mean_mm:.3f}")
-        _, hname, head, rname, r, sigma, kp, est = min(options, key=lambda o: o[0])
-        self.use_head, self.head, self.rbf = head is not None, head or _identity_head(self.T), r
+        best = min(options, key=lambda o: o[0])
         if len(options) * len(rbfs) > 1:
-            self.note(f"deformation: head motion {hname}, RBF {rname}; " + "; ".join(lines))
-        return sigma, kp, est
+            self.note(f"deformation: head motion {best[1]}, RBF {best[3]}; " + "; ".join(lines))
+        return best
+
+    def landmark_candidates(self, kp: KeyPointSet) -> list:
+        """(name, KeyPointSet) pairs choose_deformation compares: the landmarks without the capture's optional ones
+        (Capture.optional_keypoints: detected chin landmarks), then with them; the landmarks alone when it has none.
+        """
+        opt = self.capture.optional_keypoints
+        drop = np.isin(kp.ids, np.asarray(opt if opt is not None else [], np.int64)) & kp.is_landmark()
+        if not drop.any() or drop.all():
+            return [("as given", kp)]
+        return [("left out", kp.subset(~drop)), ("used", kp)]
 
     def head_candidates(self, kp: KeyPointSet) -> list:
         """(name, HeadMotion or None) pairs the run may use: as HeadMotionSettings says."""
