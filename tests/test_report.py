@@ -38,6 +38,14 @@ def test_report_renders(sample, tmp_path, mesh):
     face = heat.sum(2) > 30
     assert heat[face, 0].mean() > 3 * heat[face, 2].mean()  # the reference frame has no error: blue, not red
     assert "Per-frame error" in text and text.count("<tr") == 5
+    # the run's own choices, as the tracked file's provenance holds them
+    import html
+
+    from pxr import Usd
+    stage = Usd.Stage.Open(out)
+    notes = stage.GetRootLayer().customLayerData["warpface"]["notes"].splitlines()
+    assert notes and "What the run chose" in text
+    assert re.findall(r"<li>(.*?)</li>", text) == [html.escape(n) for n in notes]
 
 
 def test_report_bad_input(small_capture, tmp_path):

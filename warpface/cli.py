@@ -266,8 +266,9 @@ def _synth_parser(sub) -> None:
 
 def _report_parser(sub) -> None:
     r = sub.add_parser("report", help="an HTML report of a tracked result: convergence, per-frame error, heat maps",
-                       description="Write one HTML page with PNGs beside it (in REPORT-stem_files/): the convergence "
-                                   "curve, per-frame error statistics, error heat-map renders of chosen frames (ray "
+                       description="Write one HTML page with PNGs beside it (in REPORT-stem_files/): what the run "
+                                   "chose for the capture (its notes), the convergence curve, per-frame error "
+                                   "statistics, error heat-map renders of chosen frames (ray "
                                    "cast with Warp) and the key points over the reference face. A result tracked "
                                    "with --template also gets its placement: how much the wrap stretched or "
                                    "squeezed the template's skin, and where the template's landmarks landed "

@@ -267,6 +267,10 @@ def _html(tr, stats, times, ref, items, renders, rel, vmax, source, placement=No
     figs = "".join(f"<figure><img src='{rel}/{n}' alt='{e(t)}'><figcaption>{e(t)}</figcaption></figure>" for t, n in items)
     heat = "".join(f"<figure><img src='{rel}/{n}' alt='{e(t)}'><figcaption>{e(t)}</figcaption></figure>" for t, n in renders)
     others = [s for i, s in enumerate(stats) if i != ref] or stats
+    # the choices the tracker made for this capture (TrackResult.notes: the landmark scheme, the head motion, the
+    # RBF, the chin, the landmarks' registration), which explain a result more often than its settings do
+    notes = [n for n in str(prov.get("notes", "")).splitlines() if n.strip()]
+    chose = ("<h2>What the run chose</h2><ul>" + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>") if notes else ""
     return f"""<!doctype html><html><head><meta charset="utf-8"><title>warpface report: {e(os.path.basename(source))}</title>
 <style>body{{font-family:system-ui,sans-serif;margin:2em;max-width:1400px;color:#222}}figure{{display:inline-block;margin:0 1em 1em 0}}
 img{{max-width:640px;border:1px solid #ccc}}table{{border-collapse:collapse}}td,th{{padding:2px 10px;text-align:right;border-bottom:1px solid #eee}}
@@ -276,6 +280,7 @@ tr.ref{{color:#888}}code{{background:#f4f4f4;padding:1px 4px}}</style></head><bo
 ({n_lm} landmarks, {len(tr.keypoints.origin) - n_lm} added). Mean error over the non-reference frames
 <b>{np.mean([s['mean'] for s in others]):.3f} mm</b>, worst frame {max(s['mean'] for s in others):.3f} mm.</p>
 <p>warpface {e(prov.get('version', '?'))} on {e(prov.get('device', '?'))}: <code>{e(prov.get('command', ''))}</code></p>
+{chose}
 {figs}
 <h2>Error heat maps</h2><p>Distance from each tracked point to the nearest scan point, 0 to {vmax:g} mm:
 <img src='{rel}/colorbar.png' alt='colour bar' style='height:12px;width:256px;vertical-align:middle'></p>{heat}
