@@ -34,6 +34,10 @@ def test_usd_end_to_end_with_report_and_plot(small_capture, tmp_path):
     assert rc == 0, err
     rc, info, _ = run_cli("info", out)
     assert rc == 0 and "/Tracked/face" in info
+    from pxr import Usd
+    stage = Usd.Stage.Open(out)
+    notes = stage.GetRootLayer().customLayerData["warpface"]["notes"].splitlines()
+    assert notes and all(f"    {n}" in info.splitlines() for n in notes)     # what the run chose, one line each
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
 
 

@@ -317,7 +317,10 @@ def _check_parser(sub) -> None:
 
 
 def _info_parser(sub) -> None:
-    n = sub.add_parser("info", help="summarise what a USD file holds")
+    n = sub.add_parser("info", help="summarise what a USD file holds",
+                       description="Summarise what a USD file holds: units, time codes, the default prim, every point "
+                                   "set and camera; for a tracked result also the command that made it and what the "
+                                   "run chose for the capture (its notes).")
     n.add_argument("file", metavar="FILE")
 
 

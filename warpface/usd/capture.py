@@ -420,4 +420,6 @@ def describe_capture(path: str) -> str:
     if "warpface" in cld:
         w = cld["warpface"]
         lines.append(f"  warpface {w.get('version', '?')}: {w.get('command', '')}")
+        # what the run chose for this capture (TrackResult.notes), one line each
+        lines += [f"    {n}" for n in str(w.get("notes", "")).splitlines() if n.strip()]
     return "\n".join(lines)
