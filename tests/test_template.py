@@ -243,3 +243,22 @@ def test_held_landmarks_keep_their_pull_and_the_mouth_fades(sample, tmp_path, de
                          stiffness=(100.0, 10.0, 1.5), iterations=2)
         miss[name] = np.linalg.norm((bary[:, :, None] * w[corners]).sum(1) - ck, axis=1).mean()
     assert miss["held"] < 0.2 * miss["faded"], miss
+
+
+def test_optional_key_points_place_nothing(sample, tmp_path):
+    # a detected chin (Capture.optional_keypoints) is the tracker's to use where the scans' motion says it helps;
+    # the placement, from one frame, leaves such key points out: moved far off, they change nothing, and the fit is
+    # the one of a capture without them
+    from warpface.settings import TemplateSettings
+    from warpface.template import fit_template
+    cap, _, _, tmpl = _case(sample, tmp_path, 2, 5)
+    opt = cap.keypoint_ids[:3]
+    moved = cap.keypoints.copy()
+    moved[:, :3] += np.float32(2.0)
+    s = TemplateSettings(fit="landmarks")
+    with_opt = fit_template(dataclasses.replace(cap, keypoints=moved, optional_keypoints=opt), tmpl, s, device="cpu")
+    without = fit_template(dataclasses.replace(cap, keypoints=cap.keypoints[:, 3:], keypoint_ids=cap.keypoint_ids[3:]),
+                           tmpl, s, device="cpu")
+    np.testing.assert_array_equal(with_opt.points, without.points)
+    used = fit_template(dataclasses.replace(cap, keypoints=moved), tmpl, s, device="cpu")
+    assert np.abs(used.points - without.points).max() > 0.1          # as ordinary key points they pull the fit

@@ -155,7 +155,10 @@ def fit_template(capture: Capture, template: FaceMesh, settings: TemplateSetting
         raise WarpfaceError("the template must be a Mesh (its topology is what gets animated)")
     if capture.keypoints is None:
         raise WarpfaceError(f"{capture.path}: the template fit needs the capture's key points")
-    pos = {int(i): k for k, i in enumerate(capture.keypoint_ids)}
+    # optional key points (a detected chin) place nothing: the tracker uses them only where the scans' motion says
+    # they help, which one frame cannot say
+    optional = set() if capture.optional_keypoints is None else {int(i) for i in capture.optional_keypoints}
+    pos = {int(i): k for k, i in enumerate(capture.keypoint_ids) if int(i) not in optional}
     shared = [k for k, i in enumerate(template.ids) if int(i) in pos]
     if len(shared) < 4:
         raise WarpfaceError(f"template landmark ids match only {len(shared)} of the capture's key-point ids "
