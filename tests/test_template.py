@@ -166,7 +166,7 @@ def test_template_lips_setting_chooses_the_mesh_rule(monkeypatch):
     monkeypatch.setattr(tm, "fit_to_scan", lambda points, *a, **k: np.asarray(points, np.float64))
     monkeypatch.setattr(tm, "conform", lambda points, *a, **k: np.asarray(points, np.float64))
     cap = types.SimpleNamespace(keypoints=lm[None].astype(np.float32), keypoint_ids=ids, reference=0, path="c",
-                                scans=[P.astype(np.float32)], mm_per_unit=10.0, frames=1)
+                                scans=[P.astype(np.float32)], mm_per_unit=10.0, frames=1, optional_keypoints=None)
     template = FaceMesh(points=P, landmarks=lm, ids=ids, topology=Topology(np.full(len(tris), 3, np.int32),
                                                                           tris.ravel().astype(np.int32)))
     for rule in ("mesh", "normals"):
