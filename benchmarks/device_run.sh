@@ -7,7 +7,9 @@
 # the wall times and benchmarks/compare_usd.py's verdict (RUNS=N runs of each, default 2; TEXTURE=1 the sample
 # with its skin pattern as the points' colours, then bench_flow_reads.py and that run's profile); STEP=essentials, for a short lease, the CUDA tests of the
 # RBF, nearest-point and registration modules, then compare, then the RBF and nearest-point stage rows alone (about
-# 4 minutes); STEP=rbf the CUDA tests of the RBF module, then bench_rbf.py with its sweep of the block GEMM's shapes.
+# 4 minutes); STEP=start the process start and RUNS whole `warpface usd` runs (default 4) of the 150k x 40 sample
+# with the bytecode compiled first, as an installed package has it (pip compiles at install; the carried tree and
+# wheels arrive without), then `python -X importtime` of the CLI; STEP=rbf the CUDA tests of the RBF module, then bench_rbf.py with its sweep of the block GEMM's shapes.
 # PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects warp-lang/usd-core and friends on PYTHONPATH (carried
 # wheels; pycpd and trimesh, which the tests need, from .whl when carried); imports warpface from the tree. Each
 # step has its own time limit.
@@ -66,5 +68,18 @@ case "${STEP:-all}" in
       timeout ${T_PROFILE:-240} python3 benchmarks/profile_run.py "$S" --device cuda:0 --kernels --top 30 \
         > "$OUT/profile_textured.txt" 2>&1
     fi ;;
+esac
+case "${STEP:-all}" in
+  start)
+    python3 -m compileall -q -j 0 warpface kernels $(echo "${PYTHONPATH}" | tr ':' ' ') > /dev/null 2>&1
+    S=/tmp/warpface-profile-150000x40.usdc
+    [ -f "$S" ] || python3 usd_samples/make_sample.py "$S" --points 150000 --frames 40 > /dev/null
+    for i in $(seq "${RUNS:-4}"); do     # the first whole run compiles the kernels: the later ones are the figures
+      /usr/bin/time -f "start %e s" python3 -c "import warpface.cli, warp as wp; wp.init(); wp.get_device('cuda:0')" \
+        >> "$OUT/start.txt" 2>&1
+      /usr/bin/time -f "whole run %e s" timeout 120 python3 -m warpface.cli usd "$S" /tmp/this.usdc --device cuda:0 -q \
+        >> "$OUT/start.txt" 2>&1
+    done
+    python3 -X importtime -c "import warpface.cli" 2> "$OUT/importtime.txt" ;;
 esac
 tail -n 40 "$OUT"/*.txt

@@ -225,6 +225,38 @@ def test_scan_views_render_the_scan_for_the_detector(ict_images):
     assert np.median(np.linalg.norm(found[1].points - uv, axis=1)[INNER_51]) < 15.0
 
 
+def _cap_points(n=6000, seed=0):
+    """A dome of points (n, 3) cm facing +z, like a face's front."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-6.0, 6.0, (n, 2))
+    z = 6.0 - 0.08 * (xy ** 2).sum(1)
+    return np.column_stack([xy, z]).astype(np.float32)
+
+
+def test_scan_views_render_a_scan_in_its_colours():
+    """A scan with colours is rendered in them (whatever the exposure); one without is grey, its shape's shading."""
+    from warpface.capture import Capture
+    from warpface.scanviews import scan_views
+    P = _cap_points()
+    lum = np.where(P[:, 0] < 0, 0.15, 0.9).astype(np.float32)
+    dark, bright = np.array([[-3.0, 0.0, 6.0 - 0.08 * 9]]), np.array([[3.0, 0.0, 6.0 - 0.08 * 9]])
+
+    def render(colours):
+        cap = Capture(path="dome", scan_prim="/Capture/scan", keypoints_prim="", times=np.zeros(1), scans=[P],
+                      keypoints=None, keypoint_ids=None, meters_per_unit=0.01, colours=colours)
+        v = scan_views(cap, cameras=1, device="cpu")[0]
+        at = lambda X: float(v.image(0)[tuple(np.round(v.cameras[0].project(X)[0][0, ::-1]).astype(int))])  # noqa: E731
+        return v.image(0), at(dark), at(bright)
+
+    img, d, b = render([lum])
+    assert b > 3.0 * d                                 # the dark half renders dark, the bright half bright
+    _, d3, b3 = render([2.5 * lum])                    # another exposure: the same picture
+    assert abs(d3 - d) <= 2 and abs(b3 - b) <= 2
+    grey, gd, gb = render(None)
+    assert abs(gd - gb) < 0.15 * gb                    # no colours: both halves alike (the dome is symmetric)
+    assert gb > d
+
+
 def test_calibrate_command_and_its_use(ict_images, tmp_path):
     """`warpface calibrate` on a capture with images and wanted landmarks, then `usd --landmark-calibration`."""
     from warpface.usd.synthetic import write_synthetic

@@ -443,8 +443,9 @@ class LandmarkSettings(_Validated):
     calibration: str | None = opt(None, "per-landmark offsets from `warpface calibrate`, mapping the detector's "
                                   "landmark definitions onto your template's", flag="--landmark-calibration",
                                   metavar="FILE.json")
-    scan_views: int = opt(0, "no images and no key points? detect the landmarks in N grey renders of the scan "
-                          "itself (an arc of cameras in front of the face; see --face-forward)", metavar="N", ge=0)
+    scan_views: int = opt(0, "no images and no key points? detect the landmarks in N renders of the scan "
+                          "itself, in its colours where it has them, else grey (an arc of cameras in front of the "
+                          "face; see --face-forward)", metavar="N", ge=0)
     face_forward: tuple = opt((0.0, 0.0, 1.0), "the direction the face looks, for --scan-views", metavar="X,Y,Z",
                               parse=parse_xyz)
     lift: LiftSettings = group(LiftSettings, "")
