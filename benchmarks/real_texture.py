@@ -17,7 +17,8 @@ tangential mm over the non-reference frames), for warpface with the colours, wit
 thin-plate reference, measured in the same run. No warpface setting was chosen on this capture.
 
 With --detect BACKEND the same capture is also tracked (with its colours) from landmarks that BACKEND detects,
-the given ones ignored (and the given ones numbered as iBUG's 68, which they are, beside them): in three views of every frame rendered with the texture (the camera images a capture
+the given ones ignored (beside them the given ones renumbered as iBUG's 68, each of the file's groups matched to
+iBUG's by position, so that the tracker's iBUG rules apply to both): in three views of every frame rendered with the texture (the camera images a capture
 would carry), in renders of the scan points in their own colours (a capture with colours but no images:
 ``--scan-views 3``), and in grey renders of the scan points (the same without colours, for comparison).
 """
@@ -205,7 +206,17 @@ def _detected_runs(cap, sim, lm, device):
     grey, _ = ensure_keypoints(dataclasses.replace(cap, colours=None), scan_lm, device=device, force=True)
     grey = dataclasses.replace(grey, colours=cap.colours, views=None)
     seen = dataclasses.replace(seen, views=None)
-    return [("given landmarks, numbered as iBUG's 68", dataclasses.replace(cap, keypoint_ids=np.arange(68))),
+    # james.ljson groups its 68 in its own order: each group matched to iBUG's by position (bench_real_lift.GROUPS)
+    from bench_real_lift import GROUPS
+    from scipy.optimize import linear_sum_assignment
+    K, L = seen.keypoints[0].astype(np.float64), cap.keypoints[0].astype(np.float64)
+    order = np.zeros(68, int)
+    for dst, srcs in GROUPS.values():
+        dst, src = np.array(list(dst)), np.concatenate([np.array(list(r)) for r in srcs])
+        r, c = linear_sum_assignment(np.nan_to_num(np.linalg.norm(K[dst][:, None] - L[src][None], axis=-1), nan=1e6))
+        order[dst[r]] = src[c]
+    ibug = dataclasses.replace(cap, keypoints=cap.keypoints[:, order], keypoint_ids=np.arange(68))
+    return [("given landmarks, numbered as iBUG's 68", ibug),
             (f"detected ({lm.backend}) in the camera images", seen),
             ("the same, no colours", dataclasses.replace(seen, colours=None)),
             (f"detected ({lm.backend}) in the scan rendered in its colours", dataclasses.replace(rendered, views=None)),
