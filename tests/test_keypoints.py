@@ -143,3 +143,23 @@ def test_markers_beside_ibug_landmarks_keep_the_ibug_rules_for_the_landmarks():
     assert capture(ids).ibug_numbered and capture(np.r_[np.arange(17, 68), 500]).ibug_numbered
     assert not capture(np.arange(100, 167)).ibug_numbered
     assert not capture(np.r_[np.arange(20, 68), 500]).ibug_numbered       # not iBUG's inner 51 beside them
+
+
+def test_sparse_frames_get_their_missing_key_points_from_the_frames_beside_them():
+    T, M = 6, 10
+    t = np.arange(T, dtype=float)
+    frames = np.stack([np.c_[t * (m + 1), -t, np.full(T, float(m))] for m in range(M)], 1)   # (T, M, 3), linear
+    valid = np.ones((T, M), bool)
+    valid[2] = False                       # a frame where no face was found
+    valid[4, :5] = False                   # one with 5 of 10: too few, filled
+    valid[1, :1] = False                   # one with 9 of 10: enough, left as it is
+    valid[5, 7] = False                    # the last frame lacks one (enough left): not filled
+    kp = _set(np.where(valid[..., None], frames, np.nan), valid)
+    out, filled = kp.fill_sparse_frames(8)
+    assert filled.tolist() == [False, False, True, False, True, False]
+    assert out.valid[2].all() and out.valid[4].all() and not out.valid[1, 0] and not out.valid[5, 7]
+    np.testing.assert_allclose(out.frames[2], frames[2])          # linear motion: interpolation is exact
+    np.testing.assert_allclose(out.frames[4, :5], frames[4, :5])
+    assert np.isnan(out.frames[1, 0]).all() and np.isnan(kp.frames[2]).all()   # the set it came from is unchanged
+    same, none = _set(frames).fill_sparse_frames(8)
+    assert not none.any() and same.valid.all()

@@ -1,4 +1,5 @@
 """Key points from images: detectors, calibration, and `warpface usd` on a capture that has images, not landmarks."""
+import dataclasses
 import importlib.util
 import os
 import re
@@ -255,6 +256,43 @@ def test_scan_views_render_a_scan_in_its_colours():
     grey, gd, gb = render(None)
     assert abs(gd - gb) < 0.15 * gb                    # no colours: both halves alike (the dome is symmetric)
     assert gb > d
+
+
+def test_scan_views_colours_off_and_chosen_frames():
+    """colours=False renders a scan with colours in grey; ``frames`` renders only those frames."""
+    from warpface.capture import Capture
+    from warpface.scanviews import scan_views
+    P = _cap_points()
+    lum = np.where(P[:, 0] < 0, 0.15, 0.9).astype(np.float32)
+    grey = Capture(path="dome", scan_prim="/Capture/scan", keypoints_prim="", times=np.arange(2.0), scans=[P, P],
+                   keypoints=None, keypoint_ids=None, meters_per_unit=0.01)
+    coloured = dataclasses.replace(grey, colours=[lum, lum])
+    v = scan_views(coloured, cameras=1, device="cpu", colours=False, frames=[1])[0]
+    assert v.image(0) is None and v.image(1) is not None
+    assert np.array_equal(v.image(1), scan_views(grey, cameras=1, device="cpu", frames=[1])[0].image(1))
+    assert not np.array_equal(v.image(1), scan_views(coloured, cameras=1, device="cpu", frames=[1])[0].image(1))
+
+
+def test_colours_that_hide_the_face_are_left_out_of_the_scan_renders(ict_images, capsys):
+    """A scan whose colours are not skin (here a random black-and-white speckle) is detected in grey renders, with
+    a warning; skin-like colours are kept.
+    """
+    from warpface.capture import Capture
+    from warpface.detection import ensure_keypoints
+    _, syn = ict_images
+    rng = np.random.default_rng(0)
+    speckle = [np.where(rng.random(len(P)) < 0.5, 0.05, 1.0).astype(np.float32) for P in syn.scans]
+    cap = Capture(path="speckled", scan_prim="/Capture/scan", keypoints_prim="", times=syn.times, scans=syn.scans,
+                  keypoints=None, keypoint_ids=None, meters_per_unit=0.01, colours=speckle)
+    s = LandmarkSettings(backend="dlib", scan_views=3)
+    found, rep = ensure_keypoints(cap, s, device="cpu")
+    assert "detecting in grey renders" in capsys.readouterr().err
+    skin = np.setdiff1d(INNER_51, np.arange(60, 68))
+    err = np.linalg.norm(found.keypoints - syn.landmarks, axis=-1)[:, skin] * 10.0
+    assert rep.detected.all() and np.nanmedian(err) < 7.0          # mm, as from the grey renders
+    even = [np.full(len(P), 0.7, np.float32) for P in syn.scans]
+    ensure_keypoints(dataclasses.replace(cap, colours=even), s, device="cpu")
+    assert "grey" not in capsys.readouterr().err
 
 
 def test_calibrate_command_and_its_use(ict_images, tmp_path):

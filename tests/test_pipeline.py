@@ -65,6 +65,25 @@ def test_an_empty_frame_gets_a_sample_from_its_key_points(tmp_path, sample):
     assert usd_validation_errors(out) == []
 
 
+def test_a_frame_without_key_points_is_tracked_from_its_neighbours(tmp_path, sample, capsys):
+    """A frame whose images showed no face (every landmark NaN) keeps its scan: its key points are interpolated
+    from the frames beside it, with a warning, and the tracker still fits that frame's scan.
+    """
+    cap = sample.build_capture(points=2000, frames=10)
+    cap["keypoints"][3] = np.nan           # a frame 5.4 mm (mean) from the reference
+    path, out = str(tmp_path / "noface.usdc"), str(tmp_path / "t.usdc")
+    sample.write_capture(path, cap)
+    fast = warpface.TrackSettings(device="cpu", insertion=warpface.InsertionSettings(iterations=0))
+    run = warpface.track_file(path, out, warpface.PipelineSettings(track=fast))
+    assert "1 frame(s) with fewer than 8" in capsys.readouterr().err
+    assert run.result.tracked is None and list(run.result.times) == list(range(10))   # every frame its scan's
+    truth = cap["truth"]
+    P = read_tracked(out).points[3][:truth.shape[1]]
+    e3 = np.linalg.norm(P - truth[3], axis=1).mean()
+    # 1.5 mm; 1.2 with that frame's own key points
+    assert np.isfinite(P).all() and e3 < 0.35 * np.linalg.norm(truth[0] - truth[3], axis=1).mean(), e3
+
+
 def test_colours_from_the_capture_images_reach_the_tracker(tmp_path, sample):
     import cv2
     from pxr import Usd

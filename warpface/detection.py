@@ -127,16 +127,45 @@ def ensure_keypoints(capture: Capture, settings: LandmarkSettings | None = None,
     if capture.keypoints is not None and not force:
         return capture, None
     rep = report or Reporter(quiet=True)
-    if s.scan_views > 0:
-        from .scanviews import scan_views
-        with rep.bar(1, "rendering the scan") as bar:
-            capture = dataclasses.replace(capture, views=scan_views(capture, cameras=s.scan_views,
-                                                                    forward=s.face_forward, device=device))
-            bar.update()
-    if not capture.views:
-        raise WarpfaceError(f"{capture.path}: the capture has no key points and no cameras with images "
-                            f"(--scan-views N detects them in renders of the scan)")
-    return detect_keypoints(capture, s, device=device, report=rep)
+    det = None
+    try:
+        if s.scan_views > 0:
+            from .scanviews import scan_views
+            colours = capture.colours is not None
+            if colours:
+                det = make_detector(s.backend)
+                colours = _colour_renders_serve(capture, s, det, device, rep)
+            with rep.bar(1, "rendering the scan") as bar:
+                capture = dataclasses.replace(capture, views=scan_views(capture, cameras=s.scan_views,
+                                                                        forward=s.face_forward, device=device,
+                                                                        colours=colours))
+                bar.update()
+        if not capture.views:
+            raise WarpfaceError(f"{capture.path}: the capture has no key points and no cameras with images "
+                                f"(--scan-views N detects them in renders of the scan)")
+        return detect_keypoints(capture, s, device=device, detector=det, report=rep)
+    finally:
+        if det is not None:
+            det.close()
+
+
+def _colour_renders_serve(capture: Capture, s: LandmarkSettings, det: Detector, device: str, rep: Reporter) -> bool:
+    """Whether the scan's colours go into its renders: the reference frame is rendered both ways and the detector
+    run on each; the colours serve unless the detector finds the face in fewer of their views than in the grey
+    ones (colours that are not skin, a pattern or a false-colour map, can hide the face that the shape shows).
+    """
+    from .scanviews import scan_views
+    ref = capture.reference
+    found = {}
+    for colours in (True, False):
+        views = scan_views(capture, cameras=s.scan_views, forward=s.face_forward, device=device, colours=colours,
+                           frames=[ref])
+        found[colours] = sum(det.detect(v.image(ref), _scan_centre(capture, v, ref)) is not None for v in views)
+    if found[True] < found[False]:
+        rep.warn(f"{capture.path}: the scan rendered in its colours shows the face in {found[True]} of "
+                 f"{s.scan_views} views at the reference frame, in grey in {found[False]}: detecting in grey renders")
+        return False
+    return True
 
 
 def _detect_images(capture, views, det, rep):

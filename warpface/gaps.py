@@ -13,11 +13,9 @@ import numpy as np
 from .capture import Capture
 from .rbf import evaluate_numpy, fit_rbf
 from .settings import RBFSettings
-from .tracking import TrackResult
+from .tracking import MIN_FRAME_KEYPOINTS, TrackResult
 
 __all__ = ["fill_skipped_frames"]
-
-MIN_KEYPOINTS = 8      # a frame's own key points deform it when at least this many of the reference's are there
 
 
 def fill_skipped_frames(result: TrackResult, capture: Capture) -> TrackResult:
@@ -60,7 +58,7 @@ def _sample(result: TrackResult, capture: Capture, t: float, s: int):
             if o == "landmark" and int(i) in col:
                 mine[m] = capture.skipped_keypoints[s, col[int(i)]]
     ok = np.zeros(kp.count, bool) if mine is None else np.isfinite(mine).all(1) & np.isfinite(kp.positions[ref]).all(1)
-    if ok.sum() >= MIN_KEYPOINTS:
+    if ok.sum() >= MIN_FRAME_KEYPOINTS:
         model = fit_rbf(kp.positions[ref][ok].astype(np.float64), mine[ok][None], np.ones((1, int(ok.sum())), bool),
                         RBFSettings(kernel="thin_plate", affine=True, smoothing=0.0, select="fixed"),
                         mm_per_unit=capture.mm_per_unit)

@@ -71,6 +71,26 @@ class KeyPointSet:
         return dataclasses.replace(self, ref=self.ref[keep], frames=self.frames[:, keep], valid=self.valid[:, keep],
                                    ids=self.ids[keep], origin=[o for o, k in zip(self.origin, keep) if k])
 
+    def fill_sparse_frames(self, least: int) -> tuple[KeyPointSet, np.ndarray]:
+        """Every frame with fewer than ``least`` usable key points given all of them, each missing one linearly
+        interpolated in time between the frames where it is known (held at the ends of its track). Returns (the new
+        set, (T,) bool the frames filled). A frame whose views show no face has no landmarks at all, and one with
+        a handful cannot hold the deformation; its scan is still tracked, from key points its neighbours say.
+        """
+        sparse = self.valid.sum(1) < min(least, self.count)
+        if not sparse.any():
+            return self, sparse
+        frames, valid = self.frames.copy(), self.valid.copy()
+        t = np.arange(len(frames), dtype=np.float64)
+        for m in range(self.count):
+            known = self.valid[:, m]
+            fill = sparse & ~known
+            if fill.any() and known.any():
+                for c in range(3):
+                    frames[fill, m, c] = np.interp(t[fill], t[known], self.frames[known, m, c])
+                valid[fill, m] = True
+        return dataclasses.replace(self, frames=frames, valid=valid, origin=list(self.origin)), sparse
+
     def in_head(self, R: np.ndarray | None, t: np.ndarray | None) -> KeyPointSet:
         """The trajectories in the head's frame, R_t^T (K^t - t_t) for R (T, 3, 3), t (T, 3); R None: unchanged."""
         if R is None:

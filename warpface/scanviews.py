@@ -11,11 +11,13 @@ __all__ = ["scan_views"]
 
 
 def scan_views(capture: Capture, *, cameras: int = 3, spread_deg: float = 30.0, image_size=(512, 512),
-               forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0.0), device: str = "cpu") -> list:
+               forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0.0), device: str = "cpu", colours: bool = True,
+               frames=None) -> list:
     """Views of the scan itself, for captures with neither key points nor images: each frame's points are splatted
     into ``cameras`` virtual cameras (an arc of +-``spread_deg`` around ``forward``, the direction the face looks) and
-    shaded by their normals. A scan with colours (``capture.colours``) is rendered in them, lit the same way, so the
-    detectors see the skin, brows, lids and lips as a camera would; without them, a grey render of its shape.
+    shaded by their normals. A scan with colours (``capture.colours``) is rendered in them unless ``colours`` is
+    off, lit the same way, so the detectors see the skin, brows, lids and lips as a camera would; without them, a
+    grey render of its shape. frames: the frame indices to render (default all; the others' images are None).
 
     Returns V :class:`warpface.cameras.View` with in-memory images (H, W) uint8.
     """
@@ -29,11 +31,11 @@ def scan_views(capture: Capture, *, cameras: int = 3, spread_deg: float = 30.0, 
                      fill=0.95)
     import cv2
     images = [[None] * capture.frames for _ in rig]
-    for t, P in enumerate(capture.scans):
-        P = np.asarray(P, np.float64)
+    for t in range(capture.frames) if frames is None else frames:
+        P = np.asarray(capture.scans[t], np.float64)
         idx = PointIndex(P, device=device)
         n = idx.normals().numpy()
-        albedo = _albedo(capture.colours[t]) if capture.colours is not None else 1.0
+        albedo = _albedo(capture.colours[t]) if colours and capture.colours is not None else 1.0
         for v, cam in enumerate(rig):
             lam, spacing_px = point_lighting(P, n, cam, cell=idx.cell, centre=centre)
             # a splat a little under the point spacing, then the remaining pinholes filled from their neighbours

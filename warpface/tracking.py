@@ -47,6 +47,10 @@ __all__ = ["Tracker", "TrackResult", "TrackedKeypoints", "HeadMotion", "Iteratio
 
 # a key point the registration placed in fewer than this share of the frames carries no motion
 MIN_PLACED = 0.5
+# a frame holds a deformation by its own key points when it has at least this many (or all of them); with fewer, its
+# missing ones are interpolated from the frames beside it (KeyPointSet.fill_sparse_frames), and an untracked frame
+# is filled from them (warpface.gaps)
+MIN_FRAME_KEYPOINTS = 8
 # another RBF than the one configured must predict the landmarks this much better (leave-one-out) to be chosen
 SELECT_MARGIN = 0.05
 # an insertion iteration is undone when the held-back landmarks' error rises by more than this share
@@ -387,6 +391,12 @@ class Tracker:
         kp = KeyPointSet.from_landmarks(cap.keypoints, cap.keypoint_ids, cap.reference, ibug=cap.ibug_numbered)
         if kp.count == 0:
             raise WarpfaceError(f"{cap.path}: no usable key points at the reference frame")
+        kp, sparse = kp.fill_sparse_frames(MIN_FRAME_KEYPOINTS)
+        if sparse.any():
+            at = ", ".join(f"{t:g}" for t in cap.times[sparse][:6]) + (" ..." if sparse.sum() > 6 else "")
+            self.report.warn(f"{cap.path}: {int(sparse.sum())} frame(s) with fewer than {MIN_FRAME_KEYPOINTS} of "
+                             f"the {kp.count} key points (time {at}): their missing key points are interpolated "
+                             f"from the frames beside them")
         if not kp.ibug:
             why = "no ids" if not cap.keypoint_ids_authored else f"ids {int(kp.ids.min())}-{int(kp.ids.max())}"
             self.note(f"landmarks: {kp.count}, not numbered as iBUG's 68 ({why}): the generic path (no lip split, "
