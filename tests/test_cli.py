@@ -54,6 +54,14 @@ def test_help_teaches():
     assert rc == 0 and "examples:" in out and "--frames" in out and "FRAMESPEC" in out
 
 
+def test_the_command_ends_with_its_exit_code_and_everything_it_printed():
+    """The command ends its process at once (cli.run): what it printed to a pipe still arrives."""
+    import warpface
+    assert run_cli("--version")[:2] == (0, warpface.__version__ + "\n")
+    rc, out, err = run_cli("usd", "--bogus-option")
+    assert rc == 2 and "usage:" in err and out == ""
+
+
 @pytest.mark.parametrize("args, code", [
     (["usd"], 2),
     (["usd", "a.usdc"], 2),

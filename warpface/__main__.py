@@ -1,4 +1,4 @@
 """``python -m warpface``: the command line."""
-from .cli import main
+from .cli import run
 
-raise SystemExit(main())
+run()

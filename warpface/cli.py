@@ -553,6 +553,27 @@ def _cmd_calibrate(args, command: str) -> int:
     return 0
 
 
+def run() -> None:
+    """The ``warpface`` command: :func:`main`, then the process ends at once with its exit code.
+
+    Every output is complete by then (written to a temporary file and renamed into place), so the interpreter's own
+    teardown, which unloads Warp's modules and releases the CUDA context object by object, is skipped: the
+    operating system and the driver free the process's memory and device as it ends.
+    """
+    try:
+        code = main()
+    except SystemExit as e:          # argparse's usage errors (2) and --help (0)
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):    # a reader that closed the pipe early
+            pass
+    os._exit(code)
+
+
 def _cmd_info(args, command: str) -> int:
     from .usd import describe_capture
     print(describe_capture(args.file))
@@ -563,4 +584,4 @@ if __name__ == "__main__":
     if sys.argv[1:] == ["--markdown"]:
         sys.stdout.write(reference())
     else:
-        sys.exit(main())
+        run()
