@@ -503,13 +503,25 @@ class FrameIndex:
         self.colours_np = None if colours is None else \
             np.concatenate([np.asarray(c, np.float32).ravel() for c in colours])
         self._colours: wp.array | None = None
-        spacing = float(np.median([surface_spacing(s) for s in self.scans if len(s)]))
-        self.cell = 3.0 * spacing
         self.chunk = int(frames_per_chunk) if frames_per_chunk else max(self.T, 1)
+        self._cell: float | None = None
         self._resident: dict[int, PointIndex] = {}
         self._resident_normals: dict = {}
         self._normals: np.ndarray | None = None
         self._offsets: np.ndarray | None = None     # streaming: the fitted planes' offsets beside the normals
+
+    @property
+    def cell(self) -> float:
+        """The hash grids' base cell, stage units: 3 x the median over the frames of each scan's spacing
+        (:func:`warpface.geometry.surface_spacing`). With every frame resident it is the resident index's own, from
+        the bounds it reduces on the device; streaming, every chunk shares the one from the host's bounds.
+        """
+        if self._cell is None:
+            if self.streaming:
+                self._cell = 3.0 * float(np.median([surface_spacing(s) for s in self.scans if len(s)]))
+            else:
+                self._cell = self.index(0).cell
+        return self._cell
 
     @property
     def streaming(self) -> bool:
@@ -527,8 +539,7 @@ class FrameIndex:
                 self._resident.clear()           # one chunk on the device at a time
             b = min(a + self.chunk, self.T)
             if a == 0 and b == self.T:      # every frame: the concatenation is made already
-                self._resident[a] = PointIndex(self.points_np, device=self.device, cell=self.cell,
-                                               group_offsets=self.offsets)
+                self._resident[a] = PointIndex(self.points_np, device=self.device, group_offsets=self.offsets)
             else:
                 self._resident[a] = PointIndex(self.scans[a:b], device=self.device, cell=self.cell)
         return self._resident[a]
