@@ -9,7 +9,9 @@
 # RBF, nearest-point and registration modules, then compare, then the RBF and nearest-point stage rows alone (about
 # 4 minutes); STEP=start the process start and RUNS whole `warpface usd` runs (default 4) of the 150k x 40 sample
 # with the bytecode compiled first, as an installed package has it (pip compiles at install; the carried tree and
-# wheels arrive without), then `python -X importtime` of the CLI; STEP=rbf the CUDA tests of the RBF module, then bench_rbf.py with its sweep of the block GEMM's shapes.
+# wheels arrive without), then `python -X importtime` of the CLI; STEP=phases the same sample's whole runs (RUNS,
+# default 4) split into their phases by benchmarks/run_phases.py, ending as the command does and with the
+# interpreter's teardown; STEP=rbf the CUDA tests of the RBF module, then bench_rbf.py with its sweep of the block GEMM's shapes.
 # PYTEST_ARGS narrows the tests (e.g. "-k cuda"). Expects warp-lang/usd-core and friends on PYTHONPATH (carried
 # wheels; pycpd and trimesh, which the tests need, from .whl when carried); imports warpface from the tree. Each
 # step has its own time limit.
@@ -68,6 +70,12 @@ case "${STEP:-all}" in
       timeout ${T_PROFILE:-240} python3 benchmarks/profile_run.py "$S" --device cuda:0 --kernels --top 30 \
         > "$OUT/profile_textured.txt" 2>&1
     fi ;;
+esac
+case "${STEP:-all}" in
+  phases)
+    python3 -m compileall -q -j 0 warpface kernels $(echo "${PYTHONPATH}" | tr ':' ' ') > /dev/null 2>&1
+    python3 benchmarks/run_phases.py --device cuda:0 --runs "${RUNS:-4}" > "$OUT/phases.txt" 2>&1
+    python3 benchmarks/run_phases.py --device cuda:0 --runs "${RUNS:-4}" --teardown >> "$OUT/phases.txt" 2>&1 ;;
 esac
 case "${STEP:-all}" in
   start)
