@@ -563,9 +563,11 @@ def run() -> None:
     try:
         code = main()
     except SystemExit as e:          # argparse's usage errors (2) and --help (0)
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-        if not isinstance(e.code, (int, type(None))):
+        if e.code is None or isinstance(e.code, int):
+            code = e.code or 0
+        else:                        # sys.exit("message"): the interpreter's own convention
             print(e.code, file=sys.stderr)
+            code = 1
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
